@@ -74,7 +74,7 @@ def _energy_drift(coriolis, x0, duration=10.0):
     arm.get_input_port_torque().FixValue(context, [0.0, 0.0])
     context.SetContinuousState(x0)
     integrator = ResetIntegratorFromFlags(simulator, "runge_kutta5", 0.01)
-    integrator.set_target_accuracy(1e-12)
+    integrator.set_target_accuracy(1e-10)
 
     def energy():
         x = context.get_continuous_state_vector().CopyToVector()
