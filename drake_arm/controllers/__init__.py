@@ -1,0 +1,1 @@
+"""Controllers for the arm: the paper's PID baseline and the NMPC."""

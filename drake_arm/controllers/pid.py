@@ -1,0 +1,273 @@
+"""The paper's baseline: a sampled, saturated, decentralized PID (Sections 3.5.1-3.5.2).
+
+Each joint i has its own loop, τ_i = Kp_i·e_i + Ki_i·∫e_i + Kd_i·ė_i with
+e = θ_ref − θ (eq. of Section 3.5.1), sampled every dt, saturated at the
+torque limit (±20 N·m in the paper, Section 4.1) and held between samples.
+Drake's own ``pydrake.systems.controllers.PidController`` is continuous-time
+with neither saturation nor anti-windup, so it cannot be this baseline; it is
+the test oracle for the unsaturated, fast-sampled limit.
+
+The paper's gains are inconsistent. Table 1 lists one set, Kp, Ki, Kd =
+500, 100, 20, while Section 3.5.2 says the PID was re-tuned for each sampling
+period and Table 2 lists 400, 100, 20 at dt = 0.01 s and 30, 15, 1.2 at
+dt = 0.1 s. All three are presets here (:data:`PID_PRESETS`):
+
+- ``"table1"``: 500, 100, 20 at dt = 0.01 s (Table 1 gives no dt for the
+  PID; of the paper's two periods, 0.01 s is the one at which they hold the arm);
+- ``"table2_dt0.01"``: 400, 100, 20 at dt = 0.01 s;
+- ``"table2_dt0.1"``: 30, 15, 1.2 at dt = 0.1 s.
+
+Table 1's gains cannot be the ones used at dt = 0.1 s: Kp = 500 sampled at
+0.1 s does not hold the arm. Measured with ``benchmarks/pid_presets.py``
+(default Sinusoid reference, from rest at q_ref(0), TwoLinkArm, 20 N·m):
+
+- Kp, Ki, Kd = 500, 100, 20 at dt = 0.1 s: saturated at 94 % of the samples,
+  the arm falls over (|θ1| > π) at t = 1.79 s, with either anti-windup. The
+  arm linearized upright under this sampled PID has spectral radius 24.8
+  (1.43 already at dt = 0.02 s); at dt = 0.01 s it is 0.998 and the loop
+  tracks with max |e| = 0.041 / 0.018 rad (joints 1 / 2) over 20 s.
+- Table 2's own dt = 0.1 s gains, 30, 15, 1.2, do not hold this arm either:
+  Kp1 = 30 barely exceeds the 29.4 N·m/rad gravity stiffness of the upright
+  arm, the linearized loop is unstable even in continuous time (eigenvalues
+  0.69 ± 1.06j rad/s) and sampled at 0.1 s (spectral radius 1.09); the arm
+  falls at t = 2.14 s. The paper's dt = 0.1 s PID figures cannot be
+  reproduced with θ = 0 upright (the paper's eq. (2)).
+
+The presets reproduce the paper's controller, whose torque limit is an
+external saturation after the PID ("none" anti-windup, Section 4.3.1); use
+``pid_preset(name, anti_windup="clamp")`` for the conditional-integration
+variant.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+
+import numpy as np
+from pydrake.systems.framework import LeafSystem
+
+NUM_JOINTS = 2
+ANTI_WINDUP_MODES = ("clamp", "none")
+
+
+def _is_real(value) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def _per_joint(field: str, value, *, strictly_positive: bool) -> tuple[float, float]:
+    """Broadcast a scalar or check a pair; every entry finite and >= 0 (or > 0)."""
+    allowed = "finite and > 0" if strictly_positive else "finite and >= 0"
+
+    def error(reason: str) -> ValueError:
+        return ValueError(
+            f"PidConfig.{field} = {value!r} is not allowed: {reason}; give one number or "
+            f"one per joint ({NUM_JOINTS} numbers), each {allowed}"
+        )
+
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value.item()
+    if _is_real(value):
+        entries = (value,) * NUM_JOINTS
+    else:
+        try:
+            entries = tuple(value)
+        except TypeError:
+            raise error("it is neither a number nor a sequence of numbers") from None
+        if len(entries) != NUM_JOINTS:
+            raise error(f"it has {len(entries)} entries")
+        if not all(_is_real(entry) for entry in entries):
+            raise error("an entry is not a real number")
+    result = tuple(float(entry) for entry in entries)
+    for joint, entry in enumerate(result, start=1):
+        if not math.isfinite(entry) or entry < 0 or (strictly_positive and entry == 0):
+            raise error(f"joint {joint} has {entry!r}")
+    return result
+
+
+@dataclasses.dataclass(frozen=True)
+class PidConfig:
+    """Gains, sample period, torque limit and anti-windup of :class:`PidController`.
+
+    Gains and the torque limit take one number (used for both joints) or one
+    per joint; they are stored as pairs. ``anti_windup`` is ``"clamp"``
+    (conditional integration: a joint's integrator does not integrate at a
+    sample where its torque is saturated and its error has the sign of the
+    torque, i.e. where integrating would deepen the saturation) or ``"none"``
+    (the integrator always integrates, the saturation acts after the PID, as
+    in the paper).
+    """
+
+    kp: float | tuple[float, float]  # Kp, N·m/rad, >= 0
+    ki: float | tuple[float, float]  # Ki, N·m/(rad·s), >= 0
+    kd: float | tuple[float, float]  # Kd, N·m·s/rad, >= 0
+    dt: float  # s, sample period of the periodic update (> 0)
+    torque_limit: float | tuple[float, float] = 20.0  # N·m, |τ_i| <= limit (paper §4.1)
+    anti_windup: str = "clamp"  # "clamp" (conditional integration) or "none"
+
+    def __post_init__(self):
+        for name in ("kp", "ki", "kd"):
+            object.__setattr__(
+                self, name, _per_joint(name, getattr(self, name), strictly_positive=False)
+            )
+        object.__setattr__(
+            self,
+            "torque_limit",
+            _per_joint("torque_limit", self.torque_limit, strictly_positive=True),
+        )
+        if not (_is_real(self.dt) and math.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(
+                f"PidConfig.dt = {self.dt!r} is not allowed: it must be a finite number > 0 (s)"
+            )
+        object.__setattr__(self, "dt", float(self.dt))
+        if self.anti_windup not in ANTI_WINDUP_MODES:
+            raise ValueError(
+                f"PidConfig.anti_windup = {self.anti_windup!r} is not allowed: "
+                f"choose one of {ANTI_WINDUP_MODES}"
+            )
+
+
+class PidController(LeafSystem):
+    """A sampled per-joint PID with saturation and anti-windup, zero-order held.
+
+    .. pydrake_system::
+
+        name: PidController
+        input_ports:
+        - estimated_state
+        - desired_state
+        output_ports:
+        - control
+        - saturated
+
+    ``estimated_state`` is x = [θ1, θ2, θ̇1, θ̇2] and ``desired_state`` is
+    [θ_ref; θ̇_ref] (rad, rad/s), as for Drake's ``PidController``.
+    ``control`` is τ = [τ1, τ2] (N·m); ``saturated`` is 1.0 for a joint whose
+    torque was clipped at the last sample, else 0.0 (its mean over a run is
+    the fraction of samples in saturation).
+
+    A periodic discrete update at t_k = k·dt, k = 0, 1, ... (the first at
+    t = 0) computes, per joint and in this order::
+
+        e_k  = θ_ref(t_k) − θ(t_k)                  (rad)
+        ė_k  = θ̇_ref(t_k) − θ̇(t_k)                  (rad/s)
+        u_k  = Kp·e_k + Ki·I_k + Kd·ė_k              (N·m, unsaturated)
+        τ_k  = clip(u_k, −τ_max, τ_max)
+        s_k  = 1 if |u_k| > τ_max else 0
+        I_k+1 = I_k + e_k·dt                         ("none"; "clamp" skips this
+                                                      when s_k = 1 and e_k·u_k > 0)
+
+    with I_0 = 0, so I_k = dt·Σ_{j<k} e_j (forward Euler) and the integral
+    grows by exactly e_k·dt per sample. The derivative term uses the velocity
+    error θ̇_ref − θ̇ rather than a finite difference of e, as Drake's
+    ``PidController`` does: it is exact and needs no filter. τ_k and s_k are
+    stored in the Context and the output ports read them, so ``control``
+    holds τ_k on [t_k, t_k+1) (zero-order hold) and has no direct
+    feedthrough; before the first update it is 0. The integrator, the held
+    torque and the flags all live in the Context. Non-finite inputs raise a
+    ValueError rather than produce a NaN torque.
+    """
+
+    def __init__(self, config: PidConfig):
+        super().__init__()
+        if not isinstance(config, PidConfig):
+            raise TypeError(f"config must be a PidConfig, got {type(config).__name__}")
+        self._config = config
+        self._kp = np.array(config.kp)
+        self._ki = np.array(config.ki)
+        self._kd = np.array(config.kd)
+        self._torque_limit = np.array(config.torque_limit)
+        self._clamp = config.anti_windup == "clamp"
+
+        self._estimated_state = self.DeclareVectorInputPort("estimated_state", 2 * NUM_JOINTS)
+        self._desired_state = self.DeclareVectorInputPort("desired_state", 2 * NUM_JOINTS)
+        self._integral_index = self.DeclareDiscreteState(NUM_JOINTS)  # I, rad·s
+        self._control_index = self.DeclareDiscreteState(NUM_JOINTS)  # held τ, N·m
+        self._saturated_index = self.DeclareDiscreteState(NUM_JOINTS)  # s, 0.0 or 1.0
+        self._control = self.DeclareStateOutputPort("control", self._control_index)
+        self._saturated = self.DeclareStateOutputPort("saturated", self._saturated_index)
+        self.DeclarePeriodicDiscreteUpdateEvent(config.dt, 0.0, self._update)
+
+    @property
+    def config(self) -> PidConfig:
+        """The configuration this controller was built with."""
+        return self._config
+
+    def get_input_port_estimated_state(self):
+        """The ``estimated_state`` input port (4: rad, rad/s)."""
+        return self._estimated_state
+
+    def get_input_port_desired_state(self):
+        """The ``desired_state`` input port (4: θ_ref in rad, θ̇_ref in rad/s)."""
+        return self._desired_state
+
+    def get_output_port_control(self):
+        """The ``control`` output port (2, N·m), held between samples."""
+        return self._control
+
+    def get_output_port_saturated(self):
+        """The ``saturated`` output port (2: 1.0 where clipped at the last sample)."""
+        return self._saturated
+
+    def get_integral(self, context) -> np.ndarray:
+        """The integrator state I = dt·Σ e (2, rad·s) in ``context``."""
+        return context.get_discrete_state(self._integral_index).CopyToVector()
+
+    def set_integral(self, context, integral) -> None:
+        """Set the integrator state I (2, rad·s) in ``context``, e.g. to start warm."""
+        integral = np.asarray(integral, dtype=float)
+        if integral.shape != (NUM_JOINTS,) or not np.all(np.isfinite(integral)):
+            raise ValueError(f"integral = {integral!r}: must be {NUM_JOINTS} finite numbers")
+        context.SetDiscreteState(self._integral_index, integral)
+
+    def _read_finite(self, port, context) -> np.ndarray:
+        value = port.Eval(context)
+        if not np.all(np.isfinite(value)):
+            raise ValueError(
+                f"PidController: input '{port.get_name()}' = {value} at t = "
+                f"{context.get_time():.6g} s is not finite; refusing to compute a torque"
+            )
+        return value
+
+    def _update(self, context, discrete_state):
+        x = self._read_finite(self._estimated_state, context)
+        x_ref = self._read_finite(self._desired_state, context)
+        integral = context.get_discrete_state(self._integral_index).get_value()
+        error = x_ref[:NUM_JOINTS] - x[:NUM_JOINTS]
+        error_rate = x_ref[NUM_JOINTS:] - x[NUM_JOINTS:]
+        unsaturated = self._kp * error + self._ki * integral + self._kd * error_rate
+        torque = np.clip(unsaturated, -self._torque_limit, self._torque_limit)
+        saturated = np.abs(unsaturated) > self._torque_limit
+        integrate = np.ones(NUM_JOINTS, dtype=bool)
+        if self._clamp:
+            # Ki >= 0, so integrating e moves u towards sign(e): skip it when
+            # that deepens a saturation, and only then (conditional integration).
+            integrate = ~(saturated & (error * unsaturated > 0))
+        new_integral = integral + np.where(integrate, error * self._config.dt, 0.0)
+        discrete_state.set_value(self._integral_index, new_integral)
+        discrete_state.set_value(self._control_index, torque)
+        discrete_state.set_value(self._saturated_index, saturated.astype(float))
+
+
+_PRESETS = {
+    # Table 1 (dt not stated for the PID; the only period at which it holds the arm).
+    "table1": PidConfig(kp=500.0, ki=100.0, kd=20.0, dt=0.01, anti_windup="none"),
+    # Table 2, re-tuned per sampling period (Section 3.5.2).
+    "table2_dt0.01": PidConfig(kp=400.0, ki=100.0, kd=20.0, dt=0.01, anti_windup="none"),
+    "table2_dt0.1": PidConfig(kp=30.0, ki=15.0, kd=1.2, dt=0.1, anti_windup="none"),
+}
+
+PID_PRESETS: tuple[str, ...] = tuple(_PRESETS)
+"""Names of the paper's gain sets, for :func:`pid_preset`."""
+
+
+def pid_preset(name: str, **changes) -> PidConfig:
+    """The paper's PID configuration ``name`` (see :data:`PID_PRESETS`).
+
+    Keyword ``changes`` replace fields (validated again), e.g.
+    ``pid_preset("table1", dt=0.1)`` or ``pid_preset("table1", anti_windup="clamp")``.
+    """
+    if name not in _PRESETS:
+        raise ValueError(f"unknown PID preset {name!r}: choose one of {PID_PRESETS}")
+    return dataclasses.replace(_PRESETS[name], **changes)
