@@ -87,24 +87,27 @@ def _slug(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_]+", "_", name).strip("_") or "arm"
 
 
-def replay_sample_indices(t: np.ndarray, frames_per_second: float) -> np.ndarray:
-    """The indices of the samples of ``t`` that the replay shows, at most one per frame.
+def replay_frames(t: np.ndarray, frames_per_second: float) -> tuple[np.ndarray, np.ndarray]:
+    """Which samples of ``t`` the replay shows, and the animation frame of each.
 
-    For each frame time t[0] + k / frames_per_second, the nearest sample
-    (ties to the earlier one); the first and last samples are always kept.
-    Logs sampled more slowly than the frame rate keep every sample (the
-    player interpolates between key frames). Meshcat rounds each sample's
-    time to its frame, so a shown pose is off in time by at most half a frame
-    (plus half a sample period when downsampling).
+    Returns (indices, frames): for each frame time t[0] + k / frames_per_second,
+    the nearest sample (ties to the earlier one), plus the first and last
+    samples; each kept sample i goes to frame round((t_i - t[0]) · fps), and
+    of samples that land on one frame only the first is kept. A shown pose is
+    thus off in time by at most half a frame. Logs sampled more slowly than
+    the frame rate keep every sample; the player interpolates between them.
     """
     t = np.asarray(t, dtype=float)
     if t.size == 1:
-        return np.zeros(1, dtype=int)
+        return np.zeros(1, dtype=int), np.zeros(1, dtype=int)
     frame_times = np.arange(t[0], t[-1], 1.0 / frames_per_second)
     right = np.clip(np.searchsorted(t, frame_times), 1, t.size - 1)
     left = right - 1
     nearest = np.where(frame_times - t[left] <= t[right] - frame_times, left, right)
-    return np.unique(np.concatenate([[0], nearest, [t.size - 1]]))
+    indices = np.unique(np.concatenate([[0], nearest, [t.size - 1]]))
+    frames = np.round((t[indices] - t[0]) * frames_per_second).astype(int)
+    first_on_frame = np.diff(frames, prepend=-1) > 0
+    return indices[first_on_frame], frames[first_on_frame]
 
 
 def resample_states(t_from, x_from, t_to) -> np.ndarray:
@@ -313,18 +316,20 @@ def WriteReplayHtml(
 
     # Publish the first pose live (it is the still scene of the HTML), then
     # record every kept sample without sending it to a browser.
-    def publish(k: int) -> None:
-        context.SetTime(t[k] - t[0])
+    def publish(k: int, frame: int) -> None:
+        # Meshcat files a publish at time s under frame floor(s · fps): publish
+        # mid-frame so that rounding cannot move a sample to a neighbour frame.
+        context.SetTime((frame + 0.5) / frames_per_second)
         for model, q in models:
             plant.SetPositions(plant_context, model, q[k])
         diagram.ForcedPublish(context)
 
-    publish(0)
+    publish(0, 0)
     meshcat.StartRecording(
         frames_per_second=frames_per_second, set_visualizations_while_recording=False
     )
-    for k in replay_sample_indices(t, frames_per_second):
-        publish(int(k))
+    for k, frame in zip(*replay_frames(t, frames_per_second), strict=True):
+        publish(int(k), int(frame))
     meshcat.StopRecording()
     animation: MeshcatAnimation = meshcat.get_mutable_recording()
     animation.set_autoplay(True)
@@ -398,6 +403,6 @@ __all__ = [
     "REPLAY_PREFIX",
     "WriteDiagramPicture",
     "WriteReplayHtml",
-    "replay_sample_indices",
+    "replay_frames",
     "resample_states",
 ]

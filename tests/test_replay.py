@@ -1,0 +1,388 @@
+"""Tests of drake_arm.replay: the Meshcat HTML replay and the diagram picture.
+
+Oracles: the HTML's own scene commands (msgpack, decoded here by a minimal
+independent reader) compared with hand-written kinematics of the logged
+angles; a real browser (headless Chromium with SwiftShader WebGL) showing
+the arms' colours and moving them between two screenshots.
+"""
+
+import base64
+import math
+import re
+import shutil
+import struct
+import subprocess
+
+import numpy as np
+import pytest
+from matplotlib.colors import rgb_to_hsv
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import ConstantVectorSource
+
+from drake_arm import replay
+from drake_arm.params import ArmParams
+from drake_arm.plant import TwoLinkArm
+from drake_arm.replay import (
+    REPLAY_PREFIX,
+    WriteDiagramPicture,
+    WriteReplayHtml,
+    replay_frames,
+    resample_states,
+)
+
+FPS = 30.0
+NMPC_COLOR = (0.1, 0.35, 0.95, 1.0)  # blue, hue ≈ 224°
+PID_COLOR = (0.95, 0.25, 0.1, 1.0)  # red-orange, hue ≈ 11°
+SPACING = 2.5  # m, the default 1.25·(L1 + L2)
+
+
+# --- A minimal msgpack reader (the subset Meshcat writes), to read the HTML's commands.
+def _unpack(data: bytes):
+    value, _ = _decode(data, 0)
+    return value
+
+
+def _decode(b, i):  # noqa: C901 (one branch per msgpack type)
+    c = b[i]
+    i += 1
+    if c <= 0x7F:
+        return c, i
+    if c >= 0xE0:
+        return c - 0x100, i
+    if 0x80 <= c <= 0x8F:
+        return _map(b, i, c & 0x0F)
+    if 0x90 <= c <= 0x9F:
+        return _array(b, i, c & 0x0F)
+    if 0xA0 <= c <= 0xBF:
+        n = c & 0x1F
+        return b[i : i + n].decode(), i + n
+    if c in (0xC0, 0xC2, 0xC3):
+        return {0xC0: None, 0xC2: False, 0xC3: True}[c], i
+    if c == 0xCA:
+        return struct.unpack(">f", b[i : i + 4])[0], i + 4
+    if c == 0xCB:
+        return struct.unpack(">d", b[i : i + 8])[0], i + 8
+    widths = {0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8, 0xD0: 1, 0xD1: 2, 0xD2: 4, 0xD3: 8}
+    if c in widths:
+        n = widths[c]
+        return int.from_bytes(b[i : i + n], "big", signed=c >= 0xD0), i + n
+    lengths = {0xC4: 1, 0xC5: 2, 0xC6: 4, 0xD9: 1, 0xDA: 2, 0xDB: 4}
+    if c in lengths:
+        k = lengths[c]
+        n = int.from_bytes(b[i : i + k], "big")
+        raw = bytes(b[i + k : i + k + n])
+        return (raw if c <= 0xC6 else raw.decode()), i + k + n
+    if c in (0xDC, 0xDD, 0xDE, 0xDF):
+        k = 2 if c in (0xDC, 0xDE) else 4
+        n = int.from_bytes(b[i : i + k], "big")
+        return (_array if c <= 0xDD else _map)(b, i + k, n)
+    fixext = {0xD4: 1, 0xD5: 2, 0xD6: 4, 0xD7: 8, 0xD8: 16}
+    if c in fixext:
+        n = fixext[c]
+        return ("ext", b[i], bytes(b[i + 1 : i + 1 + n])), i + 1 + n
+    if c in (0xC7, 0xC8, 0xC9):
+        k = {0xC7: 1, 0xC8: 2, 0xC9: 4}[c]
+        n = int.from_bytes(b[i : i + k], "big")
+        return ("ext", b[i + k], bytes(b[i + k + 1 : i + k + 1 + n])), i + k + 1 + n
+    raise ValueError(f"msgpack type byte 0x{c:02x} is not supported by this reader")
+
+
+def _array(b, i, n):
+    out = []
+    for _ in range(n):
+        value, i = _decode(b, i)
+        out.append(value)
+    return out, i
+
+
+def _map(b, i, n):
+    out = {}
+    for _ in range(n):
+        key, i = _decode(b, i)
+        out[key], i = _decode(b, i)
+    return out, i
+
+
+def _messages(page: str) -> list[dict]:
+    """The Meshcat commands embedded in a StaticHtml page (base64 msgpack data URIs)."""
+    blobs = re.findall(r'fetch\("data:application/octet-binary;base64,([A-Za-z0-9+/=]*)"\)', page)
+    return [_unpack(base64.b64decode(blob)) for blob in blobs]
+
+
+# --- The replay under test: two arms swinging through large angles, and the reference.
+def _angles(t, phase):
+    return np.column_stack(
+        [1.0 * np.sin(2 * np.pi * t / 4 + phase), 0.6 * np.sin(2 * np.pi * t / 2 + phase)]
+    )
+
+
+def _states(q):
+    return np.hstack([q, np.zeros_like(q)])
+
+
+@pytest.fixture(scope="module")
+def run():
+    t = np.arange(0.0, 4.0, 0.01)  # 100 Hz log, downsampled to 30 fps
+    return {
+        "t": t,
+        "arms": {"NMPC dt=0.01": _states(_angles(t, 0.0)), "PID dt=0.01": _states(_angles(t, 0.4))},
+        "colors": {"NMPC dt=0.01": NMPC_COLOR, "PID dt=0.01": PID_COLOR},
+        "reference": _states(_angles(t, 0.0) * 0.9),
+    }
+
+
+@pytest.fixture(scope="module")
+def replay_html(run, tmp_path_factory):
+    return WriteReplayHtml(tmp_path_factory.mktemp("replay") / "out" / "replay.html", **run)
+
+
+@pytest.fixture(scope="module")
+def page(replay_html):
+    return replay_html.read_text(encoding="utf-8")
+
+
+@pytest.fixture(scope="module")
+def animation(page):
+    (message,) = [m for m in _messages(page) if m["type"] == "set_animation"]
+    return message
+
+
+def _tracks(animation, path):
+    (entry,) = [a for a in animation["animations"] if a["path"] == path]
+    return {track["name"]: track["keys"] for track in entry["clip"]["tracks"]}
+
+
+def test_replay_html_is_self_contained(page):
+    # No external script, style, image or frame: everything is inline.
+    assert not re.search(r"<script\b[^>]*\bsrc\s*=", page, re.IGNORECASE)
+    assert not re.search(r"<link\b[^>]*\bhref\s*=", page, re.IGNORECASE)
+    # The markup outside the inline scripts loads nothing from a URL either
+    # (Meshcat's code itself mentions https URLs, e.g. a WebXR help link).
+    markup = re.sub(r"(<script\b[^>]*>).*?(</script>)", r"\1\2", page, flags=re.DOTALL)
+    assert not re.search(r"""\b(?:src|href)\s*=\s*["']?(?:https?:)?//""", markup, re.IGNORECASE)
+    assert not re.search(r"@import|url\(\s*[\"']?(?:https?:)?//", markup, re.IGNORECASE)
+    assert "MeshCat" in page  # Meshcat's viewer code is in the page itself
+    # Every scene command is a data: URI, none is fetched from a server.
+    assert not re.search(r"fetch\(\s*[\"'](?!data:)", page)
+    # The legend names each arm.
+    assert "NMPC dt=0.01" in page and "PID dt=0.01" in page and "reference" in page
+
+
+def test_replay_holds_the_recorded_motion_of_each_arm(run, animation):
+    t = run["t"]
+    kept, frames = replay_frames(t, FPS)
+    np.testing.assert_array_equal(frames, np.round(t[kept] * FPS))  # at most half a frame off
+    assert np.all(np.diff(frames) == 1)  # 100 Hz log: one sample per 30 fps frame
+    assert animation["options"]["play"] is True  # autoplay on load
+    assert animation["options"]["repetitions"] > 1  # loops
+    L1 = ArmParams().L1
+    slots = [("NMPC_dt_0_01", run["arms"]["NMPC dt=0.01"], 0.0)]
+    slots += [("PID_dt_0_01", run["arms"]["PID dt=0.01"], SPACING)]
+    slots += [("reference_0", run["reference"], 0.0), ("reference_1", run["reference"], SPACING)]
+    for model, x, offset in slots:
+        base = f"/drake/{REPLAY_PREFIX}/{model}/two_link_arm"
+        link1 = _tracks(animation, f"{base}/link1")
+        link2 = _tracks(animation, f"{base}/link2")
+        assert [key["time"] for key in link1[".quaternion"]] == frames.tolist()
+        q1 = x[kept, 0]
+        # link1 turns by θ1 about +y: quaternion [x, y, z, w] = [0, sin(θ1/2), 0, cos(θ1/2)].
+        quaternions = np.array([key["value"] for key in link1[".quaternion"]])
+        angle = 2 * np.arctan2(quaternions[:, 1], quaternions[:, 3])
+        np.testing.assert_allclose(np.angle(np.exp(1j * (angle - q1))), 0.0, atol=1e-9)
+        np.testing.assert_allclose(quaternions[:, [0, 2]], 0.0, atol=1e-12)
+        # link2's frame is at the elbow: shoulder + L1·[sin θ1, ·, cos θ1].
+        elbow = np.array([key["value"] for key in link2[".position"]])
+        np.testing.assert_allclose(elbow[:, 0], offset + L1 * np.sin(q1), atol=1e-9)
+        np.testing.assert_allclose(elbow[:, 2], L1 * np.cos(q1), atol=1e-9)
+        q12 = x[kept, 0] + x[kept, 1]
+        quaternions = np.array([key["value"] for key in link2[".quaternion"]])
+        angle = 2 * np.arctan2(quaternions[:, 1], quaternions[:, 3])
+        np.testing.assert_allclose(np.angle(np.exp(1j * (angle - q12))), 0.0, atol=1e-9)
+
+
+def test_arms_carry_their_colours_and_the_reference_is_translucent(page):
+    materials = {}
+    for message in _messages(page):
+        if message["type"] == "set_object" and "/link" in message["path"]:
+            (material,) = message["object"]["materials"]
+            model = message["path"].split("/")[3]
+            materials.setdefault(model, set()).add(
+                (material["color"], material["opacity"], material["transparent"])
+            )
+
+    def channels(color: int):
+        return np.array([(color >> 16) & 0xFF, (color >> 8) & 0xFF, color & 0xFF])
+
+    for model, rgba in (("NMPC_dt_0_01", NMPC_COLOR), ("PID_dt_0_01", PID_COLOR)):
+        ((color, opacity, transparent),) = materials[model]  # one colour for all its links
+        # Within one step of 8-bit quantisation (Drake truncates, 255·c).
+        np.testing.assert_allclose(channels(color), 255 * np.array(rgba[:3]), atol=1.0)
+        assert opacity == 1.0 and not transparent
+    reference = materials["reference_0"]
+    assert len(reference) == 1
+    ((_, opacity, transparent),) = reference
+    assert opacity == pytest.approx(replay.REFERENCE_COLOR.a()) and transparent
+
+
+def test_overlapping_layout_has_one_reference_arm(run, tmp_path):
+    path = WriteReplayHtml(tmp_path / "overlap.html", spacing=0.0, legend=False, **run)
+    page = path.read_text(encoding="utf-8")
+    assert "drake-arm-legend" not in page
+    (animation,) = [m for m in _messages(page) if m["type"] == "set_animation"]
+    models = {a["path"].split("/")[3] for a in animation["animations"]}
+    assert models == {"NMPC_dt_0_01", "PID_dt_0_01", "reference_0"}
+    bases = [
+        _tracks(animation, f"/drake/{REPLAY_PREFIX}/{m}/two_link_arm/base")[".position"][0]["value"]
+        for m in ("NMPC_dt_0_01", "PID_dt_0_01", "reference_0")
+    ]
+    # All shoulders at x = z = 0, one behind the other (+y, away from the camera).
+    np.testing.assert_allclose(np.array(bases)[:, [0, 2]], 0.0)
+    assert bases[0][1] < bases[1][1] < bases[2][1]
+
+
+def test_replay_rejects_bad_input(run, tmp_path):
+    good = dict(run)
+    with pytest.raises(ValueError, match="colors has no entry"):
+        WriteReplayHtml(tmp_path / "a.html", **{**good, "colors": {"NMPC dt=0.01": NMPC_COLOR}})
+    with pytest.raises(ValueError, match=r"arms\['PID dt=0.01'\] has shape"):
+        arms = {**good["arms"], "PID dt=0.01": good["arms"]["PID dt=0.01"][:-1]}
+        WriteReplayHtml(tmp_path / "a.html", **{**good, "arms": arms})
+    with pytest.raises(ValueError, match="L2"):
+        WriteReplayHtml(tmp_path / "a.html", **{**good, "params": ArmParams(L2=0.5)})
+    with pytest.raises(ValueError, match="increasing"):
+        WriteReplayHtml(tmp_path / "a.html", **{**good, "t": good["t"][::-1]})
+    with pytest.raises(ValueError, match=r"colors\['NMPC dt=0.01'\]"):
+        colors = {**good["colors"], "NMPC dt=0.01": (2.0, 0.0, 0.0)}
+        WriteReplayHtml(tmp_path / "a.html", **{**good, "colors": colors})
+    assert not (tmp_path / "a.html").exists()
+
+
+def test_replay_frames_keep_one_sample_per_frame():
+    t = np.arange(0.0, 1.0, 0.01)  # 100 Hz for ~1 s
+    indices, frames = replay_frames(t, 10.0)
+    np.testing.assert_array_equal(indices, [*range(0, 100, 10), 99])
+    np.testing.assert_array_equal(frames, [*range(10), 10])  # t = 0.99 s rounds to frame 10
+    # A log slower than the frame rate keeps every sample, 3 frames apart at 10 Hz / 30 fps.
+    slow = np.arange(0.0, 2.0, 0.1)
+    indices, frames = replay_frames(slow, 30.0)
+    np.testing.assert_array_equal(indices, np.arange(slow.size))
+    np.testing.assert_array_equal(frames, 3 * np.arange(slow.size))
+    # The animation starts at t[0].
+    indices, frames = replay_frames(np.array([3.0, 3.5]), 30.0)
+    np.testing.assert_array_equal(frames, [0, 15])
+    np.testing.assert_array_equal(replay_frames(np.array([3.0]), 30.0)[1], [0])
+
+
+def test_resample_states_is_exact_on_linear_motion():
+    t_from = np.arange(0.0, 1.0, 0.1)
+    x_from = np.column_stack([2.0 * t_from, 1.0 - t_from])
+    t_to = np.array([0.05, 0.33, 0.9])
+    np.testing.assert_allclose(
+        resample_states(t_from, x_from, t_to), np.column_stack([2.0 * t_to, 1.0 - t_to])
+    )
+
+
+# --- The real-browser test.
+def _chromium():
+    for name in ("chromium", "chromium-browser"):
+        if found := shutil.which(name):
+            return found
+    return None
+
+
+def _screenshot(chromium, html, png, budget_ms, profile):
+    """Load ``html`` in headless Chromium, let ``budget_ms`` of virtual time pass, screenshot."""
+    command = [
+        chromium,
+        "--headless",
+        "--no-sandbox",
+        "--use-angle=swiftshader",
+        "--enable-unsafe-swiftshader",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-dev-shm-usage",
+        "--no-first-run",
+        "--hide-scrollbars",
+        f"--user-data-dir={profile}",
+        "--window-size=1000,700",
+        f"--virtual-time-budget={budget_ms}",
+        f"--screenshot={png}",
+        html.as_uri(),
+    ]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=120, check=False)
+    assert result.returncode == 0 and png.is_file(), (
+        f"chromium failed (exit {result.returncode}):\n{result.stderr[-3000:]}"
+    )
+    from PIL import Image  # matplotlib's dependency
+
+    with Image.open(png) as image:
+        return np.asarray(image.convert("RGB"))
+
+
+def _pixels_of_hue(image, rgba):
+    """Mask of the pixels with the hue of ``rgba`` (±25°), saturated and not dark.
+
+    Hue, not the exact RGB: Meshcat's Phong shading and sRGB handling darken
+    and shift the rendered colour, but keep its hue.
+    """
+    hsv = rgb_to_hsv(image / 255.0)
+    hue = rgb_to_hsv(np.array(rgba[:3]))[0]
+    distance = np.abs((hsv[..., 0] - hue + 0.5) % 1.0 - 0.5)
+    mask = (distance < 25 / 360) & (hsv[..., 1] > 0.5) & (hsv[..., 2] > 0.12)
+    mask[:170, :520] = False  # the legend (its swatches carry the same colours)
+    return mask
+
+
+@pytest.mark.slow
+def test_replay_plays_in_a_real_browser(replay_html, tmp_path):
+    chromium = _chromium()
+    if chromium is None:
+        pytest.skip("chromium is not installed (apt-get install chromium; .ci/run does this)")
+    # Two page loads, screenshot after 1.5 s and 3.5 s of virtual time: the
+    # animation (4 s, looping) autoplays, so the arms must have moved.
+    frames = [
+        _screenshot(chromium, replay_html, tmp_path / f"{ms}.png", ms, tmp_path / f"profile{ms}")
+        for ms in (1500, 3500)
+    ]
+    masks = {}
+    for name, rgba in (("NMPC", NMPC_COLOR), ("PID", PID_COLOR)):
+        masks[name] = [_pixels_of_hue(frame, rgba) for frame in frames]
+        for k, mask in enumerate(masks[name]):
+            assert mask.sum() > 400, (
+                f"{name} arm colour barely on screen in frame {k}: {mask.sum()}"
+            )
+        moved = np.count_nonzero(masks[name][0] ^ masks[name][1])
+        assert moved > 300, f"the {name} arm did not move between the frames ({moved} pixels)"
+    # The two arms are in different places (side by side).
+    nmpc_x = np.nonzero(masks["NMPC"][0])[1].mean()
+    pid_x = np.nonzero(masks["PID"][0])[1].mean()
+    assert nmpc_x < pid_x  # NMPC first, so on the left
+    assert np.mean(np.any(frames[0] != frames[1], axis=-1)) > 0.002
+
+
+# --- The diagram picture.
+def _small_diagram():
+    builder = DiagramBuilder()
+    arm = builder.AddSystem(TwoLinkArm())
+    torque = builder.AddSystem(ConstantVectorSource(np.zeros(2)))
+    builder.Connect(torque.get_output_port(), arm.get_input_port_torque())
+    return builder.Build()
+
+
+def test_diagram_picture_is_an_svg_with_dot(tmp_path):
+    if shutil.which("dot") is None:
+        pytest.skip("graphviz dot is not installed; the .dot fallback is tested separately")
+    path = WriteDiagramPicture(_small_diagram(), tmp_path / "diagram.svg")
+    assert path == tmp_path / "diagram.svg"
+    text = path.read_text()
+    assert "<svg" in text and "TwoLinkArm" in text
+
+
+def test_diagram_picture_falls_back_to_dot_text(tmp_path, monkeypatch):
+    monkeypatch.setattr(replay.shutil, "which", lambda name: None)
+    diagram = _small_diagram()
+    path = WriteDiagramPicture(diagram, tmp_path / "diagram.svg")
+    assert path == tmp_path / "diagram.dot"
+    assert path.read_text() == diagram.GetGraphvizString()
+    assert not (tmp_path / "diagram.svg").exists()
+    assert math.isfinite(path.stat().st_size)
