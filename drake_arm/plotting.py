@@ -155,6 +155,12 @@ def _styles(traces: Sequence[Trace]) -> list[_Style]:
     return [_Style(color, "-") for color in colors]
 
 
+def trace_colors(traces: Sequence[Trace]) -> dict[str, str]:
+    """Trace name -> the colour (hex) its lines get in these figures, e.g. for the replay."""
+    traces = _check_traces(traces)
+    return {trace.name: style.color for trace, style in zip(traces, _styles(traces), strict=True)}
+
+
 def _check_traces(traces: Sequence[Trace]) -> list[Trace]:
     traces = list(traces)
     if not traces:
@@ -460,6 +466,7 @@ __all__ = [
     "plot_tracking_errors",
     "solve_times_figure",
     "torques_figure",
+    "trace_colors",
     "tracking_errors_figure",
     "write_comparison_plots",
 ]

@@ -23,6 +23,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
+from matplotlib.colors import to_rgba
 from pydrake.geometry import (
     IllustrationProperties,
     Meshcat,
@@ -42,6 +43,7 @@ from pydrake.systems.framework import DiagramBuilder
 from drake_arm import dynamics
 from drake_arm.params import ArmParams, check_positive_finite
 from drake_arm.plant import URDF_PATH
+from drake_arm.plotting import Trace, trace_colors
 
 # Meshcat path under which the replay's geometry lives (/drake/<prefix>/...).
 REPLAY_PREFIX = "drake_arm_replay"
@@ -368,6 +370,45 @@ def _frame_camera(meshcat: Meshcat, bounds) -> None:
     meshcat.SetCameraPose(center - [0.0, distance, 0.0], center)
 
 
+def WriteTraceReplayHtml(
+    path,
+    traces: Sequence[Trace],
+    *,
+    params: ArmParams = ArmParams(),
+    meshcat: Meshcat | None = None,
+    **options,
+) -> Path:
+    """:func:`WriteReplayHtml` for :class:`~drake_arm.plotting.Trace` runs, in the plots' colours.
+
+    Runs logged at different rates share one time base: the samples of the
+    trace with the most samples, within the span every trace covers; the
+    others are linearly interpolated onto it (:func:`resample_states`). The
+    translucent reference arm follows that densest trace's ``x_ref``. Each
+    arm is named by its trace and coloured as in :mod:`drake_arm.plotting`'s
+    figures. ``options`` go to :func:`WriteReplayHtml` (``spacing``,
+    ``frames_per_second``, ``loop``, ``legend``, ``reference_color``).
+    """
+    traces = list(traces)
+    colors = trace_colors(traces)  # also checks the traces (non-empty, unique names)
+    densest = max(traces, key=lambda trace: trace.t.size)
+    start = max(trace.t[0] for trace in traces)
+    stop = min(trace.t[-1] for trace in traces)
+    t = densest.t[(densest.t >= start) & (densest.t <= stop)]
+    if t.size == 0:
+        raise ValueError("the traces share no time span to replay")
+    arms = {trace.name: resample_states(trace.t, trace.x, t) for trace in traces}
+    return WriteReplayHtml(
+        path,
+        t=t,
+        arms=arms,
+        colors={name: to_rgba(color) for name, color in colors.items()},
+        reference=resample_states(densest.t, densest.x_ref, t),
+        params=params,
+        meshcat=meshcat,
+        **options,
+    )
+
+
 def WriteDiagramPicture(diagram, path, *, max_depth: int | None = None) -> Path:
     """Draw ``diagram.GetGraphvizString(max_depth)`` into ``path``, return the file written.
 
@@ -403,6 +444,7 @@ __all__ = [
     "REPLAY_PREFIX",
     "WriteDiagramPicture",
     "WriteReplayHtml",
+    "WriteTraceReplayHtml",
     "replay_frames",
     "resample_states",
 ]

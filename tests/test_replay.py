@@ -22,10 +22,12 @@ from pydrake.systems.primitives import ConstantVectorSource
 from drake_arm import replay
 from drake_arm.params import ArmParams
 from drake_arm.plant import TwoLinkArm
+from drake_arm.plotting import Trace, trace_colors
 from drake_arm.replay import (
     REPLAY_PREFIX,
     WriteDiagramPicture,
     WriteReplayHtml,
+    WriteTraceReplayHtml,
     replay_frames,
     resample_states,
 )
@@ -282,6 +284,37 @@ def test_resample_states_is_exact_on_linear_motion():
     )
 
 
+def test_trace_replay_puts_runs_of_two_rates_on_one_time_base(tmp_path):
+    def trace(controller, dt):
+        t = np.arange(0.0, 2.0 + dt / 2, dt)
+        x = _states(np.column_stack([0.5 * t, -0.25 * t]))  # linear: interpolation is exact
+        u = np.zeros((t.size, 2))
+        return Trace(f"{controller} {dt}", controller, dt, t, x, x, u, 20.0)
+
+    traces = [trace("nmpc", 0.01), trace("pid", 0.1)]
+    path = WriteTraceReplayHtml(tmp_path / "replay.html", traces, legend=False)
+    (animation,) = [m for m in _messages(path.read_text()) if m["type"] == "set_animation"]
+    t = traces[0].t  # the densest trace's time base
+    kept, frames = replay_frames(t, FPS)
+    for model, offset in (("nmpc_0_01", 0.0), ("pid_0_1", SPACING)):
+        keys = _tracks(animation, f"/drake/{REPLAY_PREFIX}/{model}/two_link_arm/link2")
+        assert [key["time"] for key in keys[".position"]] == frames.tolist()
+        elbow_x = np.array([key["value"][0] for key in keys[".position"]])
+        np.testing.assert_allclose(elbow_x, offset + np.sin(0.5 * t[kept]), atol=1e-9)
+    # The arms get the figures' colours.
+    materials = {
+        m["path"].split("/")[3]: m["object"]["materials"][0]["color"]
+        for m in _messages(path.read_text())
+        if m["type"] == "set_object" and m["path"].endswith("/link1/nmpc_0_01/two_link_arm/Sphere")
+    }
+    expected = int(trace_colors(traces)["nmpc 0.01"][1:], 16)
+    np.testing.assert_allclose(
+        [(materials["nmpc_0_01"] >> s) & 0xFF for s in (16, 8, 0)],
+        [(expected >> s) & 0xFF for s in (16, 8, 0)],
+        atol=1,
+    )
+
+
 # --- The real-browser test.
 def _chromium():
     for name in ("chromium", "chromium-browser"):
@@ -338,11 +371,13 @@ def test_replay_plays_in_a_real_browser(replay_html, tmp_path):
     chromium = _chromium()
     if chromium is None:
         pytest.skip("chromium is not installed (apt-get install chromium; .ci/run does this)")
-    # Two page loads, screenshot after 1.5 s and 3.5 s of virtual time: the
-    # animation (4 s, looping) autoplays, so the arms must have moved.
+    # Two page loads, screenshots after 1.5 s and 2.7 s of virtual time: the
+    # animation (4 s, looping) autoplays, so the arms must have moved. 1.2 s
+    # apart, no pose of these sinusoids repeats (half a period, 2 s, could
+    # show θ1 ≈ 0 twice with the same θ2).
     frames = [
         _screenshot(chromium, replay_html, tmp_path / f"{ms}.png", ms, tmp_path / f"profile{ms}")
-        for ms in (1500, 3500)
+        for ms in (1500, 2700)
     ]
     masks = {}
     for name, rgba in (("NMPC", NMPC_COLOR), ("PID", PID_COLOR)):
