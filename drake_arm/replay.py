@@ -274,10 +274,12 @@ def WriteReplayHtml(
     overlap = spacing == 0.0
     models = []  # (model instance, (T, 2) angles)
     layout = []  # (x offset m, angles) of every arm drawn, for framing
-    slugs: set[str] = set()
+    # Model names (and Meshcat paths): the arms' names made safe, and unique
+    # among themselves and the reference arms.
+    slugs = {f"{_REFERENCE_MODEL}_{k}" for k in range(len(angles))}
     for i, (name, q) in enumerate(angles.items()):
         slug = _slug(name)
-        if slug in slugs or slug == _REFERENCE_MODEL:
+        while slug in slugs:
             slug = f"{slug}_{i}"
         slugs.add(slug)
         offset = 0.0 if overlap else i * spacing
@@ -299,8 +301,7 @@ def WriteReplayHtml(
             layout.append((offset, reference_angles))
     plant.Finalize()
 
-    own_meshcat = meshcat is None
-    if own_meshcat:
+    if meshcat is None:
         meshcat = Meshcat(MeshcatParams(host="localhost"))
     meshcat.Delete(f"/drake/{REPLAY_PREFIX}")
     meshcat.DeleteRecording()

@@ -242,6 +242,18 @@ def test_overlapping_layout_has_one_reference_arm(run, tmp_path):
     assert bases[0][1] < bases[1][1] < bases[2][1]
 
 
+def test_arm_names_that_clash_get_unique_models(run, tmp_path):
+    q = run["arms"]["NMPC dt=0.01"]
+    arms = {"a b": q, "a-b": q, "reference 0": q}
+    colors = dict.fromkeys(arms, NMPC_COLOR)
+    path = WriteReplayHtml(
+        tmp_path / "names.html", t=run["t"], arms=arms, colors=colors, reference=q
+    )
+    (animation,) = [m for m in _messages(path.read_text()) if m["type"] == "set_animation"]
+    models = {a["path"].split("/")[3] for a in animation["animations"]}
+    assert len(models) == 6  # three arms, three reference arms
+
+
 def test_replay_rejects_bad_input(run, tmp_path):
     good = dict(run)
     with pytest.raises(ValueError, match="colors has no entry"):
