@@ -1,0 +1,393 @@
+"""The NMPC's optimal control problem, independent of the solver that solves it.
+
+At every control sample the NMPC solves (paper eqs. (18)-(20), with the
+choices the paper leaves open made explicit):
+
+    min  Σ_{k=0}^{N-1} [ (x_k − x_ref,k)ᵀ Q (x_k − x_ref,k) + (u_k − u_ref,k)ᵀ R (u_k − u_ref,k) ]
+         + (x_N − x_ref,N)ᵀ Q_N (x_N − x_ref,N)
+    s.t. x_0 = x̂ (the measured state),  x_{k+1} = RK4(x_k, u_k, h)   k = 0..N-1,
+         |θ_k| ≤ angle_limit, |θ̇_k| ≤ velocity_limit                k = 1..N,
+         |u_k| ≤ torque_limit                                          k = 0..N-1,
+
+by direct multiple shooting (every x_k is a decision variable). The state
+bounds start at k = 1: x_0 is the measurement, and a measurement slightly
+outside the bounds must not make the problem infeasible.
+
+This module holds what every backend shares: the configuration
+(:class:`NmpcConfig`), one problem instance (:class:`OcpProblem`), its
+solution (:class:`OcpSolution`), the backend interface (:class:`OcpBackend`,
+:func:`make_backend`), the terminal weight Q_N (:func:`terminal_weight`), the
+map from a reference preview to (x_ref, u_ref) (:func:`make_problem`) and the
+shifted warm start (:func:`shift_solution`).
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+import importlib
+import math
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from drake_arm import dynamics
+from drake_arm.params import ArmParams, check_positive_finite
+from drake_arm.references import PREVIEW_WIDTH, unpack_preview
+
+TERMINAL_COSTS = ("lqr", "stage")
+TORQUE_REFERENCES = ("feedforward", "zero")
+BACKENDS = ("casadi", "drake")
+NX = dynamics.NUM_STATES  # 4: [θ1, θ2, θ̇1, θ̇2]
+NU = dynamics.NUM_INPUTS  # 2: [τ1, τ2]
+
+# Lazily imported backend classes, by name: (module, class).
+_BACKEND_CLASSES = {
+    "casadi": ("drake_arm.controllers.casadi_backend", "CasadiBackend"),
+    "drake": ("drake_arm.controllers.drake_backend", "DrakeBackend"),
+}
+
+
+def _check_choice(name: str, value, choices: Sequence[str]) -> None:
+    if value not in choices:
+        raise ValueError(
+            f"NmpcConfig.{name} = {value!r} is not allowed: choose one of {tuple(choices)}"
+        )
+
+
+def _check_int(name: str, value, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(
+            f"NmpcConfig.{name} = {value!r} is not allowed: it must be an integer >= {minimum}"
+        )
+
+
+def _diagonal(name: str, value, size: int, strictly_positive: bool) -> tuple[float, ...]:
+    bound = "> 0" if strictly_positive else ">= 0"
+    try:
+        entries = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        entries = ()
+    if len(entries) != size or not all(
+        math.isfinite(v) and (v > 0 if strictly_positive else v >= 0) for v in entries
+    ):
+        raise ValueError(
+            f"NmpcConfig.{name} = {value!r} is not allowed: give the {size} diagonal entries, "
+            f"each finite and {bound}"
+        )
+    return entries
+
+
+@dataclasses.dataclass(frozen=True)
+class NmpcConfig:
+    """Everything that defines the NMPC, with the paper's Table 1 as defaults.
+
+    Three time steps are kept apart: ``dt`` is the control period (how often
+    the controller solves and holds u_0), ``prediction_step`` h the RK4 step
+    and node spacing inside the OCP (None: h = dt), and the plant's own
+    simulation step is not the controller's business.
+    """
+
+    horizon: int = 5  # N, number of shooting intervals
+    dt: float = 0.1  # s, control period (zero-order hold of u_0)
+    prediction_step: float | None = None  # s, RK4 step h inside the OCP; None means dt
+    Q: tuple[float, float, float, float] = (55.0, 55.0, 0.1, 0.1)  # diag, 1/rad², s²/rad²
+    R: tuple[float, float] = (1e-3, 1e-3)  # diag, 1/(N·m)²
+    terminal_cost: str = "lqr"  # "lqr": Q_N = DARE at upright rest; "stage": Q_N = Q (paper)
+    torque_reference: str = "feedforward"  # u_ref: "feedforward" inverse dynamics, or "zero"
+    angle_limit: float = math.pi  # rad, |θ_i| bound at nodes 1..N
+    velocity_limit: float = 10.0  # rad/s, |θ̇_i| bound at nodes 1..N
+    torque_limit: float = 20.0  # N·m, |τ_i| bound
+    coriolis: str = "lagrange"  # prediction model's Coriolis variant, see dynamics.py
+    backend: str = "casadi"  # "casadi" (IPOPT) or "drake" (MathematicalProgram)
+    max_iter: int = 100  # solver iteration limit per sample
+    tolerance: float = 1e-8  # solver convergence tolerance (IPOPT's tol)
+    warm_start: bool = True  # start each solve from the shifted previous solution
+
+    def __post_init__(self):
+        _check_int("horizon", self.horizon, 1)
+        check_positive_finite("NmpcConfig", "dt", self.dt)
+        if self.prediction_step is not None:
+            check_positive_finite("NmpcConfig", "prediction_step", self.prediction_step)
+        object.__setattr__(self, "Q", _diagonal("Q", self.Q, NX, strictly_positive=False))
+        object.__setattr__(self, "R", _diagonal("R", self.R, NU, strictly_positive=True))
+        _check_choice("terminal_cost", self.terminal_cost, TERMINAL_COSTS)
+        _check_choice("torque_reference", self.torque_reference, TORQUE_REFERENCES)
+        for name in ("angle_limit", "velocity_limit", "torque_limit"):
+            check_positive_finite("NmpcConfig", name, getattr(self, name))
+        _check_choice("coriolis", self.coriolis, dynamics.CORIOLIS_VARIANTS)
+        _check_choice("backend", self.backend, BACKENDS)
+        _check_int("max_iter", self.max_iter, 1)
+        check_positive_finite("NmpcConfig", "tolerance", self.tolerance)
+        if not isinstance(self.warm_start, bool):
+            raise ValueError(
+                f"NmpcConfig.warm_start = {self.warm_start!r} is not allowed: give True or False"
+            )
+
+    @property
+    def h(self) -> float:
+        """The prediction step h (s): ``prediction_step``, or ``dt`` when that is None."""
+        return self.dt if self.prediction_step is None else self.prediction_step
+
+    @property
+    def preview_size(self) -> int:
+        """Size of the reference preview the controller reads: 6·(N + 1)."""
+        return PREVIEW_WIDTH * (self.horizon + 1)
+
+    def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(x_min, x_max) for nodes 1..N, rad and rad/s."""
+        x_max = np.array([self.angle_limit] * 2 + [self.velocity_limit] * 2)
+        return -x_max, x_max
+
+    def torque_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(u_min, u_max), N·m."""
+        u_max = np.full(NU, self.torque_limit)
+        return -u_max, u_max
+
+
+def _frozen_array(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
+    array = np.array(value, dtype=float)  # a copy, so callers cannot alias it
+    if array.shape != shape:
+        raise ValueError(f"{name} has shape {array.shape}; expected {shape}")
+    array.setflags(write=False)
+    return array
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class OcpProblem:
+    """One instance of the OCP: the measured state and the reference over the horizon.
+
+    ``x0`` (4,) is x̂ (rad, rad/s); ``x_ref`` (N + 1, 4) the reference state at
+    the nodes t + k·h, k = 0..N; ``u_ref`` (N, 2) the torque reference (N·m).
+    """
+
+    x0: np.ndarray
+    x_ref: np.ndarray
+    u_ref: np.ndarray
+
+    def __post_init__(self):
+        x_ref = np.asarray(self.x_ref, dtype=float)
+        if x_ref.ndim != 2 or x_ref.shape[0] < 2:
+            raise ValueError(f"x_ref has shape {x_ref.shape}; expected (N + 1, {NX}), N >= 1")
+        horizon = x_ref.shape[0] - 1
+        object.__setattr__(self, "x0", _frozen_array("x0", self.x0, (NX,)))
+        object.__setattr__(self, "x_ref", _frozen_array("x_ref", x_ref, (horizon + 1, NX)))
+        object.__setattr__(self, "u_ref", _frozen_array("u_ref", self.u_ref, (horizon, NU)))
+        for name in ("x0", "x_ref", "u_ref"):
+            if not np.all(np.isfinite(getattr(self, name))):
+                raise ValueError(f"{name} has non-finite entries: {getattr(self, name)}")
+
+    @property
+    def horizon(self) -> int:
+        """N, the number of shooting intervals."""
+        return self.u_ref.shape[0]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class OcpSolution:
+    """What a backend returns: the plan, its cost, and how the solve went.
+
+    ``U`` (N, 2) N·m and ``X`` (N + 1, 4) are the planned torques and states,
+    ``u0`` = U[0] clipped into the torque bounds (what the controller applies).
+    ``status`` is the solver's own word (e.g. IPOPT's "Solve_Succeeded");
+    ``success`` is True only for a converged, finite solution. ``solve_time``
+    is the solver's wall time in s. ``warm_start_data`` is an opaque payload
+    (e.g. the multipliers) that only the backend that made it interprets.
+    """
+
+    u0: np.ndarray
+    U: np.ndarray
+    X: np.ndarray
+    cost: float
+    success: bool
+    status: str
+    iterations: int
+    solve_time: float
+    warm_start_data: object = None
+
+    @property
+    def horizon(self) -> int:
+        return self.U.shape[0]
+
+    def is_finite(self) -> bool:
+        """True if the plan and the cost contain no NaN or infinity."""
+        return bool(
+            np.all(np.isfinite(self.U)) and np.all(np.isfinite(self.X)) and np.isfinite(self.cost)
+        )
+
+
+class OcpBackend(abc.ABC):
+    """A solver for :class:`OcpProblem` instances of one :class:`NmpcConfig`.
+
+    Subclasses are built once per controller (``Backend(config, params)``)
+    and then called every sample; they may keep compiled solver objects, but
+    no per-run memory (the controller keeps the warm start in its Context).
+    """
+
+    def __init__(self, config: NmpcConfig, params: ArmParams = ArmParams()):
+        if not isinstance(config, NmpcConfig):
+            raise TypeError(f"config must be an NmpcConfig, got {type(config).__name__}")
+        if not isinstance(params, ArmParams):
+            raise TypeError(f"params must be an ArmParams, got {type(params).__name__}")
+        self._config = config
+        self._params = params
+
+    @property
+    def config(self) -> NmpcConfig:
+        return self._config
+
+    @property
+    def params(self) -> ArmParams:
+        return self._params
+
+    @abc.abstractmethod
+    def solve(self, problem: OcpProblem, warm_start: OcpSolution | None = None) -> OcpSolution:
+        """Solve ``problem``, starting from ``warm_start`` (used as is) if given.
+
+        Never raises for a numerical failure: report it with ``success=False``.
+        """
+
+    def shift(self, solution: OcpSolution, x0: np.ndarray | None = None) -> OcpSolution:
+        """The warm start for the next sample: ``solution`` advanced by one node.
+
+        The default shifts the primal plan with the RK4 model (see
+        :func:`shift_solution`) and drops ``warm_start_data``; a backend whose
+        payload can be shifted (multipliers per node) overrides this.
+        """
+        return shift_solution(solution, x0=x0, step=self.model_step)
+
+    def model_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The prediction model x_{k+1} = RK4(x_k, u_k, h) in floats."""
+        return np.asarray(
+            dynamics.rk4_step(x, u, self._config.h, self._params, self._config.coriolis),
+            dtype=float,
+        )
+
+
+def make_backend(config: NmpcConfig, params: ArmParams = ArmParams()) -> OcpBackend:
+    """Build the backend ``config.backend`` names, importing its module only now."""
+    try:
+        module_name, class_name = _BACKEND_CLASSES[config.backend]
+    except KeyError:
+        raise ValueError(
+            f"unknown NMPC backend {config.backend!r}: choose one of {tuple(_BACKEND_CLASSES)}"
+        ) from None
+    module = importlib.import_module(module_name)
+    return getattr(module, class_name)(config, params)
+
+
+def rest_point(q_rest=(0.0, 0.0), params: ArmParams = ArmParams()):
+    """The rest state x* = [q*, 0] and its holding torque u* = G(q*), N·m."""
+    q_rest = np.asarray(q_rest, dtype=float).reshape(dynamics.NUM_POSITIONS)
+    x_rest = np.concatenate([q_rest, np.zeros(dynamics.NUM_POSITIONS)])
+    u_rest = np.asarray(dynamics.gravity_terms(q_rest, params), dtype=float)
+    return x_rest, u_rest
+
+
+def linearize_rk4(
+    config: NmpcConfig, params: ArmParams, x_lin, u_lin
+) -> tuple[np.ndarray, np.ndarray]:
+    """(A, B) = ∂RK4/∂(x, u) at (x_lin, u_lin), with CasADi's exact derivatives."""
+    import casadi as ca
+
+    x = ca.SX.sym("x", NX)
+    u = ca.SX.sym("u", NU)
+    x_next = dynamics.rk4_step(x, u, config.h, params, config.coriolis)
+    jacobians = ca.Function(
+        "rk4_jacobians", [x, u], [ca.jacobian(x_next, x), ca.jacobian(x_next, u)]
+    )
+    A, B = jacobians(np.asarray(x_lin, dtype=float), np.asarray(u_lin, dtype=float))
+    return np.array(A), np.array(B)
+
+
+def terminal_weight(
+    config: NmpcConfig, params: ArmParams = ArmParams(), q_rest=(0.0, 0.0)
+) -> np.ndarray:
+    """Q_N (4×4): the discrete LQR cost-to-go, or Q itself for ``"stage"``.
+
+    For ``"lqr"``, Q_N = P solves the DARE P = AᵀPA − AᵀPB(R + BᵀPB)⁻¹BᵀPA + Q
+    for the RK4 model (step h) linearised at the rest state [q_rest, 0] with
+    the holding torque G(q_rest) (default: upright). Then the finite-horizon
+    cost approximates the infinite-horizon one near that rest state, which
+    is what keeps the arm up with a horizon as short as 5 × 0.01 s.
+    """
+    Q = np.diag(config.Q)
+    if config.terminal_cost == "stage":
+        return Q
+    from pydrake.math import DiscreteAlgebraicRiccatiEquation
+
+    x_rest, u_rest = rest_point(q_rest, params)
+    A, B = linearize_rk4(config, params, x_rest, u_rest)
+    try:
+        P = DiscreteAlgebraicRiccatiEquation(A, B, Q, np.diag(config.R))
+    except (RuntimeError, ValueError) as error:
+        raise ValueError(
+            f"terminal_cost = 'lqr' failed for Q = {config.Q}, R = {config.R}: the DARE has no "
+            f"stabilising solution ({error}); use terminal_cost = 'stage' or a Q > 0"
+        ) from error
+    return 0.5 * (P + P.T)  # symmetric to round-off
+
+
+def reference_from_preview(
+    preview, config: NmpcConfig, params: ArmParams = ArmParams()
+) -> tuple[np.ndarray, np.ndarray]:
+    """(x_ref (N + 1, 4), u_ref (N, 2)) from a ``ReferenceSource`` preview vector.
+
+    u_ref,k is the inverse-dynamics torque M(q)v̇ + C(q, v) + G(q) of the
+    reference at node k (``"feedforward"``), clipped to the torque limit so
+    the reference is admissible, or zero (``"zero"``, eq. (18) as printed).
+    """
+    preview = np.asarray(preview, dtype=float).ravel()
+    if preview.size != config.preview_size:
+        raise ValueError(
+            f"reference preview has {preview.size} entries; expected 6·(N + 1) = "
+            f"{config.preview_size} for horizon N = {config.horizon}"
+        )
+    q_ref, v_ref, vdot_ref = unpack_preview(preview)
+    x_ref = np.hstack([q_ref, v_ref])
+    N = config.horizon
+    if config.torque_reference == "zero":
+        return x_ref, np.zeros((N, NU))
+    # dynamics is vectorised along trailing axes: rows are joints, columns nodes.
+    tau = dynamics.inverse_dynamics(
+        q_ref[:N].T, v_ref[:N].T, vdot_ref[:N].T, params, config.coriolis
+    )
+    u_ref = np.asarray(tau, dtype=float).reshape(NU, N).T
+    return x_ref, np.clip(u_ref, -config.torque_limit, config.torque_limit)
+
+
+def make_problem(x0, preview, config: NmpcConfig, params: ArmParams = ArmParams()) -> OcpProblem:
+    """The :class:`OcpProblem` for measured state ``x0`` and a reference preview."""
+    x_ref, u_ref = reference_from_preview(preview, config, params)
+    return OcpProblem(x0=x0, x_ref=x_ref, u_ref=u_ref)
+
+
+def plan_cost(problem: OcpProblem, X, U, Q, R, Q_N) -> float:
+    """The OCP's objective for the plan (X, U), whatever its feasibility."""
+    dx = np.asarray(X, dtype=float) - problem.x_ref
+    du = np.asarray(U, dtype=float) - problem.u_ref
+    Q, R, Q_N = (np.diag(W) if np.ndim(W) == 1 else np.asarray(W) for W in (Q, R, Q_N))
+    stage = np.einsum("ki,ij,kj->", dx[:-1], Q, dx[:-1]) + np.einsum("ki,ij,kj->", du, R, du)
+    return float(stage + dx[-1] @ Q_N @ dx[-1])
+
+
+def shift_solution(
+    solution: OcpSolution,
+    *,
+    x0=None,
+    step: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+) -> OcpSolution:
+    """The plan advanced by one node, as the next sample's initial guess.
+
+    U' = [U_1, ..., U_{N-1}, U_{N-1}] and X' = [X_1, ..., X_N, step(X_N, U_{N-1})]
+    (X_N repeated without ``step``). If ``x0`` is given it replaces X'_0, the
+    new measurement. When x0 = X_1 and the model is exact, (X', U') is
+    feasible for the next problem, so its cost bounds the next optimum.
+    ``warm_start_data`` is dropped; ``success`` and the statistics are kept.
+    """
+    U = np.vstack([solution.U[1:], solution.U[-1:]])
+    tail = solution.X[-1] if step is None else np.asarray(step(solution.X[-1], solution.U[-1]))
+    X = np.vstack([solution.X[1:], tail.reshape(1, NX)])
+    if x0 is not None:
+        X[0] = np.asarray(x0, dtype=float).reshape(NX)
+    return dataclasses.replace(solution, u0=U[0].copy(), U=U, X=X, warm_start_data=None)
