@@ -1,0 +1,243 @@
+"""The NMPC as a Drake LeafSystem: solve the OCP every dt, hold u_0 in between."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import BasicVector, LeafSystem
+
+from drake_arm.controllers.ocp import (
+    NU,
+    NX,
+    NmpcConfig,
+    OcpBackend,
+    OcpSolution,
+    make_backend,
+    make_problem,
+)
+from drake_arm.params import ArmParams
+
+# Layout of the ``solver_statistics`` output, one entry per name.
+STAT_NAMES = (
+    "solve_time",  # s, the solver's wall time at the last sample (0 if it did not run)
+    "iterations",  # solver iterations at the last sample
+    "status",  # index of the solver's status string in STATUSES, -1 if unknown
+    "cost",  # optimal cost at the last sample (NaN if the solver failed)
+    "success",  # 1.0 if the last solve converged to a finite solution, else 0.0
+    "fallback",  # 1.0 if the last torque came from the fallback, else 0.0
+    "failures",  # failed samples so far
+    "solves",  # samples so far (solver calls)
+    "step_time",  # s, wall time of the whole last update (problem set-up, solve, bookkeeping)
+)
+STAT_INDEX = {name: i for i, name in enumerate(STAT_NAMES)}
+
+# Status strings with a stable code for the statistics vector. IPOPT's (through
+# CasADi) first, then Drake's SolutionResult names, then this module's own.
+STATUSES = (
+    "Solve_Succeeded",
+    "Solved_To_Acceptable_Level",
+    "Maximum_Iterations_Exceeded",
+    "Infeasible_Problem_Detected",
+    "Restoration_Failed",
+    "Error_In_Step_Computation",
+    "Search_Direction_Becomes_Too_Small",
+    "Diverging_Iterates",
+    "User_Requested_Stop",
+    "Feasible_Point_Found",
+    "Maximum_CpuTime_Exceeded",
+    "Maximum_WallTime_Exceeded",
+    "Not_Enough_Degrees_Of_Freedom",
+    "Invalid_Number_Detected",
+    "Invalid_Problem_Definition",
+    "Invalid_Option",
+    "Internal_Error",
+    "NonFinite_Solution",
+    "kSolutionFound",
+    "kInvalidInput",
+    "kInfeasibleConstraints",
+    "kUnbounded",
+    "kSolverSpecificError",
+    "kInfeasibleOrUnbounded",
+    "kIterationLimit",
+    "kDualInfeasible",
+    "kSolutionResultNotSet",
+    "NonFinite_Measurement",  # the estimated state had a NaN: no solve, fallback
+)
+
+
+def status_code(status: str) -> int:
+    """The code of ``status`` in :data:`STATUSES`, or -1 for an unknown string."""
+    try:
+        return STATUSES.index(status)
+    except ValueError:
+        return -1
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Memory:
+    """The controller's abstract state: the last good plan and its age in samples."""
+
+    plan: OcpSolution | None = None  # last successful solution (not shifted)
+    age: int = 0  # samples since ``plan`` was computed
+    last_solution: OcpSolution | None = None  # what the solver returned last (may have failed)
+
+
+class NmpcController(LeafSystem):
+    """Nonlinear MPC with a zero-order hold: the paper's controller (sections 3.1-3.5).
+
+    .. pydrake_system::
+
+        name: NmpcController
+        input_ports:
+        - estimated_state
+        - reference_preview
+        output_ports:
+        - control
+        - solver_statistics
+
+    ``estimated_state`` (4) is x̂ = [θ1, θ2, θ̇1, θ̇2] (rad, rad/s).
+    ``reference_preview`` (6·(N + 1)) is, for k = 0..N, [q_ref; v_ref; v̇_ref]
+    at t + k·h: connect ``ReferenceSource(ref, horizon_steps=config.horizon,
+    step=config.h).get_output_port_preview()``. ``control`` (2, N·m) is the
+    held torque, ``solver_statistics`` the vector laid out by :data:`STAT_NAMES`.
+
+    Every ``config.dt`` seconds from t = 0, a periodic unrestricted update
+    reads both inputs, solves the OCP of :mod:`drake_arm.controllers.ocp`
+    (cost eq. (18), RK4 model eq. (20), hard bounds) from the shifted
+    previous solution, and stores u_0; the outputs only read state, so the
+    torque is constant on [k·dt, (k+1)·dt). Before the first update (a
+    Context not yet advanced by a Simulator) the torque is zero.
+
+    On a failed solve (not converged, non-finite, or a NaN measurement) the
+    torque is the previous good plan's input for the current time (the
+    shifted plan), or, when that plan is used up, the last torque; it is
+    always finite and within ±torque_limit, and the failure is counted.
+
+    All memory (held torque, plan and multipliers, statistics) lives in the
+    Context. The ``backend`` keyword swaps in a prebuilt :class:`OcpBackend`
+    for the same config (e.g. for tests); by default ``config.backend`` is built.
+    """
+
+    def __init__(
+        self,
+        config: NmpcConfig = NmpcConfig(),
+        params: ArmParams = ArmParams(),
+        *,
+        backend: OcpBackend | None = None,
+    ):
+        super().__init__()
+        if not isinstance(config, NmpcConfig):
+            raise TypeError(f"config must be an NmpcConfig, got {type(config).__name__}")
+        self._config = config
+        self._params = params
+        self._backend = make_backend(config, params) if backend is None else backend
+        if self._backend.config.horizon != config.horizon:
+            raise ValueError(
+                f"backend horizon {self._backend.config.horizon} != config.horizon {config.horizon}"
+            )
+        self._estimated_state = self.DeclareVectorInputPort("estimated_state", NX)
+        self._reference_preview = self.DeclareVectorInputPort(
+            "reference_preview", config.preview_size
+        )
+        self._torque_index = self.DeclareDiscreteState(NU)
+        initial_stats = np.zeros(len(STAT_NAMES))
+        initial_stats[STAT_INDEX["cost"]] = math.nan
+        initial_stats[STAT_INDEX["status"]] = -1
+        self._stats_index = self.DeclareDiscreteState(BasicVector(initial_stats))
+        self._memory_index = self.DeclareAbstractState(AbstractValue.Make(_Memory()))
+        self._control = self.DeclareStateOutputPort("control", self._torque_index)
+        self._solver_statistics = self.DeclareStateOutputPort(
+            "solver_statistics", self._stats_index
+        )
+        self.DeclarePeriodicUnrestrictedUpdateEvent(config.dt, 0.0, self._update)
+
+    @property
+    def config(self) -> NmpcConfig:
+        return self._config
+
+    @property
+    def backend(self) -> OcpBackend:
+        return self._backend
+
+    def get_input_port_estimated_state(self):
+        return self._estimated_state
+
+    def get_input_port_reference_preview(self):
+        return self._reference_preview
+
+    def get_output_port_control(self):
+        return self._control
+
+    def get_output_port_solver_statistics(self):
+        return self._solver_statistics
+
+    def get_last_solution(self, context) -> OcpSolution | None:
+        """The solver's last answer (plan, status, ...) stored in ``context``, or None."""
+        return context.get_abstract_state(self._memory_index).get_value().last_solution
+
+    def _warm_start(self, memory: _Memory, x_hat: np.ndarray) -> OcpSolution | None:
+        """The last good plan advanced to the current time, with X_0 = x̂."""
+        if memory.plan is None:
+            return None
+        # One node per h of elapsed time; with dt = h (the default) exactly one per sample.
+        elapsed = (memory.age + 1) * self._config.dt
+        shifts = min(round(elapsed / self._config.h), self._config.horizon + 1)
+        warm = memory.plan
+        for _ in range(shifts):
+            warm = self._backend.shift(warm, x_hat)
+        if shifts == 0:
+            X = warm.X.copy()
+            X[0] = x_hat
+            warm = dataclasses.replace(warm, X=X)
+        return warm
+
+    def _fallback_torque(self, memory: _Memory, held: np.ndarray) -> np.ndarray:
+        """The previous good plan's input for the current time, else the held torque."""
+        if memory.plan is not None:
+            node = math.floor((memory.age + 1) * self._config.dt / self._config.h + 1e-9)
+            if node < self._config.horizon:
+                return memory.plan.U[node]
+        return held
+
+    def _update(self, context, state):
+        start = time.perf_counter()
+        limit = self._config.torque_limit
+        memory = context.get_abstract_state(self._memory_index).get_value()
+        held = context.get_discrete_state(self._torque_index).get_value()
+        stats = np.array(context.get_discrete_state(self._stats_index).get_value())
+        x_hat = np.array(self._estimated_state.Eval(context), dtype=float)
+        preview = self._reference_preview.Eval(context)
+
+        solution = None
+        if np.all(np.isfinite(x_hat)):
+            problem = make_problem(x_hat, preview, self._config, self._params)
+            warm = self._warm_start(memory, x_hat) if self._config.warm_start else None
+            solution = self._backend.solve(problem, warm)
+        success = solution is not None and solution.success and solution.is_finite()
+
+        if success:
+            torque = solution.u0
+            new_memory = _Memory(plan=solution, age=0, last_solution=solution)
+        else:
+            torque = self._fallback_torque(memory, held)
+            new_memory = _Memory(plan=memory.plan, age=memory.age + 1, last_solution=solution)
+        torque = np.clip(np.nan_to_num(np.asarray(torque, dtype=float), nan=0.0), -limit, limit)
+
+        stats[STAT_INDEX["solve_time"]] = solution.solve_time if solution is not None else 0.0
+        stats[STAT_INDEX["iterations"]] = solution.iterations if solution is not None else 0
+        stats[STAT_INDEX["status"]] = status_code(
+            solution.status if solution is not None else "NonFinite_Measurement"
+        )
+        stats[STAT_INDEX["cost"]] = solution.cost if success else math.nan
+        stats[STAT_INDEX["success"]] = float(success)
+        stats[STAT_INDEX["fallback"]] = float(not success)
+        stats[STAT_INDEX["failures"]] += float(not success)
+        stats[STAT_INDEX["solves"]] += 1.0
+        state.get_mutable_discrete_state(self._torque_index).SetFromVector(torque)
+        state.get_mutable_abstract_state(self._memory_index).set_value(new_memory)
+        stats[STAT_INDEX["step_time"]] = time.perf_counter() - start
+        state.get_mutable_discrete_state(self._stats_index).SetFromVector(stats)
