@@ -206,3 +206,27 @@ def test_plan_cost_matches_the_written_out_sum(rng):
         for k in range(N)
     ) + (X[N] - problem.x_ref[N]) @ Q_N @ (X[N] - problem.x_ref[N])
     assert ocp.plan_cost(problem, X, U, Q, R, Q_N) == pytest.approx(expected, rel=1e-13)
+
+
+def test_presets_are_the_paper_tables():
+    assert ocp.nmpc_preset("table1") == NmpcConfig(dt=0.1)
+    config = ocp.nmpc_preset("table2_dt0.01")
+    assert config.dt == 0.01 and config.Q == (500, 55, 0.1, 0.1) and config.R == (1e-3, 1e-4)
+    assert ocp.nmpc_preset("table2_dt0.1", horizon=8).horizon == 8
+    for name in ocp.NMPC_PRESETS:
+        assert np.all(np.isfinite(ocp.terminal_weight(ocp.nmpc_preset(name))))
+    with pytest.raises(ValueError, match="unknown NMPC preset 'table3'"):
+        ocp.nmpc_preset("table3")
+
+
+def test_config_loads_from_yaml_with_drakes_typed_loader():
+    config = ocp.load_nmpc_config(
+        data="nmpc:\n  horizon: 7\n  dt: 0.01\n  Q: [1, 2, 3, 4]\n  terminal_cost: stage\n",
+        child_name="nmpc",
+    )
+    assert config == NmpcConfig(horizon=7, dt=0.01, Q=(1, 2, 3, 4), terminal_cost="stage")
+    assert ocp.load_nmpc_config(data="{}") == NmpcConfig()
+    with pytest.raises(RuntimeError, match="horizn"):
+        ocp.load_nmpc_config(data="horizn: 3")
+    with pytest.raises(ValueError, match="NmpcConfig.Q = "):
+        ocp.load_nmpc_config(data="Q: [1, 2, 3]")

@@ -7,7 +7,10 @@ with CasADi's exact derivatives (the SX graph of :mod:`drake_arm.dynamics`).
 IPOPT runs with its output silenced and, when a warm start with multipliers is
 given, from that primal-dual point (``warm_start_init_point = yes`` with the
 push and fraction options at 1e-9, so IPOPT does not move the guess back into
-the interior; a small initial barrier parameter for the same reason).
+the interior; a small initial barrier parameter for the same reason). Without
+multipliers (the first sample, or ``warm_start=False``) a second solver instance
+with IPOPT's default initialisation starts from the reference (X = X_ref with
+x_0 = x̂, U = U_ref), or from the given primal plan.
 """
 
 from __future__ import annotations
@@ -39,11 +42,16 @@ _IPOPT_OPTIONS = {
     "print_level": 0,
     "sb": "yes",  # no banner
     "hessian_approximation": "exact",
+    # IPOPT relaxes every bound by 1e-8·max(1, |bound|) by default, which lets the
+    # torque reach 20 + 2e-7 N·m; 0 keeps the iterates inside the true bounds (same
+    # iteration counts, measured). The applied u_0 is clipped as well.
     "bound_relax_factor": 0.0,
 }
 # Warm start from the shifted primal-dual solution. The defaults (push 1e-2,
 # frac 1e-2, mu_init 0.1) move a good guess back to the barrier's centre and
-# cost iterations; these keep it (measured on the default loop, see tests).
+# cost iterations; these keep it. Measured, mean iterations over the default 5 s
+# loop at dt = 0.01 / 0.1 s: cold 5.3 / 5.5; warm with mu_init 0.1: 3.9 / 5.1;
+# 1e-4: 3.0 / 3.1; 1e-6: 2.1 / 3.1; 1e-8: 2.2 / 3.1.
 _WARM_START_OPTIONS = {
     "warm_start_init_point": "yes",
     "warm_start_bound_push": 1e-9,
@@ -61,6 +69,10 @@ class _Multipliers:
 
     lam_x: np.ndarray
     lam_g: np.ndarray
+
+    def __post_init__(self):
+        for array in (self.lam_x, self.lam_g):
+            array.setflags(write=False)  # shared by value, never modified
 
 
 class CasadiBackend(OcpBackend):
@@ -106,6 +118,12 @@ class CasadiBackend(OcpBackend):
         dx_N = X[:, N] - X_ref[:, N]
         cost += ca.dot(dx_N, ca.DM(Q_N) @ dx_N)
 
+        x_sym, u_sym = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+        # The model as a compiled function, for the warm start's extrapolated node.
+        self._step_function = ca.Function(
+            "model_step", [x_sym, u_sym], [self._model(x_sym, u_sym, h)]
+        )
+
         nlp = {
             "x": ca.vertcat(ca.vec(X), ca.vec(U)),
             "p": ca.vertcat(x_hat, ca.vec(X_ref), ca.vec(U_ref)),
@@ -139,10 +157,8 @@ class CasadiBackend(OcpBackend):
         return x_rest + ca.DM(A) @ (x - x_rest) + ca.DM(B) @ (u - u_rest)
 
     def model_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        if self._linear is None:
-            return super().model_step(x, u)
-        A, B, x_rest, u_rest = self._linear
-        return x_rest + A @ (np.asarray(x) - x_rest) + B @ (np.asarray(u) - u_rest)
+        """The NLP's own model x_{k+1} = F(x_k, u_k) in floats (RK4, or its linearisation)."""
+        return np.asarray(self._step_function(x, u)).ravel()
 
     def plan_cost(self, problem: OcpProblem, X, U) -> float:
         """This OCP's objective at the plan (X, U)."""

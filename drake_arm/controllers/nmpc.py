@@ -85,6 +85,12 @@ class _Memory:
     age: int = 0  # samples since ``plan`` was computed
     last_solution: OcpSolution | None = None  # what the solver returned last (may have failed)
 
+    def __deepcopy__(self, memo):
+        # Drake clones abstract state by deepcopy; this value is immutable (frozen
+        # dataclasses of read-only arrays, never modified in place), so sharing it is a
+        # correct copy and saves ~0.1 ms per clone.
+        return self
+
 
 class NmpcController(LeafSystem):
     """Nonlinear MPC with a zero-order hold: the paper's controller (sections 3.1-3.5).

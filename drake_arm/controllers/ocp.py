@@ -21,12 +21,11 @@ map from a reference preview to (x_ref, u_ref) (:func:`make_problem`) and the
 shifted warm start (:func:`shift_solution`).
 """
 
-from __future__ import annotations
-
 import abc
 import dataclasses
 import importlib
 import math
+import typing
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -145,6 +144,62 @@ class NmpcConfig:
         return -u_max, u_max
 
 
+# The paper's weight sets. Table 1 gives Q = diag(55, 55, 0.1, 0.1), R = diag(1e-3, 1e-3)
+# at T = 0.1 s. Table 2's "Parameters" rows print, under the Joint 1 columns,
+# "Q = 500, R = 0.001" and, under Joint 2, "Q = 55, R = 0.0001", for both dt; we read
+# them as per-joint angle and torque weights (velocity weights as in Table 1).
+_PRESETS = {
+    "table1": dict(dt=0.1),
+    "table2_dt0.01": dict(dt=0.01, Q=(500.0, 55.0, 0.1, 0.1), R=(1e-3, 1e-4)),
+    "table2_dt0.1": dict(dt=0.1, Q=(500.0, 55.0, 0.1, 0.1), R=(1e-3, 1e-4)),
+}
+NMPC_PRESETS = tuple(_PRESETS)
+
+
+def nmpc_preset(name: str, **overrides) -> NmpcConfig:
+    """The :class:`NmpcConfig` of a paper table (see ``NMPC_PRESETS``), with overrides."""
+    if name not in _PRESETS:
+        raise ValueError(f"unknown NMPC preset {name!r}: choose one of {NMPC_PRESETS}")
+    return NmpcConfig(**{**_PRESETS[name], **overrides})
+
+
+def load_nmpc_config(*, filename=None, data: str | None = None, child_name=None) -> NmpcConfig:
+    """An :class:`NmpcConfig` from YAML, with Drake's typed loader.
+
+    ``yaml_load_typed`` assigns fields one by one, which a frozen dataclass
+    forbids, so the YAML is read into a mutable mirror of NmpcConfig (tuples as
+    lists) and validated by NmpcConfig's own ``__post_init__``. Unknown keys and
+    wrongly typed values are errors, as with ``yaml_load_typed``.
+    """
+    from pydrake.common.yaml import yaml_load_typed
+
+    mirror = yaml_load_typed(
+        schema=_mutable_config_schema(),
+        filename=filename,
+        data=data,
+        child_name=child_name,
+        defaults=None,
+    )
+    values = dataclasses.asdict(mirror)
+    return NmpcConfig(**values)
+
+
+def _mutable_config_schema():
+    fields = []
+    for field in dataclasses.fields(NmpcConfig):
+        is_tuple = typing.get_origin(field.type) is tuple
+        fields.append(
+            (
+                field.name,
+                list[float] if is_tuple else field.type,
+                dataclasses.field(default_factory=lambda d=field.default: list(d))
+                if is_tuple
+                else dataclasses.field(default=field.default),
+            )
+        )
+    return dataclasses.make_dataclass("NmpcConfigYaml", fields)
+
+
 def _frozen_array(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
     array = np.array(value, dtype=float)  # a copy, so callers cannot alias it
     if array.shape != shape:
@@ -204,6 +259,14 @@ class OcpSolution:
     iterations: int
     solve_time: float
     warm_start_data: object = None
+
+    def __post_init__(self):
+        # Read-only copies: a solution is a value, shared freely (e.g. in a Context).
+        N = np.shape(self.U)[0]
+        object.__setattr__(self, "u0", _frozen_array("u0", self.u0, (NU,)))
+        object.__setattr__(self, "U", _frozen_array("U", self.U, (N, NU)))
+        object.__setattr__(self, "X", _frozen_array("X", self.X, (N + 1, NX)))
+        object.__setattr__(self, "cost", float(self.cost))
 
     @property
     def horizon(self) -> int:
