@@ -348,9 +348,10 @@ def test_default_nmpc_tracks_the_default_sinusoid(dt):
 def test_literal_paper_variant_at_dt_001_lets_the_arm_fall():
     """u_ref = 0 and Q_N = Q with h = 0.01 s: the 0.05 s horizon cannot see the fall.
 
-    Measured over 5 s on the default sinusoid: mean errors of about 1.8 and
-    1.6 rad, the solver failing at most samples once the arm has fallen; with
-    h = 0.1 s the same literal cost holds the arm (about 0.014 and 0.006 rad).
+    Measured over 5 s on the default sinusoid: mean errors of 1.35 and 0.48 rad;
+    from t = 2.4 s the arm swings past the angle bounds and 100 of the 500 OCPs
+    are infeasible (fallback torques). With h = 0.1 s the same literal cost holds
+    the arm (0.0144 and 0.0061 rad, against 0.0025 and 0.0012 with the defaults).
     """
     config = NmpcConfig(dt=0.01, terminal_cost="stage", torque_reference="zero")
     logs = run_closed_loop(config, 5.0, log_period=0.01)

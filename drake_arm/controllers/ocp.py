@@ -85,6 +85,14 @@ class NmpcConfig:
     the controller solves and holds u_0), ``prediction_step`` h the RK4 step
     and node spacing inside the OCP (None: h = dt), and the plant's own
     simulation step is not the controller's business.
+
+    The defaults track where the paper's literal cost does not. With
+    ``terminal_cost="stage"``, ``torque_reference="zero"`` and h = dt = 0.01 s
+    the 0.05 s horizon cannot see the upright arm fall: measured over 5 s on the
+    default sinusoid, mean errors of 1.35 / 0.48 rad, and infeasible OCPs once
+    the arm swings past the angle bounds. At h = 0.1 s the literal cost holds
+    the arm with 0.014 / 0.006 rad; the defaults give 0.0022 / 0.0009 rad at
+    dt = 0.01 s and 0.0025 / 0.0012 rad at dt = 0.1 s (tests/test_nmpc.py).
     """
 
     horizon: int = 5  # N, number of shooting intervals
