@@ -204,7 +204,7 @@ def test_controller_falls_back_to_the_shifted_plan_then_the_last_torque():
     for k in range(1, config.horizon + 3):
         torque, stats = alone.step(k, x_infeasible)
         assert stats["success"] == 0.0 and stats["fallback"] == 1.0
-        assert stats["failures"] == k and stats["solves"] == k + 1
+        assert stats["failures"] == k and stats["samples"] == k + 1
         assert np.isnan(stats["cost"])
         # The plan computed at t = 0 gives the input for k·dt while it lasts; then hold.
         expected = plan.U[min(k, config.horizon - 1)]

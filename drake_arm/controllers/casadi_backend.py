@@ -107,7 +107,7 @@ class CasadiBackend(OcpBackend):
         x_hat = ca.SX.sym("x_hat", NX)
         X_ref = ca.SX.sym("X_ref", NX, N + 1)
         U_ref = ca.SX.sym("U_ref", NU, N)
-        Q, R, Q_N = np.diag(config.Q), np.diag(config.R), self._Q_N
+        Q, R, Q_N = (ca.DM(W) for W in (np.diag(config.Q), np.diag(config.R), self._Q_N))
 
         cost = 0
         constraints = [X[:, 0] - x_hat]
@@ -116,10 +116,10 @@ class CasadiBackend(OcpBackend):
             cost += ca.dot(dx, Q @ dx) + ca.dot(du, R @ du)  # eq. (18)
             constraints.append(X[:, k + 1] - self._model(X[:, k], U[:, k], h))  # eq. (20)
         dx_N = X[:, N] - X_ref[:, N]
-        cost += ca.dot(dx_N, ca.DM(Q_N) @ dx_N)
+        cost += ca.dot(dx_N, Q_N @ dx_N)
 
         x_sym, u_sym = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
-        # The model as a compiled function, for the warm start's extrapolated node.
+        # The model as a CasADi Function (fast from Python), for the warm start's last node.
         self._step_function = ca.Function(
             "model_step", [x_sym, u_sym], [self._model(x_sym, u_sym, h)]
         )
@@ -140,9 +140,14 @@ class CasadiBackend(OcpBackend):
         # Bounds: x_0 is free (pinned by the constraint x_0 = x̂), x_1..x_N and U bounded.
         x_min, x_max = config.state_bounds()
         u_min, u_max = config.torque_bounds()
-        self._lbw = np.concatenate([np.full(NX, -np.inf), np.tile(x_min, N), np.tile(u_min, N)])
-        self._ubw = np.concatenate([np.full(NX, np.inf), np.tile(x_max, N), np.tile(u_max, N)])
-        self._g_zero = np.zeros(NX * (N + 1))
+        # Constant inputs as DM once: converting a numpy array costs ~16 µs per call.
+        self._lbw = ca.DM(
+            np.concatenate([np.full(NX, -np.inf), np.tile(x_min, N), np.tile(u_min, N)])
+        )
+        self._ubw = ca.DM(
+            np.concatenate([np.full(NX, np.inf), np.tile(x_max, N), np.tile(u_max, N)])
+        )
+        self._g_zero = ca.DM.zeros(NX * (N + 1))
         self._num_x = NX * (N + 1)
 
     @property

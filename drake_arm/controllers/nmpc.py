@@ -30,7 +30,7 @@ STAT_NAMES = (
     "success",  # 1.0 if the last solve converged to a finite solution, else 0.0
     "fallback",  # 1.0 if the last torque came from the fallback, else 0.0
     "failures",  # failed samples so far
-    "solves",  # samples so far (solver calls)
+    "samples",  # updates so far (one per control sample, solved or not)
     "step_time",  # s, wall time of the whole last update (problem set-up, solve, bookkeeping)
 )
 STAT_INDEX = {name: i for i, name in enumerate(STAT_NAMES)}
@@ -242,7 +242,7 @@ class NmpcController(LeafSystem):
         stats[STAT_INDEX["success"]] = float(success)
         stats[STAT_INDEX["fallback"]] = float(not success)
         stats[STAT_INDEX["failures"]] += float(not success)
-        stats[STAT_INDEX["solves"]] += 1.0
+        stats[STAT_INDEX["samples"]] += 1.0
         state.get_mutable_discrete_state(self._torque_index).SetFromVector(torque)
         state.get_mutable_abstract_state(self._memory_index).set_value(new_memory)
         stats[STAT_INDEX["step_time"]] = time.perf_counter() - start
