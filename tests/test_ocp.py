@@ -230,3 +230,41 @@ def test_config_loads_from_yaml_with_drakes_typed_loader():
         ocp.load_nmpc_config(data="horizn: 3")
     with pytest.raises(ValueError, match="NmpcConfig.Q = "):
         ocp.load_nmpc_config(data="Q: [1, 2, 3]")
+
+
+class _EchoBackend(ocp.OcpBackend):
+    """A minimal backend: returns the reference as its plan."""
+
+    def solve(self, problem, warm_start=None):
+        return OcpSolution(
+            u0=problem.u_ref[0],
+            U=problem.u_ref,
+            X=problem.x_ref,
+            cost=self.plan_cost(problem, problem.x_ref, problem.u_ref),
+            success=True,
+            status="echo",
+            iterations=0,
+            solve_time=0.0,
+        )
+
+
+def test_backend_base_class_provides_q_n_cost_and_shift(rng):
+    with pytest.raises(TypeError):
+        ocp.OcpBackend(NmpcConfig())  # abstract
+    with pytest.raises(TypeError, match="config must be an NmpcConfig"):
+        _EchoBackend({"horizon": 5})
+    config = NmpcConfig(horizon=3)
+    backend = _EchoBackend(config)
+    np.testing.assert_array_equal(backend.terminal_weight, ocp.terminal_weight(config))
+    problem = OcpProblem(x0=np.zeros(4), x_ref=rng.normal(size=(4, 4)), u_ref=np.ones((3, 2)))
+    solution = backend.solve(problem)
+    assert solution.cost == 0.0
+    dx = problem.x_ref  # the cost of X = 0
+    expected = np.sum(np.array(config.Q) * dx[:-1] ** 2) + dx[-1] @ backend.terminal_weight @ dx[-1]
+    assert backend.plan_cost(problem, np.zeros((4, 4)), problem.u_ref) == pytest.approx(expected)
+    shifted = backend.shift(solution, x0=np.ones(4))
+    np.testing.assert_allclose(
+        shifted.X[-1], dynamics.rk4_step(problem.x_ref[-1], np.ones(2), config.h)
+    )
+    with pytest.raises(ValueError):
+        solution.U[0, 0] = 1.0  # solutions are read-only values

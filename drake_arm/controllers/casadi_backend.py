@@ -29,7 +29,6 @@ from drake_arm.controllers.ocp import (
     OcpProblem,
     OcpSolution,
     linearize_rk4,
-    plan_cost,
     rest_point,
     shift_solution,
     terminal_weight,
@@ -150,11 +149,6 @@ class CasadiBackend(OcpBackend):
         self._g_zero = ca.DM.zeros(NX * (N + 1))
         self._num_x = NX * (N + 1)
 
-    @property
-    def terminal_weight(self) -> np.ndarray:
-        """Q_N (4×4) used in the objective."""
-        return self._Q_N
-
     def _model(self, x, u, h):
         if self._linear is None:
             return dynamics.rk4_step(x, u, h, self._params, self._config.coriolis)
@@ -164,10 +158,6 @@ class CasadiBackend(OcpBackend):
     def model_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The NLP's own model x_{k+1} = F(x_k, u_k) in floats (RK4, or its linearisation)."""
         return np.asarray(self._step_function(x, u)).ravel()
-
-    def plan_cost(self, problem: OcpProblem, X, U) -> float:
-        """This OCP's objective at the plan (X, U)."""
-        return plan_cost(problem, X, U, self._config.Q, self._config.R, self._Q_N)
 
     def solve(self, problem: OcpProblem, warm_start: OcpSolution | None = None) -> OcpSolution:
         N = self._config.horizon

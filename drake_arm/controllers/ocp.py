@@ -302,6 +302,7 @@ class OcpBackend(abc.ABC):
             raise TypeError(f"params must be an ArmParams, got {type(params).__name__}")
         self._config = config
         self._params = params
+        self._Q_N = None  # computed on first use; a subclass may set its own
 
     @property
     def config(self) -> NmpcConfig:
@@ -310,6 +311,17 @@ class OcpBackend(abc.ABC):
     @property
     def params(self) -> ArmParams:
         return self._params
+
+    @property
+    def terminal_weight(self) -> np.ndarray:
+        """Q_N (4×4) of this backend's objective (default: :func:`terminal_weight`)."""
+        if self._Q_N is None:
+            self._Q_N = terminal_weight(self._config, self._params)
+        return self._Q_N
+
+    def plan_cost(self, problem: OcpProblem, X, U) -> float:
+        """This backend's objective at the plan (X, U), feasible or not."""
+        return plan_cost(problem, X, U, self._config.Q, self._config.R, self.terminal_weight)
 
     @abc.abstractmethod
     def solve(self, problem: OcpProblem, warm_start: OcpSolution | None = None) -> OcpSolution:
