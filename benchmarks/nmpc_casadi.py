@@ -8,7 +8,7 @@ inputs, building the problem, shifting the warm start, solving, storing),
 IPOPT iterations (mean, p50, p99, max each), failures and the mean tracking
 error. Example:
 
-    python benchmarks/nmpc_casadi.py --duration 50 --dt 0.01 0.1
+    PYTHONPATH=. python benchmarks/nmpc_casadi.py --duration 50 --dt 0.01 0.1
 """
 
 from __future__ import annotations
