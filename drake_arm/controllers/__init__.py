@@ -1,1 +1,1 @@
-"""Controllers for the arm: the paper's PID baseline and the NMPC."""
+"""Controllers for the arm: PID and NMPC (LeafSystems) and the NMPC's solver backends."""
