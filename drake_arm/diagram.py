@@ -1,0 +1,400 @@
+"""The closed loop as a Drake diagram: arm + controller + reference + loggers.
+
+:func:`BuildClosedLoop` adds one closed loop to a ``DiagramBuilder`` and
+returns handles to its parts, so a script can wire more around it;
+:func:`SimulateClosedLoop` builds one, runs it for the scenario's duration
+and returns the logs as arrays (:class:`RunResult`).
+
+Sampling and logging. Both controllers are zero-order holds: at each sample
+t_k = k·dt their periodic update computes u_k from x(t_k), and the output
+holds u_k on [t_k, t_{k+1}). All loggers publish every dt. Drake's simulator
+runs a step's publish events *before* the discrete updates at the same time
+(Simulator::AdvanceTo: updates at t_n, integrate to t_{n+1}, publish at
+t_{n+1}), so the torque logged at t_{k+1} is u_k, the torque that acted on
+[t_k, t_{k+1}); the sample at t_0 is the controller's initial (unused) hold.
+:class:`RunResult` shifts the torque and solver statistics back by one
+sample, so that row k of every array belongs to the instant t_k:
+x(t_k), x_ref(t_k), and the u_k (with its solve's statistics) applied from t_k.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+
+import numpy as np
+from pydrake.geometry import Meshcat, MeshcatVisualizer, SceneGraph
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.systems.analysis import (
+    ApplySimulatorConfig,
+    Simulator,
+    SimulatorConfig,
+    SimulatorStatus,
+)
+from pydrake.systems.framework import (
+    Diagram,
+    DiagramBuilder,
+    EventStatus,
+    InputPort,
+    LeafSystem,
+    OutputPort,
+)
+from pydrake.systems.primitives import LogVectorOutput, VectorLogSink
+from pydrake.systems.rendering import MultibodyPositionToGeometryPose
+
+from drake_arm.plant import URDF_PATH, AddMultibodyArm, TwoLinkArm
+from drake_arm.references import JointReference, ReferenceSource
+from drake_arm.scenario import NmpcSpec, PidSpec, Scenario
+
+PID_STAT_NAMES = ("saturated_1", "saturated_2")  # the PID's `saturated` output, 1.0 = clipped
+
+
+@dataclasses.dataclass
+class ClosedLoop:
+    """Handles to one closed loop added to a builder by :func:`BuildClosedLoop`."""
+
+    scenario: Scenario
+    plant: LeafSystem  # TwoLinkArm or the MultibodyPlant
+    scene_graph: SceneGraph | None  # the multibody plant's (or the visual one's), else None
+    controller: LeafSystem  # NmpcController or PidController
+    reference_source: ReferenceSource
+    state_output_port: OutputPort  # x = [θ1, θ2, θ̇1, θ̇2], rad and rad/s
+    torque_input_port: InputPort  # u = [τ1, τ2], N·m
+    state_logger: VectorLogSink  # x at every sample
+    reference_logger: VectorLogSink  # x_ref = [q_ref; v_ref] at every sample
+    torque_logger: VectorLogSink  # the controller's output (see the module docstring)
+    statistics_logger: VectorLogSink  # NMPC solver_statistics or PID saturated
+    statistics_names: tuple[str, ...]  # the columns of statistics_logger
+
+    @property
+    def controller_kind(self) -> str:
+        """``"nmpc"`` or ``"pid"``."""
+        return self.scenario.controller.kind
+
+    def SetInitialState(self, root_context, x0) -> None:
+        """Set the arm's state x0 = [θ1, θ2, θ̇1, θ̇2] in the diagram's context."""
+        x0 = np.asarray(x0, dtype=float)
+        plant_context = self.plant.GetMyMutableContextFromRoot(root_context)
+        if isinstance(self.plant, MultibodyPlant):
+            self.plant.SetPositionsAndVelocities(plant_context, x0)
+        else:
+            plant_context.SetContinuousState(x0)
+
+
+def _add_plant(builder: DiagramBuilder, scenario: Scenario):
+    params = scenario.arm.to_params()
+    if scenario.plant == "multibody":
+        arm = AddMultibodyArm(builder, params=params)
+        arm.plant.set_name("arm")
+        return arm.plant, arm.scene_graph, arm.state_output_port, arm.torque_input_port
+    plant = builder.AddSystem(TwoLinkArm(params, coriolis=scenario.plant))
+    plant.set_name("arm")
+    return plant, None, plant.get_output_port_state(), plant.get_input_port_torque()
+
+
+def _add_visual_arm(builder: DiagramBuilder, state_output_port: OutputPort) -> SceneGraph:
+    """Geometry for a Lagrangian arm: the URDF's shapes posed from the arm's state."""
+    scene_graph = builder.AddSystem(SceneGraph())
+    scene_graph.set_name("scene_graph")
+    visual_plant = MultibodyPlant(0.0)
+    visual_plant.RegisterAsSourceForSceneGraph(scene_graph)
+    Parser(visual_plant).AddModels(str(URDF_PATH))
+    visual_plant.Finalize()
+    to_pose = builder.AddSystem(
+        MultibodyPositionToGeometryPose(visual_plant, input_multibody_state=True)
+    )
+    to_pose.set_name("state_to_pose")
+    builder.Connect(state_output_port, to_pose.get_input_port())
+    builder.Connect(
+        to_pose.get_output_port(), scene_graph.get_source_pose_port(visual_plant.get_source_id())
+    )
+    return scene_graph
+
+
+def _add_controller(builder: DiagramBuilder, scenario: Scenario, reference: JointReference):
+    """The controller and the reference source that feeds it, both added to builder."""
+    spec = scenario.controller
+    config = spec.to_config()
+    if isinstance(spec, NmpcSpec):
+        from drake_arm.controllers.nmpc import STAT_NAMES, NmpcController
+
+        controller = builder.AddSystem(NmpcController(config, scenario.arm.to_params()))
+        source = builder.AddSystem(
+            ReferenceSource(reference, horizon_steps=config.horizon, step=config.h)
+        )
+        builder.Connect(
+            source.get_output_port_preview(), controller.GetInputPort("reference_preview")
+        )
+        statistics_port = controller.GetOutputPort("solver_statistics")
+        names = tuple(STAT_NAMES)
+    elif isinstance(spec, PidSpec):
+        from drake_arm.controllers.pid import PidController
+
+        controller = builder.AddSystem(PidController(config))
+        source = builder.AddSystem(ReferenceSource(reference))
+        builder.Connect(
+            source.get_output_port_desired_state(), controller.GetInputPort("desired_state")
+        )
+        statistics_port = controller.GetOutputPort("saturated")
+        names = PID_STAT_NAMES
+    else:  # Scenario.__post_init__ rules this out
+        raise TypeError(f"unknown controller spec {type(spec).__name__}")
+    controller.set_name(f"{spec.kind}_controller")
+    source.set_name("reference")
+    return controller, source, statistics_port, names
+
+
+def BuildClosedLoop(
+    *,
+    scenario: Scenario,
+    builder: DiagramBuilder,
+    meshcat: Meshcat | None = None,
+    reference: JointReference | None = None,
+) -> ClosedLoop:
+    """Add the scenario's arm, controller, reference and loggers to ``builder``.
+
+    ``reference`` replaces the scenario's sinusoids by any
+    :class:`~drake_arm.references.JointReference` (e.g. a
+    ``TrajectoryReference`` of a ``PiecewisePolynomial``); it must stay inside
+    the angle bounds over the scenario's duration. With ``meshcat``, the arm
+    is drawn there as it moves (for the Lagrangian plant through the URDF's
+    geometry posed from its state). All loggers publish every ``dt``.
+    """
+    if not isinstance(scenario, Scenario):
+        raise TypeError(f"scenario must be a Scenario, got {type(scenario).__name__}")
+    if reference is None:
+        reference = scenario.reference.to_reference()
+    else:
+        reference.check_within(scenario.angle_limit, scenario.duration)
+    plant, scene_graph, state_port, torque_port = _add_plant(builder, scenario)
+    controller, source, statistics_port, names = _add_controller(builder, scenario, reference)
+    builder.Connect(state_port, controller.GetInputPort("estimated_state"))
+    builder.Connect(controller.GetOutputPort("control"), torque_port)
+
+    if meshcat is not None:
+        if scene_graph is None:
+            scene_graph = _add_visual_arm(builder, state_port)
+        MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat)
+
+    dt = scenario.dt
+
+    def log(port, name):
+        logger = LogVectorOutput(port, builder, publish_period=dt)
+        logger.set_name(name)
+        return logger
+
+    return ClosedLoop(
+        scenario=scenario,
+        plant=plant,
+        scene_graph=scene_graph,
+        controller=controller,
+        reference_source=source,
+        state_output_port=state_port,
+        torque_input_port=torque_port,
+        state_logger=log(state_port, "state_logger"),
+        reference_logger=log(source.get_output_port_desired_state(), "reference_logger"),
+        torque_logger=log(controller.GetOutputPort("control"), "torque_logger"),
+        statistics_logger=log(statistics_port, "statistics_logger"),
+        statistics_names=names,
+    )
+
+
+@dataclasses.dataclass(eq=False)
+class RunResult:
+    """The logs of one closed-loop run, row k at the sample t_k = k·dt.
+
+    ``u[k]`` is the torque held on [t_k, t_{k+1}) and ``stats[k]`` the
+    statistics of the solve that produced it (module docstring). A run that
+    stopped early has fewer rows and says why in ``stopped_reason``.
+    """
+
+    scenario: Scenario
+    t: np.ndarray  # (K,), s
+    x: np.ndarray  # (K, 4), rad and rad/s
+    x_ref: np.ndarray  # (K, 4), rad and rad/s
+    u: np.ndarray  # (K, 2), N·m
+    stats: np.ndarray  # (K, len(stat_names))
+    stat_names: tuple[str, ...]
+    wall_time: float  # s, Simulator.Initialize + AdvanceTo
+    final_time: float  # s, the simulated time reached
+    stopped_reason: str | None  # None when the run reached its duration
+    diagram: Diagram | None = None
+
+    @property
+    def name(self) -> str:
+        return self.scenario.name
+
+    @property
+    def controller(self) -> str:
+        """``"nmpc"`` or ``"pid"``."""
+        return self.scenario.controller.kind
+
+    @property
+    def dt(self) -> float:
+        return self.scenario.dt
+
+    @property
+    def completed(self) -> bool:
+        return self.stopped_reason is None
+
+    def stat(self, name: str) -> np.ndarray:
+        """One column of ``stats`` by its name (e.g. ``"solve_time"``)."""
+        if name not in self.stat_names:
+            raise KeyError(f"no statistic {name!r}; have {', '.join(self.stat_names)}")
+        return self.stats[:, self.stat_names.index(name)]
+
+    def save_npz(self, path) -> None:
+        """Write the time series (t, x, x_ref, u, stats, stat_names) to a .npz file."""
+        np.savez(
+            path,
+            t=self.t,
+            x=self.x,
+            x_ref=self.x_ref,
+            u=self.u,
+            stats=self.stats,
+            stat_names=np.array(self.stat_names),
+        )
+
+    def save_csv(self, path) -> None:
+        """Write the time series as CSV, one row per sample, with a header line."""
+        columns = (
+            ["t"]
+            + ["theta1", "theta2", "theta1_dot", "theta2_dot"]
+            + ["theta1_ref", "theta2_ref", "theta1_dot_ref", "theta2_dot_ref"]
+            + ["tau1", "tau2"]
+            + list(self.stat_names)
+        )
+        table = np.column_stack([self.t, self.x, self.x_ref, self.u, self.stats])
+        np.savetxt(path, table, delimiter=",", header=",".join(columns), comments="", fmt="%.10g")
+
+
+def _aligned(closed_loop: ClosedLoop, context) -> dict[str, np.ndarray]:
+    """The loggers' data as rows per sample, torque and statistics shifted (docstring)."""
+    state = closed_loop.state_logger.FindLog(context)
+    count = state.num_samples() - 1  # the last sample's torque is not logged yet
+    count = max(count, 0)
+
+    def rows(logger, start):
+        data = logger.FindLog(context).data().T
+        return np.array(data[start : start + count], dtype=float)
+
+    t = np.array(state.sample_times()[:count], dtype=float)
+    return dict(
+        t=t,
+        x=rows(closed_loop.state_logger, 0),
+        x_ref=rows(closed_loop.reference_logger, 0),
+        u=rows(closed_loop.torque_logger, 1),
+        stats=rows(closed_loop.statistics_logger, 1),
+    )
+
+
+def _make_monitor(closed_loop: ClosedLoop, diagram, outcome: dict, progress, duration):
+    abort_angle = closed_loop.scenario.abort_angle
+    plant = closed_loop.plant
+    port = closed_loop.state_output_port
+    next_report = [0.0]
+
+    def monitor(root_context):
+        t = root_context.get_time()
+        x = port.Eval(plant.GetMyContextFromRoot(root_context))
+        if not np.all(np.isfinite(x)):
+            outcome["reason"] = f"the state is not finite at t = {t:.4g} s: {x}"
+            return EventStatus.ReachedTermination(diagram, outcome["reason"])
+        worst = float(np.max(np.abs(x[:2])))
+        if worst > abort_angle:
+            outcome["reason"] = (
+                f"|θ| = {worst:.4g} rad exceeds the abort angle {abort_angle:.4g} rad "
+                f"at t = {t:.4g} s"
+            )
+            return EventStatus.ReachedTermination(diagram, outcome["reason"])
+        if progress is not None and t >= next_report[0]:
+            progress(t, duration)
+            next_report[0] = t + 0.01 * duration
+        return EventStatus.Succeeded()
+
+    return monitor
+
+
+def SimulateClosedLoop(
+    scenario: Scenario,
+    *,
+    progress: Callable[[float, float], None] | None = None,
+    reference: JointReference | None = None,
+    meshcat: Meshcat | None = None,
+) -> RunResult:
+    """Build the scenario's closed loop, simulate it for its duration, return the logs.
+
+    ``progress(t, duration)`` is called about every 1 % of the run. The run
+    stops early, cleanly, when the state is not finite, |θ_i| exceeds
+    ``scenario.abort_angle``, or the simulation raises; the result then holds
+    what was logged and ``stopped_reason`` says why.
+    """
+    builder = DiagramBuilder()
+    closed_loop = BuildClosedLoop(
+        scenario=scenario, builder=builder, meshcat=meshcat, reference=reference
+    )
+    diagram = builder.Build()
+    diagram.set_name(f"closed_loop_{scenario.name}")
+    simulator = Simulator(diagram)
+    spec = scenario.simulator
+    ApplySimulatorConfig(
+        SimulatorConfig(
+            integration_scheme=spec.integration_scheme,
+            max_step_size=spec.max_step_size,
+            accuracy=spec.accuracy,
+            use_error_control=True,
+        ),
+        simulator,
+    )
+    context = simulator.get_mutable_context()
+    closed_loop.SetInitialState(context, scenario.initial_state)
+    outcome: dict = {"reason": None}
+    simulator.set_monitor(_make_monitor(closed_loop, diagram, outcome, progress, scenario.duration))
+    if meshcat is not None:
+        meshcat.StartRecording()
+    start = time.perf_counter()
+    try:
+        simulator.Initialize()
+        status = simulator.AdvanceTo(scenario.duration)
+        if status.reason() != SimulatorStatus.ReturnReason.kReachedBoundaryTime:
+            outcome["reason"] = outcome["reason"] or status.FormatMessage()
+    except Exception as e:  # a controller or the integrator gave up: keep what was logged
+        message = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        outcome["reason"] = f"the simulation failed at t = {context.get_time():.4g} s: {message}"
+    wall_time = time.perf_counter() - start
+    if meshcat is not None:
+        meshcat.StopRecording()
+        meshcat.PublishRecording()
+    if progress is not None:
+        progress(context.get_time(), scenario.duration)
+    logs = _aligned(closed_loop, context)
+    return RunResult(
+        scenario=scenario,
+        stat_names=closed_loop.statistics_names,
+        wall_time=wall_time,
+        final_time=float(context.get_time()),
+        stopped_reason=outcome["reason"],
+        diagram=diagram,
+        **logs,
+    )
+
+
+def BuildDiagramForPicture(scenario: Scenario) -> Diagram:
+    """A built closed-loop diagram of ``scenario``, e.g. to draw with GetGraphvizString."""
+    builder = DiagramBuilder()
+    BuildClosedLoop(scenario=scenario, builder=builder)
+    diagram = builder.Build()
+    diagram.set_name(f"closed_loop_{scenario.name}")
+    return diagram
+
+
+__all__ = [
+    "BuildClosedLoop",
+    "BuildDiagramForPicture",
+    "ClosedLoop",
+    "PID_STAT_NAMES",
+    "RunResult",
+    "SimulateClosedLoop",
+]

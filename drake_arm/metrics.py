@@ -1,0 +1,245 @@
+"""Figures of merit of closed-loop runs, the ``metrics.json`` layout, Table-2 tables.
+
+Per joint i, over the K control samples t_k of a run, with e_i,k = θ_i(t_k) − θ_ref,i(t_k)
+(the paper's Table 2):
+
+    mean_i = (1/K) Σ_k |e_i,k|,   max_i = max_k |e_i,k|,   rms_i = sqrt((1/K) Σ_k e_i,k²)
+
+Torque: the largest |τ_i| applied, and the samples where |τ_i| exceeds the
+limit by more than :data:`TORQUE_TOLERANCE` (count of (sample, joint) pairs
+and the largest excess). Solve time (NMPC only): mean, median, 99th
+percentile, max over all solves, s. Solver failures: the solves whose
+``success`` statistic is 0.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+TORQUE_TOLERANCE = 1e-6  # N·m; a torque within this of the limit is not a violation
+METRICS_VERSION = 1
+
+# The paper's Table 2 (rad; s), for the side-by-side in table.md.
+PAPER_TABLE2 = {
+    0.01: {
+        "nmpc": {"mean": (0.0035, 0.0014), "max": (0.0058, 0.0019), "rms": (0.0038, 0.0015),
+                 "solve_time": {"mean": 0.053, "max": 0.261}},
+        "pid": {"mean": (0.0099, 0.0033), "max": (0.1347, 0.0510), "rms": (0.0170, 0.0050),
+                "solve_time": {"mean": 3.61e-6, "max": 0.001595}},
+    },
+    0.1: {
+        "nmpc": {"mean": (0.0055, 0.0013), "max": (0.0076, 0.0022), "rms": (0.0055, 0.0015),
+                 "solve_time": {"mean": 0.056, "max": 0.246}},
+        "pid": {"mean": (0.0125, 0.0036), "max": (0.1374, 0.0493), "rms": (0.0177, 0.0056),
+                "solve_time": {"mean": 1.08e-5, "max": 0.001315}},
+    },
+}  # fmt: skip
+
+
+def tracking_errors(x: np.ndarray, x_ref: np.ndarray) -> dict[str, list[float]]:
+    """Per-joint mean, max and RMS of |θ − θ_ref| (rad) over the rows of x, x_ref (K, ≥2)."""
+    x, x_ref = np.asarray(x, dtype=float), np.asarray(x_ref, dtype=float)
+    if x.shape[0] == 0:
+        nan = [math.nan, math.nan]
+        return {"mean": nan, "max": list(nan), "rms": list(nan)}
+    error = np.abs(x[:, :2] - x_ref[:, :2])
+    return {
+        "mean": error.mean(axis=0).tolist(),
+        "max": error.max(axis=0).tolist(),
+        "rms": np.sqrt(np.mean(error**2, axis=0)).tolist(),
+    }
+
+
+def torque_summary(u: np.ndarray, torque_limit: float) -> dict:
+    """Largest |τ_i| per joint (N·m) and the violations of |τ_i| ≤ torque_limit."""
+    u = np.abs(np.asarray(u, dtype=float).reshape(-1, 2))
+    excess = u - torque_limit
+    violated = excess > TORQUE_TOLERANCE
+    return {
+        "torque_abs_max": u.max(axis=0).tolist() if len(u) else [math.nan, math.nan],
+        "torque_violations": int(np.count_nonzero(violated)),
+        "torque_violation_max": float(excess[violated].max()) if violated.any() else 0.0,
+    }
+
+
+def timing_summary(solve_time: np.ndarray | None) -> dict | None:
+    """Mean, p50, p99, max of the solve times (s), or None (no solver, e.g. the PID)."""
+    if solve_time is None:
+        return None
+    solve_time = np.asarray(solve_time, dtype=float)
+    if solve_time.size == 0:
+        return {"mean": math.nan, "p50": math.nan, "p99": math.nan, "max": math.nan}
+    return {
+        "mean": float(np.mean(solve_time)),
+        "p50": float(np.percentile(solve_time, 50)),
+        "p99": float(np.percentile(solve_time, 99)),
+        "max": float(np.max(solve_time)),
+    }
+
+
+def compute_metrics(
+    *,
+    name: str,
+    controller: str,
+    backend: str | None,
+    dt: float,
+    duration: float,
+    x: np.ndarray,
+    x_ref: np.ndarray,
+    u: np.ndarray,
+    torque_limit: float,
+    wall_time: float,
+    solve_time: np.ndarray | None = None,
+    success: np.ndarray | None = None,
+    stopped_reason: str | None = None,
+) -> dict:
+    """One run's entry of ``metrics.json`` (see docs/outputs.md) from its sampled logs."""
+    record = {
+        "name": name,
+        "controller": controller,
+        "backend": backend,
+        "dt": float(dt),
+        "duration": float(duration),
+        "samples": int(np.asarray(x).shape[0]),
+        "completed": stopped_reason is None,
+        "stopped_reason": stopped_reason,
+        "error": tracking_errors(x, x_ref),
+    }
+    record.update(torque_summary(u, torque_limit))
+    record["torque_limit"] = float(torque_limit)
+    record["solve_time"] = timing_summary(solve_time)
+    record["solver_failures"] = (
+        0 if success is None else int(np.count_nonzero(np.asarray(success) < 0.5))
+    )
+    record["wall_time"] = float(wall_time)
+    return record
+
+
+def metrics_from_run(result) -> dict:
+    """:func:`compute_metrics` of a :class:`~drake_arm.diagram.RunResult`."""
+    spec = result.scenario.controller
+    is_nmpc = spec.kind == "nmpc"
+    return compute_metrics(
+        name=result.name,
+        controller=spec.kind,
+        backend=spec.backend if is_nmpc else None,
+        dt=spec.dt,
+        duration=result.final_time,
+        x=result.x,
+        x_ref=result.x_ref,
+        u=result.u,
+        torque_limit=spec.torque_limit,
+        wall_time=result.wall_time,
+        solve_time=result.stat("solve_time") if is_nmpc else None,
+        success=result.stat("success") if is_nmpc else None,
+        stopped_reason=result.stopped_reason,
+    )
+
+
+def write_metrics_json(path, runs: Sequence[dict], **extra) -> Path:
+    """Write ``{"runs": [...], **extra}`` as JSON (NaN written as null)."""
+    path = Path(path)
+    document = {"version": METRICS_VERSION, **extra, "runs": list(runs)}
+    path.write_text(json.dumps(_nan_to_none(document), indent=2) + "\n", encoding="utf-8")
+    return path
+
+
+def _nan_to_none(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _nan_to_none(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_nan_to_none(v) for v in value]
+    return value
+
+
+def improvement(nmpc: float, pid: float) -> float:
+    """The paper's improvement (%): 100·(PID − NMPC)/PID."""
+    if not (math.isfinite(nmpc) and math.isfinite(pid)) or pid == 0:
+        return math.nan
+    return 100.0 * (pid - nmpc) / pid
+
+
+def _number(value, digits=4) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "–"
+    return f"{value:.{digits}f}" if abs(value) >= 10 ** (-digits) or value == 0 else f"{value:.2e}"
+
+
+def _error_cells(run: dict) -> list[str]:
+    e = run["error"]
+    return [_number(e[stat][joint]) for joint in (0, 1) for stat in ("mean", "max", "rms")]
+
+
+def _timing_cells(run: dict) -> list[str]:
+    timing = run.get("solve_time")
+    if timing is None:
+        return ["–", "–"]
+    return [_number(timing["mean"]), _number(timing["max"])]
+
+
+_HEADER = (
+    "| dt (s) | run | J1 mean | J1 max | J1 RMS | J2 mean | J2 max | J2 RMS "
+    "| solve mean (s) | solve max (s) |\n" + "| --- " * 10 + "|"
+)
+
+
+def table2_markdown(runs: Sequence[dict]) -> str:
+    """A table laid out like the paper's Table 2: errors in rad, solve times in s.
+
+    Runs are grouped by dt; where a dt has one NMPC and one PID run, an
+    "improvement (%)" row gives 100·(PID − NMPC)/PID for each error column.
+    """
+    lines = [_HEADER]
+    for dt in sorted({run["dt"] for run in runs}):
+        group = [run for run in runs if run["dt"] == dt]
+        for run in group:
+            label = run["name"] + ("" if run.get("completed", True) else " (stopped early)")
+            cells = [f"{dt:g}", label, *_error_cells(run), *_timing_cells(run)]
+            lines.append("| " + " | ".join(cells) + " |")
+        nmpc = [run for run in group if run["controller"] == "nmpc"]
+        pid = [run for run in group if run["controller"] == "pid"]
+        if len(nmpc) == 1 and len(pid) == 1:
+            cells = [
+                f"{improvement(nmpc[0]['error'][stat][joint], pid[0]['error'][stat][joint]):.2f}"
+                for joint in (0, 1)
+                for stat in ("mean", "max", "rms")
+            ]
+            lines.append("| " + " | ".join([f"{dt:g}", "improvement (%)", *cells, "–", "–"]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def paper_table2_markdown() -> str:
+    """The paper's Table 2 in the same layout, for comparison."""
+    runs = []
+    for dt, group in PAPER_TABLE2.items():
+        for controller, row in group.items():
+            runs.append(
+                {
+                    "name": f"paper {controller}",
+                    "controller": controller,
+                    "dt": dt,
+                    "error": {k: list(row[k]) for k in ("mean", "max", "rms")},
+                    "solve_time": row["solve_time"],
+                }
+            )
+    return table2_markdown(runs)
+
+
+def print_table(runs: Sequence[dict]) -> str:
+    """A plain-text (aligned) rendering of :func:`table2_markdown`, for the terminal."""
+    rows = [
+        [cell.strip() for cell in line.strip().strip("|").split("|")]
+        for line in table2_markdown(runs).splitlines()
+        if not line.startswith("| ---")
+    ]
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
+    return "\n".join(
+        "  ".join(c.rjust(w) for c, w in zip(row, widths, strict=True)) for row in rows
+    )
