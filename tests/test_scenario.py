@@ -1,0 +1,134 @@
+"""Scenario YAML: round trips, clear errors, the paper's runs."""
+
+import dataclasses
+import math
+from pathlib import Path
+
+import pytest
+
+from drake_arm.scenario import (
+    NmpcSpec,
+    PidSpec,
+    Scenario,
+    ScenarioError,
+    SinusoidSpec,
+    load_scenario,
+    loads_scenario,
+    paper_scenarios,
+    save_scenario,
+)
+
+SCENARIOS_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+
+
+def _non_default_scenarios():
+    return [
+        Scenario(),
+        Scenario(
+            name="pid_custom",
+            plant="paper",
+            controller=PidSpec(kp=[30.0, 25.0], ki=[15.0, 14.0], kd=[1.2, 1.1], dt=0.1),
+            reference=SinusoidSpec(offset=[0.1, -0.1], amplitude=[0.2, 0.3], phase=[0.5, 0]),
+            initial_state=[0.1, -0.2, 0.0, 0.3],
+            duration=3.5,
+            seed=7,
+        ),
+        Scenario(
+            name="nmpc_custom",
+            plant="lagrange",
+            controller=NmpcSpec(horizon=8, dt=0.01, prediction_step=0.1, backend="drake"),
+        ),
+    ]
+
+
+@pytest.mark.parametrize("scenario", _non_default_scenarios(), ids=lambda s: s.name)
+def test_yaml_round_trip(scenario, tmp_path):
+    path = tmp_path / "scenario.yaml"
+    save_scenario(scenario, path)
+    loaded = load_scenario(path)
+    assert loaded == scenario
+    assert type(loaded.controller) is type(scenario.controller)
+    assert loads_scenario(save_scenario(scenario)) == scenario
+
+
+def test_shipped_scenarios_load():
+    files = sorted(SCENARIOS_DIR.glob("*.yaml"))
+    assert files, "scenarios/ holds no YAML file"
+    for path in files:
+        load_scenario(path)
+    assert load_scenario(SCENARIOS_DIR / "default.yaml") == Scenario()
+
+
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        ("durations: 3\n", ["unknown key", "durations", "duration"]),
+        ("controller: !PidSpec\n  kq: [1, 1]\n", ["controller.kq", "PidSpec"]),
+        ("duration: soon\n", ["duration", "'soon'", "number"]),
+        ("controller: !PidSpec\n  kp: 400\n", ["controller.kp", "list"]),
+        ("controller: {horizon: 2.5}\n", ["controller.horizon", "integer"]),
+        ("controller: !Lqr {}\n", ["!Lqr", "!NmpcSpec", "!PidSpec"]),
+        ("plant: rigid\n", ["Scenario.plant", "'rigid'", "multibody"]),
+        ("duration: -1\n", ["Scenario.duration", "-1", "> 0"]),
+        ("initial_state: [0, 0]\n", ["initial_state", "4"]),
+        ("reference: {amplitude: [3.0, 0.3], offset: [0.5, 0]}\n", ["angle bounds", "3.5"]),
+        ("controller: {backend: acados}\n", ["backend", "acados", "casadi"]),
+        ("arm: {M1: 0}\n", ["M1", "0"]),
+        ("duration: [\n", ["scenario.yaml"]),
+    ],
+)
+def test_bad_yaml_is_a_clear_error(text, words, tmp_path):
+    path = tmp_path / "scenario.yaml"
+    path.write_text(text)
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    message = str(info.value)
+    assert str(path) in message  # the error names the file
+    for word in words:
+        assert word in message, message
+    assert "\n" not in message  # one line
+
+
+def test_missing_file_is_a_clear_error(tmp_path):
+    with pytest.raises(ScenarioError, match="does not exist"):
+        load_scenario(tmp_path / "nowhere.yaml")
+
+
+def test_reference_outside_the_angle_bounds_is_rejected():
+    with pytest.raises(ValueError, match="angle bounds"):
+        Scenario(reference=SinusoidSpec(offset=[3.0, 0.0], amplitude=[0.2, 0.1]))
+    # The NMPC's own (tighter) bound counts.
+    with pytest.raises(ValueError, match="angle bounds"):
+        Scenario(controller=NmpcSpec(angle_limit=0.3))
+
+
+def test_specs_mirror_the_controllers_configs():
+    from drake_arm.controllers.ocp import NmpcConfig
+    from drake_arm.controllers.pid import pid_preset
+
+    assert NmpcSpec().to_config() == NmpcConfig()
+    assert {f.name for f in dataclasses.fields(NmpcSpec)} == {
+        f.name for f in dataclasses.fields(NmpcConfig)
+    }
+    assert PidSpec().to_config() == PidSpec.from_preset("table2_dt0.01").to_config()
+    assert PidSpec.from_preset("table2_dt0.01").to_config() == pid_preset("table2_dt0.01")
+
+
+def test_paper_scenarios():
+    runs = paper_scenarios()
+    assert [run.name for run in runs] == ["nmpc_dt0.01", "pid_dt0.01", "nmpc_dt0.1", "pid_dt0.1"]
+    for run in runs:
+        assert run.duration == 50.0
+        assert run.plant == "multibody"
+    nmpc_fast, pid_fast, nmpc_slow, pid_slow = runs
+    # Both controllers sampled at dt; the NMPC predicts with Table 1's T = 0.1 s.
+    assert (nmpc_fast.dt, pid_fast.dt, nmpc_slow.dt, pid_slow.dt) == (0.01, 0.01, 0.1, 0.1)
+    assert nmpc_fast.controller.h == nmpc_slow.controller.h == 0.1
+    assert nmpc_fast.controller.Q == [55.0, 55.0, 0.1, 0.1]
+    # Table 2's PID gains per dt.
+    assert (pid_fast.controller.kp, pid_fast.controller.kd) == ([400.0] * 2, [20.0] * 2)
+    assert (pid_slow.controller.kp, pid_slow.controller.ki) == ([30.0] * 2, [15.0] * 2)
+    assert math.isclose(pid_slow.controller.kd[0], 1.2)
+    short = paper_scenarios((0.1,), duration=2.0, backend="drake", prediction_step=None)
+    assert len(short) == 2 and short[0].controller.backend == "drake"
+    assert short[0].controller.h == 0.1 and short[0].duration == 2.0
