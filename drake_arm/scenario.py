@@ -179,8 +179,8 @@ class PidSpec:
     ki: list[float] = dataclasses.field(default_factory=lambda: [100.0, 100.0])  # N·m/(rad·s)
     kd: list[float] = dataclasses.field(default_factory=lambda: [20.0, 20.0])  # N·m·s/rad
     dt: float = 0.01  # s, sampling period
-    torque_limit: float = 20.0  # N·m, the output saturation |τ_i|
-    anti_windup: str = "clamp"  # see PidConfig
+    torque_limit: float = 20.0  # N·m, the output saturation |τ_i| (both joints)
+    anti_windup: str = "none"  # "none" (saturation after the PID, the paper's) or "clamp"
 
     def __post_init__(self):
         owner = "PidSpec"
@@ -188,6 +188,7 @@ class PidSpec:
             _check_vector(owner, name, getattr(self, name), 2, minimum=0.0)
         _check_finite(owner, "dt", self.dt, minimum=0.0, strict=True)
         _check_finite(owner, "torque_limit", self.torque_limit, minimum=0.0, strict=True)
+        _check_choice(owner, "anti_windup", self.anti_windup, ("none", "clamp"))
 
     @property
     def kind(self) -> str:
@@ -199,12 +200,14 @@ class PidSpec:
         from drake_arm.controllers.pid import pid_preset
 
         config = pid_preset(name)
+        if len(set(_pair(config.torque_limit))) != 1:
+            raise ValueError(f"PID preset {name!r} has per-joint torque limits; PidSpec has one")
         return PidSpec(
             kp=_pair(config.kp),
             ki=_pair(config.ki),
             kd=_pair(config.kd),
             dt=float(config.dt),
-            torque_limit=float(config.torque_limit),
+            torque_limit=_pair(config.torque_limit)[0],
             anti_windup=str(config.anti_windup),
         )
 

@@ -1,0 +1,306 @@
+"""drake-arm: run the paper's NMPC-vs-PID comparison, or one scenario, and write the results.
+
+    drake-arm compare [--duration S] [--dt 0.01 0.1] [--backend casadi|drake] [--out DIR]
+    drake-arm run --scenario FILE.yaml [--out DIR]
+
+Both write into DIR: metrics.json, table.md, the PNG plots, replay.html (a
+self-contained Meshcat animation) and the diagram picture; ``run`` also
+writes the logged time series as logs.npz and logs.csv. See docs/outputs.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from drake_arm import metrics
+from drake_arm.scenario import (
+    PAPER_DT_VALUES,
+    PAPER_DURATION,
+    PLANTS,
+    Scenario,
+    ScenarioError,
+    load_scenario,
+    paper_scenarios,
+    save_scenario,
+)
+
+DEFAULT_OUT = Path("out")
+# Replay colours (RGBA in [0, 1]): NMPC blue, PID red, as in the plots.
+ARM_COLORS = {"nmpc": (0.12, 0.31, 0.61, 1.0), "pid": (0.75, 0.14, 0.11, 1.0)}
+READING_NOTE = """\
+Reading of the paper used here: both controllers are sampled at dt (the
+controller updates every dt and holds its torque); the NMPC predicts with
+Table 1's step T = 0.1 s over N = 5 nodes at both dt, with Table 1's Q and R;
+the PID uses Table 2's gains for its dt. Errors are |θ − θ_ref| at the control
+samples, in rad; solve times are the NMPC solver's wall time per sample, in s.
+"""
+
+
+class CliError(Exception):
+    """A user-facing error: printed as one line, exit status 2."""
+
+
+class ProgressBar:
+    """A text progress bar on a stream (stderr); one line per run where it is no terminal."""
+
+    def __init__(self, label: str, stream=None, width: int = 30):
+        self._label = label
+        self._stream = sys.stderr if stream is None else stream
+        self._width = width
+        self._interactive = bool(getattr(self._stream, "isatty", lambda: False)())
+        self._start = time.perf_counter()
+        self._last_percent = -1
+
+    def __call__(self, t: float, duration: float) -> None:
+        if not self._interactive:
+            return
+        fraction = min(max(t / duration, 0.0), 1.0) if duration > 0 else 1.0
+        percent = int(100 * fraction)
+        if percent == self._last_percent:
+            return
+        self._last_percent = percent
+        filled = int(self._width * fraction)
+        bar = "#" * filled + "." * (self._width - filled)
+        elapsed = time.perf_counter() - self._start
+        self._stream.write(
+            f"\r{self._label} [{bar}] {percent:3d}% t={t:6.2f}/{duration:g} s {elapsed:6.1f} s"
+        )
+        self._stream.flush()
+
+    def close(self, message: str = "") -> None:
+        elapsed = time.perf_counter() - self._start
+        line = f"{self._label} done in {elapsed:.1f} s{(': ' + message) if message else ''}"
+        self._stream.write(("\r\033[K" if self._interactive else "") + line + "\n")
+        self._stream.flush()
+
+
+def _run_all(scenarios: Sequence[Scenario], *, progress: bool):
+    from drake_arm.diagram import SimulateClosedLoop
+
+    results = []
+    for index, scenario in enumerate(scenarios, start=1):
+        bar = ProgressBar(f"[{index}/{len(scenarios)}] {scenario.name}") if progress else None
+        result = SimulateClosedLoop(scenario, progress=bar)
+        if bar is not None:
+            bar.close(f"stopped early: {result.stopped_reason}" if result.stopped_reason else "")
+        results.append(result)
+    return results
+
+
+def _trace(result):
+    from drake_arm.plotting import Trace
+
+    spec = result.scenario.controller
+    return Trace(
+        name=f"{spec.kind.upper()} dt={spec.dt:g}",
+        controller=spec.kind,
+        dt=spec.dt,
+        t=result.t,
+        x=result.x,
+        x_ref=result.x_ref,
+        u=result.u,
+        torque_limit=spec.torque_limit,
+        solve_time=result.stat("solve_time") if spec.kind == "nmpc" else None,
+        control_period=spec.dt,
+    )
+
+
+def _held(t_to: np.ndarray, t_from: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """values sampled at t_from, looked up at t_to (zero-order hold; held after the end)."""
+    index = np.clip(np.searchsorted(t_from, t_to + 1e-9, side="right") - 1, 0, len(t_from) - 1)
+    return values[index]
+
+
+def _write_replay(path: Path, results, params) -> Path | None:
+    """replay.html with the arms of ``results`` (one dt) beside the reference."""
+    from drake_arm.replay import WriteReplayHtml
+
+    results = [r for r in results if len(r.t) > 0]
+    if not results:
+        return None
+    longest = max(results, key=lambda r: len(r.t))
+    t = longest.t
+    arms, colors = {}, {}
+    for result in results:
+        label = f"{result.controller.upper()} dt={result.dt:g}"
+        if result.stopped_reason:
+            label += " (stopped)"
+        arms[label] = _held(t, result.t, result.x)  # a stopped arm holds its last pose
+        colors[label] = ARM_COLORS[result.controller]
+    return WriteReplayHtml(
+        path, t=t, arms=arms, colors=colors, reference=longest.x_ref, params=params
+    )
+
+
+def _replay_runs(results):
+    """The NMPC and PID runs of one dt: the smallest dt at which both completed, if any."""
+    by_dt: dict[float, list] = {}
+    for result in results:
+        by_dt.setdefault(result.dt, []).append(result)
+    complete = [dt for dt, group in by_dt.items() if all(r.completed for r in group)]
+    dt = min(complete) if complete else min(by_dt)
+    return by_dt[dt]
+
+
+def write_outputs(out_dir: Path, results, *, title: str) -> tuple[list[dict], list[Path]]:
+    """Write metrics.json, table.md, plots, replay.html and diagram picture of ``results``."""
+    from drake_arm.plotting import write_comparison_plots
+    from drake_arm.replay import WriteDiagramPicture
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    params = results[0].scenario.arm.to_params()
+    records = [metrics.metrics_from_run(result) for result in results]
+    files = [metrics.write_metrics_json(out_dir / "metrics.json", records)]
+    table = metrics.table2_markdown(records)
+    text = f"# {title}\n\n{table}\n{READING_NOTE}\n## The paper's Table 2\n\n"
+    text += metrics.paper_table2_markdown()
+    stopped = [r for r in records if not r["completed"]]
+    if stopped:
+        text += "\n## Runs that stopped early\n\n"
+        text += "".join(f"- {r['name']}: {r['stopped_reason']}\n" for r in stopped)
+    (out_dir / "table.md").write_text(text, encoding="utf-8")
+    files.append(out_dir / "table.md")
+    traces = [_trace(r) for r in results if len(r.t) > 0]
+    if traces:
+        files += write_comparison_plots(out_dir, traces, params)
+    replay = _write_replay(out_dir / "replay.html", _replay_runs(results), params)
+    if replay is not None:
+        files.append(replay)
+    files.append(WriteDiagramPicture(results[0].diagram, out_dir / "diagram.svg"))
+    return records, files
+
+
+def run_comparison(
+    out_dir=DEFAULT_OUT,
+    *,
+    dt_values: Sequence[float] = PAPER_DT_VALUES,
+    duration: float = PAPER_DURATION,
+    backend: str = "casadi",
+    plant: str = "multibody",
+    progress: bool = True,
+) -> tuple[list[dict], list[Path]]:
+    """The paper's comparison: NMPC and PID at each dt; writes every output into out_dir."""
+    scenarios = paper_scenarios(dt_values, duration, backend=backend, plant=plant)
+    start = time.perf_counter()
+    results = _run_all(scenarios, progress=progress)
+    records, files = write_outputs(Path(out_dir), results, title="NMPC vs PID (paper's Table 2)")
+    if progress:
+        sys.stderr.write(f"compare: total wall time {time.perf_counter() - start:.1f} s\n")
+    return records, files
+
+
+def run_scenario(scenario: Scenario, out_dir=DEFAULT_OUT, *, progress: bool = True):
+    """One closed loop: the outputs of :func:`write_outputs` plus logs.npz, logs.csv, the YAML."""
+    out_dir = Path(out_dir)
+    (result,) = _run_all([scenario], progress=progress)
+    records, files = write_outputs(out_dir, [result], title=f"Scenario {scenario.name}")
+    result.save_npz(out_dir / "logs.npz")
+    result.save_csv(out_dir / "logs.csv")
+    save_scenario(scenario, out_dir / "scenario.yaml")
+    files += [out_dir / "logs.npz", out_dir / "logs.csv", out_dir / "scenario.yaml"]
+    return records, files
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number > 0")
+    return value
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that raises instead of exiting, so main() can return the status."""
+
+    def error(self, message):
+        raise CliError(f"{self.prog}: {message}")
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="drake-arm", description=__doc__.split("\n\n")[0])
+    commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    compare = commands.add_parser(
+        "compare", help="NMPC vs PID at each dt (the paper's Table 2)", description=__doc__
+    )
+    compare.add_argument(
+        "--duration", type=_positive_float, default=PAPER_DURATION, help="s (default 50)"
+    )
+    compare.add_argument(
+        "--dt", type=_positive_float, nargs="+", default=list(PAPER_DT_VALUES),
+        help="sampling periods, s (default 0.01 0.1)",
+    )  # fmt: skip
+    compare.add_argument("--backend", choices=("casadi", "drake"), default="casadi")
+    compare.add_argument("--plant", choices=PLANTS, default="multibody")
+    compare.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder")
+    compare.add_argument(
+        "--quiet", action="store_true", help="no progress or table on the terminal"
+    )
+    run = commands.add_parser(
+        "run", help="one closed loop from a YAML scenario", description=__doc__
+    )
+    run.add_argument("--scenario", type=Path, required=True, help="scenario YAML file")
+    run.add_argument("--duration", type=_positive_float, help="override the scenario's duration, s")
+    run.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder")
+    run.add_argument("--quiet", action="store_true", help="no progress or table on the terminal")
+    return parser
+
+
+def _main(argv) -> int:
+    try:
+        args = _parser().parse_args(argv)
+    except SystemExit as e:  # --help
+        return int(e.code or 0)
+    progress = not args.quiet
+    if args.command == "compare":
+        records, files = run_comparison(
+            args.out,
+            dt_values=args.dt,
+            duration=args.duration,
+            backend=args.backend,
+            plant=args.plant,
+            progress=progress,
+        )
+    else:
+        scenario = load_scenario(args.scenario)
+        if args.duration is not None:
+            try:
+                scenario = dataclasses.replace(scenario, duration=args.duration)
+            except ValueError as e:
+                raise CliError(str(e)) from None
+        records, files = run_scenario(scenario, args.out, progress=progress)
+    if progress:
+        print(metrics.print_table(records))
+        stopped = [r for r in records if not r["completed"]]
+        for record in stopped:
+            print(f"{record['name']} stopped early: {record['stopped_reason']}")
+        print(f"wrote {len(files)} files into {args.out}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """The ``drake-arm`` command; returns the exit status (0 ok, 2 bad input, 1 failure)."""
+    try:
+        return _main(argv)
+    except (CliError, ScenarioError) as e:
+        print(f"drake-arm: error: {e}", file=sys.stderr)
+        return 2
+    except (OSError, ValueError) as e:
+        print(f"drake-arm: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("drake-arm: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,136 @@
+"""The closed-loop diagram: wiring, log alignment, plant agreement, clean stops."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.trajectories import PiecewisePolynomial
+
+from drake_arm.diagram import BuildClosedLoop, SimulateClosedLoop
+from drake_arm.references import TrajectoryReference
+from drake_arm.scenario import NmpcSpec, PidSpec, Scenario
+
+PD = PidSpec(kp=[300.0, 200.0], ki=[0.0, 0.0], kd=[20.0, 10.0], dt=0.01, torque_limit=20.0)
+
+
+def _pid_scenario(**changes):
+    return dataclasses.replace(Scenario(name="pid", controller=PD, duration=1.0), **changes)
+
+
+def test_build_returns_handles_a_script_can_wire_to():
+    builder = DiagramBuilder()
+    loop = BuildClosedLoop(scenario=_pid_scenario(), builder=builder)
+    assert loop.controller_kind == "pid"
+    assert loop.scene_graph is not None  # the multibody plant's
+    assert loop.statistics_names == ("saturated_1", "saturated_2")
+    # The handles belong to this builder's systems: a script can wire more to them.
+    names = {system.get_name() for system in builder.GetSystems()}
+    for system in (loop.plant, loop.controller, loop.reference_source, loop.state_logger):
+        assert system.get_name() in names
+    diagram = builder.Build()
+    assert "pid_controller" in diagram.GetGraphvizString()
+
+
+def test_logs_are_aligned_at_the_control_samples():
+    # Oracle: the paper's PD law (Ki = 0) evaluated on the *logged* state and
+    # reference of row k must give the logged torque of row k. This holds only if
+    # row k's torque is the one computed at t_k and applied from t_k on.
+    result = SimulateClosedLoop(_pid_scenario())
+    assert result.completed, result.stopped_reason
+    np.testing.assert_allclose(result.t, 0.01 * np.arange(100), atol=1e-12)
+    assert result.x.shape == result.x_ref.shape == (100, 4) and result.u.shape == (100, 2)
+    e = result.x_ref - result.x
+    kp, kd = np.array(PD.kp), np.array(PD.kd)
+    expected = np.clip(kp * e[:, :2] + kd * e[:, 2:], -20.0, 20.0)
+    np.testing.assert_allclose(result.u, expected, atol=1e-9)
+    # The PID's `saturated` statistic flags exactly the clipped samples.
+    raw = kp * e[:, :2] + kd * e[:, 2:]
+    np.testing.assert_array_equal(result.stats > 0.5, np.abs(raw) > 20.0)
+    # The logged reference is the sinusoid itself.
+    q_ref = np.array([0.4, 0.3]) * np.sin(np.outer(result.t, [0.8, 1.3]))
+    np.testing.assert_allclose(result.x_ref[:, :2], q_ref, atol=1e-12)
+
+
+def test_multibody_and_lagrangian_plants_agree():
+    # Independent models of the same arm (URDF vs eqs. (5)-(15)); the integrator's
+    # accuracy 1e-6 bounds the difference.
+    multibody = SimulateClosedLoop(_pid_scenario())
+    lagrange = SimulateClosedLoop(_pid_scenario(plant="lagrange"))
+    np.testing.assert_allclose(multibody.x, lagrange.x, atol=1e-5)
+
+
+def test_runs_are_repeatable():
+    first, second = SimulateClosedLoop(_pid_scenario()), SimulateClosedLoop(_pid_scenario())
+    np.testing.assert_array_equal(first.x, second.x)
+    np.testing.assert_array_equal(first.u, second.u)
+
+
+def test_a_falling_arm_stops_cleanly_with_its_reason():
+    # Table 2's dt = 0.1 s PID gains cannot hold this arm upright (see pid.py).
+    scenario = Scenario(
+        name="falls",
+        controller=PidSpec.from_preset("table2_dt0.1"),
+        duration=20.0,
+        abort_angle=1.0,
+    )
+    progress = []
+    result = SimulateClosedLoop(scenario, progress=lambda t, T: progress.append(t))
+    assert not result.completed
+    assert "abort angle" in result.stopped_reason
+    assert result.final_time < scenario.duration
+    assert 0 < len(result.t) < 200
+    assert np.all(np.isfinite(result.x)) and np.all(np.isfinite(result.u))
+    assert np.max(np.abs(result.x[:, :2])) <= 1.0 + 1.0  # it stopped soon after leaving
+    assert progress and progress[-1] == pytest.approx(result.final_time)
+
+
+def test_a_script_can_supply_any_trajectory_reference():
+    times = [0.0, 0.5, 1.0]
+    knots = np.array([[0.0, 0.2, 0.1], [0.0, -0.1, 0.0]])
+    reference = TrajectoryReference(PiecewisePolynomial.CubicShapePreserving(times, knots))
+    result = SimulateClosedLoop(_pid_scenario(plant="lagrange"), reference=reference)
+    np.testing.assert_allclose(result.x_ref[50, :2], reference.evaluate(0.5)[0], atol=1e-12)
+    too_far = TrajectoryReference(PiecewisePolynomial.FirstOrderHold(times, 4 * knots + 3))
+    with pytest.raises(ValueError, match="angle bounds"):
+        BuildClosedLoop(scenario=_pid_scenario(), builder=DiagramBuilder(), reference=too_far)
+
+
+def test_meshcat_draws_the_lagrangian_arm_too():
+    from pydrake.geometry import Meshcat
+
+    meshcat = Meshcat()
+    builder = DiagramBuilder()
+    loop = BuildClosedLoop(
+        scenario=_pid_scenario(plant="lagrange"), builder=builder, meshcat=meshcat
+    )
+    assert loop.scene_graph is not None
+    builder.Build()
+
+
+def test_nmpc_closed_loop_logs_solver_statistics():
+    scenario = Scenario(name="nmpc", controller=NmpcSpec(dt=0.1), duration=1.0, plant="lagrange")
+    result = SimulateClosedLoop(scenario)
+    assert result.completed, result.stopped_reason
+    assert result.u.shape == (10, 2)
+    assert np.all(np.abs(result.u) <= 20.0)
+    solve_time = result.stat("solve_time")
+    assert np.all(solve_time > 0)  # every row is a real solve, the first one included
+    assert np.all(result.stat("success") == 1.0)
+
+
+@pytest.mark.slow
+def test_nmpc_tracks_better_than_pid_on_the_default_scenario():
+    # The issue's acceptance test: the default reference over 10 s, at both dt.
+    from drake_arm.metrics import metrics_from_run
+    from drake_arm.scenario import paper_scenarios
+
+    runs = [metrics_from_run(SimulateClosedLoop(s)) for s in paper_scenarios(duration=10.0)]
+    for nmpc, pid in (runs[0:2], runs[2:4]):
+        assert nmpc["controller"] == "nmpc" and pid["controller"] == "pid"
+        assert nmpc["completed"], nmpc["stopped_reason"]
+        for stat in ("mean", "max"):
+            assert all(np.less(nmpc["error"][stat], pid["error"][stat])), (stat, nmpc, pid)
+    for run in runs:
+        assert max(run["torque_abs_max"]) <= 20.0 + 1e-9, run["name"]
+        assert run["torque_violations"] == 0
