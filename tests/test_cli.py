@@ -1,0 +1,148 @@
+"""End-to-end runs of `drake-arm compare`, `drake-arm run` and the diagrams/ scripts."""
+
+import csv
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drake_arm.cli import main
+from drake_arm.plotting import FIGURE_FILES
+
+ROOT = Path(__file__).resolve().parent.parent
+RUN_KEYS = {
+    "name", "controller", "backend", "dt", "duration", "error", "torque_abs_max",
+    "torque_limit", "torque_violations", "solve_time", "solver_failures", "wall_time",
+}  # fmt: skip
+
+
+def _numbers(value):
+    """Every number in a JSON document."""
+    if isinstance(value, bool):
+        return
+    if isinstance(value, int | float):
+        yield value
+    elif isinstance(value, dict):
+        for item in value.values():
+            yield from _numbers(item)
+    elif isinstance(value, list):
+        for item in value:
+            yield from _numbers(item)
+
+
+def _check_common_outputs(out: Path, runs: int):
+    for name in ["metrics.json", "table.md", "replay.html", *FIGURE_FILES.values()]:
+        assert (out / name).is_file(), name
+        assert (out / name).stat().st_size > 0, name
+    assert (out / "diagram.svg").is_file() or (out / "diagram.dot").is_file()
+    document = json.loads((out / "metrics.json").read_text())
+    assert len(document["runs"]) == runs
+    for run in document["runs"]:
+        assert RUN_KEYS <= set(run), RUN_KEYS - set(run)
+        for stat in ("mean", "max", "rms"):
+            assert len(run["error"][stat]) == 2
+        assert len(run["torque_abs_max"]) == 2
+        assert all(math.isfinite(v) for v in _numbers(run)), run
+        if run["controller"] == "nmpc":
+            assert run["backend"] in ("casadi", "drake")
+            assert set(run["solve_time"]) == {"mean", "p50", "p99", "max"}
+        else:
+            assert run["backend"] is None and run["solve_time"] is None
+    return document
+
+
+def test_compare_writes_every_output(tmp_path, capsys):
+    out = tmp_path / "cmp"
+    assert main(["compare", "--duration", "1", "--out", str(out)]) == 0
+    document = _check_common_outputs(out, runs=4)
+    names = [run["name"] for run in document["runs"]]
+    assert names == ["nmpc_dt0.01", "pid_dt0.01", "nmpc_dt0.1", "pid_dt0.1"]
+    assert [run["dt"] for run in document["runs"]] == [0.01, 0.01, 0.1, 0.1]
+    table = (out / "table.md").read_text()
+    assert table.count("improvement (%)") == 2 + 2  # ours and the paper's, per dt
+    printed = capsys.readouterr().out
+    assert "J1 mean" in printed and "improvement (%)" in printed
+
+
+def test_run_writes_logs_too(tmp_path):
+    scenario = tmp_path / "pid.yaml"
+    scenario.write_text("name: pid_short\ncontroller: !PidSpec {dt: 0.01}\nduration: 0.5\n")
+    out = tmp_path / "run"
+    assert main(["run", "--scenario", str(scenario), "--out", str(out), "--quiet"]) == 0
+    _check_common_outputs(out, runs=1)
+    logs = np.load(out / "logs.npz")
+    assert logs["t"].shape == (50,) and logs["x"].shape == (50, 4)
+    assert logs["x_ref"].shape == (50, 4) and logs["u"].shape == (50, 2)
+    assert logs["stats"].shape[0] == 50 and len(logs["stat_names"]) == logs["stats"].shape[1]
+    with open(out / "logs.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    assert rows[0][:3] == ["t", "theta1", "theta2"] and len(rows) == 51
+    np.testing.assert_allclose([float(v) for v in rows[1:][10][11:13]], logs["u"][10], rtol=1e-8)
+
+
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["run", "--scenario", "missing.yaml"], ["missing.yaml", "does not exist"]),
+        (["run", "--scenario", "BAD"], ["unknown key", "colour"]),
+        (["compare", "--dt", "-0.1"], ["--dt", "-0.1"]),
+        (["compare", "--backend", "acados"], ["acados"]),
+        (["fly"], ["fly"]),
+        ([], ["command"]),
+    ],
+)
+def test_bad_input_is_one_clean_line(argv, words, tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("colour: red\n")
+    argv = [str(bad) if a == "BAD" else a for a in argv]
+    assert main([*argv, "--out", str(tmp_path / "o")] if argv else argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err
+    assert len(err.splitlines()) == 1, err
+    for word in words:
+        assert word in err, err
+
+
+def _load_script(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "diagrams" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_horizon_study_script(tmp_path, capsys):
+    script = _load_script("horizon_study")
+    assert script.main(["--duration", "0.5", "--horizons", "3", "5", "--out", str(tmp_path)]) == 0
+    rows = json.loads((tmp_path / "horizon_study.json").read_text())["runs"]
+    assert [row["horizon"] for row in rows] == [3, 5]
+    assert all(math.isfinite(row["solve_time"]["mean"]) for row in rows)
+    assert "| 5 |" in capsys.readouterr().out
+
+
+def test_backend_comparison_script(tmp_path):
+    script = _load_script("backend_comparison")
+    assert script.main(["--duration", "0.5", "--out", str(tmp_path)]) == 0
+    document = json.loads((tmp_path / "backend_comparison.json").read_text())
+    assert [run["backend"] for run in document["runs"]] == ["casadi", "drake"]
+    # Same problem, two solvers: the torques agree to the solvers' tolerances.
+    assert document["torque_max_difference"] < 1e-3
+
+
+def test_paper_comparison_script(tmp_path):
+    script = _load_script("paper_comparison")
+    assert script.main(["--duration", "0.3", "--dt", "0.1", "--out", str(tmp_path)]) == 0
+    _check_common_outputs(tmp_path, runs=2)
+
+
+@pytest.mark.parametrize("name", ["paper_comparison", "horizon_study", "backend_comparison"])
+def test_scripts_describe_themselves(name, capsys):
+    script = _load_script(name)
+    with pytest.raises(SystemExit) as info:
+        script.main(["--help"])
+    assert info.value.code == 0
+    # The module docstring is the argparse description (first words, as argparse rewraps).
+    first_words = " ".join(script.__doc__.split()[:4])
+    assert first_words in " ".join(capsys.readouterr().out.split())
