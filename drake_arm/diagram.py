@@ -349,7 +349,7 @@ def SimulateClosedLoop(
         simulator,
     )
     context = simulator.get_mutable_context()
-    closed_loop.SetInitialState(context, scenario.initial_state)
+    closed_loop.SetInitialState(context, scenario.x0)
     outcome: dict = {"reason": None}
     simulator.set_monitor(_make_monitor(closed_loop, diagram, outcome, progress, scenario.duration))
     if meshcat is not None:

@@ -252,6 +252,17 @@ class SinusoidSpec:
         )
 
 
+def default_reference() -> SinusoidSpec:
+    """The default scenario's reference: θ_ref,1 = 0.4·cos(0.8·t), θ_ref,2 = 0.3·cos(1.3·t) rad.
+
+    The amplitudes and frequencies are references.Sinusoid's defaults; the
+    phase π/2 makes the reference start at rest (v_ref(0) = 0), so an arm that
+    starts at rest on it starts on the reference: the errors then measure
+    tracking, not the recovery from a velocity step at t = 0.
+    """
+    return SinusoidSpec(phase=[math.pi / 2, math.pi / 2])
+
+
 @dataclasses.dataclass
 class SimulatorSpec:
     """How the continuous plant is integrated (a subset of Drake's SimulatorConfig)."""
@@ -274,8 +285,10 @@ class Scenario:
     plant: str = "multibody"  # "multibody" (URDF MultibodyPlant), "lagrange" or "paper"
     # The controller; in YAML a `!PidSpec` tag picks the PID, no tag (or `!NmpcSpec`) the NMPC.
     controller: NmpcSpec | PidSpec = dataclasses.field(default_factory=NmpcSpec)
-    reference: SinusoidSpec = dataclasses.field(default_factory=SinusoidSpec)
-    initial_state: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
+    # The default reference: cosines (phase π/2), so that it starts at rest, as the arm does.
+    reference: SinusoidSpec = dataclasses.field(default_factory=lambda: default_reference())
+    # x0 = [θ1, θ2, θ̇1, θ̇2] (rad, rad/s); None (the default): at rest at q_ref(0).
+    initial_state: list[float] | None = None
     duration: float = 10.0  # s, simulated time
     seed: int = 0  # seeds any randomness of the run (the default loop has none)
     # The run stops early (and says why) if any |θ_i| exceeds this or the state is not finite.
@@ -291,7 +304,8 @@ class Scenario:
             raise ValueError(
                 f"{owner}.controller = {self.controller!r} is not allowed: an NmpcSpec or a PidSpec"
             )
-        _check_vector(owner, "initial_state", self.initial_state, 4)
+        if self.initial_state is not None:
+            _check_vector(owner, "initial_state", self.initial_state, 4)
         _check_finite(owner, "duration", self.duration, minimum=0.0, strict=True)
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise ValueError(f"{owner}.seed = {self.seed!r} is not allowed: an integer")
@@ -302,6 +316,14 @@ class Scenario:
             self.reference.to_reference().check_within(self.angle_limit, self.duration)
         except ValueError as e:
             raise ValueError(f"{owner}.reference: {e}") from None
+
+    @property
+    def x0(self) -> list[float]:
+        """The initial state: ``initial_state``, or at rest at q_ref(0) when that is None."""
+        if self.initial_state is not None:
+            return list(self.initial_state)
+        q_ref, _, _ = self.reference.to_reference().evaluate(0.0)
+        return [float(q_ref[0]), float(q_ref[1]), 0.0, 0.0]
 
     @property
     def angle_limit(self) -> float:

@@ -1,7 +1,9 @@
-# The default scenario: the URDF arm (MultibodyPlant), starting at rest and
-# upright (θ = 0), tracks two sinusoids of different frequencies,
-#   θ_ref,1 = 0.4·sin(0.8·t) rad,  θ_ref,2 = 0.3·sin(1.3·t) rad,
-# with the NMPC of the paper's Table 1 (N = 5, h = dt = 0.1 s) for 10 s.
+# The default scenario: the URDF arm (MultibodyPlant) tracks two sinusoids of
+# different frequencies about the upright pose (θ = 0 is upright),
+#   θ_ref,1 = 0.4·cos(0.8·t) rad,  θ_ref,2 = 0.3·cos(1.3·t) rad
+# (a_i + A_i·sin(ω_i·t + φ_i) with φ_i = π/2: the reference starts at rest),
+# starting at rest on the reference (initial_state left out: at rest at
+# q_ref(0)), with the NMPC of the paper's Table 1 (N = 5, h = dt = 0.1 s), 10 s.
 # Load it with drake_arm.scenario.load_scenario; keys left out keep their
 # defaults (see drake_arm/scenario.py). A `controller: !PidSpec {...}` picks
 # the PID instead.
@@ -24,7 +26,6 @@ reference:
   offset: [0.0, 0.0]
   amplitude: [0.4, 0.3]
   frequency: [0.8, 1.3]
-  phase: [0.0, 0.0]
-initial_state: [0.0, 0.0, 0.0, 0.0]
+  phase: [1.5707963267948966, 1.5707963267948966]
 duration: 10.0
 seed: 0

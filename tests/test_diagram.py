@@ -48,7 +48,7 @@ def test_logs_are_aligned_at_the_control_samples():
     raw = kp * e[:, :2] + kd * e[:, 2:]
     np.testing.assert_array_equal(result.stats > 0.5, np.abs(raw) > 20.0)
     # The logged reference is the sinusoid itself.
-    q_ref = np.array([0.4, 0.3]) * np.sin(np.outer(result.t, [0.8, 1.3]))
+    q_ref = np.array([0.4, 0.3]) * np.cos(np.outer(result.t, [0.8, 1.3]))  # the default
     np.testing.assert_allclose(result.x_ref[:, :2], q_ref, atol=1e-12)
 
 
