@@ -80,7 +80,7 @@ def test_run_writes_logs_too(tmp_path):
     with open(out / "logs.csv", newline="") as f:
         rows = list(csv.reader(f))
     assert rows[0][:3] == ["t", "theta1", "theta2"] and len(rows) == 51
-    np.testing.assert_allclose([float(v) for v in rows[1:][10][11:13]], logs["u"][10], rtol=1e-8)
+    np.testing.assert_allclose([float(v) for v in rows[1:][10][9:11]], logs["u"][10], rtol=1e-8)
 
 
 @pytest.mark.parametrize(
