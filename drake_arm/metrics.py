@@ -206,12 +206,17 @@ def table2_markdown(runs: Sequence[dict]) -> str:
         nmpc = [run for run in group if run["controller"] == "nmpc"]
         pid = [run for run in group if run["controller"] == "pid"]
         if len(nmpc) == 1 and len(pid) == 1:
+            # Errors of a run that stopped early cover a shorter window: no percentage.
+            comparable = nmpc[0].get("completed", True) and pid[0].get("completed", True)
             cells = [
                 f"{improvement(nmpc[0]['error'][stat][joint], pid[0]['error'][stat][joint]):.2f}"
+                if comparable
+                else "–"
                 for joint in (0, 1)
                 for stat in ("mean", "max", "rms")
             ]
-            lines.append("| " + " | ".join([f"{dt:g}", "improvement (%)", *cells, "–", "–"]) + " |")
+            label = "improvement (%)" if comparable else "improvement (%): n/a, a run stopped"
+            lines.append("| " + " | ".join([f"{dt:g}", label, *cells, "–", "–"]) + " |")
     return "\n".join(lines) + "\n"
 
 

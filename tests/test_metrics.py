@@ -95,3 +95,15 @@ def test_table_has_a_row_per_run_and_improvement_rows():
     assert "| 0.01 | improvement (%) | 64.65 | 95.69 | 77.65 | 57.58 | 96.27 | 70.00" in table
     text = metrics.print_table([])
     assert "J1 mean" in text
+
+
+def test_no_improvement_percentage_against_a_run_that_stopped_early():
+    x, x_ref, u = _hand_logs()
+    common = dict(dt=0.1, duration=0.3, x=x, x_ref=x_ref, u=u, torque_limit=20.0, wall_time=1.0)
+    nmpc = metrics.compute_metrics(name="n", controller="nmpc", backend="casadi", **common)
+    pid = metrics.compute_metrics(
+        name="p", controller="pid", backend=None, stopped_reason="fell", **common
+    )
+    table = metrics.table2_markdown([nmpc, pid])
+    assert "p (stopped early)" in table
+    assert "n/a, a run stopped" in table and "0.00" not in table
