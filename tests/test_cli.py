@@ -146,3 +146,52 @@ def test_scripts_describe_themselves(name, capsys):
     # The module docstring is the argparse description (first words, as argparse rewraps).
     first_words = " ".join(script.__doc__.split()[:4])
     assert first_words in " ".join(capsys.readouterr().out.split())
+
+
+def test_a_run_that_falls_still_writes_its_outputs(tmp_path, capsys):
+    # Table 2's dt = 0.1 s PID gains cannot hold this arm (see controllers/pid.py).
+    scenario = tmp_path / "falls.yaml"
+    scenario.write_text(
+        "name: falls\ncontroller: !PidSpec {kp: [30, 30], ki: [15, 15], kd: [1.2, 1.2], dt: 0.1}\n"
+        "duration: 30\nabort_angle: 1.0\n"
+    )
+    out = tmp_path / "falls"
+    assert main(["run", "--scenario", str(scenario), "--out", str(out)]) == 0
+    document = _check_common_outputs(out, runs=1)
+    (run,) = document["runs"]
+    assert run["completed"] is False and "abort angle" in run["stopped_reason"]
+    assert run["duration"] < 30
+    assert "stopped early" in capsys.readouterr().out
+    assert "falls: |θ|" in (out / "table.md").read_text()
+
+
+def test_run_duration_override(tmp_path):
+    out = tmp_path / "short"
+    scenario = ROOT / "scenarios" / "pid_dt0.01.yaml"
+    argv = ["run", "--scenario", str(scenario), "--duration", "0.2", "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    assert np.load(out / "logs.npz")["t"].shape == (20,)
+
+
+def test_progress_bar_draws_on_a_terminal():
+    import io
+
+    from drake_arm.cli import ProgressBar
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    stream = Terminal()
+    bar = ProgressBar("run", stream=stream, width=10)
+    bar(2.5, 10.0)
+    bar(2.5, 10.0)  # unchanged percentage: not redrawn
+    bar(10.0, 10.0)
+    bar.close()
+    text = stream.getvalue()
+    assert text.count("\r") == 3  # two draws and the final line
+    assert "[##........]  25%" in text and "[##########] 100%" in text
+    assert text.endswith("\n") and "run done in" in text
+    quiet = io.StringIO()  # not a terminal: only the final line
+    ProgressBar("run", stream=quiet)(5.0, 10.0)
+    assert quiet.getvalue() == ""
