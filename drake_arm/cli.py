@@ -38,8 +38,10 @@ ARM_COLORS = {"nmpc": (0.12, 0.31, 0.61, 1.0), "pid": (0.75, 0.14, 0.11, 1.0)}
 READING_NOTE = """\
 Reading of the paper used here: both controllers are sampled at dt (the
 controller updates every dt and holds its torque); the NMPC predicts with
-Table 1's step T = 0.1 s over N = 5 nodes at both dt, with Table 1's Q and R;
-the PID uses Table 2's gains for its dt. Errors are |θ − θ_ref| at the control
+Table 1's step T = 0.1 s over N = 5 nodes at both dt. Each run takes the
+parameters Table 2 prints for it: NMPC Q = diag(500, 55, 0.1, 0.1),
+R = diag(1e-3, 1e-4) (read per joint) at both dt; PID Kp, Ki, Kd = 400, 100, 20
+at dt = 0.01 s and 30, 15, 1.2 at dt = 0.1 s. Errors are |θ − θ_ref| at the control
 samples, in rad; solve times are the NMPC solver's wall time per sample, in s.
 """
 

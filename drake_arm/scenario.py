@@ -26,10 +26,12 @@ The paper's runs (:func:`paper_scenarios`): NMPC and PID at each sampling
 period dt in {0.01, 0.1} s, 50 s each. Our reading of the paper: both
 controllers are *sampled* at dt (the controller updates and the torque is held
 for dt); the NMPC *predicts* with the paper's Table 1 step T = 0.1 s over
-N = 5 nodes (a 0.5 s look-ahead) at both dt, with Table 1's Q and R (Table 2's
-footnote rows are ambiguous and Sect. 4.3.1 says the weights were not changed
-between rates). The PID uses Table 2's gains for its dt (400/100/20 at 0.01 s,
-30/15/1.2 at 0.1 s).
+N = 5 nodes (a 0.5 s look-ahead) at both dt. Each run takes the parameters
+Table 2 prints under it: for the NMPC Q = diag(500, 55, 0.1, 0.1) and
+R = diag(1e-3, 1e-4) at both dt (the "Q = 500, R = 0.001 | Q = 55,
+R = 0.0001" rows read per joint; Sect. 4.3.1: no change between rates), for
+the PID 400/100/20 at 0.01 s and 30/15/1.2 at 0.1 s. The default scenario's
+NMPC keeps Table 1's Q = diag(55, 55, 0.1, 0.1), R = diag(1e-3, 1e-3).
 """
 
 import dataclasses
@@ -158,6 +160,15 @@ class NmpcSpec:
     def h(self) -> float:
         """The prediction step h (s): ``prediction_step``, or ``dt`` when that is None."""
         return self.dt if self.prediction_step is None else self.prediction_step
+
+    @staticmethod
+    def from_preset(name: str) -> "NmpcSpec":
+        """A spec with the settings of ``controllers.ocp.nmpc_preset(name)``."""
+        from drake_arm.controllers.ocp import nmpc_preset
+
+        values = dataclasses.asdict(nmpc_preset(name))
+        values["Q"], values["R"] = list(values["Q"]), list(values["R"])
+        return NmpcSpec(**values)
 
     def to_config(self):
         """The controller's ``NmpcConfig`` (imports the NMPC lazily)."""
@@ -480,12 +491,10 @@ def default_scenario(**changes) -> Scenario:
     return dataclasses.replace(Scenario(), **changes)
 
 
-def _pid_preset_for(dt: float) -> str:
-    """Table 2's PID preset for ``dt``, else Table 1's gains."""
-    from drake_arm.controllers.pid import PID_PRESETS
-
+def _preset_for(dt: float, presets) -> str:
+    """Table 2's preset for ``dt`` if the paper has one, else Table 1's."""
     name = f"table2_dt{dt:g}"
-    return name if name in PID_PRESETS else "table1"
+    return name if name in presets else "table1"
 
 
 def paper_scenarios(
@@ -496,18 +505,27 @@ def paper_scenarios(
     prediction_step: float | None = PAPER_PREDICTION_STEP,
     plant: str = "multibody",
 ) -> list[Scenario]:
-    """The paper's runs: for each dt, NMPC then PID, on the default reference.
+    """The paper's runs: for each dt, NMPC then PID, on the default scenario.
 
-    Both controllers are sampled at dt. The NMPC predicts with the step
-    ``prediction_step`` (Table 1's T = 0.1 s; None means h = dt) and Table 1's
-    N, Q and R; the PID uses Table 2's gains for its dt (``table2_dt0.01``,
-    ``table2_dt0.1``), or Table 1's (500, 100, 20) for any other dt.
+    Both controllers are sampled at dt and take the parameters Table 2 prints
+    for their dt (presets ``table2_dt0.01`` and ``table2_dt0.1`` of
+    ``nmpc_preset`` and ``pid_preset``; Table 1's for any other dt). The NMPC
+    predicts with the step ``prediction_step`` (Table 1's T = 0.1 s; None
+    means h = dt) over Table 1's N = 5 nodes.
     """
+    from drake_arm.controllers.ocp import NMPC_PRESETS
+    from drake_arm.controllers.pid import PID_PRESETS
+
     runs = []
     for dt in dt_values:
         dt = float(dt)
-        nmpc = NmpcSpec(dt=dt, prediction_step=prediction_step, backend=backend)
-        pid = dataclasses.replace(PidSpec.from_preset(_pid_preset_for(dt)), dt=dt)
+        nmpc = dataclasses.replace(
+            NmpcSpec.from_preset(_preset_for(dt, NMPC_PRESETS)),
+            dt=dt,
+            prediction_step=prediction_step,
+            backend=backend,
+        )
+        pid = dataclasses.replace(PidSpec.from_preset(_preset_for(dt, PID_PRESETS)), dt=dt)
         for spec in (nmpc, pid):
             runs.append(
                 Scenario(

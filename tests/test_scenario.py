@@ -112,6 +112,9 @@ def test_specs_mirror_the_controllers_configs():
     }
     assert PidSpec().to_config() == PidSpec.from_preset("table2_dt0.01").to_config()
     assert PidSpec.from_preset("table2_dt0.01").to_config() == pid_preset("table2_dt0.01")
+    from drake_arm.controllers.ocp import nmpc_preset
+
+    assert NmpcSpec.from_preset("table2_dt0.1").to_config() == nmpc_preset("table2_dt0.1")
 
 
 def test_paper_scenarios():
@@ -124,7 +127,11 @@ def test_paper_scenarios():
     # Both controllers sampled at dt; the NMPC predicts with Table 1's T = 0.1 s.
     assert (nmpc_fast.dt, pid_fast.dt, nmpc_slow.dt, pid_slow.dt) == (0.01, 0.01, 0.1, 0.1)
     assert nmpc_fast.controller.h == nmpc_slow.controller.h == 0.1
-    assert nmpc_fast.controller.Q == [55.0, 55.0, 0.1, 0.1]
+    # Table 2's NMPC weights (per joint) at both dt.
+    for nmpc in (nmpc_fast, nmpc_slow):
+        assert nmpc.controller.Q == [500.0, 55.0, 0.1, 0.1]
+        assert nmpc.controller.R == [1e-3, 1e-4]
+        assert nmpc.controller.horizon == 5
     # Table 2's PID gains per dt.
     assert (pid_fast.controller.kp, pid_fast.controller.kd) == ([400.0] * 2, [20.0] * 2)
     assert (pid_slow.controller.kp, pid_slow.controller.ki) == ([30.0] * 2, [15.0] * 2)
