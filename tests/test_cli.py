@@ -4,7 +4,9 @@ import csv
 import importlib.util
 import json
 import math
+import re
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -38,6 +40,9 @@ def _check_common_outputs(out: Path, runs: int):
         assert (out / name).is_file(), name
         assert (out / name).stat().st_size > 0, name
     assert (out / "diagram.svg").is_file() or (out / "diagram.dot").is_file()
+    page = (out / "replay.html").read_text()
+    assert not re.search(r"<script[^>]+src=[\"']?https?:", page)  # self-contained
+    assert not re.search(r"<link[^>]+href=[\"']?https?:", page)
     document = json.loads((out / "metrics.json").read_text())
     assert len(document["runs"]) == runs
     for run in document["runs"]:
@@ -195,3 +200,17 @@ def test_progress_bar_draws_on_a_terminal():
     quiet = io.StringIO()  # not a terminal: only the final line
     ProgressBar("run", stream=quiet)(5.0, 10.0)
     assert quiet.getvalue() == ""
+
+
+def test_replay_shows_the_smallest_dt_at_which_both_runs_completed():
+    from drake_arm.cli import _held, _replay_runs
+
+    def run(dt, completed):
+        return SimpleNamespace(dt=dt, completed=completed)
+
+    runs = [run(0.01, True), run(0.01, False), run(0.1, True), run(0.1, True)]
+    assert _replay_runs(runs) == runs[2:]
+    assert _replay_runs(runs[:2]) == runs[:2]  # none complete: the smallest dt
+    # A run that stopped early holds its last pose on the longer run's time grid.
+    held = _held(np.array([0.0, 0.1, 0.2, 0.3]), np.array([0.0, 0.1]), np.array([[1.0], [2.0]]))
+    np.testing.assert_array_equal(held, [[1.0], [2.0], [2.0], [2.0]])
