@@ -29,7 +29,6 @@ from drake_arm.controllers.ocp import (
     OcpProblem,
     OcpSolution,
     linearize_rk4,
-    plan_cost,
     rest_point,
     shift_solution,
     terminal_weight,
@@ -107,7 +106,7 @@ class CasadiBackend(OcpBackend):
         x_hat = ca.SX.sym("x_hat", NX)
         X_ref = ca.SX.sym("X_ref", NX, N + 1)
         U_ref = ca.SX.sym("U_ref", NU, N)
-        Q, R, Q_N = np.diag(config.Q), np.diag(config.R), self._Q_N
+        Q, R, Q_N = (ca.DM(W) for W in (np.diag(config.Q), np.diag(config.R), self._Q_N))
 
         cost = 0
         constraints = [X[:, 0] - x_hat]
@@ -116,10 +115,10 @@ class CasadiBackend(OcpBackend):
             cost += ca.dot(dx, Q @ dx) + ca.dot(du, R @ du)  # eq. (18)
             constraints.append(X[:, k + 1] - self._model(X[:, k], U[:, k], h))  # eq. (20)
         dx_N = X[:, N] - X_ref[:, N]
-        cost += ca.dot(dx_N, ca.DM(Q_N) @ dx_N)
+        cost += ca.dot(dx_N, Q_N @ dx_N)
 
         x_sym, u_sym = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
-        # The model as a compiled function, for the warm start's extrapolated node.
+        # The model as a CasADi Function (fast from Python), for the warm start's last node.
         self._step_function = ca.Function(
             "model_step", [x_sym, u_sym], [self._model(x_sym, u_sym, h)]
         )
@@ -140,15 +139,15 @@ class CasadiBackend(OcpBackend):
         # Bounds: x_0 is free (pinned by the constraint x_0 = x̂), x_1..x_N and U bounded.
         x_min, x_max = config.state_bounds()
         u_min, u_max = config.torque_bounds()
-        self._lbw = np.concatenate([np.full(NX, -np.inf), np.tile(x_min, N), np.tile(u_min, N)])
-        self._ubw = np.concatenate([np.full(NX, np.inf), np.tile(x_max, N), np.tile(u_max, N)])
-        self._g_zero = np.zeros(NX * (N + 1))
+        # Constant inputs as DM once: converting a numpy array costs ~16 µs per call.
+        self._lbw = ca.DM(
+            np.concatenate([np.full(NX, -np.inf), np.tile(x_min, N), np.tile(u_min, N)])
+        )
+        self._ubw = ca.DM(
+            np.concatenate([np.full(NX, np.inf), np.tile(x_max, N), np.tile(u_max, N)])
+        )
+        self._g_zero = ca.DM.zeros(NX * (N + 1))
         self._num_x = NX * (N + 1)
-
-    @property
-    def terminal_weight(self) -> np.ndarray:
-        """Q_N (4×4) used in the objective."""
-        return self._Q_N
 
     def _model(self, x, u, h):
         if self._linear is None:
@@ -159,10 +158,6 @@ class CasadiBackend(OcpBackend):
     def model_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The NLP's own model x_{k+1} = F(x_k, u_k) in floats (RK4, or its linearisation)."""
         return np.asarray(self._step_function(x, u)).ravel()
-
-    def plan_cost(self, problem: OcpProblem, X, U) -> float:
-        """This OCP's objective at the plan (X, U)."""
-        return plan_cost(problem, X, U, self._config.Q, self._config.R, self._Q_N)
 
     def solve(self, problem: OcpProblem, warm_start: OcpSolution | None = None) -> OcpSolution:
         N = self._config.horizon
