@@ -18,8 +18,6 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
-
 from drake_arm import metrics
 from drake_arm.scenario import (
     PAPER_DT_VALUES,
@@ -33,8 +31,6 @@ from drake_arm.scenario import (
 )
 
 DEFAULT_OUT = Path("out")
-# Replay colours (RGBA in [0, 1]): NMPC blue, PID red, as in the plots.
-ARM_COLORS = {"nmpc": (0.12, 0.31, 0.61, 1.0), "pid": (0.75, 0.14, 0.11, 1.0)}
 READING_NOTE = """\
 Reading of the paper used here: both controllers are sampled at dt (the
 controller updates every dt and holds its torque); the NMPC predicts with
@@ -115,31 +111,17 @@ def _trace(result):
     )
 
 
-def _held(t_to: np.ndarray, t_from: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """values sampled at t_from, looked up at t_to (zero-order hold; held after the end)."""
-    index = np.clip(np.searchsorted(t_from, t_to + 1e-9, side="right") - 1, 0, len(t_from) - 1)
-    return values[index]
-
-
 def _write_replay(path: Path, results, params) -> Path | None:
-    """replay.html with the arms of ``results`` (one dt) beside the reference."""
-    from drake_arm.replay import WriteReplayHtml
+    """replay.html with the arms of ``results`` (one dt) beside the reference.
 
-    results = [r for r in results if len(r.t) > 0]
-    if not results:
+    Arms in the plots' colours; a run that stopped early ends the replay there.
+    """
+    from drake_arm.replay import WriteTraceReplayHtml
+
+    traces = [_trace(result) for result in results if len(result.t) > 1]
+    if not traces:
         return None
-    longest = max(results, key=lambda r: len(r.t))
-    t = longest.t
-    arms, colors = {}, {}
-    for result in results:
-        label = f"{result.controller.upper()} dt={result.dt:g}"
-        if result.stopped_reason:
-            label += " (stopped)"
-        arms[label] = _held(t, result.t, result.x)  # a stopped arm holds its last pose
-        colors[label] = ARM_COLORS[result.controller]
-    return WriteReplayHtml(
-        path, t=t, arms=arms, colors=colors, reference=longest.x_ref, params=params
-    )
+    return WriteTraceReplayHtml(path, traces, params=params)
 
 
 def _replay_runs(results):

@@ -203,7 +203,7 @@ def test_progress_bar_draws_on_a_terminal():
 
 
 def test_replay_shows_the_smallest_dt_at_which_both_runs_completed():
-    from drake_arm.cli import _held, _replay_runs
+    from drake_arm.cli import _replay_runs
 
     def run(dt, completed):
         return SimpleNamespace(dt=dt, completed=completed)
@@ -211,6 +211,3 @@ def test_replay_shows_the_smallest_dt_at_which_both_runs_completed():
     runs = [run(0.01, True), run(0.01, False), run(0.1, True), run(0.1, True)]
     assert _replay_runs(runs) == runs[2:]
     assert _replay_runs(runs[:2]) == runs[:2]  # none complete: the smallest dt
-    # A run that stopped early holds its last pose on the longer run's time grid.
-    held = _held(np.array([0.0, 0.1, 0.2, 0.3]), np.array([0.0, 0.1]), np.array([[1.0], [2.0]]))
-    np.testing.assert_array_equal(held, [[1.0], [2.0], [2.0], [2.0]])
