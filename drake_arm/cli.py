@@ -150,11 +150,20 @@ def write_outputs(out_dir: Path, results, *, title: str) -> tuple[list[dict], li
     if stopped:
         text += "\n## Runs that stopped early\n\n"
         text += "".join(f"- {r['name']}: {r['stopped_reason']}\n" for r in stopped)
+        text += "\nThe figures in this folder leave them out; stopped_runs/ has every run.\n"
     (out_dir / "table.md").write_text(text, encoding="utf-8")
     files.append(out_dir / "table.md")
-    traces = [_trace(r) for r in results if len(r.t) > 0]
-    if traces:
-        files += write_comparison_plots(out_dir, traces, params)
+    # A run that fell swings through radians and would hide the others' errors
+    # of milliradians: the main figures show the completed runs, and the
+    # figures of every run go into stopped_runs/.
+    plotted = [r for r in results if len(r.t) > 1]
+    completed = [r for r in plotted if r.completed]
+    if completed:
+        files += write_comparison_plots(out_dir, [_trace(r) for r in completed], params)
+    if len(completed) < len(plotted):
+        files += write_comparison_plots(
+            out_dir / "stopped_runs", [_trace(r) for r in plotted], params
+        )
     replay = _write_replay(out_dir / "replay.html", _replay_runs(results), params)
     if replay is not None:
         files.append(replay)

@@ -35,8 +35,13 @@ def _numbers(value):
             yield from _numbers(item)
 
 
-def _check_common_outputs(out: Path, runs: int):
-    for name in ["metrics.json", "table.md", "replay.html", *FIGURE_FILES.values()]:
+def _check_common_outputs(out: Path, runs: int, figures: bool = True):
+    for name in [
+        "metrics.json",
+        "table.md",
+        "replay.html",
+        *(FIGURE_FILES.values() if figures else []),
+    ]:
         assert (out / name).is_file(), name
         assert (out / name).stat().st_size > 0, name
     assert (out / "diagram.svg").is_file() or (out / "diagram.dot").is_file()
@@ -162,12 +167,15 @@ def test_a_run_that_falls_still_writes_its_outputs(tmp_path, capsys):
     )
     out = tmp_path / "falls"
     assert main(["run", "--scenario", str(scenario), "--out", str(out)]) == 0
-    document = _check_common_outputs(out, runs=1)
+    document = _check_common_outputs(out, runs=1, figures=False)
     (run,) = document["runs"]
     assert run["completed"] is False and "abort angle" in run["stopped_reason"]
     assert run["duration"] < 30
     assert "stopped early" in capsys.readouterr().out
     assert "falls: |θ|" in (out / "table.md").read_text()
+    # Its figures go to stopped_runs/ (the main ones show completed runs only).
+    for name in FIGURE_FILES.values():
+        assert (out / "stopped_runs" / name).is_file(), name
 
 
 def test_run_duration_override(tmp_path):
