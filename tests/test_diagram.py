@@ -120,14 +120,21 @@ def test_nmpc_closed_loop_logs_solver_statistics():
 
 
 @pytest.mark.slow
-def test_nmpc_tracks_better_than_pid_on_the_default_scenario():
-    # The acceptance test: the default reference over 10 s, at both dt.
+@pytest.mark.parametrize("dt", [0.01, 0.1])
+def test_nmpc_tracks_better_than_pid_on_the_default_scenario(dt):
+    # The acceptance test: the default scenario over 10 s, at both dt,
+    # the NMPC with Table 1's weights (the default) and with Table 2's (the
+    # paper's runs) against the PID of Table 2 for that dt.
     from drake_arm.metrics import metrics_from_run
     from drake_arm.scenario import paper_scenarios
 
-    runs = [metrics_from_run(SimulateClosedLoop(s)) for s in paper_scenarios(duration=10.0)]
-    for nmpc, pid in (runs[0:2], runs[2:4]):
-        assert nmpc["controller"] == "nmpc" and pid["controller"] == "pid"
+    nmpc_paper, pid = paper_scenarios((dt,), duration=10.0)
+    nmpc_default = Scenario(
+        name="nmpc_table1", controller=NmpcSpec(dt=dt, prediction_step=0.1), duration=10.0
+    )
+    runs = [metrics_from_run(SimulateClosedLoop(s)) for s in (nmpc_default, nmpc_paper, pid)]
+    *nmpcs, pid = runs
+    for nmpc in nmpcs:
         assert nmpc["completed"], nmpc["stopped_reason"]
         for stat in ("mean", "max"):
             assert all(np.less(nmpc["error"][stat], pid["error"][stat])), (stat, nmpc, pid)
