@@ -287,7 +287,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (CliError, ScenarioError) as e:
         print(f"drake-arm: error: {e}", file=sys.stderr)
         return 2
-    except (OSError, ValueError) as e:
+    except (OSError, ValueError, ImportError) as e:
         print(f"drake-arm: error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

@@ -133,6 +133,9 @@ def test_horizon_study_script(tmp_path, capsys):
 
 
 def test_backend_comparison_script(tmp_path):
+    pytest.importorskip(
+        "drake_arm.controllers.drake_backend", reason="the NMPC's drake backend is not merged yet"
+    )
     script = _load_script("backend_comparison")
     assert script.main(["--duration", "0.5", "--out", str(tmp_path)]) == 0
     document = json.loads((tmp_path / "backend_comparison.json").read_text())
