@@ -283,6 +283,11 @@ class SimulatorSpec:
     accuracy: float = 1e-6  # relative, error-controlled; tracking errors are ~1e-3 rad
 
     def __post_init__(self):
+        from pydrake.systems.analysis import GetIntegrationSchemes
+
+        _check_choice(
+            "SimulatorSpec", "integration_scheme", self.integration_scheme, GetIntegrationSchemes()
+        )
         _check_finite("SimulatorSpec", "max_step_size", self.max_step_size, minimum=0, strict=True)
         _check_finite("SimulatorSpec", "accuracy", self.accuracy, minimum=0, strict=True)
 

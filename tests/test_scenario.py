@@ -74,6 +74,7 @@ def test_shipped_scenarios_load():
         ("reference: {amplitude: [3.0, 0.3], offset: [0.5, 0]}\n", ["angle bounds", "3.5"]),
         ("controller: {backend: acados}\n", ["backend", "acados", "casadi"]),
         ("arm: {M1: 0}\n", ["M1", "0"]),
+        ("simulator: {integration_scheme: euler}\n", ["integration_scheme", "runge_kutta3"]),
         ("duration: [\n", ["scenario.yaml"]),
     ],
 )
