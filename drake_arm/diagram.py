@@ -381,18 +381,8 @@ def SimulateClosedLoop(
     )
 
 
-def BuildDiagramForPicture(scenario: Scenario) -> Diagram:
-    """A built closed-loop diagram of ``scenario``, e.g. to draw with GetGraphvizString."""
-    builder = DiagramBuilder()
-    BuildClosedLoop(scenario=scenario, builder=builder)
-    diagram = builder.Build()
-    diagram.set_name(f"closed_loop_{scenario.name}")
-    return diagram
-
-
 __all__ = [
     "BuildClosedLoop",
-    "BuildDiagramForPicture",
     "ClosedLoop",
     "PID_STAT_NAMES",
     "RunResult",
