@@ -1,0 +1,368 @@
+"""The NMPC's OCP as a Drake ``MathematicalProgram``, solved by SNOPT (default) or IPOPT.
+
+The program is built once per backend, with the same transcription as
+:mod:`drake_arm.controllers.casadi_backend` (direct multiple shooting,
+decision variables X (N + 1) × 4 and U N × 2):
+
+- cost: one ``QuadraticCost`` on [vec(X); vec(U)] whose Hessian is fixed
+  (Q, R, Q_N); per solve only its linear and constant terms are updated from
+  (x_ref, u_ref) with ``UpdateCoefficients`` (eq. (18));
+- x_0 = x̂: a ``BoundingBoxConstraint`` on x_0 with lb = ub = x̂, updated per
+  solve with ``set_bounds``;
+- bounds on x_1..x_N and U: ``BoundingBoxConstraint`` s, fixed;
+- RK4 defects x_{k+1} − RK4(x_k, u_k, h) = 0 (eq. (20)) from
+  :func:`drake_arm.dynamics.rk4_step`, in one of two forms (``gradients``):
+
+  ``"casadi"`` (default): one Python constraint over all of X and U. Its
+  value and exact Jacobian come from a CasADi ``Function`` of the defects
+  (the SX graph of the shared dynamics), evaluated on floats inside the
+  callback; the AutoDiffXd output is ``InitializeAutoDiff(g, J @
+  ExtractGradient(w))``, so Drake sees the exact gradient with one Python
+  call per solver evaluation.
+
+  ``"symbolic"``: the four RK4 slopes of every interval are extra decision
+  variables, with small symbolic constraints k_i = f(x_k + c_i·h·k_{i−1}, u_k)
+  and a linear one x_{k+1} = x_k + h/6 (k1 + 2k2 + 2k3 + k4). (One symbolic
+  Expression per whole RK4 step makes ``AddConstraint`` hang for minutes.)
+
+Per solve only x̂, the cost's linear term and the initial guess change.
+
+Choice of default (measured with ``benchmarks/backends.py`` on 2 cores,
+N = 5): SNOPT with the CasADi-gradient callback is the fastest combination
+whose answers agree with the CasADi/IPOPT backend; the symbolic slopes are
+several times slower (Drake evaluates the slope Expressions with AutoDiffXd,
+without common subexpressions), and Drake's IPOPT is slower still because
+Drake's ``IpoptSolver`` always uses a limited-memory Hessian and takes only a
+primal guess (tens to hundreds of iterations where SNOPT's SQP, started from
+the shifted plan, needs a few). See the table in the module ``benchmarks/backends.py``
+prints. Both solvers stay selectable: ``DrakeBackend(config, solver="ipopt")``.
+
+Tolerances: ``config.tolerance`` is SNOPT's major optimality and major
+feasibility tolerance (IPOPT's ``tol`` and ``constr_viol_tol``), and
+``config.max_iter`` SNOPT's major iteration limit (IPOPT's ``max_iter``).
+
+Statistics: ``status`` is the name of Drake's ``SolutionResult`` (e.g.
+``"kSolutionFound"``, ``"kIterationLimit"``); ``success`` is Drake's
+``is_success()`` and a finite plan. SNOPT's iteration count is not exposed
+by Drake, so ``iterations`` is the number of evaluations of the dynamics
+constraint (the callback form; 0 for ``"symbolic"``), an upper bound on the
+number of major iterations and a fair measure of the work done.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import casadi as ca
+import numpy as np
+from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
+from pydrake.math import eq
+from pydrake.solvers import (
+    IpoptSolver,
+    MathematicalProgram,
+    SnoptSolver,
+    SolverOptions,
+)
+
+from drake_arm import dynamics
+from drake_arm.controllers.ocp import (
+    NU,
+    NX,
+    NmpcConfig,
+    OcpBackend,
+    OcpProblem,
+    OcpSolution,
+    plan_cost,
+    terminal_weight,
+)
+from drake_arm.params import ArmParams
+
+SOLVERS = ("snopt", "ipopt")
+GRADIENTS = ("casadi", "autodiff", "symbolic")
+_RK4_NODES = (0.0, 0.5, 0.5, 1.0)  # c_i: slope k_i is taken at x_k + c_i·h·k_{i−1}
+
+
+class _DefectCallback:
+    """The RK4 defects of the whole horizon, as a Drake constraint callback.
+
+    Called with floats (value only) or AutoDiffXd (value and gradient). The
+    CasADi Function is evaluated through a ``FunctionBuffer`` bound to
+    preallocated arrays (about 15 µs, against about 60 µs for a plain call
+    that converts DMs). Counts its calls so the backend can report the work.
+    """
+
+    def __init__(self, function: ca.Function):
+        self._function = function  # keeps the Function alive for the buffer
+        num_w, num_g = function.size1_in(0), function.size1_out(0)
+        self._w = np.zeros(num_w)
+        self._g = np.zeros(num_g)
+        # CasADi writes the dense Jacobian column-major: a C-ordered (num_w, num_g)
+        # array is that layout, and its transpose is J.
+        self._J_transposed = np.zeros((num_w, num_g))
+        self._buffer, self._evaluate = function.buffer()
+        self._buffer.set_arg(0, memoryview(self._w))
+        self._buffer.set_res(0, memoryview(self._g))
+        self._buffer.set_res(1, memoryview(self._J_transposed))
+        self.calls = 0
+
+    def __call__(self, w):
+        self.calls += 1
+        if w.dtype != object:
+            self._w[:] = w
+            self._evaluate()
+            return self._g.copy()
+        self._w[:] = ExtractValue(w).ravel()
+        self._evaluate()
+        jacobian = self._J_transposed.T @ ExtractGradient(w)
+        return InitializeAutoDiff(self._g, jacobian).ravel()
+
+
+class _AutoDiffDefect:
+    """d = x⁺ − RK4(x, u, h) for z = [x; u; x⁺], on floats or AutoDiffXd (one interval)."""
+
+    def __init__(self, h: float, params: ArmParams, coriolis: str):
+        self._h, self._params, self._coriolis = h, params, coriolis
+        self.calls = 0
+
+    def __call__(self, z):
+        self.calls += 1
+        x, u, x_next = z[:NX], z[NX : NX + NU], z[NX + NU :]
+        return x_next - np.asarray(
+            dynamics.rk4_step(x, u, self._h, self._params, self._coriolis)
+        ).reshape(NX)
+
+
+class DrakeBackend(OcpBackend):
+    """Multiple-shooting OCP as a Drake MathematicalProgram; see the module docstring.
+
+    ``solver``: ``"snopt"`` (default) or ``"ipopt"``. ``gradients``:
+    ``"casadi"`` (default, a Python constraint with CasADi's exact Jacobian)
+    or ``"symbolic"`` (RK4 slopes as decision variables, symbolic constraints).
+    """
+
+    def __init__(
+        self,
+        config: NmpcConfig,
+        params: ArmParams = ArmParams(),
+        *,
+        solver: str = "snopt",
+        gradients: str = "casadi",
+    ):
+        super().__init__(config, params)
+        if solver not in SOLVERS:
+            raise ValueError(f"DrakeBackend solver = {solver!r}: choose one of {SOLVERS}")
+        if gradients not in GRADIENTS:
+            raise ValueError(f"DrakeBackend gradients = {gradients!r}: choose one of {GRADIENTS}")
+        self._solver_name, self._gradients = solver, gradients
+        N = config.horizon
+        self._Q_N = terminal_weight(config, params)
+
+        prog = MathematicalProgram()
+        self._X = prog.NewContinuousVariables(N + 1, NX, "x")
+        self._U = prog.NewContinuousVariables(N, NU, "u")
+        self._num_x = NX * (N + 1)
+
+        # eq. (18), one QuadraticCost per node so that Drake differentiates small
+        # bindings: (x_k − x_ref,k)ᵀ W (x_k − x_ref,k) = xᵀ W x − 2 (W x_ref)ᵀ x + const,
+        # Hessian 2W fixed; per solve only the linear and constant terms change.
+        self._weights = [np.diag(config.Q)] * N + [self._Q_N] + [np.diag(config.R)] * N
+        node_variables = list(self._X) + list(self._U)
+        self._costs = [
+            prog.AddQuadraticCost(2.0 * W, np.zeros(W.shape[0]), 0.0, v, is_convex=True).evaluator()
+            for W, v in zip(self._weights, node_variables, strict=True)
+        ]
+        self._x0_bounds = prog.AddBoundingBoxConstraint(
+            np.zeros(NX), np.zeros(NX), self._X[0]
+        ).evaluator()
+        x_min, x_max = config.state_bounds()
+        u_min, u_max = config.torque_bounds()
+        prog.AddBoundingBoxConstraint(np.tile(x_min, N), np.tile(x_max, N), self._X[1:].ravel())
+        prog.AddBoundingBoxConstraint(np.tile(u_min, N), np.tile(u_max, N), self._U.ravel())
+
+        self._callback = None
+        self._K = None
+        if gradients == "casadi":
+            # One constraint for all N defects: one Python call per solver evaluation
+            # (N calls of a per-interval constraint measured slower, see docstring).
+            function, sparsity = self._defect_function()
+            self._callback = _DefectCallback(function)
+            binding = prog.AddConstraint(
+                self._callback,
+                np.zeros(NX * N),
+                np.zeros(NX * N),
+                np.concatenate([self._X.ravel(), self._U.ravel()]),
+                description="rk4_defects",
+            )
+            binding.evaluator().SetGradientSparsityPattern(sparsity)
+        elif gradients == "autodiff":
+            # One constraint per interval on (x_k, u_k, x_{k+1}), evaluated by the
+            # shared dynamics on whatever scalar Drake passes (float or AutoDiffXd).
+            self._callback = _AutoDiffDefect(config.h, params, config.coriolis)
+            for k in range(N):
+                prog.AddConstraint(
+                    self._callback,
+                    np.zeros(NX),
+                    np.zeros(NX),
+                    np.concatenate([self._X[k], self._U[k], self._X[k + 1]]),
+                    description=f"rk4_defect_{k}",
+                )
+        else:
+            self._K = self._add_symbolic_defects(prog)
+        self._prog = prog
+
+        if solver == "snopt":
+            self._solver = SnoptSolver()
+            options = SolverOptions()
+            sid = SnoptSolver.id()
+            options.SetOption(sid, "Major optimality tolerance", config.tolerance)
+            options.SetOption(sid, "Major feasibility tolerance", config.tolerance)
+            options.SetOption(sid, "Major iterations limit", config.max_iter)
+            # Scale option 2 also scales the nonlinear constraints (the default 1
+            # only the linear ones): about half the evaluations on this problem.
+            options.SetOption(sid, "Scale option", 2)
+        else:
+            self._solver = IpoptSolver()
+            options = SolverOptions()
+            sid = IpoptSolver.id()
+            options.SetOption(sid, "tol", config.tolerance)
+            options.SetOption(sid, "constr_viol_tol", config.tolerance)
+            options.SetOption(sid, "max_iter", config.max_iter)
+            options.SetOption(sid, "print_level", 0)
+        self._options = options
+
+    @property
+    def terminal_weight(self) -> np.ndarray:
+        """Q_N (4×4) used in the objective."""
+        return self._Q_N
+
+    @property
+    def program(self) -> MathematicalProgram:
+        """The MathematicalProgram (built once; solve() only updates its data)."""
+        return self._prog
+
+    def plan_cost(self, problem: OcpProblem, X, U) -> float:
+        """This OCP's objective at the plan (X, U)."""
+        return plan_cost(problem, X, U, self._config.Q, self._config.R, self._Q_N)
+
+    def _defect_function(self) -> tuple[ca.Function, list[tuple[int, int]]]:
+        """CasADi w ↦ (g, ∂g/∂w) for the defects g_k = x_{k+1} − RK4(x_k, u_k, h).
+
+        w = [vec(X); vec(U)] node by node (Drake's row-major X (N + 1, 4) and
+        CasADi's column-major 4 × (N + 1) give the same order). Also returns
+        the Jacobian's structural non-zeros (row, column) for SNOPT.
+        """
+        N, h = self._config.horizon, self._config.h
+        X, U = ca.SX.sym("X", NX, N + 1), ca.SX.sym("U", NU, N)
+        g = ca.vertcat(
+            *[
+                X[:, k + 1]
+                - dynamics.rk4_step(X[:, k], U[:, k], h, self._params, self._config.coriolis)
+                for k in range(N)
+            ]
+        )
+        w = ca.vertcat(ca.vec(X), ca.vec(U))
+        jacobian = ca.jacobian(g, w)
+        rows, columns = jacobian.sparsity().get_triplet()
+        function = ca.Function("rk4_defects", [w], [g, ca.densify(jacobian)])
+        return function, list(zip(rows, columns, strict=True))
+
+    def _add_symbolic_defects(self, prog: MathematicalProgram) -> np.ndarray:
+        """RK4 with the slopes k1..k4 of every interval as variables K (N, 4, 4)."""
+        N, h = self._config.horizon, self._config.h
+        params, coriolis = self._params, self._config.coriolis
+        K = prog.NewContinuousVariables(N * 4, NX, "k").reshape(N, 4, NX)
+        # numpy's object loops report a floating-point "invalid" flag that Drake's
+        # symbolic arithmetic leaves set; the Expressions themselves are exact.
+        with np.errstate(invalid="ignore"):
+            for k in range(N):
+                x, u = self._X[k], self._U[k]
+                for i, c in enumerate(_RK4_NODES):
+                    stage = x if i == 0 else x + (c * h) * K[k, i - 1]
+                    f = np.asarray(dynamics.forward_dynamics(stage, u, params, coriolis))
+                    prog.AddConstraint(eq(K[k, i], f))
+                k1, k2, k3, k4 = K[k]
+                prog.AddLinearEqualityConstraint(
+                    eq(self._X[k + 1], x + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4))
+                )
+        return K
+
+    def _slopes(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """The RK4 slopes (N, 4, 4) of the guess (X, U), as the guess for K."""
+        N, h = self._config.horizon, self._config.h
+        params, coriolis = self._params, self._config.coriolis
+        K = np.empty((N, 4, NX))
+        for k in range(N):
+            for i, c in enumerate(_RK4_NODES):
+                stage = X[k] if i == 0 else X[k] + (c * h) * K[k, i - 1]
+                K[k, i] = np.asarray(dynamics.forward_dynamics(stage, U[k], params, coriolis))
+        return K
+
+    def solve(self, problem: OcpProblem, warm_start: OcpSolution | None = None) -> OcpSolution:
+        N = self._config.horizon
+        if problem.horizon != N:
+            raise ValueError(
+                f"problem has horizon {problem.horizon}; this backend was built for {N}"
+            )
+        references = list(problem.x_ref) + list(problem.u_ref)
+        for cost, W, reference in zip(self._costs, self._weights, references, strict=True):
+            W_reference = W @ reference
+            cost.UpdateCoefficients(
+                2.0 * W, -2.0 * W_reference, reference @ W_reference, is_convex=True
+            )
+        self._x0_bounds.set_bounds(problem.x0, problem.x0)
+
+        if warm_start is None or not self._config.warm_start:
+            X_guess = np.array(problem.x_ref)
+            X_guess[0] = problem.x0
+            U_guess = problem.u_ref
+        else:
+            X_guess, U_guess = warm_start.X, warm_start.U
+        guess = np.zeros(self._prog.num_vars())
+        self._prog.SetDecisionVariableValueInVector(self._X, X_guess, guess)
+        self._prog.SetDecisionVariableValueInVector(self._U, U_guess, guess)
+        if self._K is not None:
+            self._prog.SetDecisionVariableValueInVector(
+                self._K.reshape(-1, NX), self._slopes(X_guess, U_guess).reshape(-1, NX), guess
+            )
+
+        calls_before = self._callback.calls if self._callback is not None else 0
+        start = time.perf_counter()
+        result = self._solver.Solve(self._prog, guess, self._options)
+        solve_time = time.perf_counter() - start
+        evaluations = 0
+        if self._callback is not None:
+            # The per-interval form is called N times per evaluation of the constraints.
+            calls = self._callback.calls - calls_before
+            evaluations = calls // N if self._gradients == "autodiff" else calls
+
+        X = np.asarray(result.GetSolution(self._X), dtype=float).reshape(N + 1, NX)
+        U = np.asarray(result.GetSolution(self._U), dtype=float).reshape(N, NU)
+        u0 = np.clip(
+            np.nan_to_num(U[0], nan=0.0), -self._config.torque_limit, self._config.torque_limit
+        )
+        status = result.get_solution_result().name
+        solution = OcpSolution(
+            u0=u0,
+            U=U,
+            X=X,
+            cost=float(result.get_optimal_cost()),
+            success=bool(result.is_success()),
+            status=status,
+            iterations=int(evaluations),
+            solve_time=solve_time,
+        )
+        if solution.success and not solution.is_finite():
+            solution = dataclasses.replace(solution, success=False, status="NonFinite_Solution")
+        return solution
+
+
+def _block_diagonal(blocks) -> np.ndarray:
+    size = sum(b.shape[0] for b in blocks)
+    out = np.zeros((size, size))
+    i = 0
+    for b in blocks:
+        n = b.shape[0]
+        out[i : i + n, i : i + n] = b
+        i += n
+    return out
