@@ -7,7 +7,10 @@ with CasADi's exact derivatives (the SX graph of :mod:`drake_arm.dynamics`).
 IPOPT runs with its output silenced and, when a warm start with multipliers is
 given, from that primal-dual point (``warm_start_init_point = yes`` with the
 push and fraction options at 1e-9, so IPOPT does not move the guess back into
-the interior; a small initial barrier parameter for the same reason).
+the interior; a small initial barrier parameter for the same reason). Without
+multipliers (the first sample, or ``warm_start=False``) a second solver instance
+with IPOPT's default initialisation starts from the reference (X = X_ref with
+x_0 = x̂, U = U_ref), or from the given primal plan.
 """
 
 from __future__ import annotations
@@ -26,7 +29,6 @@ from drake_arm.controllers.ocp import (
     OcpProblem,
     OcpSolution,
     linearize_rk4,
-    plan_cost,
     rest_point,
     shift_solution,
     terminal_weight,
@@ -39,11 +41,16 @@ _IPOPT_OPTIONS = {
     "print_level": 0,
     "sb": "yes",  # no banner
     "hessian_approximation": "exact",
+    # IPOPT relaxes every bound by 1e-8·max(1, |bound|) by default, which lets the
+    # torque reach 20 + 2e-7 N·m; 0 keeps the iterates inside the true bounds (same
+    # iteration counts, measured). The applied u_0 is clipped as well.
     "bound_relax_factor": 0.0,
 }
 # Warm start from the shifted primal-dual solution. The defaults (push 1e-2,
 # frac 1e-2, mu_init 0.1) move a good guess back to the barrier's centre and
-# cost iterations; these keep it (measured on the default loop, see tests).
+# cost iterations; these keep it. Measured, mean iterations over the default 5 s
+# loop at dt = 0.01 / 0.1 s: cold 5.3 / 5.5; warm with mu_init 0.1: 3.9 / 5.1;
+# 1e-4: 3.0 / 3.1; 1e-6: 2.1 / 3.1; 1e-8: 2.2 / 3.1.
 _WARM_START_OPTIONS = {
     "warm_start_init_point": "yes",
     "warm_start_bound_push": 1e-9,
@@ -61,6 +68,10 @@ class _Multipliers:
 
     lam_x: np.ndarray
     lam_g: np.ndarray
+
+    def __post_init__(self):
+        for array in (self.lam_x, self.lam_g):
+            array.setflags(write=False)  # shared by value, never modified
 
 
 class CasadiBackend(OcpBackend):
@@ -95,7 +106,7 @@ class CasadiBackend(OcpBackend):
         x_hat = ca.SX.sym("x_hat", NX)
         X_ref = ca.SX.sym("X_ref", NX, N + 1)
         U_ref = ca.SX.sym("U_ref", NU, N)
-        Q, R, Q_N = np.diag(config.Q), np.diag(config.R), self._Q_N
+        Q, R, Q_N = (ca.DM(W) for W in (np.diag(config.Q), np.diag(config.R), self._Q_N))
 
         cost = 0
         constraints = [X[:, 0] - x_hat]
@@ -104,7 +115,13 @@ class CasadiBackend(OcpBackend):
             cost += ca.dot(dx, Q @ dx) + ca.dot(du, R @ du)  # eq. (18)
             constraints.append(X[:, k + 1] - self._model(X[:, k], U[:, k], h))  # eq. (20)
         dx_N = X[:, N] - X_ref[:, N]
-        cost += ca.dot(dx_N, ca.DM(Q_N) @ dx_N)
+        cost += ca.dot(dx_N, Q_N @ dx_N)
+
+        x_sym, u_sym = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+        # The model as a CasADi Function (fast from Python), for the warm start's last node.
+        self._step_function = ca.Function(
+            "model_step", [x_sym, u_sym], [self._model(x_sym, u_sym, h)]
+        )
 
         nlp = {
             "x": ca.vertcat(ca.vec(X), ca.vec(U)),
@@ -122,15 +139,15 @@ class CasadiBackend(OcpBackend):
         # Bounds: x_0 is free (pinned by the constraint x_0 = x̂), x_1..x_N and U bounded.
         x_min, x_max = config.state_bounds()
         u_min, u_max = config.torque_bounds()
-        self._lbw = np.concatenate([np.full(NX, -np.inf), np.tile(x_min, N), np.tile(u_min, N)])
-        self._ubw = np.concatenate([np.full(NX, np.inf), np.tile(x_max, N), np.tile(u_max, N)])
-        self._g_zero = np.zeros(NX * (N + 1))
+        # Constant inputs as DM once: converting a numpy array costs ~16 µs per call.
+        self._lbw = ca.DM(
+            np.concatenate([np.full(NX, -np.inf), np.tile(x_min, N), np.tile(u_min, N)])
+        )
+        self._ubw = ca.DM(
+            np.concatenate([np.full(NX, np.inf), np.tile(x_max, N), np.tile(u_max, N)])
+        )
+        self._g_zero = ca.DM.zeros(NX * (N + 1))
         self._num_x = NX * (N + 1)
-
-    @property
-    def terminal_weight(self) -> np.ndarray:
-        """Q_N (4×4) used in the objective."""
-        return self._Q_N
 
     def _model(self, x, u, h):
         if self._linear is None:
@@ -139,14 +156,8 @@ class CasadiBackend(OcpBackend):
         return x_rest + ca.DM(A) @ (x - x_rest) + ca.DM(B) @ (u - u_rest)
 
     def model_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        if self._linear is None:
-            return super().model_step(x, u)
-        A, B, x_rest, u_rest = self._linear
-        return x_rest + A @ (np.asarray(x) - x_rest) + B @ (np.asarray(u) - u_rest)
-
-    def plan_cost(self, problem: OcpProblem, X, U) -> float:
-        """This OCP's objective at the plan (X, U)."""
-        return plan_cost(problem, X, U, self._config.Q, self._config.R, self._Q_N)
+        """The NLP's own model x_{k+1} = F(x_k, u_k) in floats (RK4, or its linearisation)."""
+        return np.asarray(self._step_function(x, u)).ravel()
 
     def solve(self, problem: OcpProblem, warm_start: OcpSolution | None = None) -> OcpSolution:
         N = self._config.horizon
