@@ -10,16 +10,19 @@ Two workloads, each run with every backend in the same process:
   random time.
 
 For each it prints the per-solve time (solver wall time, ms) mean, p50, p99,
-max, the mean iteration count (for the Drake backends: dynamics-constraint
-evaluations, see drake_backend.py), failures, and the ratio of means to CasADi.
+max, the mean "iter" (IPOPT iterations for CasADi; for Drake, which exposes
+no iteration count, evaluations of the dynamics constraint, "-" for the
+symbolic form), failed solves, and the ratio of mean times Drake/CasADi.
+Drake variants are named solver/gradients (see drake_backend.py).
 
-    python benchmarks/backends.py                     # all Drake variants
-    python benchmarks/backends.py --drake snopt/casadi --duration 2
+    PYTHONPATH=. python benchmarks/backends.py              # all variants, ~6 min
+    PYTHONPATH=. python benchmarks/backends.py --drake snopt/casadi --duration 2
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 import time
 
@@ -104,9 +107,10 @@ def print_table(title: str, rows: dict):
     for name, (times, iterations, failures) in rows.items():
         ms = 1e3 * np.asarray(times)
         ratio = f"{np.mean(times) / reference:7.2f}" if reference else ""
+        iters = "-" if name.endswith("symbolic") else f"{np.mean(iterations):.1f}"
         print(
             f"{name:<24}{ms.size:>7}{ms.mean():>9.2f}{np.percentile(ms, 50):>8.2f}"
-            f"{np.percentile(ms, 99):>8.2f}{ms.max():>8.2f}{np.mean(iterations):>7.1f}"
+            f"{np.percentile(ms, 99):>8.2f}{ms.max():>8.2f}{iters:>7}"
             f"{failures:>6}{ratio}"
         )
 
@@ -125,6 +129,8 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--dt", type=float, nargs="*", default=[0.01, 0.1])
     args = parser.parse_args(argv)
+    # Drake's IPOPT logs a warning at every iteration-limit stop; the table counts them.
+    logging.getLogger("drake").setLevel(logging.ERROR)
     names = ["casadi"] + [f"drake:{v}" for v in args.drake]
 
     for dt in args.dt:

@@ -4,49 +4,81 @@ The program is built once per backend, with the same transcription as
 :mod:`drake_arm.controllers.casadi_backend` (direct multiple shooting,
 decision variables X (N + 1) × 4 and U N × 2):
 
-- cost: one ``QuadraticCost`` on [vec(X); vec(U)] whose Hessian is fixed
-  (Q, R, Q_N); per solve only its linear and constant terms are updated from
-  (x_ref, u_ref) with ``UpdateCoefficients`` (eq. (18));
-- x_0 = x̂: a ``BoundingBoxConstraint`` on x_0 with lb = ub = x̂, updated per
-  solve with ``set_bounds``;
-- bounds on x_1..x_N and U: ``BoundingBoxConstraint`` s, fixed;
-- RK4 defects x_{k+1} − RK4(x_k, u_k, h) = 0 (eq. (20)) from
-  :func:`drake_arm.dynamics.rk4_step`, in one of two forms (``gradients``):
+- cost (eq. (18)): one ``QuadraticCost`` per node, (x_k − x_ref,k)ᵀ Q
+  (x_k − x_ref,k) for k < N, with Q_N at k = N, and (u_k − u_ref,k)ᵀ R
+  (u_k − u_ref,k). The Hessians 2Q, 2Q_N, 2R are fixed; per solve only the
+  linear and constant terms follow the reference, via ``UpdateCoefficients``.
+  (Small bindings: Drake differentiates each with AutoDiffXd over its own
+  variables, so one cost over all 34 variables was slower.)
+- x_0 = x̂: a ``BoundingBoxConstraint`` with lb = ub = x̂, updated per solve
+  with ``set_bounds``;
+- |θ|, |θ̇| bounds on x_1..x_N and |τ| bounds on U: fixed ``BoundingBoxConstraint`` s;
+- RK4 defects x_{k+1} − RK4(x_k, u_k, h) = 0 (eq. (20)), from
+  :func:`drake_arm.dynamics.rk4_step`, in one of three forms (``gradients``):
 
-  ``"casadi"`` (default): one Python constraint over all of X and U. Its
-  value and exact Jacobian come from a CasADi ``Function`` of the defects
-  (the SX graph of the shared dynamics), evaluated on floats inside the
-  callback; the AutoDiffXd output is ``InitializeAutoDiff(g, J @
-  ExtractGradient(w))``, so Drake sees the exact gradient with one Python
-  call per solver evaluation.
+  ``"casadi"`` (default): one Python constraint on all of X and U. Value and
+  exact Jacobian come from a CasADi ``Function`` of the N defects (the SX
+  graph of the shared dynamics, with common subexpressions), evaluated on
+  floats through a ``FunctionBuffer``; the AutoDiffXd answer is
+  ``InitializeAutoDiff(g, J @ ExtractGradient(w))``. One Python call per
+  solver evaluation, about 80 µs of the about 200 µs an evaluation costs.
+
+  ``"autodiff"``: one Python constraint per interval that runs the shared
+  dynamics on Drake's AutoDiffXd (no CasADi involved), about 1 ms per evaluation.
 
   ``"symbolic"``: the four RK4 slopes of every interval are extra decision
-  variables, with small symbolic constraints k_i = f(x_k + c_i·h·k_{i−1}, u_k)
-  and a linear one x_{k+1} = x_k + h/6 (k1 + 2k2 + 2k3 + k4). (One symbolic
-  Expression per whole RK4 step makes ``AddConstraint`` hang for minutes.)
+  variables (16 per interval), with the small symbolic constraints
+  k_i = f(x_k + c_i·h·k_{i−1}, u_k) and a linear one x_{k+1} = x_k + h/6
+  (k1 + 2k2 + 2k3 + k4). (One Expression for a whole RK4 step makes
+  ``AddConstraint`` hang for minutes.) Drake evaluates the Expressions with
+  AutoDiffXd, without common subexpressions.
 
-Per solve only x̂, the cost's linear term and the initial guess change.
+Per solve, only x̂, the costs' linear terms and the initial guess change (the
+shifted previous plan, or the reference with x_0 = x̂ when cold; SNOPT and
+Drake's IPOPT take no multipliers).
 
-Choice of default (measured with ``benchmarks/backends.py`` on 2 cores,
-N = 5): SNOPT with the CasADi-gradient callback is the fastest combination
-whose answers agree with the CasADi/IPOPT backend; the symbolic slopes are
-several times slower (Drake evaluates the slope Expressions with AutoDiffXd,
-without common subexpressions), and Drake's IPOPT is slower still because
-Drake's ``IpoptSolver`` always uses a limited-memory Hessian and takes only a
-primal guess (tens to hundreds of iterations where SNOPT's SQP, started from
-the shifted plan, needs a few). See the table in the module ``benchmarks/backends.py``
-prints. Both solvers stay selectable: ``DrakeBackend(config, solver="ipopt")``.
+Choice of the default, SNOPT with ``gradients="casadi"``, measured with
+``benchmarks/backends.py`` (2 cores, N = 5, mean per solve; closed loops of
+10 s on the default sinusoid, warm started; 50 random cold problems):
 
-Tolerances: ``config.tolerance`` is SNOPT's major optimality and major
-feasibility tolerance (IPOPT's ``tol`` and ``constr_viol_tol``), and
+=====================  ==========  =========  ==========  =========
+backend                loop 0.01   loop 0.1   cold 0.01   cold 0.1
+=====================  ==========  =========  ==========  =========
+CasADi/IPOPT             1.6 ms      1.3 ms     2.8 ms      2.9 ms
+SNOPT, casadi            5.4 ms      7.1 ms     2.2 ms      4.7 ms
+SNOPT, autodiff         34.5 ms     34.1 ms    12.3 ms     23.5 ms
+SNOPT, symbolic         15.3 ms     36.1 ms     8.9 ms     35.3 ms
+IPOPT, casadi           13.2 ms     76.2 ms*   11.9 ms     48.8 ms*
+=====================  ==========  =========  ==========  =========
+
+(* with failures at the default ``max_iter`` = 100.) SNOPT's SQP needs
+about 12-36 evaluations per solve; Drake's ``IpoptSolver`` always uses a
+limited-memory Hessian and a primal-only start, and needs hundreds of
+iterations at h = 0.1 s. All variants find the same optimum
+(tests/test_drake_backend.py). SNOPT runs with ``Scale option`` 2 (also
+scale the nonlinear constraints), which halved the evaluations. Against
+CasADi/IPOPT, which warm starts primal-dual with an exact Hessian (2-4
+iterations in the loop), SNOPT must rebuild its quasi-Newton Hessian at
+every solve, so the shifted plan helps it little.
+
+Selecting: ``DrakeBackend(config, solver="ipopt", gradients="symbolic")``;
+``NmpcConfig(backend="drake")`` builds the default, and
+``NmpcController(config, backend=DrakeBackend(config, solver="ipopt"))``
+uses another. Tolerances: ``config.tolerance`` is SNOPT's major optimality
+and major feasibility tolerance (IPOPT's ``tol`` and ``constr_viol_tol``),
 ``config.max_iter`` SNOPT's major iteration limit (IPOPT's ``max_iter``).
+SNOPT's optimality tolerance is relative to the multipliers: at h = 0.01 s,
+where the torques barely move the states within a step, 1e-8 left u0 up to
+3e-4 N·m from CasADi's on random problems, 1e-9 within 1e-5.
 
-Statistics: ``status`` is the name of Drake's ``SolutionResult`` (e.g.
-``"kSolutionFound"``, ``"kIterationLimit"``); ``success`` is Drake's
-``is_success()`` and a finite plan. SNOPT's iteration count is not exposed
-by Drake, so ``iterations`` is the number of evaluations of the dynamics
-constraint (the callback form; 0 for ``"symbolic"``), an upper bound on the
-number of major iterations and a fair measure of the work done.
+Statistics (as the CasADi backend): ``status`` is the name of Drake's
+``SolutionResult`` (``"kSolutionFound"``, ``"kIterationLimit"``,
+``"kInfeasibleConstraints"``, ``"kSolverSpecificError"``, ...), or
+``"NonFinite_Solution"``; ``success`` is ``is_success()`` with a finite plan;
+``u0`` is U[0] clipped into the torque bounds (NaN replaced by 0);
+``solve_time`` the wall time of ``Solve``. Drake exposes neither SNOPT's nor
+IPOPT's iteration count, so ``iterations`` is the number of evaluations of
+the dynamics constraint (0 for ``"symbolic"``, which has no callback to count).
 """
 
 from __future__ import annotations
@@ -73,7 +105,6 @@ from drake_arm.controllers.ocp import (
     OcpBackend,
     OcpProblem,
     OcpSolution,
-    plan_cost,
     terminal_weight,
 )
 from drake_arm.params import ArmParams
@@ -232,18 +263,9 @@ class DrakeBackend(OcpBackend):
         self._options = options
 
     @property
-    def terminal_weight(self) -> np.ndarray:
-        """Q_N (4×4) used in the objective."""
-        return self._Q_N
-
-    @property
     def program(self) -> MathematicalProgram:
         """The MathematicalProgram (built once; solve() only updates its data)."""
         return self._prog
-
-    def plan_cost(self, problem: OcpProblem, X, U) -> float:
-        """This OCP's objective at the plan (X, U)."""
-        return plan_cost(problem, X, U, self._config.Q, self._config.R, self._Q_N)
 
     def _defect_function(self) -> tuple[ca.Function, list[tuple[int, int]]]:
         """CasADi w ↦ (g, ∂g/∂w) for the defects g_k = x_{k+1} − RK4(x_k, u_k, h).
