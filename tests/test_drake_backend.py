@@ -22,7 +22,7 @@ from drake_arm import dynamics
 from drake_arm.controllers import ocp
 from drake_arm.controllers.casadi_backend import CasadiBackend
 from drake_arm.controllers.drake_backend import DrakeBackend
-from drake_arm.controllers.nmpc import STAT_INDEX, NmpcController
+from drake_arm.controllers.nmpc import STAT_INDEX, NmpcController, status_code
 from drake_arm.controllers.ocp import NmpcConfig
 from drake_arm.params import ArmParams
 from drake_arm.plant import TwoLinkArm
@@ -236,7 +236,9 @@ def test_closed_loops_agree_with_casadi(dt):
     )
     np.testing.assert_array_equal(times_drake, times)
     assert times.size >= round(2.0 / dt)
-    for stats in (stats_casadi, stats_drake):
+    for stats, status in ((stats_casadi, "Solve_Succeeded"), (stats_drake, "kSolutionFound")):
         assert stats[-1, STAT_INDEX["failures"]] == 0
         assert np.all(stats[:, STAT_INDEX["success"]] == 1.0)
+        assert np.all(stats[:, STAT_INDEX["status"]] == status_code(status))
+        assert np.all(stats[:, STAT_INDEX["iterations"]] > 0)
     np.testing.assert_allclose(x_drake[:, :2], x_casadi[:, :2], rtol=0, atol=1e-4)

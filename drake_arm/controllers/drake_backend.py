@@ -74,7 +74,9 @@ where the torques barely move the states within a step, 1e-8 left u0 up to
 Statistics (as the CasADi backend): ``status`` is the name of Drake's
 ``SolutionResult`` (``"kSolutionFound"``, ``"kIterationLimit"``,
 ``"kInfeasibleConstraints"``, ``"kSolverSpecificError"``, ...), or
-``"NonFinite_Solution"``; ``success`` is ``is_success()`` with a finite plan;
+``"NonFinite_Solution"``; ``success`` is ``is_success()`` with a finite plan
+(Drake counts SNOPT's exit 3, "requested accuracy could not be achieved", as
+found: a few warm solves at h = 0.01 s end so, their plans agree with CasADi's);
 ``u0`` is U[0] clipped into the torque bounds (NaN replaced by 0);
 ``solve_time`` the wall time of ``Solve``. Drake exposes neither SNOPT's nor
 IPOPT's iteration count, so ``iterations`` is the number of evaluations of
