@@ -322,18 +322,22 @@ class DrakeBackend(OcpBackend):
                 K[k, i] = np.asarray(dynamics.forward_dynamics(stage, U[k], params, coriolis))
         return K
 
-    def solve(self, problem: OcpProblem, warm_start: OcpSolution | None = None) -> OcpSolution:
-        N = self._config.horizon
-        if problem.horizon != N:
-            raise ValueError(
-                f"problem has horizon {problem.horizon}; this backend was built for {N}"
-            )
+    def _update_costs(self, problem: OcpProblem) -> None:
+        """Point the cost terms at this problem's reference (x_ref, u_ref)."""
         references = list(problem.x_ref) + list(problem.u_ref)
         for cost, W, reference in zip(self._costs, self._weights, references, strict=True):
             W_reference = W @ reference
             cost.UpdateCoefficients(
                 2.0 * W, -2.0 * W_reference, reference @ W_reference, is_convex=True
             )
+
+    def solve(self, problem: OcpProblem, warm_start: OcpSolution | None = None) -> OcpSolution:
+        N = self._config.horizon
+        if problem.horizon != N:
+            raise ValueError(
+                f"problem has horizon {problem.horizon}; this backend was built for {N}"
+            )
+        self._update_costs(problem)
         self._x0_bounds.set_bounds(problem.x0, problem.x0)
 
         if warm_start is None or not self._config.warm_start:
@@ -379,14 +383,3 @@ class DrakeBackend(OcpBackend):
         if solution.success and not solution.is_finite():
             solution = dataclasses.replace(solution, success=False, status="NonFinite_Solution")
         return solution
-
-
-def _block_diagonal(blocks) -> np.ndarray:
-    size = sum(b.shape[0] for b in blocks)
-    out = np.zeros((size, size))
-    i = 0
-    for b in blocks:
-        n = b.shape[0]
-        out[i : i + n, i : i + n] = b
-        i += n
-    return out
