@@ -226,7 +226,7 @@ def test_config_loads_from_yaml_with_drakes_typed_loader():
     )
     assert config == NmpcConfig(horizon=7, dt=0.01, Q=(1, 2, 3, 4), terminal_cost="stage")
     assert ocp.load_nmpc_config(data="{}") == NmpcConfig()
-    with pytest.raises(RuntimeError, match="horizn"):
+    with pytest.raises(ValueError, match="horizn"):
         ocp.load_nmpc_config(data="horizn: 3")
     with pytest.raises(ValueError, match="NmpcConfig.Q = "):
         ocp.load_nmpc_config(data="Q: [1, 2, 3]")

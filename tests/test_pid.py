@@ -269,14 +269,7 @@ def test_clamp_integrates_when_that_unwinds_the_saturation():
 # --- bad inputs -------------------------------------------------------------------------
 
 
-def test_non_finite_inputs_raise_instead_of_producing_a_nan_torque():
-    pid = PidController(PidConfig(kp=1, ki=1, kd=1, dt=0.01))
-    context = pid.CreateDefaultContext()
-    with pytest.raises(ValueError, match=r"'estimated_state' = .*nan.* at t = 0 s is not finite"):
-        sample(pid, context, [0.0, math.nan, 0, 0], np.zeros(4))
-    with pytest.raises(ValueError, match=r"'desired_state' = .*inf"):
-        sample(pid, context, np.zeros(4), [0.0, 0.0, math.inf, 0])
-    np.testing.assert_array_equal(pid.get_output_port_control().Eval(context), [0, 0])
+# Non-finite inputs hold the last torque and are flagged: tests/test_faults.py.
 
 
 # --- closed loops -----------------------------------------------------------------------

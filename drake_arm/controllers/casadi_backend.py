@@ -130,6 +130,9 @@ class CasadiBackend(OcpBackend):
             "g": ca.vertcat(*constraints),
         }
         ipopt = {**_IPOPT_OPTIONS, "tol": config.tolerance, "max_iter": config.max_iter}
+        if config.solve_time_cap is not None:
+            # IPOPT >= 3.14 stops with Maximum_WallTime_Exceeded (the controller's fallback).
+            ipopt["max_wall_time"] = config.solve_time_cap
         common = {"print_time": False, "record_time": True}
         self._cold_solver = ca.nlpsol("nmpc_cold", "ipopt", nlp, {**common, "ipopt": ipopt})
         self._warm_solver = ca.nlpsol(

@@ -16,6 +16,7 @@ from drake_arm.controllers.ocp import (
     NmpcConfig,
     OcpBackend,
     OcpSolution,
+    check_reference,
     make_backend,
     make_problem,
 )
@@ -32,6 +33,14 @@ STAT_NAMES = (
     "failures",  # failed samples so far
     "samples",  # updates so far (one per control sample, solved or not)
     "step_time",  # s, wall time of the whole last update (problem set-up, solve, bookkeeping)
+    # Faults (appended: the indices above are stable).
+    "consecutive_failures",  # failed samples in a row, up to and including the last one
+    "measurement_fault",  # 1.0 if the last estimated_state was non-finite (no solve)
+    "reference_fault",  # 1.0 if the last reference preview was non-finite (no solve)
+    "reference_clipped",  # 1.0 if the last reference left the state bounds and was clipped
+    "torque_reference_excess",  # N·m, how far the reference's torque exceeds the limit (>= 0)
+    "time_overrun",  # 1.0 if the last solve reached config.max_solve_time (a failure)
+    "infeasible",  # 1.0 if the solver reported the last problem infeasible
 )
 STAT_INDEX = {name: i for i, name in enumerate(STAT_NAMES)}
 
@@ -66,7 +75,17 @@ STATUSES = (
     "kDualInfeasible",
     "kSolutionResultNotSet",
     "NonFinite_Measurement",  # the estimated state had a NaN: no solve, fallback
+    "NonFinite_Reference",  # the reference preview had a NaN: no solve, fallback
+    "Solve_Time_Exceeded",  # the solve converged but after config.max_solve_time
 )
+# Solver statuses that mean "this problem has no feasible point" (a failure, flagged).
+INFEASIBLE_STATUSES = (
+    "Infeasible_Problem_Detected",
+    "kInfeasibleConstraints",
+    "kInfeasibleOrUnbounded",
+)
+# Statuses of a solve stopped by its time cap.
+TIME_CAP_STATUSES = ("Maximum_WallTime_Exceeded", "Maximum_CpuTime_Exceeded", "Solve_Time_Exceeded")
 
 
 def status_code(status: str) -> int:
@@ -118,10 +137,20 @@ class NmpcController(LeafSystem):
     torque is constant on [k·dt, (k+1)·dt). Before the first update (a
     Context not yet advanced by a Simulator) the torque is zero.
 
-    On a failed solve (not converged, non-finite, or a NaN measurement) the
-    torque is the previous good plan's input for the current time (the
-    shifted plan), or, when that plan is used up, the last torque; it is
-    always finite and within ±torque_limit, and the failure is counted.
+    Faults are detected, handled and reported in ``solver_statistics``:
+
+    - a failed solve (not converged, infeasible, non-finite, or past
+      ``config.max_solve_time``), a non-finite measurement or a non-finite
+      reference (no solve for either): the torque is the previous good
+      plan's input for the current time (the shifted plan), or, when that
+      plan is used up, the last torque. The failure is counted (``failures``
+      and ``consecutive_failures``) and its cause flagged;
+    - a reference outside the state bounds is clipped into them before the
+      solve (``reference_clipped``); one whose inverse-dynamics torque exceeds
+      the limit (so no admissible torque can follow it) is solved as usual
+      and reported by ``torque_reference_excess``.
+
+    The torque is always finite and within ±torque_limit.
 
     All memory (held torque, plan and multipliers, statistics) lives in the
     Context. The ``backend`` keyword swaps in a prebuilt :class:`OcpBackend`
@@ -218,11 +247,24 @@ class NmpcController(LeafSystem):
         x_hat = np.array(self._estimated_state.Eval(context), dtype=float)
         preview = self._reference_preview.Eval(context)
 
-        solution = None
-        if np.all(np.isfinite(x_hat)):
+        measurement_ok = bool(np.all(np.isfinite(x_hat)))
+        preview, reference = check_reference(preview, self._config, self._params)
+        solution, status = None, None
+        if not measurement_ok:
+            status = "NonFinite_Measurement"
+        elif not reference.finite:
+            status = "NonFinite_Reference"
+        else:
             problem = make_problem(x_hat, preview, self._config, self._params)
             warm = self._warm_start(memory, x_hat) if self._config.warm_start else None
             solution = self._backend.solve(problem, warm)
+            cap = self._config.solve_time_cap
+            if solution.success and cap is not None and solution.solve_time > cap:
+                # Converged, but too late for a real-time loop: a failure like any other.
+                solution = dataclasses.replace(
+                    solution, success=False, status="Solve_Time_Exceeded"
+                )
+            status = solution.status
         success = solution is not None and solution.success and solution.is_finite()
 
         if success:
@@ -235,14 +277,21 @@ class NmpcController(LeafSystem):
 
         stats[STAT_INDEX["solve_time"]] = solution.solve_time if solution is not None else 0.0
         stats[STAT_INDEX["iterations"]] = solution.iterations if solution is not None else 0
-        stats[STAT_INDEX["status"]] = status_code(
-            solution.status if solution is not None else "NonFinite_Measurement"
-        )
+        stats[STAT_INDEX["status"]] = status_code(status)
         stats[STAT_INDEX["cost"]] = solution.cost if success else math.nan
         stats[STAT_INDEX["success"]] = float(success)
         stats[STAT_INDEX["fallback"]] = float(not success)
         stats[STAT_INDEX["failures"]] += float(not success)
         stats[STAT_INDEX["samples"]] += 1.0
+        stats[STAT_INDEX["consecutive_failures"]] = (
+            0.0 if success else stats[STAT_INDEX["consecutive_failures"]] + 1.0
+        )
+        stats[STAT_INDEX["measurement_fault"]] = float(not measurement_ok)
+        stats[STAT_INDEX["reference_fault"]] = float(measurement_ok and not reference.finite)
+        stats[STAT_INDEX["reference_clipped"]] = float(reference.clipped)
+        stats[STAT_INDEX["torque_reference_excess"]] = reference.torque_excess
+        stats[STAT_INDEX["time_overrun"]] = float(status in TIME_CAP_STATUSES)
+        stats[STAT_INDEX["infeasible"]] = float(status in INFEASIBLE_STATUSES)
         state.get_mutable_discrete_state(self._torque_index).SetFromVector(torque)
         state.get_mutable_abstract_state(self._memory_index).set_value(new_memory)
         stats[STAT_INDEX["step_time"]] = time.perf_counter() - start

@@ -62,19 +62,27 @@ def _check_int(name: str, value, minimum: int) -> None:
 
 
 def _diagonal(name: str, value, size: int, strictly_positive: bool) -> tuple[float, ...]:
+    """The diagonal of a weight matrix: PSD (>= 0) or PD (> 0) means each entry is."""
     bound = "> 0" if strictly_positive else ">= 0"
+    definite = "positive definite" if strictly_positive else "positive semi-definite"
     try:
         entries = tuple(float(v) for v in value)
+        reason = f"it has {len(entries)} entries"
     except (TypeError, ValueError):
-        entries = ()
-    if len(entries) != size or not all(
-        math.isfinite(v) and (v > 0 if strictly_positive else v >= 0) for v in entries
-    ):
-        raise ValueError(
-            f"NmpcConfig.{name} = {value!r} is not allowed: give the {size} diagonal entries, "
-            f"each finite and {bound}"
-        )
-    return entries
+        entries, reason = (), "it is not a sequence of numbers"
+    if len(entries) == size:
+        bad = [
+            (i, v)
+            for i, v in enumerate(entries)
+            if not (math.isfinite(v) and (v > 0 if strictly_positive else v >= 0))
+        ]
+        if not bad:
+            return entries
+        reason = f"entry {bad[0][0]} is {bad[0][1]!r}, so {name} is not {definite}"
+    raise ValueError(
+        f"NmpcConfig.{name} = {value!r} is not allowed: {reason}; give the {size} diagonal "
+        f"entries, each finite and {bound}"
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,6 +118,10 @@ class NmpcConfig:
     max_iter: int = 100  # solver iteration limit per sample
     tolerance: float = 1e-8  # solver convergence tolerance (IPOPT's tol)
     warm_start: bool = True  # start each solve from the shifted previous solution
+    # s, cap on one solve's wall time; None or inf: no cap. A solve that reaches it is a
+    # failure (fallback torque, flagged). IPOPT stops itself (max_wall_time); other
+    # backends are judged after the fact. A binding cap makes runs depend on the machine.
+    max_solve_time: float | None = None
 
     def __post_init__(self):
         _check_int("horizon", self.horizon, 1)
@@ -130,6 +142,20 @@ class NmpcConfig:
             raise ValueError(
                 f"NmpcConfig.warm_start = {self.warm_start!r} is not allowed: give True or False"
             )
+        if self.max_solve_time is not None:
+            value = self.max_solve_time
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+                raise ValueError(
+                    f"NmpcConfig.max_solve_time = {value!r} is not allowed: it must be a number "
+                    "> 0 (s; inf for no cap) or None (no cap)"
+                )
+            object.__setattr__(self, "max_solve_time", float(value))
+
+    @property
+    def solve_time_cap(self) -> float | None:
+        """The cap on one solve's wall time (s), or None when there is none."""
+        cap = self.max_solve_time
+        return None if cap is None or math.isinf(cap) else cap
 
     @property
     def h(self) -> float:
@@ -176,17 +202,19 @@ def load_nmpc_config(*, filename=None, data: str | None = None, child_name=None)
 
     ``yaml_load_typed`` assigns fields one by one, which a frozen dataclass
     forbids, so the YAML is read into a mutable mirror of NmpcConfig (tuples as
-    lists) and validated by NmpcConfig's own ``__post_init__``. Unknown keys and
-    wrongly typed values are errors, as with ``yaml_load_typed``.
+    lists) and validated by NmpcConfig's own ``__post_init__``. Unknown keys,
+    wrongly typed values and bad YAML are ValueErrors naming the field (see
+    :func:`drake_arm.config_io.yaml_load_checked`); a missing file is a
+    FileNotFoundError.
     """
-    from pydrake.common.yaml import yaml_load_typed
+    from drake_arm.config_io import yaml_load_checked
 
-    mirror = yaml_load_typed(
-        schema=_mutable_config_schema(),
+    mirror = yaml_load_checked(
+        _mutable_config_schema(),
+        owner="NmpcConfig",
         filename=filename,
         data=data,
         child_name=child_name,
-        defaults=None,
     )
     values = dataclasses.asdict(mirror)
     return NmpcConfig(**values)
@@ -403,11 +431,16 @@ def terminal_weight(
     A, B = linearize_rk4(config, params, x_rest, u_rest)
     try:
         P = DiscreteAlgebraicRiccatiEquation(A, B, Q, np.diag(config.R))
-    except (RuntimeError, ValueError) as error:
+    except (RuntimeError, ValueError, SystemExit) as error:
+        # pydrake reports a failed DRAKE_THROW_UNLESS (e.g. (A, Q) not detectable, as
+        # for Q = 0) as SystemExit, which would end the program: turn it into a
+        # configuration error.
         raise ValueError(
-            f"terminal_cost = 'lqr' failed for Q = {config.Q}, R = {config.R}: the DARE has no "
-            f"stabilising solution ({error}); use terminal_cost = 'stage' or a Q > 0"
-        ) from error
+            f"NmpcConfig.terminal_cost = 'lqr' is not allowed with Q = {config.Q}, "
+            f"R = {config.R}: the DARE has no stabilising solution "
+            f"({' '.join(str(error).split())}); use terminal_cost = 'stage' or weight the "
+            "angles in Q (> 0)"
+        ) from None
     return 0.5 * (P + P.T)  # symmetric to round-off
 
 
@@ -437,6 +470,53 @@ def reference_from_preview(
     )
     u_ref = np.asarray(tau, dtype=float).reshape(NU, N).T
     return x_ref, np.clip(u_ref, -config.torque_limit, config.torque_limit)
+
+
+@dataclasses.dataclass(frozen=True)
+class ReferenceReport:
+    """What :func:`check_reference` found in a reference preview."""
+
+    finite: bool  # every entry of the preview is finite
+    clipped: bool  # some q_ref or v_ref was outside the state bounds and was clipped
+    torque_excess: float  # N·m, max over nodes and joints of |u_ff| − torque_limit, >= 0
+
+    @property
+    def unfollowable(self) -> bool:
+        """True if the reference needs more torque than the limit allows somewhere."""
+        return self.torque_excess > 0.0
+
+
+def check_reference(
+    preview, config: NmpcConfig, params: ArmParams = ArmParams()
+) -> tuple[np.ndarray, ReferenceReport]:
+    """The preview with q_ref, v_ref clipped into the state bounds, and a report.
+
+    The report says whether the preview was finite, whether it had to be
+    clipped, and by how much the reference's inverse-dynamics torque
+    M(q)v̇ + C + G at nodes 0..N−1 exceeds the torque limit (after clipping):
+    a positive excess means no admissible torque can follow it. A non-finite
+    preview is returned unchanged (there is nothing sound to clip it to).
+    """
+    preview = np.asarray(preview, dtype=float).ravel()
+    if preview.size != config.preview_size:
+        raise ValueError(
+            f"reference preview has {preview.size} entries; expected 6·(N + 1) = "
+            f"{config.preview_size} for horizon N = {config.horizon}"
+        )
+    if not np.all(np.isfinite(preview)):
+        return preview, ReferenceReport(finite=False, clipped=False, torque_excess=0.0)
+    nodes = preview.reshape(-1, PREVIEW_WIDTH).copy()
+    x_min, x_max = config.state_bounds()
+    nodes[:, :NX] = np.clip(nodes[:, :NX], x_min, x_max)
+    clipped = bool(np.any(nodes != preview.reshape(-1, PREVIEW_WIDTH)))
+    q_ref, v_ref, vdot_ref = unpack_preview(nodes)
+    N = config.horizon
+    tau = dynamics.inverse_dynamics(
+        q_ref[:N].T, v_ref[:N].T, vdot_ref[:N].T, params, config.coriolis
+    )
+    excess = float(np.max(np.abs(np.asarray(tau, dtype=float))) - config.torque_limit)
+    report = ReferenceReport(finite=True, clipped=clipped, torque_excess=max(excess, 0.0))
+    return nodes.ravel(), report
 
 
 def make_problem(x0, preview, config: NmpcConfig, params: ArmParams = ArmParams()) -> OcpProblem:

@@ -51,6 +51,16 @@ from pydrake.systems.framework import LeafSystem
 NUM_JOINTS = 2
 ANTI_WINDUP_MODES = ("clamp", "none")
 
+# Layout of the ``fault`` output, one entry per name (append new names at the end).
+FAULT_NAMES = (
+    "measurement_fault",  # 1.0 if estimated_state was non-finite at the last sample
+    "reference_fault",  # 1.0 if desired_state was non-finite at the last sample
+    "reference_clipped",  # 1.0 if desired_state was outside the limits and was clipped
+    "held_samples",  # samples so far at which a fault held the previous torque
+    "samples",  # updates so far
+)
+FAULT_INDEX = {name: i for i, name in enumerate(FAULT_NAMES)}
+
 
 def _is_real(value) -> bool:
     return isinstance(value, numbers.Real) and not isinstance(value, bool)
@@ -105,6 +115,8 @@ class PidConfig:
     dt: float  # s, sample period of the periodic update (> 0)
     torque_limit: float | tuple[float, float] = 20.0  # N·m, |τ_i| <= limit (paper §4.1)
     anti_windup: str = "clamp"  # "clamp" (conditional integration) or "none"
+    angle_limit: float = math.pi  # rad, |θ_ref| beyond it is clipped (and flagged)
+    velocity_limit: float = 10.0  # rad/s, |θ̇_ref| beyond it is clipped (and flagged)
 
     def __post_init__(self):
         for name in ("kp", "ki", "kd"):
@@ -126,6 +138,13 @@ class PidConfig:
                 f"PidConfig.anti_windup = {self.anti_windup!r} is not allowed: "
                 f"choose one of {ANTI_WINDUP_MODES}"
             )
+        for name in ("angle_limit", "velocity_limit"):
+            value = getattr(self, name)
+            if not (_is_real(value) and math.isfinite(value) and value > 0):
+                raise ValueError(
+                    f"PidConfig.{name} = {value!r} is not allowed: it must be a finite number > 0"
+                )
+            object.__setattr__(self, name, float(value))
 
 
 class PidController(LeafSystem):
@@ -140,12 +159,14 @@ class PidController(LeafSystem):
         output_ports:
         - control
         - saturated
+        - fault
 
     ``estimated_state`` is x = [θ1, θ2, θ̇1, θ̇2] and ``desired_state`` is
     [θ_ref; θ̇_ref] (rad, rad/s), as for Drake's ``PidController``.
     ``control`` is τ = [τ1, τ2] (N·m); ``saturated`` is 1.0 for a joint whose
     torque was clipped at the last sample, else 0.0 (its mean over a run is
-    the fraction of samples in saturation).
+    the fraction of samples in saturation). ``fault`` is laid out by
+    :data:`FAULT_NAMES` (flags of the last sample and counters).
 
     A periodic discrete update at t_k = k·dt, k = 0, 1, ... (the first at
     t = 0) computes, per joint and in this order::
@@ -165,8 +186,14 @@ class PidController(LeafSystem):
     stored in the Context and the output ports read them, so ``control``
     holds τ_k on [t_k, t_k+1) (zero-order hold) and has no direct
     feedthrough; before the first update it is 0. The integrator, the held
-    torque and the flags all live in the Context. Non-finite inputs raise a
-    ValueError rather than produce a NaN torque.
+    torque and the flags all live in the Context.
+
+    Faults never produce a NaN or an out-of-limit torque. A sample whose
+    ``estimated_state`` or ``desired_state`` has a NaN or an infinity holds
+    the previous torque (already within the limit; 0 before any good
+    sample), leaves the integrator unchanged, and raises its flag in
+    ``fault``. A finite ``desired_state`` outside ±angle_limit, ±velocity_limit
+    is clipped into them before use and flagged ``reference_clipped``.
     """
 
     def __init__(self, config: PidConfig):
@@ -187,6 +214,11 @@ class PidController(LeafSystem):
         self._saturated_index = self.DeclareDiscreteState(NUM_JOINTS)  # s, 0.0 or 1.0
         self._control = self.DeclareStateOutputPort("control", self._control_index)
         self._saturated = self.DeclareStateOutputPort("saturated", self._saturated_index)
+        self._fault_index = self.DeclareDiscreteState(len(FAULT_NAMES))
+        self._fault = self.DeclareStateOutputPort("fault", self._fault_index)
+        self._reference_limit = np.array(
+            [config.angle_limit] * NUM_JOINTS + [config.velocity_limit] * NUM_JOINTS
+        )
         self.DeclarePeriodicDiscreteUpdateEvent(config.dt, 0.0, self._update)
 
     @property
@@ -210,6 +242,10 @@ class PidController(LeafSystem):
         """The ``saturated`` output port (2: 1.0 where clipped at the last sample)."""
         return self._saturated
 
+    def get_output_port_fault(self):
+        """The ``fault`` output port (laid out by :data:`FAULT_NAMES`)."""
+        return self._fault
+
     def get_integral(self, context) -> np.ndarray:
         """The integrator state I = dt·Σ e (2, rad·s) in ``context``."""
         return context.get_discrete_state(self._integral_index).CopyToVector()
@@ -221,18 +257,25 @@ class PidController(LeafSystem):
             raise ValueError(f"integral = {integral!r}: must be {NUM_JOINTS} finite numbers")
         context.SetDiscreteState(self._integral_index, integral)
 
-    def _read_finite(self, port, context) -> np.ndarray:
-        value = port.Eval(context)
-        if not np.all(np.isfinite(value)):
-            raise ValueError(
-                f"PidController: input '{port.get_name()}' = {value} at t = "
-                f"{context.get_time():.6g} s is not finite; refusing to compute a torque"
-            )
-        return value
-
     def _update(self, context, discrete_state):
-        x = self._read_finite(self._estimated_state, context)
-        x_ref = self._read_finite(self._desired_state, context)
+        x = self._estimated_state.Eval(context)
+        x_ref = self._desired_state.Eval(context)
+        fault = np.array(context.get_discrete_state(self._fault_index).get_value())
+        fault[FAULT_INDEX["samples"]] += 1.0
+        fault[FAULT_INDEX["measurement_fault"]] = float(not np.all(np.isfinite(x)))
+        fault[FAULT_INDEX["reference_fault"]] = float(not np.all(np.isfinite(x_ref)))
+        fault[FAULT_INDEX["reference_clipped"]] = 0.0
+        if fault[FAULT_INDEX["measurement_fault"]] or fault[FAULT_INDEX["reference_fault"]]:
+            # Hold the torque of the last good sample (within the limit by construction)
+            # and the integrator: a NaN must reach neither the torque nor the memory.
+            fault[FAULT_INDEX["held_samples"]] += 1.0
+            discrete_state.set_value(self._fault_index, fault)
+            return
+        clipped = np.clip(x_ref, -self._reference_limit, self._reference_limit)
+        if np.any(clipped != x_ref):
+            fault[FAULT_INDEX["reference_clipped"]] = 1.0
+            x_ref = clipped
+        discrete_state.set_value(self._fault_index, fault)
         integral = context.get_discrete_state(self._integral_index).get_value()
         error = x_ref[:NUM_JOINTS] - x[:NUM_JOINTS]
         error_rate = x_ref[NUM_JOINTS:] - x[NUM_JOINTS:]

@@ -1,0 +1,318 @@
+"""Bad input, everywhere: each must fail when it is built or loaded, with a message
+naming the field, the value given and what is allowed.
+
+Each case is (thunk, exception type, substrings the message must contain):
+the field name, the value as written, and the allowed range or choices.
+"""
+
+import math
+
+import pytest
+from pydrake.systems.framework import DiagramBuilder
+
+from drake_arm.controllers import ocp
+from drake_arm.controllers.nmpc import NmpcController
+from drake_arm.controllers.ocp import NmpcConfig, load_nmpc_config
+from drake_arm.controllers.pid import PidConfig, pid_preset
+from drake_arm.faults import MeasurementNoise, SensorDropout, TorquePulse
+from drake_arm.params import ArmParams
+from drake_arm.plant import AddMultibodyArm
+from drake_arm.references import ReferenceSource, Sinusoid
+
+NAN, INF = math.nan, math.inf
+POSITIVE = "finite number > 0"
+
+
+def pid(**changes):
+    return lambda: PidConfig(**(dict(kp=1.0, ki=1.0, kd=1.0, dt=0.01) | changes))
+
+
+def nmpc(**changes):
+    return lambda: NmpcConfig(**changes)
+
+
+def nmpc_yaml(data):
+    return lambda: load_nmpc_config(data=data)
+
+
+def bypassed_backend():
+    config = NmpcConfig()
+    object.__setattr__(config, "backend", "acados")  # past __post_init__
+    return ocp.make_backend(config)
+
+
+CASES = {
+    # --- ArmParams: every field finite and > 0 -------------------------------------------
+    "arm M1 zero": (lambda: ArmParams(M1=0.0), ValueError, ["ArmParams.M1", "0.0", POSITIVE]),
+    "arm M2 negative": (lambda: ArmParams(M2=-1.5), ValueError, ["ArmParams.M2", "-1.5", POSITIVE]),
+    "arm L1 nan": (lambda: ArmParams(L1=NAN), ValueError, ["ArmParams.L1", "nan", POSITIVE]),
+    "arm L2 inf": (lambda: ArmParams(L2=INF), ValueError, ["ArmParams.L2", "inf", POSITIVE]),
+    "arm g string": (lambda: ArmParams(g="9.81"), ValueError, ["ArmParams.g", "'9.81'", POSITIVE]),
+    # --- PidConfig ----------------------------------------------------------------------
+    "pid kp negative": (pid(kp=-1.0), ValueError, ["PidConfig.kp", "-1.0", "finite and >= 0"]),
+    "pid ki nan entry": (
+        pid(ki=(1.0, NAN)),
+        ValueError,
+        ["PidConfig.ki", "(1.0, nan)", "joint 2", ">= 0"],
+    ),
+    "pid kd three entries": (
+        pid(kd=(1.0, 2.0, 3.0)),
+        ValueError,
+        ["PidConfig.kd", "(1.0, 2.0, 3.0)", "3 entries", "2 numbers"],
+    ),
+    "pid dt zero": (pid(dt=0.0), ValueError, ["PidConfig.dt", "0.0", POSITIVE]),
+    "pid dt inf": (pid(dt=INF), ValueError, ["PidConfig.dt", "inf", POSITIVE]),
+    "pid torque limit zero": (
+        pid(torque_limit=0.0),
+        ValueError,
+        ["PidConfig.torque_limit", "0.0", "finite and > 0"],
+    ),
+    "pid anti-windup name": (
+        pid(anti_windup="back-calculation"),
+        ValueError,
+        ["PidConfig.anti_windup", "'back-calculation'", "'clamp'", "'none'"],
+    ),
+    "pid angle limit negative": (
+        pid(angle_limit=-1.0),
+        ValueError,
+        ["PidConfig.angle_limit", "-1.0", POSITIVE],
+    ),
+    "pid velocity limit nan": (
+        pid(velocity_limit=NAN),
+        ValueError,
+        ["PidConfig.velocity_limit", "nan", POSITIVE],
+    ),
+    "pid unknown preset": (
+        lambda: pid_preset("table3"),
+        ValueError,
+        ["PID preset", "'table3'", "'table1'"],
+    ),
+    # --- NmpcConfig ---------------------------------------------------------------------
+    "nmpc N zero": (nmpc(horizon=0), ValueError, ["NmpcConfig.horizon", "0", "integer >= 1"]),
+    "nmpc N negative": (
+        nmpc(horizon=-3),
+        ValueError,
+        ["NmpcConfig.horizon", "-3", "integer >= 1"],
+    ),
+    "nmpc N not an integer": (
+        nmpc(horizon=2.5),
+        ValueError,
+        ["NmpcConfig.horizon", "2.5", "integer >= 1"],
+    ),
+    "nmpc dt negative": (nmpc(dt=-0.1), ValueError, ["NmpcConfig.dt", "-0.1", POSITIVE]),
+    "nmpc dt inf": (nmpc(dt=INF), ValueError, ["NmpcConfig.dt", "inf", POSITIVE]),
+    "nmpc h zero": (
+        nmpc(prediction_step=0.0),
+        ValueError,
+        ["NmpcConfig.prediction_step", "0.0", POSITIVE],
+    ),
+    "nmpc Q wrong size": (
+        nmpc(Q=(1.0, 1.0, 1.0)),
+        ValueError,
+        ["NmpcConfig.Q", "(1.0, 1.0, 1.0)", "3 entries", "4 diagonal entries"],
+    ),
+    "nmpc Q not PSD": (
+        nmpc(Q=(1.0, 1.0, -1.0, 1.0)),
+        ValueError,
+        ["NmpcConfig.Q", "(1.0, 1.0, -1.0, 1.0)", "not positive semi-definite", ">= 0"],
+    ),
+    "nmpc Q not numbers": (
+        nmpc(Q="diag"),
+        ValueError,
+        ["NmpcConfig.Q", "'diag'", "4 diagonal entries"],
+    ),
+    "nmpc R not PD": (
+        nmpc(R=(1e-3, 0.0)),
+        ValueError,
+        ["NmpcConfig.R", "(0.001, 0.0)", "not positive definite", "> 0"],
+    ),
+    "nmpc R wrong size": (
+        nmpc(R=(1.0, 1.0, 1.0)),
+        ValueError,
+        ["NmpcConfig.R", "(1.0, 1.0, 1.0)", "3 entries", "2 diagonal entries"],
+    ),
+    "nmpc Q_N has no stabilising DARE solution": (
+        lambda: NmpcController(NmpcConfig(Q=(0.0, 0.0, 0.0, 0.0))),
+        ValueError,
+        ["NmpcConfig.terminal_cost", "'lqr'", "(0.0, 0.0, 0.0, 0.0)", "'stage'"],
+    ),
+    # Symmetric bounds ±limit: min < max is limit > 0.
+    "nmpc angle bound empty": (
+        nmpc(angle_limit=0.0),
+        ValueError,
+        ["NmpcConfig.angle_limit", "0.0", POSITIVE],
+    ),
+    "nmpc velocity bound negative": (
+        nmpc(velocity_limit=-10.0),
+        ValueError,
+        ["NmpcConfig.velocity_limit", "-10.0", POSITIVE],
+    ),
+    "nmpc torque bound inf": (
+        nmpc(torque_limit=INF),
+        ValueError,
+        ["NmpcConfig.torque_limit", "inf", POSITIVE],
+    ),
+    "nmpc terminal cost name": (
+        nmpc(terminal_cost="riccati"),
+        ValueError,
+        ["NmpcConfig.terminal_cost", "'riccati'", "'lqr'", "'stage'"],
+    ),
+    "nmpc torque reference name": (
+        nmpc(torque_reference="gravity"),
+        ValueError,
+        ["NmpcConfig.torque_reference", "'gravity'", "'feedforward'", "'zero'"],
+    ),
+    "nmpc coriolis name": (
+        nmpc(coriolis="christoffel"),
+        ValueError,
+        ["NmpcConfig.coriolis", "'christoffel'", "'lagrange'", "'paper'"],
+    ),
+    "nmpc backend name": (
+        nmpc(backend="acados"),
+        ValueError,
+        ["NmpcConfig.backend", "'acados'", "'casadi'", "'drake'"],
+    ),
+    "backend name past the config": (
+        bypassed_backend,
+        ValueError,
+        ["backend", "'acados'", "'casadi'"],
+    ),
+    "nmpc max_iter zero": (
+        nmpc(max_iter=0),
+        ValueError,
+        ["NmpcConfig.max_iter", "0", "integer >= 1"],
+    ),
+    "nmpc tolerance zero": (
+        nmpc(tolerance=0.0),
+        ValueError,
+        ["NmpcConfig.tolerance", "0.0", POSITIVE],
+    ),
+    "nmpc warm_start not bool": (
+        nmpc(warm_start="yes"),
+        ValueError,
+        ["NmpcConfig.warm_start", "'yes'", "True or False"],
+    ),
+    "nmpc time cap negative": (
+        nmpc(max_solve_time=-1.0),
+        ValueError,
+        ["NmpcConfig.max_solve_time", "-1.0", "> 0", "None"],
+    ),
+    "nmpc time cap nan": (
+        nmpc(max_solve_time=NAN),
+        ValueError,
+        ["NmpcConfig.max_solve_time", "nan", "> 0"],
+    ),
+    "nmpc unknown preset": (
+        lambda: ocp.nmpc_preset("table3"),
+        ValueError,
+        ["NMPC preset", "'table3'", "'table1'"],
+    ),
+    # --- NmpcConfig from YAML -----------------------------------------------------------
+    "yaml unknown key": (
+        nmpc_yaml("horizon: 5\nhorizn: 3\n"),
+        ValueError,
+        ["['horizn']", "unknown", "allowed fields", "'horizon'"],
+    ),
+    "yaml int field given a word": (
+        nmpc_yaml("horizon: five\n"),
+        ValueError,
+        ["NmpcConfig.horizon", "'five'", "expected int"],
+    ),
+    "yaml int field given a float": (
+        nmpc_yaml("horizon: 2.5\n"),
+        ValueError,
+        ["NmpcConfig.horizon", "2.5", "expected int"],
+    ),
+    "yaml list field given a scalar": (
+        nmpc_yaml("Q: 3\n"),
+        ValueError,
+        ["NmpcConfig.Q", "3", "expected list[float]"],
+    ),
+    "yaml bool field given an int": (
+        nmpc_yaml("warm_start: 3\n"),
+        ValueError,
+        ["NmpcConfig.warm_start", "3", "expected bool"],
+    ),
+    "yaml value out of range": (
+        nmpc_yaml("dt: -1\n"),
+        ValueError,
+        ["NmpcConfig.dt", "-1.0", POSITIVE],
+    ),
+    "yaml not a mapping": (
+        nmpc_yaml("[1, 2]\n"),
+        ValueError,
+        ["NmpcConfig", "[1, 2]", "mapping"],
+    ),
+    "yaml does not parse": (nmpc_yaml("Q: [1,\n"), ValueError, ["NmpcConfig", "not valid YAML"]),
+    "yaml missing child": (
+        lambda: load_nmpc_config(data="horizon: 3\n", child_name="nmpc"),
+        ValueError,
+        ["NmpcConfig", "'nmpc'", "no top-level key"],
+    ),
+    "yaml missing file": (
+        lambda: load_nmpc_config(filename="/nonexistent/nmpc.yaml"),
+        FileNotFoundError,
+        ["NmpcConfig", "'/nonexistent/nmpc.yaml'", "does not exist"],
+    ),
+    # --- references and fault systems ---------------------------------------------------
+    "sinusoid amplitude nan": (
+        lambda: Sinusoid(amplitude=(0.4, NAN)),
+        ValueError,
+        ["Sinusoid.amplitude", "(0.4, nan)", "finite"],
+    ),
+    "reference beyond the angle bounds": (
+        lambda: Sinusoid(offset=(3.0, 0.0)).check_within(math.pi),
+        ValueError,
+        ["angle bounds", "3.4", "3.142"],
+    ),
+    "preview horizon negative": (
+        lambda: ReferenceSource(Sinusoid(), horizon_steps=-1),
+        ValueError,
+        ["horizon_steps", "-1", "integer >= 0"],
+    ),
+    "torque pulse duration zero": (
+        lambda: TorquePulse(start=1.0, duration=0.0, torque=1.0),
+        ValueError,
+        ["TorquePulse.duration", "0.0", "> 0"],
+    ),
+    "noise std negative": (
+        lambda: MeasurementNoise((0.1, -0.1, 0, 0), seed=1, period=0.01),
+        ValueError,
+        ["MeasurementNoise.std", "(0.1, -0.1, 0, 0)", ">= 0"],
+    ),
+    "noise seed not an integer": (
+        lambda: MeasurementNoise(0.1, seed=1.5, period=0.01),
+        ValueError,
+        ["MeasurementNoise.seed", "1.5", "integer >= 0"],
+    ),
+    "dropout start negative": (
+        lambda: SensorDropout([(-1.0, 0.1)]),
+        ValueError,
+        ["SensorDropout.intervals[0].start", "-1.0", ">= 0"],
+    ),
+    "multibody time step negative": (
+        lambda: AddMultibodyArm(DiagramBuilder(), time_step=-0.001),
+        ValueError,
+        ["time_step", "-0.001", ">= 0"],
+    ),
+    "controller params wrong type": (
+        lambda: NmpcController(NmpcConfig(), params={"M1": 1.0}),
+        TypeError,
+        ["params", "ArmParams", "dict"],
+    ),
+}
+
+
+def test_there_are_at_least_25_distinct_bad_inputs():
+    assert len(CASES) >= 25
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_bad_input_message_names_field_value_and_allowed_range(name):
+    thunk, error_type, expected = CASES[name]
+    with pytest.raises(error_type) as info:
+        thunk()
+    message = str(info.value)
+    missing = [text for text in expected if text not in message]
+    assert not missing, f"{name}: {missing} not in {message!r}"
+    assert "\n" not in message.strip(), f"{name}: not one line: {message!r}"
