@@ -276,6 +276,13 @@ def _main(argv) -> int:
         stopped = [r for r in records if not r["completed"]]
         for record in stopped:
             print(f"{record['name']} stopped early: {record['stopped_reason']}")
+        for record in records:
+            left = record.get("faults", {}).get("left_bounds_time")
+            if record["completed"] and left is not None:
+                print(
+                    f"{record['name']} left the controller's bounds at t = {left:.4g} s "
+                    f"({record['faults']['left_bounds']})"
+                )
         print(f"wrote {len(files)} files into {args.out}")
     return 0
 

@@ -41,9 +41,10 @@ from pydrake.systems.framework import (
     LeafSystem,
     OutputPort,
 )
-from pydrake.systems.primitives import LogVectorOutput, VectorLogSink
+from pydrake.systems.primitives import LogVectorOutput, Multiplexer, VectorLogSink
 from pydrake.systems.rendering import MultibodyPositionToGeometryPose
 
+from drake_arm.faults import MeasurementNoise, SensorDropout, TorqueDisturbance
 from drake_arm.plant import URDF_PATH, AddMultibodyArm, TwoLinkArm
 from drake_arm.references import JointReference, ReferenceSource
 from drake_arm.scenario import NmpcSpec, PidSpec, Scenario
@@ -65,8 +66,13 @@ class ClosedLoop:
     state_logger: VectorLogSink  # x at every sample
     reference_logger: VectorLogSink  # x_ref = [q_ref; v_ref] at every sample
     torque_logger: VectorLogSink  # the controller's output (see the module docstring)
-    statistics_logger: VectorLogSink  # NMPC solver_statistics or PID saturated
+    statistics_logger: VectorLogSink  # NMPC solver_statistics, or PID saturated + fault
     statistics_names: tuple[str, ...]  # the columns of statistics_logger
+    # Fault systems of scenario.faults, None where that fault is off.
+    torque_disturbance: TorqueDisturbance | None = None  # controller → plant torque
+    measurement_noise: MeasurementNoise | None = None  # plant state → controller
+    sensor_dropout: SensorDropout | None = None  # after the noise, → controller
+    measured_state_port: OutputPort | None = None  # what the controller reads
 
     @property
     def controller_kind(self) -> str:
@@ -84,7 +90,7 @@ class ClosedLoop:
 
 
 def _add_plant(builder: DiagramBuilder, scenario: Scenario):
-    params = scenario.arm.to_params()
+    params = scenario.plant_params  # the controller's model may differ (model mismatch)
     if scenario.plant == "multibody":
         arm = AddMultibodyArm(builder, params=params)
         arm.plant.set_name("arm")
@@ -137,8 +143,15 @@ def _add_controller(builder: DiagramBuilder, scenario: Scenario, reference: Join
         builder.Connect(
             source.get_output_port_desired_state(), controller.GetInputPort("desired_state")
         )
-        statistics_port = controller.GetOutputPort("saturated")
-        names = PID_STAT_NAMES
+        from drake_arm.controllers.pid import FAULT_NAMES
+
+        # One statistics vector: [saturated (2), fault (FAULT_NAMES)].
+        mux = builder.AddSystem(Multiplexer([len(PID_STAT_NAMES), len(FAULT_NAMES)]))
+        mux.set_name("pid_statistics")
+        builder.Connect(controller.GetOutputPort("saturated"), mux.get_input_port(0))
+        builder.Connect(controller.GetOutputPort("fault"), mux.get_input_port(1))
+        statistics_port = mux.get_output_port(0)
+        names = (*PID_STAT_NAMES, *FAULT_NAMES)
     else:  # Scenario.__post_init__ rules this out
         raise TypeError(f"unknown controller spec {type(spec).__name__}")
     controller.set_name(f"{spec.kind}_controller")
@@ -170,8 +183,9 @@ def BuildClosedLoop(
         reference.check_within(scenario.angle_limit, scenario.duration)
     plant, scene_graph, state_port, torque_port = _add_plant(builder, scenario)
     controller, source, statistics_port, names = _add_controller(builder, scenario, reference)
-    builder.Connect(state_port, controller.GetInputPort("estimated_state"))
-    builder.Connect(controller.GetOutputPort("control"), torque_port)
+    faults = _add_faults(builder, scenario, state_port, controller.GetOutputPort("control"))
+    builder.Connect(faults["measured_state_port"], controller.GetInputPort("estimated_state"))
+    builder.Connect(faults.pop("applied_torque_port"), torque_port)
 
     if meshcat is not None:
         if scene_graph is None:
@@ -198,7 +212,47 @@ def BuildClosedLoop(
         torque_logger=log(controller.GetOutputPort("control"), "torque_logger"),
         statistics_logger=log(statistics_port, "statistics_logger"),
         statistics_names=names,
+        **faults,
     )
+
+
+def _add_faults(builder: DiagramBuilder, scenario: Scenario, state_port, control_port) -> dict:
+    """The fault systems of ``scenario.faults`` on the loop's two wires.
+
+    Returns the ports to close the loop with (``measured_state_port`` for the
+    controller, ``applied_torque_port`` for the plant) and the systems added.
+    With no faults both ports are the originals and nothing is added.
+    """
+    spec = scenario.faults
+    added = dict(torque_disturbance=None, measurement_noise=None, sensor_dropout=None)
+    measured = state_port
+    if any(spec.noise_std):
+        period = scenario.dt if spec.noise_period is None else spec.noise_period
+        noise = builder.AddSystem(
+            MeasurementNoise(tuple(spec.noise_std), seed=scenario.seed, period=period)
+        )
+        noise.set_name("measurement_noise")
+        builder.Connect(measured, noise.get_input_port_state())
+        measured = noise.get_output_port_estimated_state()
+        added["measurement_noise"] = noise
+    if spec.sensor_dropouts:
+        dropout = builder.AddSystem(
+            SensorDropout([tuple(interval) for interval in spec.sensor_dropouts])
+        )
+        dropout.set_name("sensor_dropout")
+        builder.Connect(measured, dropout.get_input_port_state())
+        measured = dropout.get_output_port_estimated_state()
+        added["sensor_dropout"] = dropout
+    applied = control_port
+    if spec.torque_pulses:
+        disturbance = builder.AddSystem(
+            TorqueDisturbance([pulse.to_pulse() for pulse in spec.torque_pulses])
+        )
+        disturbance.set_name("torque_disturbance")
+        builder.Connect(control_port, disturbance.get_input_port_control())
+        applied = disturbance.get_output_port_torque()
+        added["torque_disturbance"] = disturbance
+    return dict(measured_state_port=measured, applied_torque_port=applied, **added)
 
 
 @dataclasses.dataclass(eq=False)
@@ -221,6 +275,10 @@ class RunResult:
     final_time: float  # s, the simulated time reached
     stopped_reason: str | None  # None when the run reached its duration
     diagram: Diagram | None = None
+    # s, the first time the state was outside the controller's bounds (|θ_i| <= angle_limit,
+    # |θ̇_i| <= velocity_limit), to the integrator's step; None if it never was.
+    left_bounds_time: float | None = None
+    left_bounds: str | None = None  # which bound, e.g. "|θ1| = 3.2 rad > 3.142 rad"
 
     @property
     def name(self) -> str:
@@ -290,25 +348,52 @@ def _aligned(closed_loop: ClosedLoop, context) -> dict[str, np.ndarray]:
     )
 
 
+def _bounds_exit(x, angle_limit: float, velocity_limit: float) -> str | None:
+    """Which bound x violates first (by name), or None inside the bounds."""
+    names = ("θ1", "θ2", "θ̇1", "θ̇2")
+    limits = (angle_limit, angle_limit, velocity_limit, velocity_limit)
+    units = ("rad", "rad", "rad/s", "rad/s")
+    for name, value, limit, unit in zip(names, x, limits, units, strict=True):
+        if abs(value) > limit:
+            return f"|{name}| = {abs(value):.4g} {unit} > {limit:.4g} {unit}"
+    return None
+
+
 def _make_monitor(closed_loop: ClosedLoop, diagram, outcome: dict, progress, duration):
-    abort_angle = closed_loop.scenario.abort_angle
+    scenario = closed_loop.scenario
+    abort_angle = scenario.abort_angle
+    angle_limit, velocity_limit = scenario.angle_limit, scenario.velocity_limit
     plant = closed_loop.plant
     port = closed_loop.state_output_port
     next_report = [0.0]
+    t_now = [0.0]
+
+    def stop(reason: str):
+        if outcome["left_bounds"] is not None and outcome["left_bounds_time"] < t_now[0]:
+            reason += (
+                f"; the state left its bounds first at t = {outcome['left_bounds_time']:.4g} s "
+                f"({outcome['left_bounds']})"
+            )
+        outcome["reason"] = reason
+        return EventStatus.ReachedTermination(diagram, reason)
 
     def monitor(root_context):
-        t = root_context.get_time()
+        t = t_now[0] = root_context.get_time()
         x = port.Eval(plant.GetMyContextFromRoot(root_context))
         if not np.all(np.isfinite(x)):
-            outcome["reason"] = f"the state is not finite at t = {t:.4g} s: {x}"
-            return EventStatus.ReachedTermination(diagram, outcome["reason"])
+            return stop(f"the state is not finite at t = {t:.4g} s: {x}")
+        if outcome["left_bounds"] is None:
+            # The first integration step that ends outside the controller's bounds
+            # (steps are at most SimulatorSpec.max_step_size long).
+            exit = _bounds_exit(x, angle_limit, velocity_limit)
+            if exit is not None:
+                outcome["left_bounds"], outcome["left_bounds_time"] = exit, t
         worst = float(np.max(np.abs(x[:2])))
         if worst > abort_angle:
-            outcome["reason"] = (
+            return stop(
                 f"|θ| = {worst:.4g} rad exceeds the abort angle {abort_angle:.4g} rad "
                 f"at t = {t:.4g} s"
             )
-            return EventStatus.ReachedTermination(diagram, outcome["reason"])
         if progress is not None and t >= next_report[0]:
             progress(t, duration)
             next_report[0] = t + 0.01 * duration
@@ -350,7 +435,7 @@ def SimulateClosedLoop(
     )
     context = simulator.get_mutable_context()
     closed_loop.SetInitialState(context, scenario.x0)
-    outcome: dict = {"reason": None}
+    outcome: dict = {"reason": None, "left_bounds": None, "left_bounds_time": None}
     simulator.set_monitor(_make_monitor(closed_loop, diagram, outcome, progress, scenario.duration))
     if meshcat is not None:
         meshcat.StartRecording()
@@ -377,6 +462,8 @@ def SimulateClosedLoop(
         final_time=float(context.get_time()),
         stopped_reason=outcome["reason"],
         diagram=diagram,
+        left_bounds_time=outcome["left_bounds_time"],
+        left_bounds=outcome["left_bounds"],
         **logs,
     )
 

@@ -9,7 +9,9 @@ Torque: the largest |τ_i| applied, and the samples where |τ_i| exceeds the
 limit by more than :data:`TORQUE_TOLERANCE` (count of (sample, joint) pairs
 and the largest excess). Solve time (NMPC only): mean, median, 99th
 percentile, max over all solves, s. Solver failures: the solves whose
-``success`` statistic is 0.
+``success`` statistic is 0. Faults (:func:`fault_summary`): what the
+controllers detected and handled (counts of samples), and when the state
+first left the controller's bounds.
 """
 
 from __future__ import annotations
@@ -97,6 +99,7 @@ def compute_metrics(
     solve_time: np.ndarray | None = None,
     success: np.ndarray | None = None,
     stopped_reason: str | None = None,
+    faults: dict | None = None,
 ) -> dict:
     """One run's entry of ``metrics.json`` (see docs/outputs.md) from its sampled logs."""
     record = {
@@ -117,7 +120,45 @@ def compute_metrics(
         0 if success is None else int(np.count_nonzero(np.asarray(success) < 0.5))
     )
     record["wall_time"] = float(wall_time)
+    record["faults"] = {} if faults is None else dict(faults)
     return record
+
+
+# Per-sample fault flags of the controllers' statistics, summed over a run.
+_FLAG_COUNTS = {
+    "fallback": "fallback_samples",  # NMPC: torque from the fallback plan or held
+    "measurement_fault": "measurement_faults",  # a non-finite measurement (both)
+    "reference_fault": "reference_faults",  # a non-finite reference (both)
+    "reference_clipped": "reference_clipped",  # reference beyond the bounds, clipped (both)
+    "time_overrun": "time_overruns",  # NMPC: a solve reached max_solve_time
+    "infeasible": "infeasible",  # NMPC: the solver reported the OCP infeasible
+}
+
+
+def fault_summary(stats: np.ndarray, stat_names: Sequence[str], **extra) -> dict:
+    """Counts of the fault flags in a run's statistics, and their worst values.
+
+    ``stats`` (K, len(stat_names)) are a run's per-sample statistics (NMPC
+    ``solver_statistics`` or the PID's ``saturated`` + ``fault``); entries a
+    controller does not report are left out. ``extra`` is added as is.
+    """
+    stats = np.asarray(stats, dtype=float).reshape(-1, len(stat_names))
+    column = {name: stats[:, i] for i, name in enumerate(stat_names)}
+    summary = {key: int(np.sum(column[name] > 0.5)) for name, key in _FLAG_COUNTS.items()
+               if name in column}  # fmt: skip
+    if "consecutive_failures" in column:
+        summary["max_consecutive_failures"] = int(column["consecutive_failures"].max(initial=0))
+    if "torque_reference_excess" in column:
+        excess = column["torque_reference_excess"]
+        summary["torque_reference_excess_max"] = float(excess.max(initial=0.0))
+        summary["unfollowable_reference_samples"] = int(np.sum(excess > 0.0))
+    if "held_samples" in column:
+        summary["held_samples"] = int(column["held_samples"].max(initial=0))
+    saturated = [name for name in ("saturated_1", "saturated_2") if name in column]
+    if saturated:
+        summary["saturated_fraction"] = [float(np.mean(column[name])) for name in saturated]
+    summary.update(extra)
+    return summary
 
 
 def metrics_from_run(result) -> dict:
@@ -138,6 +179,12 @@ def metrics_from_run(result) -> dict:
         solve_time=result.stat("solve_time") if is_nmpc else None,
         success=result.stat("success") if is_nmpc else None,
         stopped_reason=result.stopped_reason,
+        faults=fault_summary(
+            result.stats,
+            result.stat_names,
+            left_bounds_time=getattr(result, "left_bounds_time", None),
+            left_bounds=getattr(result, "left_bounds", None),
+        ),
     )
 
 

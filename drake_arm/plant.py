@@ -128,6 +128,35 @@ def _urdf_params(plant: MultibodyPlant, model) -> ArmParams:
     )
 
 
+def _urdf_with_params(params: ArmParams) -> str:
+    """The URDF of ``models/`` with the masses and link lengths of ``params``.
+
+    The arm is two massless rods with point masses at their ends, so a change of
+    M_i is the ``<mass>`` of link i, and a change of L_i moves link i's point mass
+    (its ``<inertial>`` origin), the elbow joint (for L1), the rod's visual (a
+    cylinder from 0 to L_i along z) and the ball drawn at the mass.
+    """
+    import xml.etree.ElementTree as ElementTree
+
+    robot = ElementTree.parse(URDF_PATH).getroot()
+    for name, mass, length in (("link1", params.M1, params.L1), ("link2", params.M2, params.L2)):
+        (link,) = [element for element in robot.findall("link") if element.get("name") == name]
+        inertial = link.find("inertial")
+        inertial.find("mass").set("value", repr(float(mass)))
+        inertial.find("origin").set("xyz", f"0 0 {float(length)!r}")
+        for visual in link.findall("visual"):
+            origin, geometry = visual.find("origin"), visual.find("geometry")
+            cylinder, sphere = geometry.find("cylinder"), geometry.find("sphere")
+            if cylinder is not None and origin.get("rpy") == "0 0 0":  # the rod, along z
+                cylinder.set("length", repr(float(length)))
+                origin.set("xyz", f"0 0 {float(length) / 2!r}")
+            elif sphere is not None:  # the point mass
+                origin.set("xyz", f"0 0 {float(length)!r}")
+    (elbow,) = [element for element in robot.findall("joint") if element.get("name") == "elbow"]
+    elbow.find("origin").set("xyz", f"0 0 {float(params.L1)!r}")
+    return ElementTree.tostring(robot, encoding="unicode")
+
+
 def AddMultibodyArm(
     builder: DiagramBuilder,
     *,
@@ -139,16 +168,21 @@ def AddMultibodyArm(
 
     The plant is continuous (``time_step = 0``) by default, so its state
     derivatives are those of eqs. (5)-(15) with the ``"lagrange"`` Coriolis
-    term. ``params`` must match the URDF (masses and lengths are geometry of
-    the model file); the gravity ``params.g`` is applied to the plant. Call
-    this once per builder unless you give each arm its own ``model_name``;
-    the plant is finalized here.
+    term. The URDF file holds the paper's Table 1 arm; other masses or link
+    lengths in ``params`` are written into a copy of it before parsing (e.g.
+    a plant 50 % heavier than the controller's model), and the gravity
+    ``params.g`` is applied to the plant. Call this once per builder unless
+    you give each arm its own ``model_name``; the plant is finalized here.
     """
     if not math.isfinite(time_step) or time_step < 0:
         raise ValueError(f"time_step = {time_step!r} is not allowed: it must be finite and >= 0")
     plant, scene_graph = AddMultibodyPlant(MultibodyPlantConfig(time_step=time_step), builder)
     parser = Parser(plant, model_name)
-    (model,) = parser.AddModels(str(URDF_PATH))
+    table1 = ArmParams(g=params.g)
+    if params == table1:
+        (model,) = parser.AddModels(str(URDF_PATH))
+    else:
+        (model,) = parser.AddModelsFromString(_urdf_with_params(params), "urdf")
     plant.mutable_gravity_field().set_gravity_vector([0.0, 0.0, -params.g])
     plant.Finalize()
     found = _urdf_params(plant, model)
@@ -157,11 +191,8 @@ def AddMultibodyArm(
         for f in dataclasses.fields(ArmParams)
         if f.name != "g" and not math.isclose(getattr(found, f.name), getattr(params, f.name))
     ]
-    if mismatch:
-        raise ValueError(
-            "params do not match the URDF arm in models/ (" + "; ".join(mismatch) + "); "
-            "use the Lagrangian TwoLinkArm for other masses or lengths"
-        )
+    if mismatch:  # the rewritten URDF must read back as params
+        raise RuntimeError("the URDF arm does not have the given params: " + "; ".join(mismatch))
     return MultibodyArm(
         plant=plant,
         scene_graph=scene_graph,

@@ -70,6 +70,15 @@ def _check_finite(owner: str, name: str, value, *, minimum=-math.inf, strict=Fal
         raise ValueError(f"{owner}.{name} = {value!r} is not allowed: it must be a number {bound}")
 
 
+def _check_positive(owner: str, name: str, value, *, allow_inf=False) -> None:
+    """A number > 0 (and finite unless ``allow_inf``)."""
+    ok = isinstance(value, int | float) and not isinstance(value, bool) and value > 0
+    ok = ok and (allow_inf or math.isfinite(value))
+    if not ok:
+        bound = "> 0 (inf allowed)" if allow_inf else "> 0 and finite"
+        raise ValueError(f"{owner}.{name} = {value!r} is not allowed: it must be a number {bound}")
+
+
 def _check_vector(owner: str, name: str, value, size: int, *, minimum=-math.inf, strict=False):
     """Check a list of ``size`` finite numbers (each >= or > ``minimum``)."""
     if not isinstance(value, list | tuple) or len(value) != size:
@@ -124,6 +133,8 @@ class NmpcSpec:
     max_iter: int = 100  # solver iteration limit per sample
     tolerance: float = 1e-8  # solver convergence tolerance (IPOPT's tol)
     warm_start: bool = True  # start each solve from the shifted previous solution
+    # s, cap on one solve's wall time (a failure: fallback torque, flagged); None: no cap.
+    max_solve_time: float | None = None
 
     def __post_init__(self):
         owner = "NmpcSpec"
@@ -151,6 +162,8 @@ class NmpcSpec:
         _check_finite(owner, "tolerance", self.tolerance, minimum=0.0, strict=True)
         if not isinstance(self.warm_start, bool):
             raise ValueError(f"{owner}.warm_start = {self.warm_start!r}: give true or false")
+        if self.max_solve_time is not None:
+            _check_positive(owner, "max_solve_time", self.max_solve_time, allow_inf=True)
 
     @property
     def kind(self) -> str:
@@ -192,6 +205,8 @@ class PidSpec:
     dt: float = 0.01  # s, sampling period
     torque_limit: float = 20.0  # N·m, the output saturation |τ_i| (both joints)
     anti_windup: str = "none"  # "none" (saturation after the PID, the paper's) or "clamp"
+    angle_limit: float = math.pi  # rad, |θ_ref| beyond it is clipped (and flagged)
+    velocity_limit: float = 10.0  # rad/s, |θ̇_ref| beyond it is clipped (and flagged)
 
     def __post_init__(self):
         owner = "PidSpec"
@@ -200,6 +215,8 @@ class PidSpec:
         _check_finite(owner, "dt", self.dt, minimum=0.0, strict=True)
         _check_finite(owner, "torque_limit", self.torque_limit, minimum=0.0, strict=True)
         _check_choice(owner, "anti_windup", self.anti_windup, ("none", "clamp"))
+        for name in ("angle_limit", "velocity_limit"):
+            _check_finite(owner, name, getattr(self, name), minimum=0.0, strict=True)
 
     @property
     def kind(self) -> str:
@@ -220,6 +237,8 @@ class PidSpec:
             dt=float(config.dt),
             torque_limit=_pair(config.torque_limit)[0],
             anti_windup=str(config.anti_windup),
+            angle_limit=float(config.angle_limit),
+            velocity_limit=float(config.velocity_limit),
         )
 
     def to_config(self):
@@ -233,6 +252,8 @@ class PidSpec:
             dt=self.dt,
             torque_limit=self.torque_limit,
             anti_windup=self.anti_windup,
+            angle_limit=self.angle_limit,
+            velocity_limit=self.velocity_limit,
         )
 
 
@@ -293,6 +314,75 @@ class SimulatorSpec:
 
 
 @dataclasses.dataclass
+class TorquePulseSpec:
+    """A torque pulse added to the controller's torque on [start, start + duration)."""
+
+    start: float = 0.0  # s, >= 0
+    duration: float = 0.1  # s, > 0
+    torque: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0])  # N·m per joint
+
+    def __post_init__(self):
+        owner = "TorquePulseSpec"
+        _check_finite(owner, "start", self.start, minimum=0.0)
+        _check_finite(owner, "duration", self.duration, minimum=0.0, strict=True)
+        _check_vector(owner, "torque", self.torque, 2)
+
+    def to_pulse(self):
+        from drake_arm.faults import TorquePulse
+
+        return TorquePulse(start=self.start, duration=self.duration, torque=tuple(self.torque))
+
+
+@dataclasses.dataclass
+class FaultSpec:
+    """Faults injected into the closed loop (see drake_arm/faults.py); none by default.
+
+    - ``plant_arm``: model mismatch. The simulated arm has these parameters,
+      the controller's model keeps the scenario's ``arm`` (e.g. ``{M2: 1.5}``:
+      a payload making the end mass 50 % heavier, the paper's future work iv).
+    - ``torque_pulses``: torques added between the controller and the plant.
+    - ``noise_std``: Gaussian noise on the measured state [θ1, θ2, θ̇1, θ̇2]
+      (rad, rad/s), seeded with the scenario's ``seed``, a fresh draw every
+      ``noise_period`` s (None: the controller's dt). All zero: no noise.
+    - ``sensor_dropouts``: [start, duration] intervals (s) in which the
+      measurement is NaN (a sensor that stops answering).
+    """
+
+    plant_arm: ArmSpec | None = None  # None: the plant is the controller's model
+    torque_pulses: list[TorquePulseSpec] = dataclasses.field(default_factory=list)
+    noise_std: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
+    noise_period: float | None = None  # s; None: the controller's dt
+    sensor_dropouts: list[list[float]] = dataclasses.field(default_factory=list)  # [start, s]
+
+    def __post_init__(self):
+        owner = "FaultSpec"
+        if self.plant_arm is not None and not isinstance(self.plant_arm, ArmSpec):
+            raise ValueError(f"{owner}.plant_arm = {self.plant_arm!r} is not allowed: an ArmSpec")
+        for i, pulse in enumerate(self.torque_pulses):
+            if not isinstance(pulse, TorquePulseSpec):
+                raise ValueError(
+                    f"{owner}.torque_pulses[{i}] = {pulse!r} is not allowed: "
+                    "a mapping {start, duration, torque}"
+                )
+        _check_vector(owner, "noise_std", self.noise_std, 4, minimum=0.0)
+        if self.noise_period is not None:
+            _check_positive(owner, "noise_period", self.noise_period)
+        for i, interval in enumerate(self.sensor_dropouts):
+            _check_vector(owner, f"sensor_dropouts[{i}]", interval, 2, minimum=0.0)
+            _check_positive(owner, f"sensor_dropouts[{i}][1]", interval[1])
+
+    @property
+    def active(self) -> bool:
+        """True if any fault is configured."""
+        return bool(
+            self.plant_arm is not None
+            or self.torque_pulses
+            or any(self.noise_std)
+            or self.sensor_dropouts
+        )
+
+
+@dataclasses.dataclass
 class Scenario:
     """One closed-loop run: arm, plant model, controller, reference, start, length."""
 
@@ -310,6 +400,7 @@ class Scenario:
     # The run stops early (and says why) if any |θ_i| exceeds this or the state is not finite.
     abort_angle: float = 2.0 * math.pi  # rad
     simulator: SimulatorSpec = dataclasses.field(default_factory=SimulatorSpec)
+    faults: FaultSpec = dataclasses.field(default_factory=FaultSpec)  # none by default
 
     def __post_init__(self):
         owner = "Scenario"
@@ -322,6 +413,17 @@ class Scenario:
             )
         if self.initial_state is not None:
             _check_vector(owner, "initial_state", self.initial_state, 4)
+            q_limit, v_limit = self.angle_limit, self.velocity_limit
+            if max(map(abs, self.initial_state[:2])) > q_limit or (
+                max(map(abs, self.initial_state[2:])) > v_limit
+            ):
+                raise ValueError(
+                    f"{owner}.initial_state = {self.initial_state!r} is not allowed: it must be "
+                    f"inside the controller's bounds |θ_i| <= {q_limit:.4g} rad, "
+                    f"|θ̇_i| <= {v_limit:.4g} rad/s"
+                )
+        if not isinstance(self.faults, FaultSpec):
+            raise ValueError(f"{owner}.faults = {self.faults!r} is not allowed: a FaultSpec")
         _check_finite(owner, "duration", self.duration, minimum=0.0, strict=True)
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise ValueError(f"{owner}.seed = {self.seed!r} is not allowed: an integer")
@@ -345,6 +447,17 @@ class Scenario:
     def angle_limit(self) -> float:
         """The joint-angle bound (rad) the reference must respect."""
         return getattr(self.controller, "angle_limit", math.pi)
+
+    @property
+    def velocity_limit(self) -> float:
+        """The joint-velocity bound (rad/s) of the controller."""
+        return getattr(self.controller, "velocity_limit", 10.0)
+
+    @property
+    def plant_params(self) -> ArmParams:
+        """The simulated arm's parameters: ``faults.plant_arm``, else ``arm``."""
+        plant_arm = self.faults.plant_arm
+        return (self.arm if plant_arm is None else plant_arm).to_params()
 
     @property
     def dt(self) -> float:
@@ -444,7 +557,11 @@ def _load(*, data=None, filename=None) -> Scenario:
 
     _check_yaml_node(yaml_load(data=data, filename=filename), Scenario, "")
     scenario = _revalidate(yaml_load_typed(schema=Scenario, data=data, filename=filename))
-    scenario.controller.to_config()  # the controller's own checks
+    config = scenario.controller.to_config()  # the controller's own checks
+    if scenario.controller.kind == "nmpc" and config.terminal_cost == "lqr":
+        from drake_arm.controllers.ocp import terminal_weight
+
+        terminal_weight(config, scenario.arm.to_params())  # Q_N exists (e.g. not for Q = 0)
     return scenario
 
 

@@ -23,7 +23,7 @@ def test_build_returns_handles_a_script_can_wire_to():
     loop = BuildClosedLoop(scenario=_pid_scenario(), builder=builder)
     assert loop.controller_kind == "pid"
     assert loop.scene_graph is not None  # the multibody plant's
-    assert loop.statistics_names == ("saturated_1", "saturated_2")
+    assert loop.statistics_names[:2] == ("saturated_1", "saturated_2")  # then FAULT_NAMES
     # The handles belong to this builder's systems: a script can wire more to them.
     names = {system.get_name() for system in builder.GetSystems()}
     for system in (loop.plant, loop.controller, loop.reference_source, loop.state_logger):
@@ -46,7 +46,7 @@ def test_logs_are_aligned_at_the_control_samples():
     np.testing.assert_allclose(result.u, expected, atol=1e-9)
     # The PID's `saturated` statistic flags exactly the clipped samples.
     raw = kp * e[:, :2] + kd * e[:, 2:]
-    np.testing.assert_array_equal(result.stats > 0.5, np.abs(raw) > 20.0)
+    np.testing.assert_array_equal(result.stats[:, :2] > 0.5, np.abs(raw) > 20.0)
     # The logged reference is the sinusoid itself.
     q_ref = np.array([0.4, 0.3]) * np.cos(np.outer(result.t, [0.8, 1.3]))  # the default
     np.testing.assert_allclose(result.x_ref[:, :2], q_ref, atol=1e-12)

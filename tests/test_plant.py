@@ -108,10 +108,31 @@ def test_multibody_arm_ports_and_param_checks():
         -arm.plant.CalcGravityGeneralizedForces(context),
         d.gravity_terms([np.pi / 2, 0.0], ArmParams(g=3.7)),
     )
-    with pytest.raises(ValueError, match=r"M2: URDF 1.0 vs params 1.5"):
-        AddMultibodyArm(DiagramBuilder(), params=ArmParams(M2=1.5))
     with pytest.raises(ValueError, match=r"time_step = -0.1"):
         AddMultibodyArm(DiagramBuilder(), time_step=-0.1)
+
+
+@pytest.mark.parametrize(
+    "params", [ArmParams(M2=1.5), ArmParams(M1=0.7, M2=1.3, L1=0.8, L2=1.25, g=9.0)]
+)
+def test_multibody_arm_with_other_masses_and_lengths_matches_the_equations(params, rng):
+    # The URDF rewritten with other params is an independent model of eqs. (5)-(15).
+    arm = AddMultibodyArm(DiagramBuilder(), params=params)
+    plant = arm.plant
+    context = plant.CreateDefaultContext()
+    for x in random_states(rng, 30, speed=10.0):
+        u = rng.uniform(-20, 20, size=2)
+        plant.SetPositionsAndVelocities(context, x)
+        plant.get_actuation_input_port().FixValue(context, u)
+        expected = d.forward_dynamics(x, u, params)
+        actual = plant.EvalTimeDerivatives(context).CopyToVector()
+        np.testing.assert_allclose(actual, expected, rtol=0, atol=1e-8)
+    # And it differs from Table 1's arm: the test can fail.
+    x, u = np.array([0.3, -0.4, 1.0, 2.0]), np.zeros(2)
+    plant.SetPositionsAndVelocities(context, x)
+    plant.get_actuation_input_port().FixValue(context, u)
+    default = d.forward_dynamics(x, u, ArmParams(g=params.g))
+    assert np.max(np.abs(plant.EvalTimeDerivatives(context).CopyToVector() - default)) > 0.1
 
 
 def test_scalar_conversion_linearises_like_casadi():

@@ -18,6 +18,7 @@ from drake_arm.faults import MeasurementNoise, SensorDropout, TorquePulse
 from drake_arm.params import ArmParams
 from drake_arm.plant import AddMultibodyArm
 from drake_arm.references import ReferenceSource, Sinusoid
+from drake_arm.scenario import ScenarioError, load_scenario, loads_scenario
 
 NAN, INF = math.nan, math.inf
 POSITIVE = "finite number > 0"
@@ -33,6 +34,10 @@ def nmpc(**changes):
 
 def nmpc_yaml(data):
     return lambda: load_nmpc_config(data=data)
+
+
+def scenario_yaml(data):
+    return lambda: loads_scenario(data)
 
 
 def bypassed_backend():
@@ -253,6 +258,72 @@ CASES = {
         lambda: load_nmpc_config(filename="/nonexistent/nmpc.yaml"),
         FileNotFoundError,
         ["NmpcConfig", "'/nonexistent/nmpc.yaml'", "does not exist"],
+    ),
+    # --- Scenario from YAML -------------------------------------------------------------
+    "scenario unknown key": (
+        scenario_yaml("colour: red\n"),
+        ScenarioError,
+        ["'colour'", "unknown key", "allowed keys", "controller"],
+    ),
+    "scenario unknown nested key": (
+        scenario_yaml("controller: {horizn: 3}\n"),
+        ScenarioError,
+        ["'controller.horizn'", "allowed keys", "horizon"],
+    ),
+    "scenario wrong type": (
+        scenario_yaml("duration: soon\n"),
+        ScenarioError,
+        ["duration", "'soon'", "a number"],
+    ),
+    "scenario list given a scalar": (
+        scenario_yaml("initial_state: 0.1\n"),
+        ScenarioError,
+        ["initial_state", "0.1", "a list"],
+    ),
+    "scenario missing file": (
+        lambda: load_scenario("/nonexistent/scenario.yaml"),
+        ScenarioError,
+        ["'/nonexistent/scenario.yaml'", "does not exist"],
+    ),
+    "scenario unknown plant": (
+        scenario_yaml("plant: rigid\n"),
+        ScenarioError,
+        ["Scenario.plant", "'rigid'", "multibody", "lagrange"],
+    ),
+    "scenario unknown controller tag": (
+        scenario_yaml("controller: !LqrSpec {}\n"),
+        ScenarioError,
+        ["!LqrSpec", "!NmpcSpec", "!PidSpec"],
+    ),
+    "scenario initial angle outside the bounds": (
+        scenario_yaml("initial_state: [3.5, 0, 0, 0]\n"),
+        ScenarioError,
+        ["Scenario.initial_state", "[3.5, 0.0, 0.0, 0.0]", "|θ_i| <= 3.142 rad"],
+    ),
+    "scenario initial speed outside the bounds": (
+        scenario_yaml("initial_state: [0, 0, -12, 0]\n"),
+        ScenarioError,
+        ["Scenario.initial_state", "-12.0", "|θ̇_i| <= 10 rad/s"],
+    ),
+    "scenario reference outside the bounds": (
+        scenario_yaml("reference: {amplitude: [3.5, 0.0]}\n"),
+        ScenarioError,
+        ["Scenario.reference", "3.5", "3.142"],
+    ),
+    "scenario noise std negative": (
+        scenario_yaml("faults: {noise_std: [0.1, -0.1, 0, 0]}\n"),
+        ScenarioError,
+        ["FaultSpec.noise_std[1]", "-0.1", ">= 0"],
+    ),
+    "scenario pulse torque size": (
+        scenario_yaml("faults: {torque_pulses: [{torque: [1, 2, 3]}]}\n"),
+        ScenarioError,
+        ["TorquePulseSpec.torque", "[1.0, 2.0, 3.0]", "2 numbers"],
+    ),
+    "scenario PID gain negative": (
+        scenario_yaml("controller: !PidSpec {kp: [400, -1]}\n"),
+        ScenarioError,
+        ["PidSpec.kp[1]", "-1", ">= 0"],
     ),
     # --- references and fault systems ---------------------------------------------------
     "sinusoid amplitude nan": (
