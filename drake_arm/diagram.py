@@ -355,7 +355,7 @@ def _bounds_exit(x, angle_limit: float, velocity_limit: float) -> str | None:
     units = ("rad", "rad", "rad/s", "rad/s")
     for name, value, limit, unit in zip(names, x, limits, units, strict=True):
         if abs(value) > limit:
-            return f"|{name}| = {abs(value):.4g} {unit} > {limit:.4g} {unit}"
+            return f"|{name}| = {abs(value):.6g} {unit} > {limit:.6g} {unit}"
     return None
 
 

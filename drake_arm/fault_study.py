@@ -18,6 +18,18 @@ settings) by one fault, for a run of ``duration`` seconds:
 :func:`run_fault_study` runs every case with both controllers and writes
 ``fault_study.md`` (the table), ``fault_study.json`` (the metrics records)
 and ``fault_study_errors.png`` (|θ_i − θ_ref,i| over time, per case).
+
+Measured (``python diagrams/fault_study.py``: dt = 0.01 s, 10 s, multibody
+plant), RMS errors of joints 1 / 2 in rad: no fault, NMPC 0.0011 / 0.0026 and
+PID 0.038 / 0.0099. With M2 50 % heavier the NMPC keeps the arm up (0.020 /
+0.105) while the PID, saturated with its integrator winding up, falls over
+(2.67 / 0.018; |θ1| > π from t = 2.03 s). The PID's stiff gains reject the
+torque pulses better (max error 0.12 / 0.021 against the NMPC's 0.12 / 0.32:
+the NMPC has no disturbance model or integral action). Noise doubles the NMPC's
+errors and leaves the PID's unchanged; the 0.1 s dropout is absorbed by both
+(NMPC: its shifted plan for 10 samples, PID: the held torque). Neither follows
+the 1.5 rad reference (the NMPC's arm swings just past θ1 = π between its
+prediction nodes at t = 3.78 s; the PID lags by up to 3.7 rad at the shoulder).
 """
 
 from __future__ import annotations
@@ -156,6 +168,8 @@ def fault_table_markdown(rows: Sequence[tuple[str, dict]]) -> str:
 def fault_error_figure(rows: Sequence[tuple[str, object]]):
     """|θ_i − θ_ref,i| (log scale) over time: a row of axes per case, a column per joint.
 
+    Torque pulses and sensor dropouts are shaded grey.
+
     ``rows`` are (case, RunResult) pairs, NMPC and PID of each case together.
     """
     from matplotlib.figure import Figure
@@ -163,6 +177,12 @@ def fault_error_figure(rows: Sequence[tuple[str, object]]):
     from drake_arm.plotting import CONTROLLER_COLORS, CONTROLLER_LABELS
 
     cases = list(dict.fromkeys(case for case, _ in rows))
+    spans = {}  # case -> [(start, end)] of its pulses and dropouts, shaded
+    for case, result in rows:
+        faults = result.scenario.faults
+        spans[case] = [(p.start, p.start + p.duration) for p in faults.torque_pulses] + [
+            (start, start + duration) for start, duration in faults.sensor_dropouts
+        ]
     figure = Figure(figsize=(11.0, 2.1 * len(cases) + 0.8), layout="constrained")
     axes = figure.subplots(len(cases), 2, sharex=True, squeeze=False)
     for row, case in enumerate(cases):
@@ -180,6 +200,8 @@ def fault_error_figure(rows: Sequence[tuple[str, object]]):
                     linewidth=1.0,
                     label=CONTROLLER_LABELS[kind],
                 )
+            for start, end in spans[case]:
+                ax.axvspan(start, end, color="0.85", zorder=0)
             ax.set_title(f"{case}: joint {joint + 1}", fontsize=9)
             ax.set_ylabel("|θ − θ_ref| (rad)", fontsize=8)
             ax.grid(True, which="major", alpha=0.3)

@@ -130,6 +130,8 @@ class TorqueDisturbance(LeafSystem):
         )
         for edge in sorted({t for pulse in pulses for t in (pulse.start, pulse.end)}):
             self.DeclarePeriodicDiscreteUpdateEvent(_ONE_SHOT_PERIOD, edge, self._update)
+        if pulses:  # a run that starts at t0 > 0 starts with d(t0)
+            self.DeclareInitializationDiscreteUpdateEvent(self._update)
 
     @property
     def pulses(self) -> tuple[TorquePulse, ...]:

@@ -396,7 +396,7 @@ class Scenario:
     # x0 = [θ1, θ2, θ̇1, θ̇2] (rad, rad/s); None (the default): at rest at q_ref(0).
     initial_state: list[float] | None = None
     duration: float = 10.0  # s, simulated time
-    seed: int = 0  # seeds any randomness of the run (the default loop has none)
+    seed: int = 0  # seeds any randomness of the run (faults.noise_std; none by default)
     # The run stops early (and says why) if any |θ_i| exceeds this or the state is not finite.
     abort_angle: float = 2.0 * math.pi  # rad
     simulator: SimulatorSpec = dataclasses.field(default_factory=SimulatorSpec)

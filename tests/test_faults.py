@@ -46,6 +46,16 @@ def test_torque_disturbance_adds_exactly_the_pulses_impulse():
     np.testing.assert_allclose(impulse, expected, rtol=0, atol=1e-14)
 
 
+def test_torque_disturbance_starting_inside_a_pulse_applies_it():
+    disturbance = TorqueDisturbance([TorquePulse(1.0, 1.0, (2.0, 0.0))])
+    simulator = Simulator(disturbance)
+    context = simulator.get_mutable_context()
+    context.SetTime(1.5)
+    disturbance.get_input_port_control().FixValue(context, [0.0, 0.0])
+    simulator.Initialize()
+    np.testing.assert_array_equal(disturbance.get_output_port_torque().Eval(context), [2, 0])
+
+
 def test_torque_disturbance_output_at_times_and_validation():
     disturbance = TorqueDisturbance([TorquePulse(0.0, 0.5, (1.0, -2.0))])
     simulator = Simulator(disturbance)
@@ -158,6 +168,17 @@ def test_pid_holds_the_last_torque_and_integrator_on_a_non_finite_input():
     _, fault = pid_sample(pid, context, good, np.zeros(4))  # recovers, flags drop
     assert fault["measurement_fault"] == 0 and fault["reference_fault"] == 0
     assert fault["held_samples"] == 3 and fault["samples"] == 5
+
+
+def test_pid_holds_when_finite_but_absurd_inputs_overflow_its_law():
+    pid = PidController(PidConfig(kp=10, ki=5, kd=1, dt=0.01, velocity_limit=1e308))
+    context = pid.CreateDefaultContext()
+    torque, _ = pid_sample(pid, context, [0.1, 0.0, 0.0, 0.0], np.zeros(4))
+    with np.errstate(over="ignore", invalid="ignore"):
+        held, fault = pid_sample(pid, context, [0.0, 0.0, -1e308, 1e308], [0, 0, 1e308, -1e308])
+    np.testing.assert_array_equal(held, torque)
+    assert fault["numerical_fault"] == 1.0 and fault["held_samples"] == 1
+    assert np.all(np.isfinite(pid.get_integral(context)))
 
 
 def test_pid_on_a_non_finite_input_before_any_good_sample_gives_zero():

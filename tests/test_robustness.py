@@ -202,6 +202,37 @@ def test_cli_run_that_stops_part_way_keeps_its_logs_and_says_why(tmp_path, capsy
     assert "left its bounds first" in (out / "table.md").read_text()
 
 
+def test_a_run_whose_controller_raises_part_way_keeps_its_logs_and_says_where(
+    tmp_path, capsys, monkeypatch
+):
+    from drake_arm.controllers.pid import PidController
+
+    original = PidController._update
+
+    def failing_update(self, context, discrete_state):
+        if context.get_time() >= 0.5:
+            raise RuntimeError("encoder bus timeout\nsecond line")
+        return original(self, context, discrete_state)
+
+    monkeypatch.setattr(PidController, "_update", failing_update)
+    result = SimulateClosedLoop(scenario())
+    assert not result.completed
+    assert result.stopped_reason == ("the simulation failed at t = 0.5 s: encoder bus timeout"), (
+        result.stopped_reason
+    )
+    np.testing.assert_allclose(result.t, 0.01 * np.arange(50), atol=1e-12)  # up to 0.49 s
+    assert np.all(np.isfinite(result.x))
+    # The CLI writes what was logged and says where and why it stopped.
+    path = tmp_path / "fails.yaml"
+    save_scenario(scenario(name="fails"), path)
+    out = tmp_path / "out"
+    assert main(["run", "--scenario", str(path), "--out", str(out)]) == 0
+    assert "fails stopped early: the simulation failed at t = 0.5 s" in capsys.readouterr().out
+    assert np.load(out / "logs.npz")["t"].size == 50
+    (run,) = json.loads((out / "metrics.json").read_text())["runs"]
+    assert run["completed"] is False and run["duration"] == pytest.approx(0.5)
+
+
 @pytest.mark.parametrize(
     "text, words",
     [

@@ -58,6 +58,7 @@ FAULT_NAMES = (
     "reference_clipped",  # 1.0 if desired_state was outside the limits and was clipped
     "held_samples",  # samples so far at which a fault held the previous torque
     "samples",  # updates so far
+    "numerical_fault",  # 1.0 if finite inputs still gave a non-finite torque (overflow): held
 )
 FAULT_INDEX = {name: i for i, name in enumerate(FAULT_NAMES)}
 
@@ -193,7 +194,9 @@ class PidController(LeafSystem):
     the previous torque (already within the limit; 0 before any good
     sample), leaves the integrator unchanged, and raises its flag in
     ``fault``. A finite ``desired_state`` outside ±angle_limit, ±velocity_limit
-    is clipped into them before use and flagged ``reference_clipped``.
+    is clipped into them before use and flagged ``reference_clipped``. Finite
+    inputs so large that the law overflows hold the torque too
+    (``numerical_fault``).
     """
 
     def __init__(self, config: PidConfig):
@@ -265,6 +268,7 @@ class PidController(LeafSystem):
         fault[FAULT_INDEX["measurement_fault"]] = float(not np.all(np.isfinite(x)))
         fault[FAULT_INDEX["reference_fault"]] = float(not np.all(np.isfinite(x_ref)))
         fault[FAULT_INDEX["reference_clipped"]] = 0.0
+        fault[FAULT_INDEX["numerical_fault"]] = 0.0
         if fault[FAULT_INDEX["measurement_fault"]] or fault[FAULT_INDEX["reference_fault"]]:
             # Hold the torque of the last good sample (within the limit by construction)
             # and the integrator: a NaN must reach neither the torque nor the memory.
@@ -275,7 +279,6 @@ class PidController(LeafSystem):
         if np.any(clipped != x_ref):
             fault[FAULT_INDEX["reference_clipped"]] = 1.0
             x_ref = clipped
-        discrete_state.set_value(self._fault_index, fault)
         integral = context.get_discrete_state(self._integral_index).get_value()
         error = x_ref[:NUM_JOINTS] - x[:NUM_JOINTS]
         error_rate = x_ref[NUM_JOINTS:] - x[NUM_JOINTS:]
@@ -288,6 +291,13 @@ class PidController(LeafSystem):
             # that deepens a saturation, and only then (conditional integration).
             integrate = ~(saturated & (error * unsaturated > 0))
         new_integral = integral + np.where(integrate, error * self._config.dt, 0.0)
+        if not (np.all(np.isfinite(unsaturated)) and np.all(np.isfinite(new_integral))):
+            # Finite but absurd inputs (e.g. 1e308 rad) overflow: hold, as for a NaN.
+            fault[FAULT_INDEX["numerical_fault"]] = 1.0
+            fault[FAULT_INDEX["held_samples"]] += 1.0
+            discrete_state.set_value(self._fault_index, fault)
+            return
+        discrete_state.set_value(self._fault_index, fault)
         discrete_state.set_value(self._integral_index, new_integral)
         discrete_state.set_value(self._control_index, torque)
         discrete_state.set_value(self._saturated_index, saturated.astype(float))
