@@ -353,6 +353,17 @@ def test_nmpc_time_cap_stops_ipopt_and_falls_back():
     np.testing.assert_array_equal(torque, 0.0)  # no plan ever: the initial held torque
 
 
+@pytest.mark.parametrize("solver", ["ipopt", "snopt"])
+def test_nmpc_time_cap_with_the_drake_backend(solver):
+    from drake_arm.controllers.drake_backend import DrakeBackend
+
+    config = NmpcConfig(backend="drake", max_solve_time=1e-9)
+    alone = ControllerAlone(config, backend=DrakeBackend(config, solver=solver))
+    torque, stats = alone.step(0, np.array([0.1, 0, 0, 0]), preview_at(Sinusoid(), 0, config))
+    assert stats["time_overrun"] == 1.0 and stats["success"] == 0.0
+    np.testing.assert_array_equal(torque, 0.0)
+
+
 class _ReportsSlowSolves(CasadiBackend):
     """Solves as usual but reports a solve time of 10 s: a converged but late answer."""
 

@@ -262,6 +262,8 @@ class DrakeBackend(OcpBackend):
             options.SetOption(sid, "constr_viol_tol", config.tolerance)
             options.SetOption(sid, "max_iter", config.max_iter)
             options.SetOption(sid, "print_level", 0)
+            if config.solve_time_cap is not None:  # else judged after the fact (nmpc.py)
+                options.SetOption(sid, "max_wall_time", config.solve_time_cap)
         self._options = options
 
     @property

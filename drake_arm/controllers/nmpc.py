@@ -290,7 +290,13 @@ class NmpcController(LeafSystem):
         stats[STAT_INDEX["reference_fault"]] = float(measurement_ok and not reference.finite)
         stats[STAT_INDEX["reference_clipped"]] = float(reference.clipped)
         stats[STAT_INDEX["torque_reference_excess"]] = reference.torque_excess
-        stats[STAT_INDEX["time_overrun"]] = float(status in TIME_CAP_STATUSES)
+        # A backend may report its own stop for the cap (IPOPT) or a generic failure
+        # (Drake's kSolverSpecificError for IPOPT's): any solve that reached it counts.
+        cap = self._config.solve_time_cap
+        overrun = status in TIME_CAP_STATUSES or (
+            cap is not None and solution is not None and solution.solve_time >= cap
+        )
+        stats[STAT_INDEX["time_overrun"]] = float(overrun)
         stats[STAT_INDEX["infeasible"]] = float(status in INFEASIBLE_STATUSES)
         state.get_mutable_discrete_state(self._torque_index).SetFromVector(torque)
         state.get_mutable_abstract_state(self._memory_index).set_value(new_memory)
