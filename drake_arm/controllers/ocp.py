@@ -37,7 +37,7 @@ from drake_arm.references import PREVIEW_WIDTH, unpack_preview
 
 TERMINAL_COSTS = ("lqr", "stage")
 TORQUE_REFERENCES = ("feedforward", "zero")
-BACKENDS = ("casadi", "drake")
+BACKENDS = ("casadi", "drake", "fast")
 NX = dynamics.NUM_STATES  # 4: [θ1, θ2, θ̇1, θ̇2]
 NU = dynamics.NUM_INPUTS  # 2: [τ1, τ2]
 
@@ -45,6 +45,7 @@ NU = dynamics.NUM_INPUTS  # 2: [τ1, τ2]
 _BACKEND_CLASSES = {
     "casadi": ("drake_arm.controllers.casadi_backend", "CasadiBackend"),
     "drake": ("drake_arm.controllers.drake_backend", "DrakeBackend"),
+    "fast": ("drake_arm.controllers.fast_backend", "SqpBackend"),  # SQP, IPOPT fallback
 }
 
 
@@ -99,7 +100,7 @@ class NmpcConfig:
     velocity_limit: float = 10.0  # rad/s, |θ̇_i| bound at nodes 1..N
     torque_limit: float = 20.0  # N·m, |τ_i| bound
     coriolis: str = "lagrange"  # prediction model's Coriolis variant, see dynamics.py
-    backend: str = "casadi"  # "casadi" (IPOPT) or "drake" (MathematicalProgram)
+    backend: str = "casadi"  # "casadi" (IPOPT), "drake" (MathematicalProgram), "fast" (SQP)
     max_iter: int = 100  # solver iteration limit per sample
     tolerance: float = 1e-8  # solver convergence tolerance (IPOPT's tol)
     warm_start: bool = True  # start each solve from the shifted previous solution

@@ -1,0 +1,409 @@
+"""A fast NMPC backend: CasADi's SQP method on the same NLP as the IPOPT backend.
+
+The NLP is the multiple-shooting transcription of
+:mod:`drake_arm.controllers.casadi_backend` (same variables w = [vec(X); vec(U)],
+parameters, constraints and bounds): :class:`SqpBackend` is a
+:class:`~drake_arm.controllers.casadi_backend.CasadiBackend` that takes that
+NLP (``nlpsol.oracle()``) and solves it with ``nlpsol("sqpmethod")`` first.
+
+What makes it fast, each measured on the default OCP (N = 5, dt = h = 0.1 s,
+2-core machine; ``benchmarks/fast_nmpc.py`` prints the numbers):
+
+- Gauss-Newton Hessian. The cost is a sum of squares of w − w_ref, so its
+  Hessian H = blkdiag(2Q, ..., 2Q_N, 2R, ...) is constant; Gauss-Newton
+  drops the constraints' curvature and passes H (always convex, no
+  convexification) as ``hess_lag``. The fixed point is still the NLP's
+  KKT point, so converged SQP-GN reproduces IPOPT's solution.
+- ``qrqp``, CasADi's own active-set QP solver: the fastest of the QP solvers
+  in the wheel on this 34-variable QP (daqp close, osqp and qpOASES about 3×
+  slower). hpipm and fatrop need the variables stage-interleaved
+  (x_0, u_0, x_1, ...), which this transcription is not.
+- ``Function.buffer()``: the solver is called through preallocated numpy
+  arrays, which removes the ~0.1 ms that a Python call into a CasADi
+  Function costs (argument conversion, DM outputs).
+- JIT: the NLP's derivative functions are compiled to C by the system's C
+  compiler (about 1 s per backend at -O1, cached per process), which halves
+  the solve time again. ``jit="auto"`` uses it when a compiler works and
+  otherwise runs CasADi's virtual machine, a warning saying so.
+
+Two modes. ``"converged"`` iterates SQP to the config's tolerance.
+``"rti"`` (real-time iteration) takes one full SQP step per control period
+from the shifted previous solution (the first sample of a run, with no warm
+start, is solved to convergence by IPOPT).
+
+Safety. An SQP step can return torques far beyond the bounds when its QP
+fails (seen: 2,000 N·m), and SQP loses the arm on references where IPOPT
+recovers. So every fast answer is checked (converged for ``"converged"``;
+for both modes: finite, within the bounds up to ``bound_tolerance``, and for
+``"rti"`` x_0 = x̂ and dynamics defects below ``rti_defect_limit``); a failed
+check solves the same problem with IPOPT in the same call, and the returned
+:class:`SqpSolution` says so (``fallback``, ``fast_status``). The returned
+u_0 is always clipped into the torque bounds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import shutil
+import time
+import warnings
+
+import casadi as ca
+import numpy as np
+
+from drake_arm.controllers.casadi_backend import CasadiBackend, _Multipliers
+from drake_arm.controllers.ocp import NU, NX, NmpcConfig, OcpProblem, OcpSolution
+from drake_arm.params import ArmParams
+
+MODES = ("converged", "rti")
+HESSIANS = ("gauss-newton", "exact")
+QP_SOLVERS = ("qrqp", "daqp", "osqp", "qpoases")
+JIT_CHOICES = ("auto", "on", "off")
+
+# Status of an accepted real-time iteration (one SQP step; not a convergence claim).
+RTI_STATUS = "RTI_Step_Taken"
+
+
+def _check_choice(name: str, value, choices) -> None:
+    if value not in choices:
+        raise ValueError(
+            f"SqpOptions.{name} = {value!r} is not allowed: choose one of {tuple(choices)}"
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class SqpOptions:
+    """How :class:`SqpBackend` solves; the defaults are the measured best safe choice."""
+
+    mode: str = "converged"  # "converged": SQP to config.tolerance; "rti": one step per sample
+    hessian: str = "gauss-newton"  # "gauss-newton" (constant cost Hessian) or "exact"
+    qpsol: str = "qrqp"  # QP solver inside the SQP, one of QP_SOLVERS
+    jit: str = "auto"  # compile the NLP's functions to C: "auto" (if a compiler works), "on", "off"
+    jit_flags: tuple[str, ...] = ("-O1",)  # C compiler flags; -O1: 1 s to build, as fast as -O2
+    fallback: bool = True  # a failed fast solve is redone by IPOPT in the same call
+    bound_tolerance: float = 1e-6  # N·m, rad, rad/s: allowed bound violation of a fast plan
+    rti_defect_limit: float = 0.05  # rad, rad/s: largest dynamics defect an RTI plan may have
+
+    def __post_init__(self):
+        _check_choice("mode", self.mode, MODES)
+        _check_choice("hessian", self.hessian, HESSIANS)
+        _check_choice("qpsol", self.qpsol, QP_SOLVERS)
+        _check_choice("jit", self.jit, JIT_CHOICES)
+        flags = self.jit_flags
+        if isinstance(flags, str) or not all(isinstance(flag, str) for flag in flags):
+            raise ValueError(
+                f"SqpOptions.jit_flags = {flags!r} is not allowed: give a tuple of strings"
+            )
+        object.__setattr__(self, "jit_flags", tuple(flags))
+        if not isinstance(self.fallback, bool):
+            raise ValueError(
+                f"SqpOptions.fallback = {self.fallback!r} is not allowed: give True or False"
+            )
+        for name in ("bound_tolerance", "rti_defect_limit"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ValueError(
+                    f"SqpOptions.{name} = {value!r} is not allowed: it must be finite and > 0"
+                )
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SqpSolution(OcpSolution):
+    """An :class:`OcpSolution` that also tells how the fast solve went.
+
+    ``fallback`` is True when the fast solve was rejected and the plan is
+    IPOPT's; then ``status``, ``success`` and ``iterations`` are IPOPT's, and
+    ``solve_time`` is the whole call (fast attempt + IPOPT). ``fast_status``
+    is the fast solver's status, or the reason it was rejected
+    ("Out_Of_Bounds", "NonFinite_Solution", "RTI_Defect", ...).
+    """
+
+    fallback: bool = False
+    fast_status: str = ""
+    fast_iterations: int = 0
+    fast_solve_time: float = 0.0  # s, wall time of the fast solver call alone
+
+
+# Compiled solvers by (config, params, linearize_about, options): JIT costs about
+# a second, and a process (tests, benchmarks) builds many backends for one config.
+_SOLVER_CACHE: dict[tuple, tuple[ca.Function, bool]] = {}
+_SOLVER_CACHE_SIZE = 32
+
+
+def _c_compiler() -> str | None:
+    for name in ("gcc", "cc", "clang"):
+        path = shutil.which(name)
+        if path is not None:
+            return path
+    return None
+
+
+class SqpBackend(CasadiBackend):
+    """The OCP solved by CasADi's ``sqpmethod`` with IPOPT as the safety net.
+
+    Same NLP, bounds, warm start (primal plan and multipliers, shifted) and
+    ``linearize_about`` as :class:`CasadiBackend`; see the module docstring
+    for the method, the checks and the fallback. ``jit_enabled`` tells
+    whether the solver runs compiled code.
+    """
+
+    def __init__(
+        self,
+        config: NmpcConfig,
+        params: ArmParams = ArmParams(),
+        *,
+        options: SqpOptions = SqpOptions(),
+        linearize_about=None,
+    ):
+        super().__init__(config, params, linearize_about=linearize_about)
+        if not isinstance(options, SqpOptions):
+            raise TypeError(f"options must be an SqpOptions, got {type(options).__name__}")
+        if options.mode == "rti" and not config.warm_start:
+            raise ValueError(
+                "SqpOptions.mode = 'rti' needs NmpcConfig.warm_start = True: a real-time "
+                "iteration refines the previous sample's plan"
+            )
+        self._options = options
+        self._state_limit = config.state_bounds()[1]  # symmetric bounds |x| <= x_max
+        rest = None if linearize_about is None else tuple(np.ravel(linearize_about).tolist())
+        key = (config, params, rest, options)
+        if key not in _SOLVER_CACHE:
+            if len(_SOLVER_CACHE) >= _SOLVER_CACHE_SIZE:
+                _SOLVER_CACHE.pop(next(iter(_SOLVER_CACHE)))
+            _SOLVER_CACHE[key] = self._build_solver()
+        self._solver, self._jit_enabled = _SOLVER_CACHE[key]
+
+        # Preallocated in/out arrays for Function.buffer(); every input that
+        # changes is overwritten at each solve, so nothing carries over.
+        solver = self._solver
+        self._inputs = {
+            name: np.zeros(solver.size1_in(i)) for i, name in enumerate(solver.name_in())
+        }
+        self._outputs = {
+            name: np.zeros(solver.size1_out(i)) for i, name in enumerate(solver.name_out())
+        }
+        self._buffer, self._evaluate = solver.buffer()
+        for i, name in enumerate(solver.name_in()):
+            self._buffer.set_arg(i, memoryview(self._inputs[name]))
+        for i, name in enumerate(solver.name_out()):
+            self._buffer.set_res(i, memoryview(self._outputs[name]))
+        self._inputs["lbx"][:] = self._lbw
+        self._inputs["ubx"][:] = self._ubw
+        self._inputs["lbg"][:] = self._g_zero
+        self._inputs["ubg"][:] = self._g_zero
+
+    @property
+    def options(self) -> SqpOptions:
+        return self._options
+
+    @property
+    def jit_enabled(self) -> bool:
+        """True if the solver's functions run as compiled C code."""
+        return self._jit_enabled
+
+    def _solver_options(self) -> dict:
+        config, options = self._config, self._options
+        qpsol_options = {
+            "qrqp": {"print_iter": False, "print_header": False, "print_info": False},
+            "daqp": {},
+            "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-10, "eps_rel": 1e-10}},
+            "qpoases": {"printLevel": "none"},
+        }[options.qpsol]
+        solver_options = {
+            "qpsol": options.qpsol,
+            "qpsol_options": {**qpsol_options, "error_on_fail": False},
+            "print_time": False,
+            "print_header": False,
+            "print_iteration": False,
+            "print_status": False,
+            "record_time": True,
+            "error_on_fail": False,
+            # NaNs met far from the optimum are failures the checks handle; not stderr noise.
+            "show_eval_warnings": False,
+            "tol_pr": config.tolerance,
+            "tol_du": config.tolerance,
+            "max_iter": config.max_iter,
+        }
+        if options.mode == "rti":
+            # One full step: no line search, which could shorten the step and
+            # leave x_0 ≠ x̂ (the QP satisfies the linear constraint x_0 = x̂).
+            solver_options.update(max_iter=1, max_iter_ls=0)
+        # The exact Hessian goes to the QP without convexification: measured,
+        # "regularize" stops SQP from converging within 100 iterations on this
+        # OCP, and "eigen-clip" crashes CasADi 3.8's status report. An indefinite
+        # QP that qrqp cannot solve is caught by the checks and the fallback.
+        if options.hessian == "gauss-newton":
+            solver_options["hess_lag"] = self._gauss_newton_hessian()
+        return solver_options
+
+    def _gauss_newton_hessian(self) -> ca.Function:
+        """hess_lag(w, p, σ, λ) = σ·∇²f, the constant Hessian of the least-squares cost."""
+        oracle = self._cold_solver.oracle()
+        w = ca.SX.sym("w", oracle.size1_in(0))
+        p = ca.SX.sym("p", oracle.size1_in(1))
+        lam_f = ca.SX.sym("lam_f")
+        lam_g = ca.SX.sym("lam_g", oracle.size1_out(1))
+        cost, _ = oracle(w, p)
+        hessian = ca.hessian(cost, w)[0]
+        assert not ca.depends_on(hessian, ca.vertcat(w, p)), "cost is not a fixed quadratic"
+        H = ca.DM(ca.evalf(hessian))
+        return ca.Function(
+            "hess_gauss_newton",
+            [w, p, lam_f, lam_g],
+            [lam_f * H],
+            ["x", "p", "lam_f", "lam_g"],
+            ["hess_gamma_x_x"],
+        )
+
+    def _build_solver(self) -> tuple[ca.Function, bool]:
+        oracle = self._cold_solver.oracle()
+        solver_options = self._solver_options()
+        compiler = _c_compiler()
+        if self._options.jit != "off" and compiler is not None:
+            jit_options = {
+                "jit": True,
+                "compiler": "shell",
+                "jit_options": {
+                    "compiler": compiler,
+                    "flags": list(self._options.jit_flags),
+                    "verbose": False,
+                },
+            }
+            try:
+                return ca.nlpsol(
+                    "nmpc_sqp", "sqpmethod", oracle, {**solver_options, **jit_options}
+                ), True
+            except RuntimeError as error:
+                if self._options.jit == "on":
+                    raise
+                warnings.warn(
+                    f"SqpBackend: JIT compilation failed ({str(error).splitlines()[-1]}); "
+                    "running without JIT, about 2x slower",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
+        elif self._options.jit == "on":
+            raise RuntimeError("SqpOptions.jit = 'on' but no C compiler (gcc, cc, clang) found")
+        return ca.nlpsol("nmpc_sqp", "sqpmethod", oracle, solver_options), False
+
+    def solve(self, problem: OcpProblem, warm_start: OcpSolution | None = None) -> OcpSolution:
+        N, options = self._config.horizon, self._options
+        if problem.horizon != N:
+            raise ValueError(
+                f"problem has horizon {problem.horizon}; this backend was built for {N}"
+            )
+        if warm_start is None or not self._config.warm_start:
+            if options.mode == "rti":
+                # No plan to refine (the first sample of a run): converge once with IPOPT.
+                return _as_sqp_solution(
+                    super().solve(problem, None), fallback=False, fast_status="RTI_Cold_Start"
+                )
+            X_guess = np.array(problem.x_ref)
+            X_guess[0] = problem.x0
+            U_guess = problem.u_ref
+            multipliers = None
+        else:
+            X_guess, U_guess = warm_start.X, warm_start.U
+            data = warm_start.warm_start_data
+            multipliers = data if isinstance(data, _Multipliers) else None
+
+        inputs, outputs = self._inputs, self._outputs
+        num_x = self._num_x
+        inputs["x0"][:num_x] = X_guess.ravel()
+        inputs["x0"][num_x:] = U_guess.ravel()
+        p = inputs["p"]
+        p[:NX] = problem.x0
+        p[NX : NX + problem.x_ref.size] = problem.x_ref.ravel()
+        p[NX + problem.x_ref.size :] = problem.u_ref.ravel()
+        if multipliers is None:
+            inputs["lam_x0"][:] = 0.0
+            inputs["lam_g0"][:] = 0.0
+        else:
+            inputs["lam_x0"][:] = multipliers.lam_x
+            inputs["lam_g0"][:] = multipliers.lam_g
+
+        start = time.perf_counter()
+        self._evaluate()
+        fast_time = time.perf_counter() - start
+        try:
+            stats = self._buffer.stats()
+        except RuntimeError:  # seen in CasADi 3.8 when a QP fails in some paths
+            stats = {"success": False, "iter_count": 0, "return_status": "Unknown_Status"}
+
+        w = outputs["x"].copy()
+        X = w[:num_x].reshape(N + 1, NX)
+        U = w[num_x:].reshape(N, NU)
+        iterations = int(stats["iter_count"])
+        status = self._reject_reason(stats, problem, X, U)
+        if status is None:
+            status = RTI_STATUS if options.mode == "rti" else str(stats["return_status"])
+            limit = self._config.torque_limit
+            return SqpSolution(
+                u0=np.clip(U[0], -limit, limit),
+                U=U,
+                X=X,
+                cost=float(outputs["f"][0]),
+                success=True,
+                status=status,
+                iterations=iterations,
+                solve_time=fast_time,
+                warm_start_data=_Multipliers(outputs["lam_x"].copy(), outputs["lam_g"].copy()),
+                fast_status=status,
+                fast_iterations=iterations,
+                fast_solve_time=fast_time,
+            )
+        if not options.fallback:
+            limit = self._config.torque_limit
+            return SqpSolution(
+                u0=np.clip(np.nan_to_num(U[0], nan=0.0), -limit, limit),
+                U=U,
+                X=X,
+                cost=float(outputs["f"][0]),
+                success=False,
+                status=status,
+                iterations=iterations,
+                solve_time=fast_time,
+                fast_status=status,
+                fast_iterations=iterations,
+                fast_solve_time=fast_time,
+            )
+        # The same problem from the same warm start (the previous good plan), by IPOPT.
+        reference = super().solve(problem, warm_start)
+        return _as_sqp_solution(
+            reference,
+            fallback=True,
+            fast_status=status,
+            fast_iterations=iterations,
+            fast_solve_time=fast_time,
+            solve_time=fast_time + reference.solve_time,
+        )
+
+    def _reject_reason(self, stats: dict, problem: OcpProblem, X, U) -> str | None:
+        """Why the fast plan (X, U) must not be used, or None if it may."""
+        options, config = self._options, self._config
+        if options.mode == "converged" and not stats["success"]:
+            return str(stats["return_status"])
+        if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U))):
+            return "NonFinite_Solution"
+        tolerance = options.bound_tolerance
+        if np.max(np.abs(U)) > config.torque_limit + tolerance:
+            return "Out_Of_Bounds"
+        if np.any(np.abs(X[1:]) > self._state_limit + tolerance):
+            return "Out_Of_Bounds"
+        if options.mode == "rti":
+            # A solved QP meets its linear constraints exactly: x_0 = x̂ and the
+            # linearised dynamics; the nonlinear defects are second order in the step.
+            g = self._outputs["g"]
+            if np.max(np.abs(g[:NX])) > tolerance:
+                return "RTI_QP_Failed"
+            if np.max(np.abs(g[NX:])) > options.rti_defect_limit:
+                return "RTI_Defect"
+        return None
+
+
+def _as_sqp_solution(solution: OcpSolution, **fields) -> SqpSolution:
+    """``solution`` (e.g. IPOPT's) as an :class:`SqpSolution` with ``fields`` set."""
+    values = {f.name: getattr(solution, f.name) for f in dataclasses.fields(OcpSolution)}
+    values.update(fields)
+    return SqpSolution(**values)
