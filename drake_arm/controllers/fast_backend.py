@@ -167,7 +167,9 @@ class SqpBackend(CasadiBackend):
         self._options = options
         self._state_limit = config.state_bounds()[1]  # symmetric bounds |x| <= x_max
         rest = None if linearize_about is None else tuple(np.ravel(linearize_about).tolist())
-        key = (config, params, rest, options)
+        # Only the options that shape the solver; fallback and the checks do not.
+        solver_choice = (options.mode, options.hessian, options.qpsol, options.jit)
+        key = (config, params, rest, solver_choice, options.jit_flags)
         if key not in _SOLVER_CACHE:
             if len(_SOLVER_CACHE) >= _SOLVER_CACHE_SIZE:
                 _SOLVER_CACHE.pop(next(iter(_SOLVER_CACHE)))

@@ -1,0 +1,297 @@
+"""Tests of the fast SQP backend (drake_arm/controllers/fast_backend.py).
+
+Oracles: the IPOPT backend on the same NLP (same optimum, same closed loop),
+discrete LQR theory (inherited linear-model variant), the KKT point as a
+fixed point of an SQP step (RTI), the bounds, and the RK4 defects.
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.controllers import DiscreteTimeLinearQuadraticRegulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import VectorLogSink
+
+from drake_arm import dynamics
+from drake_arm.controllers import ocp
+from drake_arm.controllers.casadi_backend import CasadiBackend
+from drake_arm.controllers.fast_backend import RTI_STATUS, SqpBackend, SqpOptions, SqpSolution
+from drake_arm.controllers.nmpc import STAT_INDEX, STAT_NAMES, NmpcController
+from drake_arm.controllers.ocp import NmpcConfig
+from drake_arm.params import ArmParams
+from drake_arm.plant import TwoLinkArm
+from drake_arm.references import ReferenceSource, Sinusoid
+from tests.conftest import random_states
+
+UNCONSTRAINED = dict(angle_limit=1e3, velocity_limit=1e3, torque_limit=1e3)
+
+
+def preview_at(reference, t, config):
+    source = ReferenceSource(reference, horizon_steps=config.horizon, step=config.h)
+    context = source.CreateDefaultContext()
+    context.SetTime(t)
+    return source.get_output_port_preview().Eval(context)
+
+
+def random_problem(rng, config, angle, speed):
+    reference = Sinusoid(
+        offset=rng.uniform(-0.5, 0.5, 2),
+        amplitude=rng.uniform(0.0, 0.4, 2),
+        phase=rng.uniform(0.0, 2 * np.pi, 2),
+    )
+    x0 = random_states(rng, 1, angle=angle, speed=speed)[0]
+    preview = preview_at(reference, rng.uniform(0.0, 10.0), config)
+    return ocp.make_problem(x0, preview, config)
+
+
+# --- Options and registration ----------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("mode", "fast"),
+        ("hessian", "bfgs"),
+        ("qpsol", "hpipm"),
+        ("jit", True),
+        ("jit_flags", "-O1"),
+        ("fallback", 1),
+        ("bound_tolerance", 0.0),
+        ("rti_defect_limit", float("nan")),
+    ],
+)
+def test_options_reject_bad_values_naming_field_and_value(field, value):
+    with pytest.raises(ValueError, match=f"SqpOptions.{field} = {value!r}"):
+        SqpOptions(**{field: value})
+
+
+def test_make_backend_builds_the_fast_backend_and_rti_needs_warm_start():
+    backend = ocp.make_backend(NmpcConfig(backend="fast"))
+    assert isinstance(backend, SqpBackend)
+    assert backend.options == SqpOptions()
+    with pytest.raises(ValueError, match="warm_start"):
+        SqpBackend(NmpcConfig(warm_start=False), options=SqpOptions(mode="rti"))
+
+
+# --- Same optimum as IPOPT --------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dt", [0.01, 0.1])
+def test_converged_sqp_finds_ipopt_optimum_on_random_problems(dt, rng):
+    config = NmpcConfig(dt=dt)
+    fast, reference = SqpBackend(config), CasadiBackend(config)
+    for _ in range(15):
+        problem = random_problem(rng, config, angle=1.0, speed=3.0)
+        expected = reference.solve(problem)
+        solution = fast.solve(problem)
+        assert expected.success, expected.status
+        assert solution.success and not solution.fallback, solution.fast_status
+        assert solution.status == "Solve_Succeeded"
+        # Both converge to 1e-8 in their own KKT measures; IPOPT, an interior-point
+        # method, stops up to ~1e-6 N·m inside a weakly active torque bound (seen:
+        # -19.9999989 against SQP's -20), so 1e-5: far below the closed loop's 1e-4 rad.
+        np.testing.assert_allclose(solution.U, expected.U, rtol=0, atol=1e-5)
+        np.testing.assert_allclose(solution.X, expected.X, rtol=0, atol=1e-6)
+        for k in range(config.horizon):
+            defect = solution.X[k + 1] - dynamics.rk4_step(
+                solution.X[k], solution.U[k], config.h, ArmParams()
+            )
+            assert np.max(np.abs(defect)) <= 1e-8
+        assert np.all(np.abs(solution.U) <= config.torque_limit + 1e-9)
+
+
+def test_exact_hessian_and_no_jit_reach_the_same_optimum(rng):
+    config = NmpcConfig()
+    default = SqpBackend(config)
+    variants = [
+        SqpBackend(config, options=SqpOptions(hessian="exact", jit="off")),  # JIT: 5 s
+        SqpBackend(config, options=SqpOptions(jit="off")),
+        SqpBackend(config, options=SqpOptions(qpsol="daqp")),
+    ]
+    assert not variants[1].jit_enabled
+    for _ in range(5):
+        problem = random_problem(rng, config, angle=0.5, speed=1.0)
+        expected = default.solve(problem)
+        assert expected.success and not expected.fallback
+        for backend in variants:
+            solution = backend.solve(problem)
+            assert solution.success and not solution.fallback, solution.fast_status
+            np.testing.assert_allclose(solution.U, expected.U, rtol=0, atol=1e-7)
+
+
+def test_unconstrained_linear_ocp_reproduces_lqr(rng):
+    # The inherited linear-model variant: u_0 = u* − K (x_0 − x*) exactly (see test_nmpc).
+    config, q_rest = NmpcConfig(**UNCONSTRAINED), (0.4, -0.7)
+    backend = SqpBackend(config, linearize_about=q_rest)
+    x_rest, u_rest = ocp.rest_point(q_rest, ArmParams())
+    A, B = ocp.linearize_rk4(config, ArmParams(), x_rest, u_rest)
+    K, _ = DiscreteTimeLinearQuadraticRegulator(A, B, np.diag(config.Q), np.diag(config.R))
+    preview = preview_at(Sinusoid(offset=q_rest, amplitude=0.0), 0.0, config)
+    for _ in range(3):
+        x0 = x_rest + rng.normal(scale=[0.2, 0.2, 0.5, 0.5])
+        solution = backend.solve(ocp.make_problem(x0, preview, config))
+        assert solution.success and not solution.fallback, solution.fast_status
+        # A linear model and quadratic cost: Gauss-Newton SQP solves the QP in one step.
+        assert solution.iterations <= 2
+        np.testing.assert_allclose(solution.u0, u_rest - K @ (x0 - x_rest), atol=1e-6)
+
+
+# --- Real-time iteration ----------------------------------------------------------------
+
+
+def test_rti_step_from_the_optimum_stays_at_the_optimum(rng):
+    # A KKT point is a fixed point of the SQP step: one RTI step from the converged
+    # primal-dual solution of the same problem returns it.
+    config = NmpcConfig()
+    converged = SqpBackend(config)
+    rti = SqpBackend(config, options=SqpOptions(mode="rti"))
+    for _ in range(5):
+        problem = random_problem(rng, config, angle=0.5, speed=1.0)
+        optimum = converged.solve(problem)
+        assert optimum.success and not optimum.fallback
+        step = rti.solve(problem, optimum)
+        assert step.success and not step.fallback, step.fast_status
+        # sqpmethod checks convergence before stepping: 0 iterations at the optimum.
+        assert step.status == RTI_STATUS and step.iterations <= 1
+        np.testing.assert_allclose(step.U, optimum.U, rtol=0, atol=1e-7)
+        np.testing.assert_array_equal(step.X[0], problem.x0)
+
+
+def test_rti_without_warm_start_converges_with_ipopt():
+    config = NmpcConfig()
+    problem = ocp.make_problem(np.zeros(4), preview_at(Sinusoid(), 0.0, config), config)
+    solution = SqpBackend(config, options=SqpOptions(mode="rti")).solve(problem)
+    expected = CasadiBackend(config).solve(problem)
+    assert solution.success and solution.fast_status == "RTI_Cold_Start"
+    np.testing.assert_allclose(solution.U, expected.U, rtol=0, atol=1e-9)
+
+
+# --- Failures: checks and the IPOPT fallback --------------------------------------------
+
+
+def hard_problems(config, count):
+    """Cold starts far from the reference, where SQP sometimes diverges (seeded)."""
+    rng = np.random.default_rng(1)
+    for _ in range(count):
+        x0 = rng.uniform([-3, -3, -8, -8], [3, 3, 8, 8])
+        reference = Sinusoid(
+            offset=rng.uniform(-1, 1, 2),
+            amplitude=rng.uniform(0, 1, 2),
+            phase=rng.uniform(0, 6, 2),
+        )
+        yield ocp.make_problem(x0, preview_at(reference, rng.uniform(0, 10), config), config)
+
+
+def test_failed_fast_solves_fall_back_to_ipopt_in_the_same_call():
+    config = NmpcConfig()
+    raw = SqpBackend(config, options=SqpOptions(fallback=False))
+    safe, reference = SqpBackend(config), CasadiBackend(config)
+    recovered, out_of_bounds = 0, 0
+    for problem in hard_problems(config, 60):
+        unchecked = raw.solve(problem)
+        solution = safe.solve(problem)
+        assert isinstance(solution, SqpSolution)
+        # The applied torque is within the limits whatever happened.
+        for answer in (unchecked, solution):
+            assert np.all(np.isfinite(answer.u0))
+            assert np.all(np.abs(answer.u0) <= config.torque_limit)
+        if unchecked.success:
+            assert not solution.fallback
+            continue
+        out_of_bounds += int(np.max(np.abs(unchecked.U)) > config.torque_limit)
+        assert solution.fallback and solution.fast_status == unchecked.status
+        assert solution.solve_time >= solution.fast_solve_time
+        expected = reference.solve(problem)
+        assert solution.success == expected.success and solution.status == expected.status
+        if expected.success:
+            recovered += 1
+            np.testing.assert_allclose(solution.U, expected.U, rtol=0, atol=1e-9)
+    # Measured on these 60 cold starts: SQP fails on 19 (IPOPT solves 7 of them), and
+    # 13 raw SQP plans have torques beyond the bounds, up to 1e11 N·m.
+    assert recovered >= 3, recovered
+    assert out_of_bounds >= 1, out_of_bounds
+
+
+def test_infeasible_problem_fails_with_in_limit_torque():
+    config = NmpcConfig(velocity_limit=0.5)  # 5 rad/s cannot drop to 0.5 within 0.1 s
+    problem = ocp.make_problem(
+        np.array([0.0, 0.0, 5.0, 5.0]), preview_at(Sinusoid(), 0.0, config), config
+    )
+    for options in (SqpOptions(), SqpOptions(fallback=False)):
+        solution = SqpBackend(config, options=options).solve(problem)
+        assert not solution.success
+        assert solution.fallback == options.fallback
+        assert np.all(np.abs(solution.u0) <= config.torque_limit)
+
+
+# --- In the NmpcController, in closed loop -------------------------------------------
+
+
+def run_closed_loop(config, backend, duration, reference=Sinusoid()):
+    """Lagrangian arm + NmpcController(backend) + reference; logs at dt."""
+    builder = DiagramBuilder()
+    arm = builder.AddSystem(TwoLinkArm())
+    controller = builder.AddSystem(NmpcController(config, backend=backend))
+    source = builder.AddSystem(
+        ReferenceSource(reference, horizon_steps=config.horizon, step=config.h)
+    )
+    builder.Connect(arm.get_output_port(0), controller.get_input_port_estimated_state())
+    builder.Connect(source.get_output_port_preview(), controller.get_input_port_reference_preview())
+    builder.Connect(controller.get_output_port_control(), arm.get_input_port(0))
+    ports = {
+        "x": arm.get_output_port(0),
+        "ref": source.get_output_port_desired_state(),
+        "torque": controller.get_output_port_control(),
+        "stats": controller.get_output_port_solver_statistics(),
+    }
+    loggers = {}
+    for name, port in ports.items():
+        loggers[name] = builder.AddSystem(VectorLogSink(port.size(), config.dt))
+        builder.Connect(port, loggers[name].get_input_port())
+    simulator = Simulator(builder.Build())
+    simulator.AdvanceTo(duration)
+    context = simulator.get_context()
+    logs = {name: logger.FindLog(context).data().T for name, logger in loggers.items()}
+    controller_context = controller.GetMyContextFromRoot(context)
+    logs["last_solution"] = controller.get_last_solution(controller_context)
+    return logs
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("dt", [0.01, 0.1])
+def test_converged_mode_gives_the_ipopt_closed_loop(dt):
+    config = NmpcConfig(dt=dt)
+    expected = run_closed_loop(config, CasadiBackend(config), 2.0)
+    fast = run_closed_loop(config, SqpBackend(config), 2.0)
+    assert isinstance(fast["last_solution"], SqpSolution)
+    assert np.all(fast["stats"][:, STAT_INDEX["failures"]] == 0.0)
+    assert fast["stats"].shape[1] == len(STAT_NAMES)
+    # Measured: 1e-9 rad at dt = 0.01 and 3e-10 rad at dt = 0.1.
+    np.testing.assert_allclose(fast["x"][:, :2], expected["x"][:, :2], rtol=0, atol=1e-4)
+    assert np.max(np.abs(fast["torque"])) <= config.torque_limit
+
+
+def tracking_cost(logs, config):
+    """Σ_k (x_k − x_ref,k)ᵀ Q (x_k − x_ref,k) · dt over the run: the closed loop's cost."""
+    dx = logs["x"] - logs["ref"]
+    return float(np.einsum("ki,i,ki->", dx, np.array(config.Q), dx) * config.dt)
+
+
+@pytest.mark.slow
+def test_rti_mode_tracks_like_the_converged_mode():
+    # A faster reference than the default, so that one step per sample has work to do.
+    config = NmpcConfig(dt=0.1)
+    reference = Sinusoid(amplitude=(0.8, 0.6), frequency=(1.6, 2.6))
+    converged = run_closed_loop(config, SqpBackend(config), 3.0, reference)
+    rti = run_closed_loop(
+        config, SqpBackend(config, options=SqpOptions(mode="rti")), 3.0, reference
+    )
+    assert np.all(rti["stats"][:, STAT_INDEX["failures"]] == 0.0)
+    assert np.max(np.abs(rti["torque"])) <= config.torque_limit
+    costs = tracking_cost(converged, config), tracking_cost(rti, config)
+    # Measured: RTI's closed-loop cost within 1 % of the converged one here (see
+    # benchmarks/fast_nmpc.py for the default reference and dt = 0.01).
+    assert costs[1] <= 1.05 * costs[0], costs
+    assert dataclasses.is_dataclass(rti["last_solution"])
