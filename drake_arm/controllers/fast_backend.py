@@ -43,9 +43,12 @@ u_0 is always clipped into the torque bounds.
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import math
+import os
 import shutil
+import tempfile
 import time
 import warnings
 
@@ -129,6 +132,25 @@ class SqpSolution(OcpSolution):
 # a second, and a process (tests, benchmarks) builds many backends for one config.
 _SOLVER_CACHE: dict[tuple, tuple[ca.Function, bool]] = {}
 _SOLVER_CACHE_SIZE = 32
+
+
+_jit_directory: str | None = None
+
+
+def _jit_directory_path() -> str:
+    """A private folder for the JIT's C sources and libraries, removed at exit.
+
+    CasADi 3.8 writes an nlpsol's JIT source to the working folder whatever
+    the compiler's ``directory`` (and then fails to remove it), so the build
+    runs with this folder as the working folder; CasADi's own clean-up is off
+    and this folder is removed as a whole when the interpreter exits (a loaded
+    library needs no file on Linux or macOS).
+    """
+    global _jit_directory
+    if _jit_directory is None:
+        _jit_directory = tempfile.mkdtemp(prefix="drake_arm_jit_")
+        atexit.register(shutil.rmtree, _jit_directory, ignore_errors=True)
+    return _jit_directory
 
 
 def _c_compiler() -> str | None:
@@ -263,19 +285,24 @@ class SqpBackend(CasadiBackend):
         solver_options = self._solver_options()
         compiler = _c_compiler()
         if self._options.jit != "off" and compiler is not None:
+            directory = _jit_directory_path()
             jit_options = {
                 "jit": True,
+                "jit_cleanup": False,
                 "compiler": "shell",
                 "jit_options": {
                     "compiler": compiler,
                     "flags": list(self._options.jit_flags),
                     "verbose": False,
+                    "directory": directory + os.sep,
+                    "cleanup": False,
                 },
             }
+            working_folder = os.getcwd()
             try:
-                return ca.nlpsol(
-                    "nmpc_sqp", "sqpmethod", oracle, {**solver_options, **jit_options}
-                ), True
+                os.chdir(directory)
+                options = {**solver_options, **jit_options}
+                return ca.nlpsol("nmpc_sqp", "sqpmethod", oracle, options), True
             except RuntimeError as error:
                 if self._options.jit == "on":
                     raise
@@ -285,6 +312,8 @@ class SqpBackend(CasadiBackend):
                     RuntimeWarning,
                     stacklevel=3,
                 )
+            finally:
+                os.chdir(working_folder)
         elif self._options.jit == "on":
             raise RuntimeError("SqpOptions.jit = 'on' but no C compiler (gcc, cc, clang) found")
         return ca.nlpsol("nmpc_sqp", "sqpmethod", oracle, solver_options), False
