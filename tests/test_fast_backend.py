@@ -283,7 +283,7 @@ def tracking_cost(logs, config):
 def test_rti_mode_tracks_like_the_converged_mode():
     # A faster reference than the default, so that one step per sample has work to do.
     config = NmpcConfig(dt=0.1)
-    reference = Sinusoid(amplitude=(0.8, 0.6), frequency=(1.6, 2.6))
+    reference = Sinusoid(frequency=(1.6, 2.6))
     converged = run_closed_loop(config, SqpBackend(config), 3.0, reference)
     rti = run_closed_loop(
         config, SqpBackend(config, options=SqpOptions(mode="rti")), 3.0, reference
@@ -291,7 +291,7 @@ def test_rti_mode_tracks_like_the_converged_mode():
     assert np.all(rti["stats"][:, STAT_INDEX["failures"]] == 0.0)
     assert np.max(np.abs(rti["torque"])) <= config.torque_limit
     costs = tracking_cost(converged, config), tracking_cost(rti, config)
-    # Measured: RTI's closed-loop cost within 1 % of the converged one here (see
-    # benchmarks/fast_nmpc.py for the default reference and dt = 0.01).
-    assert costs[1] <= 1.05 * costs[0], costs
+    # Measured: RTI's closed-loop cost within 0.1 % of the converged one here
+    # (benchmarks/fast_nmpc.py prints it for more references and dt = 0.01).
+    assert costs[1] <= 1.01 * costs[0], costs
     assert dataclasses.is_dataclass(rti["last_solution"])

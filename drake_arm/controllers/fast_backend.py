@@ -127,6 +127,20 @@ class SqpSolution(OcpSolution):
     fast_iterations: int = 0
     fast_solve_time: float = 0.0  # s, wall time of the fast solver call alone
 
+    def __post_init__(self):
+        # A value: its arrays are read-only, so copies may share them. The
+        # NmpcController keeps solutions in an abstract state, which Drake copies
+        # (deepcopy) twice per update; sharing saves ~0.1 ms per control step.
+        arrays = [self.u0, self.U, self.X]
+        if isinstance(self.warm_start_data, _Multipliers):
+            arrays += [self.warm_start_data.lam_x, self.warm_start_data.lam_g]
+        for array in arrays:
+            if isinstance(array, np.ndarray):
+                array.setflags(write=False)
+
+    def __deepcopy__(self, memo):
+        return self
+
 
 # Compiled solvers by (config, params, linearize_about, options): JIT costs about
 # a second, and a process (tests, benchmarks) builds many backends for one config.
@@ -187,7 +201,8 @@ class SqpBackend(CasadiBackend):
                 "iteration refines the previous sample's plan"
             )
         self._options = options
-        self._state_limit = config.state_bounds()[1]  # symmetric bounds |x| <= x_max
+        # |w| <= w_limit is every bound at once (x_0 free); NaN fails it too.
+        self._w_limit = np.maximum(np.abs(self._lbw), np.abs(self._ubw)) + options.bound_tolerance
         rest = None if linearize_about is None else tuple(np.ravel(linearize_about).tolist())
         # Only the options that shape the solver; fallback and the checks do not.
         solver_choice = (options.mode, options.hessian, options.qpsol, options.jit)
@@ -217,9 +232,32 @@ class SqpBackend(CasadiBackend):
         self._inputs["lbg"][:] = self._g_zero
         self._inputs["ubg"][:] = self._g_zero
 
+        # The RK4 model for shifting warm starts, as a buffered CasADi Function:
+        # ~3 µs a call against ~30 µs for the numpy evaluation of dynamics.py.
+        x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+        self._rk4 = ca.Function("rk4", [x, u], [self._model(x, u, config.h)])
+        self._rk4_io = np.zeros(NX), np.zeros(NU), np.zeros(NX)
+        self._rk4_buffer, self._rk4_evaluate = self._rk4.buffer()
+        for i, array in enumerate(self._rk4_io[:2]):
+            self._rk4_buffer.set_arg(i, memoryview(array))
+        self._rk4_buffer.set_res(0, memoryview(self._rk4_io[2]))
+
+    def model_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """x_{k+1} = RK4(x_k, u_k, h) (or the linear model), from the compiled expression."""
+        x_in, u_in, x_next = self._rk4_io
+        x_in[:] = x
+        u_in[:] = u
+        self._rk4_evaluate()
+        return x_next.copy()
+
     @property
     def options(self) -> SqpOptions:
         return self._options
+
+    @property
+    def solver(self):
+        """The CasADi ``sqpmethod`` Function (nlpsol inputs and outputs)."""
+        return self._solver
 
     @property
     def jit_enabled(self) -> bool:
@@ -357,18 +395,21 @@ class SqpBackend(CasadiBackend):
         start = time.perf_counter()
         self._evaluate()
         fast_time = time.perf_counter() - start
-        try:
-            stats = self._buffer.stats()
-        except RuntimeError:  # seen in CasADi 3.8 when a QP fails in some paths
-            stats = {"success": False, "iter_count": 0, "return_status": "Unknown_Status"}
+        if options.mode == "rti":
+            stats, iterations = None, 1  # one step by construction; the checks judge it
+        else:
+            try:
+                stats = self._buffer.stats()
+            except RuntimeError:  # seen in CasADi 3.8 when a QP fails in some paths
+                stats = {"success": False, "iter_count": 0, "return_status": "Unknown_Status"}
+            iterations = int(stats["iter_count"])
 
         w = outputs["x"].copy()
         X = w[:num_x].reshape(N + 1, NX)
         U = w[num_x:].reshape(N, NU)
-        iterations = int(stats["iter_count"])
-        status = self._reject_reason(stats, problem, X, U)
+        status = self._reject_reason(stats, w)
         if status is None:
-            status = RTI_STATUS if options.mode == "rti" else str(stats["return_status"])
+            status = RTI_STATUS if stats is None else str(stats["return_status"])
             limit = self._config.torque_limit
             return SqpSolution(
                 u0=np.clip(U[0], -limit, limit),
@@ -410,25 +451,19 @@ class SqpBackend(CasadiBackend):
             solve_time=fast_time + reference.solve_time,
         )
 
-    def _reject_reason(self, stats: dict, problem: OcpProblem, X, U) -> str | None:
-        """Why the fast plan (X, U) must not be used, or None if it may."""
-        options, config = self._options, self._config
-        if options.mode == "converged" and not stats["success"]:
+    def _reject_reason(self, stats: dict | None, w: np.ndarray) -> str | None:
+        """Why the fast plan w = [vec(X); vec(U)] must not be used, or None if it may."""
+        if stats is not None and not stats["success"]:
             return str(stats["return_status"])
-        if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U))):
-            return "NonFinite_Solution"
-        tolerance = options.bound_tolerance
-        if np.max(np.abs(U)) > config.torque_limit + tolerance:
-            return "Out_Of_Bounds"
-        if np.any(np.abs(X[1:]) > self._state_limit + tolerance):
-            return "Out_Of_Bounds"
-        if options.mode == "rti":
+        if not np.all(np.abs(w) <= self._w_limit):
+            return "NonFinite_Solution" if not np.all(np.isfinite(w)) else "Out_Of_Bounds"
+        if self._options.mode == "rti":
             # A solved QP meets its linear constraints exactly: x_0 = x̂ and the
             # linearised dynamics; the nonlinear defects are second order in the step.
             g = self._outputs["g"]
-            if np.max(np.abs(g[:NX])) > tolerance:
+            if np.max(np.abs(g[:NX])) > self._options.bound_tolerance:
                 return "RTI_QP_Failed"
-            if np.max(np.abs(g[NX:])) > options.rti_defect_limit:
+            if np.max(np.abs(g[NX:])) > self._options.rti_defect_limit:
                 return "RTI_Defect"
         return None
 
