@@ -57,6 +57,7 @@ def random_problem(rng, config, angle, speed):
         ("qpsol", "hpipm"),
         ("jit", True),
         ("jit_flags", "-O1"),
+        ("jit_max_horizon", -1),
         ("fallback", 1),
         ("bound_tolerance", 0.0),
         ("rti_defect_limit", float("nan")),
@@ -73,6 +74,8 @@ def test_make_backend_builds_the_fast_backend_and_rti_needs_warm_start():
     assert backend.options == SqpOptions()
     with pytest.raises(ValueError, match="warm_start"):
         SqpBackend(NmpcConfig(warm_start=False), options=SqpOptions(mode="rti"))
+    # "auto" compiles only short horizons (the build time grows with N, the gain does not).
+    assert not SqpBackend(NmpcConfig(horizon=11)).jit_enabled
 
 
 # --- Same optimum as IPOPT --------------------------------------------------------------

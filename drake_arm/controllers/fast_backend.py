@@ -22,9 +22,11 @@ What makes it fast, each measured on the default OCP (N = 5, dt = h = 0.1 s,
   arrays, which removes the ~0.1 ms that a Python call into a CasADi
   Function costs (argument conversion, DM outputs).
 - JIT: the NLP's derivative functions are compiled to C by the system's C
-  compiler (about 1 s per backend at -O1, cached per process), which halves
-  the solve time again. ``jit="auto"`` uses it when a compiler works and
-  otherwise runs CasADi's virtual machine, a warning saying so.
+  compiler (about 1 s per backend at -O1 and N = 5, cached per process),
+  which halves the solve time at N = 5. The build time grows quickly with N
+  (7 s at N = 20, 90 s at N = 100) while the gain shrinks (the QP dominates:
+  none at N = 50), so ``jit="auto"`` compiles only for N <= 10, and only
+  when a compiler works (else CasADi's virtual machine, with a warning).
 
 Two modes. ``"converged"`` iterates SQP to the config's tolerance.
 ``"rti"`` (real-time iteration) takes one full SQP step per control period
@@ -82,8 +84,9 @@ class SqpOptions:
     mode: str = "converged"  # "converged": SQP to config.tolerance; "rti": one step per sample
     hessian: str = "gauss-newton"  # "gauss-newton" (constant cost Hessian) or "exact"
     qpsol: str = "qrqp"  # QP solver inside the SQP, one of QP_SOLVERS
-    jit: str = "auto"  # compile the NLP's functions to C: "auto" (if a compiler works), "on", "off"
+    jit: str = "auto"  # compile the NLP's functions to C: "auto", "on" or "off"
     jit_flags: tuple[str, ...] = ("-O1",)  # C compiler flags; -O1: 1 s to build, as fast as -O2
+    jit_max_horizon: int = 10  # "auto" compiles only for N <= this (build time grows ~N²)
     fallback: bool = True  # a failed fast solve is redone by IPOPT in the same call
     bound_tolerance: float = 1e-6  # N·m, rad, rad/s: allowed bound violation of a fast plan
     rti_defect_limit: float = 0.05  # rad, rad/s: largest dynamics defect an RTI plan may have
@@ -102,6 +105,15 @@ class SqpOptions:
         if not isinstance(self.fallback, bool):
             raise ValueError(
                 f"SqpOptions.fallback = {self.fallback!r} is not allowed: give True or False"
+            )
+        if (
+            isinstance(self.jit_max_horizon, bool)
+            or not isinstance(self.jit_max_horizon, int)
+            or self.jit_max_horizon < 0
+        ):
+            raise ValueError(
+                f"SqpOptions.jit_max_horizon = {self.jit_max_horizon!r} is not allowed: "
+                "it must be an integer >= 0"
             )
         for name in ("bound_tolerance", "rti_defect_limit"):
             value = getattr(self, name)
@@ -203,9 +215,14 @@ class SqpBackend(CasadiBackend):
         self._options = options
         # |w| <= w_limit is every bound at once (x_0 free); NaN fails it too.
         self._w_limit = np.maximum(np.abs(self._lbw), np.abs(self._ubw)) + options.bound_tolerance
+        self._active_tolerance = 1e-6  # how close to a bound a warm start counts as on it
         rest = None if linearize_about is None else tuple(np.ravel(linearize_about).tolist())
         # Only the options that shape the solver; fallback and the checks do not.
-        solver_choice = (options.mode, options.hessian, options.qpsol, options.jit)
+        jit = options.jit
+        if jit == "auto" and config.horizon > options.jit_max_horizon:
+            jit = "off"
+        self._jit_choice = jit
+        solver_choice = (options.mode, options.hessian, options.qpsol, jit)
         key = (config, params, rest, solver_choice, options.jit_flags)
         if key not in _SOLVER_CACHE:
             if len(_SOLVER_CACHE) >= _SOLVER_CACHE_SIZE:
@@ -322,7 +339,8 @@ class SqpBackend(CasadiBackend):
         oracle = self._cold_solver.oracle()
         solver_options = self._solver_options()
         compiler = _c_compiler()
-        if self._options.jit != "off" and compiler is not None:
+        jit = self._jit_choice
+        if jit != "off" and compiler is not None:
             directory = _jit_directory_path()
             jit_options = {
                 "jit": True,
@@ -342,7 +360,7 @@ class SqpBackend(CasadiBackend):
                 options = {**solver_options, **jit_options}
                 return ca.nlpsol("nmpc_sqp", "sqpmethod", oracle, options), True
             except RuntimeError as error:
-                if self._options.jit == "on":
+                if jit == "on":
                     raise
                 warnings.warn(
                     f"SqpBackend: JIT compilation failed ({str(error).splitlines()[-1]}); "
@@ -352,7 +370,7 @@ class SqpBackend(CasadiBackend):
                 )
             finally:
                 os.chdir(working_folder)
-        elif self._options.jit == "on":
+        elif jit == "on":
             raise RuntimeError("SqpOptions.jit = 'on' but no C compiler (gcc, cc, clang) found")
         return ca.nlpsol("nmpc_sqp", "sqpmethod", oracle, solver_options), False
 
@@ -389,7 +407,15 @@ class SqpBackend(CasadiBackend):
             inputs["lam_x0"][:] = 0.0
             inputs["lam_g0"][:] = 0.0
         else:
-            inputs["lam_x0"][:] = multipliers.lam_x
+            # qrqp guesses its initial active set from the signs of lam_x. IPOPT's
+            # multipliers (after a cold start or a fallback) are nonzero at every
+            # bound, which made one RTI step at N = 50 take 0.6 s: keep lam_x only
+            # where the guess is at its bound.
+            guess = inputs["x0"]
+            at_bound = (np.abs(guess - self._lbw) <= self._active_tolerance) | (
+                np.abs(guess - self._ubw) <= self._active_tolerance
+            )
+            np.multiply(multipliers.lam_x, at_bound, out=inputs["lam_x0"])
             inputs["lam_g0"][:] = multipliers.lam_g
 
         start = time.perf_counter()
