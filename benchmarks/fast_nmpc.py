@@ -458,8 +458,8 @@ def micro_costs(config: NmpcConfig) -> None:
     arguments = dict(
         x0=np.concatenate([warm.X.ravel(), warm.U.ravel()]),
         p=np.concatenate([problem.x0, problem.x_ref.ravel(), problem.u_ref.ravel()]),
-        lbx=backend._lbw,
-        ubx=backend._ubw,
+        lbx=backend.variable_bounds[0],
+        ubx=backend.variable_bounds[1],
         lbg=0,
         ubg=0,
     )

@@ -213,8 +213,13 @@ class SqpBackend(CasadiBackend):
                 "iteration refines the previous sample's plan"
             )
         self._options = options
+        # The NLP's bounds on w as numpy vectors (the parent may keep them as DM).
+        self._lower = np.asarray(ca.DM(self._lbw), dtype=float).ravel()
+        self._upper = np.asarray(ca.DM(self._ubw), dtype=float).ravel()
         # |w| <= w_limit is every bound at once (x_0 free); NaN fails it too.
-        self._w_limit = np.maximum(np.abs(self._lbw), np.abs(self._ubw)) + options.bound_tolerance
+        self._w_limit = (
+            np.maximum(np.abs(self._lower), np.abs(self._upper)) + options.bound_tolerance
+        )
         self._active_tolerance = 1e-6  # how close to a bound a warm start counts as on it
         rest = None if linearize_about is None else tuple(np.ravel(linearize_about).tolist())
         # Only the options that shape the solver; fallback and the checks do not.
@@ -244,10 +249,9 @@ class SqpBackend(CasadiBackend):
             self._buffer.set_arg(i, memoryview(self._inputs[name]))
         for i, name in enumerate(solver.name_out()):
             self._buffer.set_res(i, memoryview(self._outputs[name]))
-        self._inputs["lbx"][:] = self._lbw
-        self._inputs["ubx"][:] = self._ubw
-        self._inputs["lbg"][:] = self._g_zero
-        self._inputs["ubg"][:] = self._g_zero
+        self._inputs["lbx"][:] = self._lower
+        self._inputs["ubx"][:] = self._upper
+        # lbg = ubg = 0: every constraint is an equality (x_0 = x̂, the defects).
 
         # The RK4 model for shifting warm starts, as a buffered CasADi Function:
         # ~3 µs a call against ~30 µs for the numpy evaluation of dynamics.py.
@@ -270,6 +274,11 @@ class SqpBackend(CasadiBackend):
     @property
     def options(self) -> SqpOptions:
         return self._options
+
+    @property
+    def variable_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lower, upper) bounds on w = [vec(X); vec(U)], as numpy vectors."""
+        return self._lower, self._upper
 
     @property
     def solver(self):
@@ -412,8 +421,8 @@ class SqpBackend(CasadiBackend):
             # bound, which made one RTI step at N = 50 take 0.6 s: keep lam_x only
             # where the guess is at its bound.
             guess = inputs["x0"]
-            at_bound = (np.abs(guess - self._lbw) <= self._active_tolerance) | (
-                np.abs(guess - self._ubw) <= self._active_tolerance
+            at_bound = (np.abs(guess - self._lower) <= self._active_tolerance) | (
+                np.abs(guess - self._upper) <= self._active_tolerance
             )
             np.multiply(multipliers.lam_x, at_bound, out=inputs["lam_x0"])
             inputs["lam_g0"][:] = multipliers.lam_g
