@@ -46,7 +46,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from drake_arm import dynamics  # noqa: E402
 from drake_arm.controllers import ocp  # noqa: E402
 from drake_arm.controllers.casadi_backend import CasadiBackend  # noqa: E402
-from drake_arm.controllers.fast_backend import SqpBackend, SqpOptions  # noqa: E402
+from drake_arm.controllers.fast_backend import (  # noqa: E402
+    FatropBackend,
+    SqpBackend,
+    SqpOptions,
+)
 from drake_arm.controllers.ocp import NmpcConfig, OcpBackend  # noqa: E402
 from drake_arm.params import ArmParams  # noqa: E402
 from drake_arm.references import ReferenceSource, Sinusoid  # noqa: E402
@@ -223,6 +227,7 @@ def run_all(config: NmpcConfig, steps: int, repeats: int, *, with_drake=True) ->
             config, params, options=SqpOptions(hessian="exact")
         ),
         "fast sqp no-jit": lambda: SqpBackend(config, params, options=SqpOptions(jit="off")),
+        "fatrop": lambda: FatropBackend(config, params),
     }
     drake_class = drake_backend_class() if with_drake else None
     if drake_class is not None:
@@ -319,11 +324,16 @@ def tracking_costs(config: NmpcConfig, duration: float = 10.0) -> None:
 
 
 def horizon_scaling(config: NmpcConfig, steps: int, horizons) -> None:
-    print("\nsolve time against the horizon N (per-step wall ms: mean / p50; build s)")
-    names = ["ipopt (casadi)", "fast sqp", "fast sqp rti"] + (
-        ["do-mpc"] if do_mpc_available() else []
-    )
-    print(f"{'N':>4s} " + " ".join(f"{name:>24s}" for name in names))
+    """Per-step wall time against N for each solver (and build time, fallbacks)."""
+    makers = {
+        "ipopt (casadi)": lambda c: CasadiBackend(c),
+        "fast sqp": lambda c: SqpBackend(c),
+        "fast sqp rti": lambda c: SqpBackend(c, options=SqpOptions(mode="rti")),
+        "fatrop": lambda c: FatropBackend(c),
+    }
+    names = list(makers) + (["do-mpc"] if do_mpc_available() else [])
+    print("\nper-step wall time against the horizon N, ms: mean / p50 (build s, fallbacks)")
+    print(f"{'N':>4s} " + " ".join(f"{name:>26s}" for name in names))
     for N in horizons:
         cfg = dataclasses.replace(config, horizon=N)
         all_previews = previews(cfg, Sinusoid(), steps)
@@ -333,17 +343,11 @@ def horizon_scaling(config: NmpcConfig, steps: int, horizons) -> None:
                 loop, build_time = built(lambda c=cfg, p=all_previews: DoMpcLoop(c, ArmParams(), p))
                 run = loop.run(name, np.zeros(4))
             else:
-                options = SqpOptions(mode="rti") if name.endswith("rti") else SqpOptions()
-                make = (
-                    (lambda c=cfg: CasadiBackend(c))
-                    if name.startswith("ipopt")
-                    else (lambda c=cfg, o=options: SqpBackend(c, options=o))
-                )
-                backend, build_time = built(make)
+                backend, build_time = built(lambda c=cfg, m=makers[name]: m(c))
                 run = BackendLoop(backend).run(name, np.zeros(4), all_previews)
             stats = summary(run.step[1:])
-            cells.append(f"{stats[0]:7.3f} / {stats[1]:7.3f}; {build_time:5.1f}s")
-        print(f"{N:4d} " + " ".join(f"{cell:>24s}" for cell in cells))
+            cells.append(f"{stats[0]:6.3f} / {stats[1]:6.3f} ({build_time:4.1f}, {run.fallbacks})")
+        print(f"{N:4d} " + " ".join(f"{cell:>26s}" for cell in cells), flush=True)
 
 
 def diagram_overhead(config: NmpcConfig, duration: float) -> None:

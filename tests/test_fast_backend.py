@@ -17,7 +17,13 @@ from pydrake.systems.primitives import VectorLogSink
 from drake_arm import dynamics
 from drake_arm.controllers import ocp
 from drake_arm.controllers.casadi_backend import CasadiBackend
-from drake_arm.controllers.fast_backend import RTI_STATUS, SqpBackend, SqpOptions, SqpSolution
+from drake_arm.controllers.fast_backend import (
+    RTI_STATUS,
+    FatropBackend,
+    SqpBackend,
+    SqpOptions,
+    SqpSolution,
+)
 from drake_arm.controllers.nmpc import STAT_INDEX, STAT_NAMES, NmpcController
 from drake_arm.controllers.ocp import NmpcConfig
 from drake_arm.params import ArmParams
@@ -122,6 +128,18 @@ def test_exact_hessian_and_no_jit_reach_the_same_optimum(rng):
             solution = backend.solve(problem)
             assert solution.success and not solution.fallback, solution.fast_status
             np.testing.assert_allclose(solution.U, expected.U, rtol=0, atol=1e-7)
+
+
+def test_fatrop_finds_the_ipopt_optimum(rng):
+    config = NmpcConfig()
+    fatrop, reference = FatropBackend(config), CasadiBackend(config)
+    for _ in range(5):
+        problem = random_problem(rng, config, angle=1.0, speed=3.0)
+        solution, expected = fatrop.solve(problem), reference.solve(problem)
+        assert solution.success and expected.success, (solution.status, expected.status)
+        # fatrop lets active torque bounds relax by ~2e-7 N·m (as IPOPT's default does).
+        np.testing.assert_allclose(solution.U, expected.U, rtol=0, atol=1e-5)
+        np.testing.assert_allclose(solution.u0, np.clip(solution.U[0], -20, 20))
 
 
 def test_unconstrained_linear_ocp_reproduces_lqr(rng):

@@ -58,7 +58,7 @@ import casadi as ca
 import numpy as np
 
 from drake_arm.controllers.casadi_backend import CasadiBackend, _Multipliers
-from drake_arm.controllers.ocp import NU, NX, NmpcConfig, OcpProblem, OcpSolution
+from drake_arm.controllers.ocp import NU, NX, NmpcConfig, OcpProblem, OcpSolution, shift_solution
 from drake_arm.params import ArmParams
 
 MODES = ("converged", "rti")
@@ -508,3 +508,104 @@ def _as_sqp_solution(solution: OcpSolution, **fields) -> SqpSolution:
     values = {f.name: getattr(solution, f.name) for f in dataclasses.fields(OcpSolution)}
     values.update(fields)
     return SqpSolution(**values)
+
+
+class FatropBackend(CasadiBackend):
+    """The same NLP solved by fatrop, CasADi's structure-exploiting interior-point solver.
+
+    For measurement (``benchmarks/fast_nmpc.py``): fatrop needs the variables
+    stage by stage (x_0, u_0, x_1, ..., x_N), so the shared NLP is composed
+    with that permutation. Primal warm start only (fatrop through CasADi
+    takes no multiplier warm start), no fallback: a failed solve is reported
+    with ``success=False`` and a clipped u_0, as :class:`CasadiBackend` does.
+    """
+
+    def __init__(
+        self, config: NmpcConfig, params: ArmParams = ArmParams(), *, linearize_about=None
+    ):
+        super().__init__(config, params, linearize_about=linearize_about)
+        N = config.horizon
+        # order[i] = index in w of the i-th stage-wise variable z_i.
+        order = []
+        for k in range(N + 1):
+            order += range(NX * k, NX * (k + 1))
+            if k < N:
+                start = self._num_x + NU * k
+                order += range(start, start + NU)
+        self._order = np.array(order)
+        oracle = self._cold_solver.oracle()
+        z = ca.SX.sym("z", oracle.size1_in(0))
+        p = ca.SX.sym("p", oracle.size1_in(1))
+        w = ca.SX.zeros(oracle.size1_in(0))
+        w[self._order.tolist()] = z
+        cost, constraints = oracle(w, p)
+        stagewise = ca.Function("nlp", [z, p], [cost, constraints], ["x", "p"], ["f", "g"])
+        self._solver = ca.nlpsol(
+            "nmpc_fatrop",
+            "fatrop",
+            stagewise,
+            {
+                "structure_detection": "auto",
+                "equality": [True] * constraints.size1(),  # x_0 = x̂ and the defects
+                "expand": True,
+                "print_time": False,
+                "record_time": True,
+                "error_on_fail": False,
+                "fatrop": {"print_level": 0, "tol": config.tolerance, "max_iter": config.max_iter},
+            },
+        )
+        lower = np.asarray(ca.DM(self._lbw), dtype=float).ravel()[self._order]
+        upper = np.asarray(ca.DM(self._ubw), dtype=float).ravel()[self._order]
+        solver = self._solver
+        self._inputs = {n: np.zeros(solver.size1_in(i)) for i, n in enumerate(solver.name_in())}
+        self._outputs = {n: np.zeros(solver.size1_out(i)) for i, n in enumerate(solver.name_out())}
+        self._buffer, self._evaluate = solver.buffer()
+        for i, name in enumerate(solver.name_in()):
+            self._buffer.set_arg(i, memoryview(self._inputs[name]))
+        for i, name in enumerate(solver.name_out()):
+            self._buffer.set_res(i, memoryview(self._outputs[name]))
+        self._inputs["lbx"][:] = lower
+        self._inputs["ubx"][:] = upper
+
+    def solve(self, problem: OcpProblem, warm_start: OcpSolution | None = None) -> OcpSolution:
+        N = self._config.horizon
+        if problem.horizon != N:
+            raise ValueError(
+                f"problem has horizon {problem.horizon}; this backend was built for {N}"
+            )
+        if warm_start is None or not self._config.warm_start:
+            X_guess = np.array(problem.x_ref)
+            X_guess[0] = problem.x0
+            U_guess = problem.u_ref
+        else:
+            X_guess, U_guess = warm_start.X, warm_start.U
+        w_guess = np.concatenate([X_guess.ravel(), U_guess.ravel()])
+        self._inputs["x0"][:] = w_guess[self._order]
+        self._inputs["p"][:] = np.concatenate(
+            [problem.x0, problem.x_ref.ravel(), problem.u_ref.ravel()]
+        )
+        start = time.perf_counter()
+        self._evaluate()
+        solve_time = time.perf_counter() - start
+        stats = self._buffer.stats()
+        w = np.empty_like(w_guess)
+        w[self._order] = self._outputs["x"]
+        X = w[: self._num_x].reshape(N + 1, NX)
+        U = w[self._num_x :].reshape(N, NU)
+        success = bool(stats["success"]) and bool(np.all(np.isfinite(w)))
+        limit = self._config.torque_limit
+        return OcpSolution(
+            u0=np.clip(np.nan_to_num(U[0], nan=0.0), -limit, limit),
+            U=U,
+            X=X,
+            cost=float(self._outputs["f"][0]),
+            success=success,
+            # fatrop reports an integer code (0: converged) through CasADi.
+            status="Solve_Succeeded" if success else f"Fatrop_Status_{stats.get('return_status')}",
+            iterations=int(stats.get("iter_count", -1)),
+            solve_time=solve_time,
+        )
+
+    def shift(self, solution: OcpSolution, x0: np.ndarray | None = None) -> OcpSolution:
+        """The primal plan shifted (fatrop takes no multipliers)."""
+        return shift_solution(solution, x0=x0, step=self.model_step)
