@@ -214,8 +214,11 @@ def drake_backend_class():
     return DrakeBackend
 
 
-def run_all(config: NmpcConfig, steps: int, repeats: int, *, with_drake=True) -> list[Run]:
-    """Every solver on the same closed loop, ``repeats`` times; timings pooled."""
+def run_all(
+    config: NmpcConfig, steps: int, repeats: int, *, with_drake=True, only=None
+) -> list[Run]:
+    """Every solver (or those named in ``only``) on the same closed loop, ``repeats``
+    times; timings pooled."""
     params = ArmParams()
     all_previews = previews(config, Sinusoid(), steps)
     x0 = np.zeros(4)
@@ -234,6 +237,8 @@ def run_all(config: NmpcConfig, steps: int, repeats: int, *, with_drake=True) ->
         makers["drake (mathprog)"] = lambda: drake_class(config, params)
     runs = []
     for name, make in makers.items():
+        if only is not None and name not in only:
+            continue
         backend, build_time = built(make)
         loop = BackendLoop(backend)
         pooled = [loop.run(name, x0, all_previews, build_time) for _ in range(repeats)]
@@ -292,7 +297,7 @@ def print_table(runs: list[Run], config: NmpcConfig) -> None:
     del Q
 
 
-def tracking_costs(config: NmpcConfig, duration: float = 10.0) -> None:
+def tracking_costs(config: NmpcConfig, duration: float = 10.0, dts=(0.1, 0.01)) -> None:
     """RTI against converged SQP: the closed loop's tracking cost Σ (x−x_ref)ᵀQ(x−x_ref)·dt."""
     print(f"\nRTI tracking cost over {duration} s (closed loop on the RK4 model; lower is better)")
     header = ("reference, start", "dt", "converged", "rti", "rti/conv", "fallbacks c/r")
@@ -307,7 +312,7 @@ def tracking_costs(config: NmpcConfig, duration: float = 10.0) -> None:
         ("default, x0 = (1, -1, 0, 0)", Sinusoid(), np.array([1.0, -1.0, 0.0, 0.0])),
     ]
     for label, reference, x0 in cases:
-        for dt in (0.1, 0.01):
+        for dt in dts:
             cfg = dataclasses.replace(config, dt=dt)
             all_previews = previews(cfg, reference, round(duration / dt))
             x_ref = np.array([ocp.reference_from_preview(p, cfg)[0][0] for p in all_previews])
@@ -502,7 +507,7 @@ def _trivial_call(ca):
     return lambda: function(value)
 
 
-def main() -> int:
+def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -512,18 +517,24 @@ def main() -> int:
         "--horizons", type=int, nargs="*", default=list(HORIZONS), help="N for the scaling table"
     )
     parser.add_argument("--duration", type=float, default=10.0, help="s, diagram overhead run")
-    parser.add_argument("--quick", action="store_true", help="short runs, N up to 10 (smoke test)")
-    args = parser.parse_args()
-    if args.quick:
-        args.steps, args.repeats, args.duration = 20, 1, 1.0
-        args.horizons = [h for h in args.horizons if h <= 10]
+    parser.add_argument("--quick", action="store_true", help="short runs, N up to 10")
+    parser.add_argument("--smoke", action="store_true", help="a few steps of everything (tests)")
+    args = parser.parse_args(argv)
     config = NmpcConfig()
+    only, tracking, dts, overhead_dt = None, 10.0, (0.1, 0.01), 0.01
+    if args.quick:
+        args.steps, args.repeats, args.duration, tracking = 20, 1, 1.0, 2.0
+        args.horizons = [h for h in args.horizons if h <= 10]
+    if args.smoke:
+        args.steps, args.repeats, args.duration, args.horizons = 4, 1, 0.3, [3]
+        only = ("ipopt (casadi)", "fast sqp (default)", "fast sqp rti", "fatrop")
+        tracking, dts, overhead_dt = 0.3, (0.1,), 0.1
     print(f"python {sys.version.split()[0]}; do-mpc available: {do_mpc_available()}")
-    runs = run_all(config, args.steps, args.repeats)
+    runs = run_all(config, args.steps, args.repeats, only=only)
     print_table(runs, config)
-    tracking_costs(config, 2.0 if args.quick else 10.0)
+    tracking_costs(config, tracking, dts)
     horizon_scaling(config, args.steps, args.horizons)
-    diagram_overhead(dataclasses.replace(config, dt=0.01), args.duration)
+    diagram_overhead(dataclasses.replace(config, dt=overhead_dt), args.duration)
     return 0
 
 

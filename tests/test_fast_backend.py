@@ -6,6 +6,9 @@ fixed point of an SQP step (RTI), the bounds, and the RK4 defects.
 """
 
 import dataclasses
+import importlib.util
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -316,3 +319,22 @@ def test_rti_mode_tracks_like_the_converged_mode():
     # (benchmarks/fast_nmpc.py prints it for more references and dt = 0.01).
     assert costs[1] <= 1.01 * costs[0], costs
     assert dataclasses.is_dataclass(rti["last_solution"])
+
+
+# --- The benchmark script, end to end ---------------------------------------------------
+
+
+@pytest.mark.slow
+def test_benchmark_script_smoke_run(capsys):
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "fast_nmpc.py"
+    spec = importlib.util.spec_from_file_location("fast_nmpc_benchmark", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up there
+    spec.loader.exec_module(module)
+    assert module.main(["--smoke"]) == 0
+    out = capsys.readouterr().out
+    for heading in ("per-step wall time", "RTI tracking cost", "against the horizon N"):
+        assert heading in out
+    assert "overhead = controller's share - solve" in out
+    # do-mpc is never a dependency: without it the script says so and goes on.
+    assert ("do-mpc" in out) and (module.do_mpc_available() or "[skip] do-mpc" in out)

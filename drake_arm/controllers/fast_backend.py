@@ -16,8 +16,9 @@ What makes it fast, each measured on the default OCP (N = 5, dt = h = 0.1 s,
   KKT point, so converged SQP-GN reproduces IPOPT's solution.
 - ``qrqp``, CasADi's own active-set QP solver: the fastest of the QP solvers
   in the wheel on this 34-variable QP (daqp close, osqp and qpOASES about 3×
-  slower). hpipm and fatrop need the variables stage-interleaved
-  (x_0, u_0, x_1, ...), which this transcription is not.
+  slower). hpipm needs the variables stage-interleaved (x_0, u_0, x_1, ...),
+  which this transcription is not; :class:`FatropBackend` permutes them for
+  fatrop, an interior-point method (measured: about 5x slower than SQP here).
 - ``Function.buffer()``: the solver is called through preallocated numpy
   arrays, which removes the ~0.1 ms that a Python call into a CasADi
   Function costs (argument conversion, DM outputs).
@@ -34,12 +35,13 @@ from the shifted previous solution (the first sample of a run, with no warm
 start, is solved to convergence by IPOPT).
 
 Safety. An SQP step can return torques far beyond the bounds when its QP
-fails (seen: 2,000 N·m), and SQP loses the arm on references where IPOPT
-recovers. So every fast answer is checked (converged for ``"converged"``;
-for both modes: finite, within the bounds up to ``bound_tolerance``, and for
-``"rti"`` x_0 = x̂ and dynamics defects below ``rti_defect_limit``); a failed
-check solves the same problem with IPOPT in the same call, and the returned
-:class:`SqpSolution` says so (``fallback``, ``fast_status``). The returned
+fails (seen: 2,000 N·m in a closed loop, 1e11 N·m on cold starts), and SQP
+loses the arm on references where IPOPT recovers. So every fast answer is
+checked (converged, for ``"converged"``; for both modes: finite and within
+the bounds up to ``bound_tolerance``; for ``"rti"`` also x_0 = x̂ and
+dynamics defects below ``rti_defect_limit``); a failed check solves the same
+problem with IPOPT in the same call, and the returned :class:`SqpSolution`
+says so (``fallback``, ``fast_status``). The returned
 u_0 is always clipped into the torque bounds.
 """
 
