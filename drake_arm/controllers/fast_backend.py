@@ -16,9 +16,11 @@ What makes it fast, each measured on the default OCP (N = 5, dt = h = 0.1 s,
   KKT point, so converged SQP-GN reproduces IPOPT's solution.
 - ``qrqp``, CasADi's own active-set QP solver: the fastest of the QP solvers
   in the wheel on this 34-variable QP (daqp close, osqp and qpOASES about 3×
-  slower). hpipm needs the variables stage-interleaved (x_0, u_0, x_1, ...),
-  which this transcription is not; :class:`FatropBackend` permutes them for
-  fatrop, an interior-point method (measured: about 5x slower than SQP here).
+  slower). hpipm's structure detection wants the variables stage by stage
+  and x_0 pinned by its bounds, while this transcription pins x_0 by an
+  equality constraint (so that a measurement outside the state bounds stays
+  feasible); :class:`FatropBackend` permutes the variables for fatrop, an
+  interior-point method (measured: about 5x slower than SQP here).
 - ``Function.buffer()``: the solver is called through preallocated numpy
   arrays, which removes the ~0.1 ms that a Python call into a CasADi
   Function costs (argument conversion, DM outputs).
@@ -29,10 +31,14 @@ What makes it fast, each measured on the default OCP (N = 5, dt = h = 0.1 s,
   none at N = 50), so ``jit="auto"`` compiles only for N <= 10, and only
   when a compiler works (else CasADi's virtual machine, with a warning).
 
-Two modes. ``"converged"`` iterates SQP to the config's tolerance.
-``"rti"`` (real-time iteration) takes one full SQP step per control period
-from the shifted previous solution (the first sample of a run, with no warm
-start, is solved to convergence by IPOPT).
+Two modes. ``"converged"`` iterates SQP to the config's tolerance (about 2.6
+Gauss-Newton iterations per sample from the shifted warm start; the closed
+loop equals IPOPT's to 3e-10 rad). ``"rti"`` (real-time iteration) takes one
+full SQP step per control period from the shifted previous solution (the
+first sample of a run, with no warm start, is solved to convergence by
+IPOPT): about half the solve time, and a closed-loop tracking cost within
+0.03 % of the converged mode's on the default sinusoid, a faster one and a
+start 1 rad off the reference, at dt = 0.1 and 0.01 s.
 
 Safety. An SQP step can return torques far beyond the bounds when its QP
 fails (seen: 2,000 N·m in a closed loop, 1e11 N·m on cold starts), and SQP
