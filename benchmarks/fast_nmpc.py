@@ -235,19 +235,27 @@ def run_all(
     drake_class = drake_backend_class() if with_drake else None
     if drake_class is not None:
         makers["drake (mathprog)"] = lambda: drake_class(config, params)
-    runs = []
+    loops = {}
     for name, make in makers.items():
         if only is not None and name not in only:
             continue
         backend, build_time = built(make)
-        loop = BackendLoop(backend)
-        pooled = [loop.run(name, x0, all_previews, build_time) for _ in range(repeats)]
-        runs.append(pool(pooled))
+        loops[name] = (BackendLoop(backend), build_time)
+        if isinstance(backend, SqpBackend) and not backend.jit_enabled:
+            print(f"[note] {name}: runs without JIT")
     if do_mpc_available():
-        loop, build_time = built(lambda: DoMpcLoop(config, params, all_previews))
-        runs.append(pool([loop.run("do-mpc", x0, build_time) for _ in range(repeats)]))
+        loops["do-mpc"] = built(lambda: DoMpcLoop(config, params, all_previews))
     else:
         print("[skip] do-mpc: not importable here; see this script's docstring to install it")
+    # Round robin over the solvers, so that a slow spell of the machine is shared.
+    results = {name: [] for name in loops}
+    for _ in range(repeats):
+        for name, (loop, build_time) in loops.items():
+            if name == "do-mpc":
+                results[name].append(loop.run(name, x0, build_time))
+            else:
+                results[name].append(loop.run(name, x0, all_previews, build_time))
+    runs = [pool(pooled) for pooled in results.values()]
     return runs
 
 
@@ -512,7 +520,7 @@ def main(argv=None) -> int:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--steps", type=int, default=100, help="control steps per closed loop")
-    parser.add_argument("--repeats", type=int, default=3, help="closed loops per solver, pooled")
+    parser.add_argument("--repeats", type=int, default=5, help="closed loops per solver, pooled")
     parser.add_argument(
         "--horizons", type=int, nargs="*", default=list(HORIZONS), help="N for the scaling table"
     )
