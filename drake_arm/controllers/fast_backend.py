@@ -13,7 +13,11 @@ What makes it fast, each measured on the default OCP (N = 5, dt = h = 0.1 s,
   Hessian H = blkdiag(2Q, ..., 2Q_N, 2R, ...) is constant; Gauss-Newton
   drops the constraints' curvature and passes H (always convex, no
   convexification) as ``hess_lag``. The fixed point is still the NLP's
-  KKT point, so converged SQP-GN reproduces IPOPT's solution.
+  KKT point, so converged SQP-GN reproduces IPOPT's solution. Measured
+  against the exact Hessian in one process: as fast with JIT (0.113 vs
+  0.116 ms per solve; 2.6 vs 2.0 iterations), 1.8x faster without JIT, 3x
+  quicker to build; the exact Hessian converges in fewer iterations on hard
+  cold starts (6 vs 27) and is an option.
 - ``qrqp``, CasADi's own active-set QP solver: the fastest of the QP solvers
   in the wheel on this 34-variable QP (daqp close, osqp and qpOASES about 3×
   slower). hpipm's structure detection wants the variables stage by stage
