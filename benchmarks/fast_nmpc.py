@@ -403,7 +403,7 @@ def diagram_overhead(config: NmpcConfig, duration: float) -> None:
                 source.get_output_port_preview(), controller.get_input_port_reference_preview()
             )
             torque = controller.get_output_port_control()
-            stats_logger = builder.AddSystem(VectorLogSink(9, config.dt))
+            stats_logger = builder.AddSystem(VectorLogSink(len(STAT_INDEX), config.dt))
             builder.Connect(
                 controller.get_output_port_solver_statistics(), stats_logger.get_input_port()
             )

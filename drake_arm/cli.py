@@ -5,7 +5,7 @@
 
 Both write into DIR: metrics.json, table.md, the PNG plots, replay.html (a
 self-contained Meshcat animation) and the diagram picture; ``run`` also
-writes the logged time series as logs.npz and logs.csv. See docs/outputs.md.
+writes the logged time series as logs.npz and logs.csv. See the README, "Outputs".
 """
 
 from __future__ import annotations

@@ -101,7 +101,7 @@ def compute_metrics(
     stopped_reason: str | None = None,
     faults: dict | None = None,
 ) -> dict:
-    """One run's entry of ``metrics.json`` (see docs/outputs.md) from its sampled logs."""
+    """One run's entry of ``metrics.json`` (README, "metrics.json") from its sampled logs."""
     record = {
         "name": name,
         "controller": controller,

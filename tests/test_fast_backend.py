@@ -338,3 +338,27 @@ def test_benchmark_script_smoke_run(capsys):
     assert "overhead = controller's share - solve" in out
     # do-mpc is never a dependency: without it the script says so and goes on.
     assert ("do-mpc" in out) and (module.do_mpc_available() or "[skip] do-mpc" in out)
+
+
+def test_controller_counts_the_backends_fallbacks():
+    # Hard cold starts through the controller: where SQP fails and IPOPT re-solves,
+    # the statistics count the backend's fallback; elsewhere they count none.
+    config = NmpcConfig()
+    controller = NmpcController(config, backend=SqpBackend(config))
+    seen = set()
+    for problem in hard_problems(config, 60):
+        simulator = Simulator(controller)
+        context = simulator.get_mutable_context()
+        controller.get_input_port_estimated_state().FixValue(context, problem.x0)
+        nodes = np.column_stack([problem.x_ref, np.zeros((config.horizon + 1, 2))])
+        controller.get_input_port_reference_preview().FixValue(context, nodes.ravel())
+        simulator.AdvanceTo(0.5 * config.dt)  # exactly one update, at t = 0
+        stats = controller.get_output_port_solver_statistics().Eval(context)
+        solution = controller.get_last_solution(context)
+        assert stats[STAT_INDEX["samples"]] == 1.0
+        assert stats[STAT_INDEX["backend_fallbacks"]] == float(solution.fallback)
+        assert np.all(np.abs(controller.get_output_port_control().Eval(context)) <= 20.0)
+        seen.add(solution.fallback)
+        if seen == {True, False}:
+            break
+    assert seen == {True, False}

@@ -139,14 +139,14 @@ class SqpOptions:
 class SqpSolution(OcpSolution):
     """An :class:`OcpSolution` that also tells how the fast solve went.
 
-    ``fallback`` is True when the fast solve was rejected and the plan is
-    IPOPT's; then ``status``, ``success`` and ``iterations`` are IPOPT's, and
+    ``fallback`` (an :class:`OcpSolution` field) is True when the fast solve
+    was rejected and the plan is IPOPT's; then ``status``, ``success`` and
+    ``iterations`` are IPOPT's, and
     ``solve_time`` is the whole call (fast attempt + IPOPT). ``fast_status``
     is the fast solver's status, or the reason it was rejected
     ("Out_Of_Bounds", "NonFinite_Solution", "RTI_Defect", ...).
     """
 
-    fallback: bool = False
     fast_status: str = ""
     fast_iterations: int = 0
     fast_solve_time: float = 0.0  # s, wall time of the fast solver call alone

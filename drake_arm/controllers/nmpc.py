@@ -41,6 +41,7 @@ STAT_NAMES = (
     "torque_reference_excess",  # N·m, how far the reference's torque exceeds the limit (>= 0)
     "time_overrun",  # 1.0 if the last solve reached config.max_solve_time (a failure)
     "infeasible",  # 1.0 if the solver reported the last problem infeasible
+    "backend_fallbacks",  # samples so far whose plan came from the backend's fallback solver
 )
 STAT_INDEX = {name: i for i, name in enumerate(STAT_NAMES)}
 
@@ -77,6 +78,7 @@ STATUSES = (
     "NonFinite_Measurement",  # the estimated state had a NaN: no solve, fallback
     "NonFinite_Reference",  # the reference preview had a NaN: no solve, fallback
     "Solve_Time_Exceeded",  # the solve converged but after config.max_solve_time
+    "RTI_Step_Taken",  # the fast backend's real-time iteration: one SQP step, accepted
 )
 # Solver statuses that mean "this problem has no feasible point" (a failure, flagged).
 INFEASIBLE_STATUSES = (
@@ -298,6 +300,7 @@ class NmpcController(LeafSystem):
         )
         stats[STAT_INDEX["time_overrun"]] = float(overrun)
         stats[STAT_INDEX["infeasible"]] = float(status in INFEASIBLE_STATUSES)
+        stats[STAT_INDEX["backend_fallbacks"]] += float(solution is not None and solution.fallback)
         state.get_mutable_discrete_state(self._torque_index).SetFromVector(torque)
         state.get_mutable_abstract_state(self._memory_index).set_value(new_memory)
         stats[STAT_INDEX["step_time"]] = time.perf_counter() - start

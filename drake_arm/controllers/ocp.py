@@ -285,6 +285,9 @@ class OcpSolution:
     ``success`` is True only for a converged, finite solution. ``solve_time``
     is the solver's wall time in s. ``warm_start_data`` is an opaque payload
     (e.g. the multipliers) that only the backend that made it interprets.
+    ``fallback`` is True when the backend rejected its primary solver's answer
+    and this plan comes from its fallback solver (the fast SQP backend's IPOPT
+    re-solve); the controller counts these.
     """
 
     u0: np.ndarray
@@ -296,6 +299,7 @@ class OcpSolution:
     iterations: int
     solve_time: float
     warm_start_data: object = None
+    fallback: bool = False
 
     def __post_init__(self):
         # Read-only copies: a solution is a value, shared freely (e.g. in a Context).
