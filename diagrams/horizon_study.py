@@ -10,6 +10,7 @@ import json
 import sys
 from pathlib import Path
 
+from drake_arm.controllers.ocp import BACKENDS
 from drake_arm.diagram import SimulateClosedLoop
 from drake_arm.metrics import metrics_from_run
 from drake_arm.scenario import NmpcSpec, Scenario
@@ -21,7 +22,7 @@ def main(argv=None) -> int:
     parser.add_argument("--duration", type=float, default=50.0, help="s per run (default 50)")
     parser.add_argument("--dt", type=float, default=0.1, help="control period, s")
     parser.add_argument("--prediction-step", type=float, default=0.1, help="h, s")
-    parser.add_argument("--backend", choices=("casadi", "drake"), default="casadi")
+    parser.add_argument("--backend", choices=BACKENDS, default="casadi")
     parser.add_argument("--out", type=Path, default=Path("out/horizon_study"))
     args = parser.parse_args(argv)
 

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from drake_arm.cli import run_comparison
+from drake_arm.controllers.ocp import BACKENDS
 from drake_arm.metrics import print_table
 
 
@@ -16,7 +17,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--duration", type=float, default=50.0, help="s per run (default 50)")
     parser.add_argument("--dt", type=float, nargs="+", default=[0.01, 0.1], help="s")
-    parser.add_argument("--backend", choices=("casadi", "drake"), default="casadi")
+    parser.add_argument("--backend", choices=BACKENDS, default="casadi")
     parser.add_argument("--out", type=Path, default=Path("out/paper_comparison"))
     args = parser.parse_args(argv)
     records, files = run_comparison(

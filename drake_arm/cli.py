@@ -1,6 +1,6 @@
 """drake-arm: run the paper's NMPC-vs-PID comparison, or one scenario, and write the results.
 
-    drake-arm compare [--duration S] [--dt 0.01 0.1] [--backend casadi|drake] [--out DIR]
+    drake-arm compare [--duration S] [--dt 0.01 0.1] [--backend casadi|fast|drake] [--out DIR]
     drake-arm run --scenario FILE.yaml [--out DIR]
 
 Both write into DIR: metrics.json, table.md, the PNG plots, replay.html (a
@@ -19,6 +19,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from drake_arm import metrics
+from drake_arm.controllers.ocp import BACKENDS
 from drake_arm.scenario import (
     PAPER_DT_VALUES,
     PAPER_DURATION,
@@ -232,7 +233,7 @@ def _parser() -> argparse.ArgumentParser:
         "--dt", type=_positive_float, nargs="+", default=list(PAPER_DT_VALUES),
         help="sampling periods, s (default 0.01 0.1)",
     )  # fmt: skip
-    compare.add_argument("--backend", choices=("casadi", "drake"), default="casadi")
+    compare.add_argument("--backend", choices=BACKENDS, default="casadi")
     compare.add_argument("--plant", choices=PLANTS, default="multibody")
     compare.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder")
     compare.add_argument(

@@ -40,6 +40,7 @@ import types
 import typing
 from pathlib import Path
 
+from drake_arm.controllers.ocp import BACKENDS
 from drake_arm.params import ArmParams
 from drake_arm.references import Sinusoid
 
@@ -129,7 +130,7 @@ class NmpcSpec:
     velocity_limit: float = 10.0  # rad/s, hard bound |θ̇_i|
     torque_limit: float = 20.0  # N·m, hard bound |τ_i|
     coriolis: str = "lagrange"  # the prediction model's Coriolis term: "lagrange" or "paper"
-    backend: str = "casadi"  # "casadi" (IPOPT) or "drake" (MathematicalProgram)
+    backend: str = "casadi"  # "casadi" (IPOPT), "fast" (SQP + IPOPT fallback) or "drake"
     max_iter: int = 100  # solver iteration limit per sample
     tolerance: float = 1e-8  # solver convergence tolerance (IPOPT's tol)
     warm_start: bool = True  # start each solve from the shifted previous solution
@@ -150,7 +151,7 @@ class NmpcSpec:
         for name in ("angle_limit", "velocity_limit", "torque_limit"):
             _check_finite(owner, name, getattr(self, name), minimum=0.0, strict=True)
         _check_choice(owner, "coriolis", self.coriolis, ("lagrange", "paper"))
-        _check_choice(owner, "backend", self.backend, ("casadi", "drake"))
+        _check_choice(owner, "backend", self.backend, BACKENDS)
         if (
             isinstance(self.max_iter, bool)
             or not isinstance(self.max_iter, int)

@@ -133,15 +133,14 @@ def test_horizon_study_script(tmp_path, capsys):
 
 
 def test_backend_comparison_script(tmp_path):
-    pytest.importorskip(
-        "drake_arm.controllers.drake_backend", reason="the NMPC's drake backend is not merged yet"
-    )
     script = _load_script("backend_comparison")
     assert script.main(["--duration", "0.5", "--out", str(tmp_path)]) == 0
     document = json.loads((tmp_path / "backend_comparison.json").read_text())
-    assert [run["backend"] for run in document["runs"]] == ["casadi", "drake"]
-    # Same problem, two solvers: the torques agree to the solvers' tolerances.
-    assert document["torque_max_difference"] < 1e-3
+    assert [run["backend"] for run in document["runs"]] == ["casadi", "fast", "drake"]
+    # Same problems, three solvers: the torques agree to the solvers' tolerances.
+    gaps = document["torque_difference_to_casadi"]
+    assert gaps["casadi"] == 0.0
+    assert gaps["fast"] < 1e-3 and gaps["drake"] < 1e-3, gaps
 
 
 def test_paper_comparison_script(tmp_path):
