@@ -268,3 +268,24 @@ def test_backend_base_class_provides_q_n_cost_and_shift(rng):
     )
     with pytest.raises(ValueError):
         solution.U[0, 0] = 1.0  # solutions are read-only values
+
+
+@pytest.mark.parametrize("torque_reference", ["feedforward", "zero"])
+def test_checked_problem_equals_check_then_make(rng, torque_reference):
+    # The NMPC's one-pass path against the two public steps it fuses.
+    config = ocp.NmpcConfig(torque_reference=torque_reference, angle_limit=1.0)
+    for t in rng.uniform(0, 20, size=10):
+        reference = Sinusoid(amplitude=rng.uniform(0.2, 1.5, 2), frequency=rng.uniform(0.5, 3, 2))
+        preview = _preview(reference, t, config)
+        x0 = rng.uniform(-1, 1, 4)
+        problem, report = ocp.make_checked_problem(x0, preview, config)
+        clipped, expected_report = ocp.check_reference(preview, config)
+        expected = ocp.make_problem(x0, clipped, config)
+        assert report == expected_report
+        np.testing.assert_array_equal(problem.x_ref, expected.x_ref)
+        np.testing.assert_array_equal(problem.u_ref, expected.u_ref)
+    nan_preview = np.full(config.preview_size, np.nan)
+    assert ocp.make_checked_problem(np.zeros(4), nan_preview, config) == (
+        None,
+        ocp.check_reference(nan_preview, config)[1],
+    )

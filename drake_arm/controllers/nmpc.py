@@ -16,9 +16,8 @@ from drake_arm.controllers.ocp import (
     NmpcConfig,
     OcpBackend,
     OcpSolution,
-    check_reference,
     make_backend,
-    make_problem,
+    make_checked_problem,
 )
 from drake_arm.params import ArmParams
 
@@ -250,14 +249,17 @@ class NmpcController(LeafSystem):
         preview = self._reference_preview.Eval(context)
 
         measurement_ok = bool(np.all(np.isfinite(x_hat)))
-        preview, reference = check_reference(preview, self._config, self._params)
+        # The reference is checked (and reported) whatever the measurement; a NaN
+        # measurement only stands in for x0 here, the problem is then not solved.
+        problem, reference = make_checked_problem(
+            x_hat if measurement_ok else np.zeros(NX), preview, self._config, self._params
+        )
         solution, status = None, None
         if not measurement_ok:
             status = "NonFinite_Measurement"
-        elif not reference.finite:
+        elif problem is None:
             status = "NonFinite_Reference"
         else:
-            problem = make_problem(x_hat, preview, self._config, self._params)
             warm = self._warm_start(memory, x_hat) if self._config.warm_start else None
             solution = self._backend.solve(problem, warm)
             cap = self._config.solve_time_cap

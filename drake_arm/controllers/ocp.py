@@ -449,6 +449,35 @@ def terminal_weight(
     return 0.5 * (P + P.T)  # symmetric to round-off
 
 
+def _preview_nodes(preview, config: NmpcConfig) -> np.ndarray:
+    """The preview as an (N + 1, 6) float array, after checking its size."""
+    preview = np.asarray(preview, dtype=float).ravel()
+    if preview.size != config.preview_size:
+        raise ValueError(
+            f"reference preview has {preview.size} entries; expected 6·(N + 1) = "
+            f"{config.preview_size} for horizon N = {config.horizon}"
+        )
+    return preview.reshape(-1, PREVIEW_WIDTH)
+
+
+def _feedforward(nodes: np.ndarray, config: NmpcConfig, params: ArmParams) -> np.ndarray:
+    """(N, 2) inverse-dynamics torque M(q)v̇ + C(q, v) + G(q) of the reference, unclipped."""
+    q_ref, v_ref, vdot_ref = unpack_preview(nodes)
+    N = config.horizon
+    # dynamics is vectorised along trailing axes: rows are joints, columns nodes.
+    tau = dynamics.inverse_dynamics(
+        q_ref[:N].T, v_ref[:N].T, vdot_ref[:N].T, params, config.coriolis
+    )
+    return np.asarray(tau, dtype=float).reshape(NU, N).T
+
+
+def _x_u_ref(nodes: np.ndarray, feedforward: np.ndarray, config: NmpcConfig):
+    x_ref = np.ascontiguousarray(nodes[:, :NX])
+    if config.torque_reference == "zero":
+        return x_ref, np.zeros((config.horizon, NU))
+    return x_ref, np.clip(feedforward, -config.torque_limit, config.torque_limit)
+
+
 def reference_from_preview(
     preview, config: NmpcConfig, params: ArmParams = ArmParams()
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -458,23 +487,9 @@ def reference_from_preview(
     reference at node k (``"feedforward"``), clipped to the torque limit so
     the reference is admissible, or zero (``"zero"``, eq. (18) as printed).
     """
-    preview = np.asarray(preview, dtype=float).ravel()
-    if preview.size != config.preview_size:
-        raise ValueError(
-            f"reference preview has {preview.size} entries; expected 6·(N + 1) = "
-            f"{config.preview_size} for horizon N = {config.horizon}"
-        )
-    q_ref, v_ref, vdot_ref = unpack_preview(preview)
-    x_ref = np.hstack([q_ref, v_ref])
-    N = config.horizon
-    if config.torque_reference == "zero":
-        return x_ref, np.zeros((N, NU))
-    # dynamics is vectorised along trailing axes: rows are joints, columns nodes.
-    tau = dynamics.inverse_dynamics(
-        q_ref[:N].T, v_ref[:N].T, vdot_ref[:N].T, params, config.coriolis
-    )
-    u_ref = np.asarray(tau, dtype=float).reshape(NU, N).T
-    return x_ref, np.clip(u_ref, -config.torque_limit, config.torque_limit)
+    nodes = _preview_nodes(preview, config)
+    feedforward = _feedforward(nodes, config, params) if config.torque_reference != "zero" else None
+    return _x_u_ref(nodes, feedforward, config)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -491,6 +506,22 @@ class ReferenceReport:
         return self.torque_excess > 0.0
 
 
+def _checked_nodes(nodes: np.ndarray, config: NmpcConfig, params: ArmParams):
+    """(clipped nodes, report, unclipped feedforward) of a finite preview."""
+    x_min, x_max = config.state_bounds()
+    checked = nodes.copy()
+    checked[:, :NX] = np.clip(nodes[:, :NX], x_min, x_max)
+    feedforward = _feedforward(checked, config, params)
+    excess = float(np.max(np.abs(feedforward)) - config.torque_limit)
+    report = ReferenceReport(
+        finite=True, clipped=bool(np.any(checked != nodes)), torque_excess=max(excess, 0.0)
+    )
+    return checked, report, feedforward
+
+
+_NON_FINITE = ReferenceReport(finite=False, clipped=False, torque_excess=0.0)
+
+
 def check_reference(
     preview, config: NmpcConfig, params: ArmParams = ArmParams()
 ) -> tuple[np.ndarray, ReferenceReport]:
@@ -502,32 +533,33 @@ def check_reference(
     a positive excess means no admissible torque can follow it. A non-finite
     preview is returned unchanged (there is nothing sound to clip it to).
     """
-    preview = np.asarray(preview, dtype=float).ravel()
-    if preview.size != config.preview_size:
-        raise ValueError(
-            f"reference preview has {preview.size} entries; expected 6·(N + 1) = "
-            f"{config.preview_size} for horizon N = {config.horizon}"
-        )
-    if not np.all(np.isfinite(preview)):
-        return preview, ReferenceReport(finite=False, clipped=False, torque_excess=0.0)
-    nodes = preview.reshape(-1, PREVIEW_WIDTH).copy()
-    x_min, x_max = config.state_bounds()
-    nodes[:, :NX] = np.clip(nodes[:, :NX], x_min, x_max)
-    clipped = bool(np.any(nodes != preview.reshape(-1, PREVIEW_WIDTH)))
-    q_ref, v_ref, vdot_ref = unpack_preview(nodes)
-    N = config.horizon
-    tau = dynamics.inverse_dynamics(
-        q_ref[:N].T, v_ref[:N].T, vdot_ref[:N].T, params, config.coriolis
-    )
-    excess = float(np.max(np.abs(np.asarray(tau, dtype=float))) - config.torque_limit)
-    report = ReferenceReport(finite=True, clipped=clipped, torque_excess=max(excess, 0.0))
-    return nodes.ravel(), report
+    nodes = _preview_nodes(preview, config)
+    if not np.all(np.isfinite(nodes)):
+        return nodes.ravel(), _NON_FINITE
+    checked, report, _ = _checked_nodes(nodes, config, params)
+    return checked.ravel(), report
 
 
 def make_problem(x0, preview, config: NmpcConfig, params: ArmParams = ArmParams()) -> OcpProblem:
     """The :class:`OcpProblem` for measured state ``x0`` and a reference preview."""
     x_ref, u_ref = reference_from_preview(preview, config, params)
     return OcpProblem(x0=x0, x_ref=x_ref, u_ref=u_ref)
+
+
+def make_checked_problem(
+    x0, preview, config: NmpcConfig, params: ArmParams = ArmParams()
+) -> tuple[OcpProblem | None, ReferenceReport]:
+    """:func:`check_reference` and :func:`make_problem` of its clipped preview in one pass.
+
+    What the NMPC calls every sample: the reference's inverse dynamics is
+    evaluated once. The problem is None when the preview is not finite.
+    """
+    nodes = _preview_nodes(preview, config)
+    if not np.all(np.isfinite(nodes)):
+        return None, _NON_FINITE
+    checked, report, feedforward = _checked_nodes(nodes, config, params)
+    x_ref, u_ref = _x_u_ref(checked, feedforward, config)
+    return OcpProblem(x0=x0, x_ref=x_ref, u_ref=u_ref), report
 
 
 def plan_cost(problem: OcpProblem, X, U, Q, R, Q_N) -> float:
