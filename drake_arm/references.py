@@ -27,6 +27,10 @@ class JointReference:
         """Return (q_ref, v_ref, v̇_ref) at time t, each of size 2."""
         raise NotImplementedError
 
+    def evaluate_many(self, times: np.ndarray) -> np.ndarray:
+        """Rows [q_ref, v_ref, v̇_ref] (6) at each of ``times``: shape (len(times), 6)."""
+        return np.array([np.concatenate(self.evaluate(float(t))) for t in times])
+
     def check_within(self, angle_limit: float, t_end: float, samples: int = 2001) -> None:
         """Raise ValueError if |q_ref(t)| exceeds ``angle_limit`` for t in [0, t_end]."""
         for t in np.linspace(0.0, t_end, samples):
@@ -73,6 +77,11 @@ class Sinusoid(JointReference):
         w, phi = np.array(self.frequency), np.array(self.phase)
         s, c = np.sin(w * t + phi), np.cos(w * t + phi)
         return a + A * s, A * w * c, -A * w**2 * s
+
+    def evaluate_many(self, times: np.ndarray) -> np.ndarray:
+        # Vectorised over the times: the NMPC's preview asks for N + 1 of them per sample.
+        q, v, vdot = self.evaluate(np.asarray(times, dtype=float)[:, np.newaxis])
+        return np.hstack([q, v, vdot])
 
     def max_angle(self) -> float:
         """max_t |q_ref,i(t)| over both joints, rad (exact for a sinusoid)."""
@@ -167,12 +176,8 @@ class ReferenceSource(LeafSystem):
         output.SetFromVector(np.concatenate([q, v]))
 
     def _calc_preview(self, context, output):
-        t = context.get_time()
-        rows = [
-            np.concatenate(self._reference.evaluate(t + k * self._step))
-            for k in range(self._horizon_steps + 1)
-        ]
-        output.SetFromVector(np.concatenate(rows))
+        times = context.get_time() + self._step * np.arange(self._horizon_steps + 1)
+        output.SetFromVector(self._reference.evaluate_many(times).ravel())
 
 
 def unpack_preview(preview: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
