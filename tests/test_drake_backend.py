@@ -27,7 +27,7 @@ from drake_arm.controllers.ocp import NmpcConfig
 from drake_arm.params import ArmParams
 from drake_arm.plant import TwoLinkArm
 from drake_arm.references import ReferenceSource, Sinusoid
-from tests.conftest import random_states
+from tests.conftest import preview_at, random_states
 
 # Both solvers converge well below the asserted agreement with this tolerance
 # (measured over the random problems: u0 within 9e-6 N·m, states within 4e-7,
@@ -36,14 +36,6 @@ from tests.conftest import random_states
 # barely move the states over 0.01 s, so u0 was 3e-4 N·m off there. At 1e-10
 # SNOPT sometimes stops with "current point cannot be improved".
 TIGHT = dict(tolerance=1e-9, max_iter=500)
-
-
-def preview_at(reference, t, config):
-    """The ``reference_preview`` input an NmpcController sees at time t."""
-    source = ReferenceSource(reference, horizon_steps=config.horizon, step=config.h)
-    context = source.CreateDefaultContext()
-    context.SetTime(t)
-    return source.get_output_port_preview().Eval(context)
 
 
 def random_problems(config, rng, count):

@@ -23,6 +23,7 @@ from drake_arm.controllers.pid import FAULT_INDEX, FAULT_NAMES, PidConfig, PidCo
 from drake_arm.faults import MeasurementNoise, SensorDropout, TorqueDisturbance, TorquePulse
 from drake_arm.plant import TwoLinkArm
 from drake_arm.references import ReferenceSource, Sinusoid
+from tests.conftest import preview_at
 
 # --- TorqueDisturbance ------------------------------------------------------------------
 
@@ -228,13 +229,6 @@ def test_pid_closed_loop_through_a_sensor_dropout_stays_finite_and_in_limits():
 
 
 # --- NMPC faults ------------------------------------------------------------------------
-
-
-def preview_at(reference, t, config):
-    source = ReferenceSource(reference, horizon_steps=config.horizon, step=config.h)
-    context = source.CreateDefaultContext()
-    context.SetTime(t)
-    return source.get_output_port_preview().Eval(context).copy()
 
 
 class ControllerAlone:

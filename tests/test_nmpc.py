@@ -23,18 +23,7 @@ from drake_arm.controllers.ocp import NmpcConfig
 from drake_arm.params import ArmParams
 from drake_arm.plant import TwoLinkArm
 from drake_arm.references import ReferenceSource, Sinusoid
-from tests.conftest import random_states
-
-# Bounds so wide that no constraint is ever active: the OCP is unconstrained.
-UNCONSTRAINED = dict(angle_limit=1e3, velocity_limit=1e3, torque_limit=1e3)
-
-
-def preview_at(reference, t, config):
-    """The ``reference_preview`` input an NmpcController sees at time t."""
-    source = ReferenceSource(reference, horizon_steps=config.horizon, step=config.h)
-    context = source.CreateDefaultContext()
-    context.SetTime(t)
-    return source.get_output_port_preview().Eval(context)
+from tests.conftest import UNCONSTRAINED, preview_at, random_states
 
 
 def within_bounds(config, X, U):

@@ -10,7 +10,8 @@ from drake_arm import dynamics
 from drake_arm.controllers import ocp
 from drake_arm.controllers.ocp import NmpcConfig, OcpProblem, OcpSolution
 from drake_arm.params import ArmParams
-from drake_arm.references import ReferenceSource, Sinusoid
+from drake_arm.references import Sinusoid
+from tests.conftest import preview_at
 
 
 def test_config_defaults_are_table_1():
@@ -129,17 +130,10 @@ def test_rest_point_holds_the_arm():
     np.testing.assert_allclose(xdot, 0.0, atol=1e-12)
 
 
-def _preview(reference, t, config):
-    source = ReferenceSource(reference, horizon_steps=config.horizon, step=config.h)
-    context = source.CreateDefaultContext()
-    context.SetTime(t)
-    return source.get_output_port_preview().Eval(context)
-
-
 def test_feedforward_reference_is_inverse_dynamics_per_node():
     config, params = NmpcConfig(dt=0.05, prediction_step=0.1), ArmParams()
     reference = Sinusoid()
-    x_ref, u_ref = ocp.reference_from_preview(_preview(reference, 1.7, config), config, params)
+    x_ref, u_ref = ocp.reference_from_preview(preview_at(reference, 1.7, config), config, params)
     assert x_ref.shape == (6, 4) and u_ref.shape == (5, 2)
     for k in range(config.horizon + 1):
         q, v, vdot = reference.evaluate(1.7 + k * config.h)
@@ -153,7 +147,7 @@ def test_feedforward_reference_is_inverse_dynamics_per_node():
 def test_feedforward_reference_is_clipped_and_zero_variant_is_zero():
     config = NmpcConfig(torque_limit=5.0)
     reference = Sinusoid(offset=(1.2, 0.0), amplitude=(0.1, 0.1))  # needs ~25 N·m at joint 1
-    preview = _preview(reference, 0.0, config)
+    preview = preview_at(reference, 0.0, config)
     _, u_ref = ocp.reference_from_preview(preview, config)
     assert np.max(np.abs(u_ref)) == 5.0
     _, u_zero = ocp.reference_from_preview(
@@ -276,7 +270,7 @@ def test_checked_problem_equals_check_then_make(rng, torque_reference):
     config = ocp.NmpcConfig(torque_reference=torque_reference, angle_limit=1.0)
     for t in rng.uniform(0, 20, size=10):
         reference = Sinusoid(amplitude=rng.uniform(0.2, 1.5, 2), frequency=rng.uniform(0.5, 3, 2))
-        preview = _preview(reference, t, config)
+        preview = preview_at(reference, t, config)
         x0 = rng.uniform(-1, 1, 4)
         problem, report = ocp.make_checked_problem(x0, preview, config)
         clipped, expected_report = ocp.check_reference(preview, config)
