@@ -169,13 +169,9 @@ class CasadiBackend(OcpBackend):
                 f"problem has horizon {problem.horizon}; this backend was built for {N}"
             )
         p = np.concatenate([problem.x0, problem.x_ref.ravel(), problem.u_ref.ravel()])
+        X_guess, U_guess = self.initial_guess(problem, warm_start)
         multipliers = None
-        if warm_start is None or not self._config.warm_start:
-            X_guess = np.array(problem.x_ref)
-            X_guess[0] = problem.x0
-            U_guess = problem.u_ref
-        else:
-            X_guess, U_guess = warm_start.X, warm_start.U
+        if warm_start is not None and self._config.warm_start:
             if isinstance(warm_start.warm_start_data, _Multipliers):
                 multipliers = warm_start.warm_start_data
         w_guess = np.concatenate([X_guess.ravel(), U_guess.ravel()])

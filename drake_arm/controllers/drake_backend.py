@@ -342,12 +342,7 @@ class DrakeBackend(OcpBackend):
         self._update_costs(problem)
         self._x0_bounds.set_bounds(problem.x0, problem.x0)
 
-        if warm_start is None or not self._config.warm_start:
-            X_guess = np.array(problem.x_ref)
-            X_guess[0] = problem.x0
-            U_guess = problem.u_ref
-        else:
-            X_guess, U_guess = warm_start.X, warm_start.U
+        X_guess, U_guess = self.initial_guess(problem, warm_start)
         guess = np.zeros(self._prog.num_vars())
         self._prog.SetDecisionVariableValueInVector(self._X, X_guess, guess)
         self._prog.SetDecisionVariableValueInVector(self._U, U_guess, guess)

@@ -401,20 +401,15 @@ class SqpBackend(CasadiBackend):
             raise ValueError(
                 f"problem has horizon {problem.horizon}; this backend was built for {N}"
             )
-        if warm_start is None or not self._config.warm_start:
-            if options.mode == "rti":
-                # No plan to refine (the first sample of a run): converge once with IPOPT.
-                return _as_sqp_solution(
-                    super().solve(problem, None), fallback=False, fast_status="RTI_Cold_Start"
-                )
-            X_guess = np.array(problem.x_ref)
-            X_guess[0] = problem.x0
-            U_guess = problem.u_ref
-            multipliers = None
-        else:
-            X_guess, U_guess = warm_start.X, warm_start.U
-            data = warm_start.warm_start_data
-            multipliers = data if isinstance(data, _Multipliers) else None
+        cold = warm_start is None or not self._config.warm_start
+        if cold and options.mode == "rti":
+            # No plan to refine (the first sample of a run): converge once with IPOPT.
+            return _as_sqp_solution(
+                super().solve(problem, None), fallback=False, fast_status="RTI_Cold_Start"
+            )
+        X_guess, U_guess = self.initial_guess(problem, warm_start)
+        data = None if cold else warm_start.warm_start_data
+        multipliers = data if isinstance(data, _Multipliers) else None
 
         inputs, outputs = self._inputs, self._outputs
         num_x = self._num_x
@@ -585,12 +580,7 @@ class FatropBackend(CasadiBackend):
             raise ValueError(
                 f"problem has horizon {problem.horizon}; this backend was built for {N}"
             )
-        if warm_start is None or not self._config.warm_start:
-            X_guess = np.array(problem.x_ref)
-            X_guess[0] = problem.x0
-            U_guess = problem.u_ref
-        else:
-            X_guess, U_guess = warm_start.X, warm_start.U
+        X_guess, U_guess = self.initial_guess(problem, warm_start)
         w_guess = np.concatenate([X_guess.ravel(), U_guess.ravel()])
         self._inputs["x0"][:] = w_guess[self._order]
         self._inputs["p"][:] = np.concatenate(

@@ -356,6 +356,17 @@ class OcpBackend(abc.ABC):
         """This backend's objective at the plan (X, U), feasible or not."""
         return plan_cost(problem, X, U, self._config.Q, self._config.R, self.terminal_weight)
 
+    def initial_guess(
+        self, problem: OcpProblem, warm_start: OcpSolution | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(X, U) to start the solver from: the warm start's plan, or when there is
+        none (or ``config.warm_start`` is off) the reference with x_0 = x̂ and u_ref."""
+        if warm_start is None or not self._config.warm_start:
+            X_guess = np.array(problem.x_ref)
+            X_guess[0] = problem.x0
+            return X_guess, problem.u_ref
+        return warm_start.X, warm_start.U
+
     @abc.abstractmethod
     def solve(self, problem: OcpProblem, warm_start: OcpSolution | None = None) -> OcpSolution:
         """Solve ``problem``, starting from ``warm_start`` (used as is) if given.
