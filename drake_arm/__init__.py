@@ -18,6 +18,13 @@ _LAZY = {
     "load_scenario": "drake_arm.scenario",
     "save_scenario": "drake_arm.scenario",
     "paper_scenarios": "drake_arm.scenario",
+    "PidConfig": "drake_arm.controllers.pid",
+    "PidController": "drake_arm.controllers.pid",
+    "NmpcConfig": "drake_arm.controllers.ocp",
+    "NmpcController": "drake_arm.controllers.nmpc",
+    "ReferenceSource": "drake_arm.references",
+    "Sinusoid": "drake_arm.references",
+    "TrajectoryReference": "drake_arm.references",
 }
 
 

@@ -21,3 +21,16 @@ def test_bad_values_name_field_value_and_range(field, value):
     assert f"ArmParams.{field}" in message
     assert repr(value) in message
     assert "finite number > 0" in message
+
+
+def test_package_exports_resolve_to_their_modules():
+    import drake_arm
+    from drake_arm.controllers.nmpc import NmpcController
+    from drake_arm.controllers.pid import PidController
+
+    assert drake_arm.PidController is PidController
+    assert drake_arm.NmpcController is NmpcController
+    for name in drake_arm.__all__:
+        assert getattr(drake_arm, name) is not None, name
+    with pytest.raises(AttributeError, match="no attribute 'Nope'"):
+        drake_arm.Nope
