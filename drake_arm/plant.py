@@ -14,6 +14,7 @@ import numpy as np
 from pydrake.geometry import SceneGraph
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant, MultibodyPlantConfig
+from pydrake.multibody.tree import JointActuatorIndex
 from pydrake.systems.framework import (
     DiagramBuilder,
     InputPort,
@@ -171,8 +172,10 @@ def AddMultibodyArm(
     term. The URDF file holds the paper's Table 1 arm; other masses or link
     lengths in ``params`` are written into a copy of it before parsing (e.g.
     a plant 50 % heavier than the controller's model), and the gravity
-    ``params.g`` is applied to the plant. Call this once per builder unless
-    you give each arm its own ``model_name``; the plant is finalized here.
+    ``params.g`` is applied to the plant. The actuators apply any torque: the
+    URDF's 20 N·m effort limit is left to the controllers (not clipped here).
+    Call this once per builder unless you give each arm its own
+    ``model_name``; the plant is finalized here.
     """
     if not math.isfinite(time_step) or time_step < 0:
         raise ValueError(f"time_step = {time_step!r} is not allowed: it must be finite and >= 0")
@@ -184,6 +187,15 @@ def AddMultibodyArm(
     else:
         (model,) = parser.AddModelsFromString(_urdf_with_params(params), "urdf")
     plant.mutable_gravity_field().set_gravity_vector([0.0, 0.0, -params.g])
+    # The URDF's effort="20" is the motors' rating, which the controllers
+    # enforce (and the metrics audit). Drake would also clip the actuation to it,
+    # silently, hiding a controller's violation or a disturbance on top of it:
+    # the plant applies the torque it is given, as TwoLinkArm does.
+    # (GetJointActuatorIndices(model) is empty before Finalize: walk them all.)
+    for i in range(plant.num_actuators()):
+        actuator = plant.get_mutable_joint_actuator(JointActuatorIndex(i))
+        if actuator.model_instance() == model:
+            actuator.set_effort_limit(math.inf)
     plant.Finalize()
     found = _urdf_params(plant, model)
     mismatch = [

@@ -36,7 +36,8 @@ def test_lagrangian_plant_matches_multibody_plant(multibody, rng):
     arm_context = arm.CreateDefaultContext()
     worst = 0.0
     for x in random_states(rng, 100, speed=10.0):
-        u = rng.uniform(-20, 20, size=2)
+        # Torques beyond the motors' 20 N·m rating too: the plant must not clip them.
+        u = rng.uniform(-60, 60, size=2)
         plant.SetPositionsAndVelocities(plant_context, x)
         plant.get_actuation_input_port().FixValue(plant_context, u)
         arm_context.SetContinuousState(x)
@@ -121,7 +122,7 @@ def test_multibody_arm_with_other_masses_and_lengths_matches_the_equations(param
     plant = arm.plant
     context = plant.CreateDefaultContext()
     for x in random_states(rng, 30, speed=10.0):
-        u = rng.uniform(-20, 20, size=2)
+        u = rng.uniform(-60, 60, size=2)
         plant.SetPositionsAndVelocities(context, x)
         plant.get_actuation_input_port().FixValue(context, u)
         expected = d.forward_dynamics(x, u, params)
