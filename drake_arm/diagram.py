@@ -45,7 +45,8 @@ from pydrake.systems.primitives import LogVectorOutput, Multiplexer, VectorLogSi
 from pydrake.systems.rendering import MultibodyPositionToGeometryPose
 
 from drake_arm.faults import MeasurementNoise, SensorDropout, TorqueDisturbance
-from drake_arm.plant import URDF_PATH, AddMultibodyArm, TwoLinkArm
+from drake_arm.params import ArmParams
+from drake_arm.plant import AddMultibodyArm, TwoLinkArm, urdf_with_params
 from drake_arm.references import JointReference, ReferenceSource
 from drake_arm.scenario import NmpcSpec, PidSpec, Scenario
 
@@ -100,13 +101,16 @@ def _add_plant(builder: DiagramBuilder, scenario: Scenario):
     return plant, None, plant.get_output_port_state(), plant.get_input_port_torque()
 
 
-def _add_visual_arm(builder: DiagramBuilder, state_output_port: OutputPort) -> SceneGraph:
-    """Geometry for a Lagrangian arm: the URDF's shapes posed from the arm's state."""
+def _add_visual_arm(
+    builder: DiagramBuilder, state_output_port: OutputPort, params: ArmParams
+) -> SceneGraph:
+    """Geometry for a Lagrangian arm: the URDF's shapes (with the plant's link
+    lengths) posed from the arm's state."""
     scene_graph = builder.AddSystem(SceneGraph())
     scene_graph.set_name("scene_graph")
     visual_plant = MultibodyPlant(0.0)
     visual_plant.RegisterAsSourceForSceneGraph(scene_graph)
-    Parser(visual_plant).AddModels(str(URDF_PATH))
+    Parser(visual_plant).AddModelsFromString(urdf_with_params(params), "urdf")
     visual_plant.Finalize()
     to_pose = builder.AddSystem(
         MultibodyPositionToGeometryPose(visual_plant, input_multibody_state=True)
@@ -189,7 +193,7 @@ def BuildClosedLoop(
 
     if meshcat is not None:
         if scene_graph is None:
-            scene_graph = _add_visual_arm(builder, state_port)
+            scene_graph = _add_visual_arm(builder, state_port, scenario.plant_params)
         MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat)
 
     dt = scenario.dt

@@ -281,7 +281,9 @@ class SensorDropout(LeafSystem):
 
     def dropped(self, t: float) -> bool:
         """True if the sensor is out at time t."""
-        return any(start <= t < end for start, end in self._intervals)
+        # A 1e-9 s tolerance (as MeasurementNoise.sample_index has): a sample at k·dt computed in
+        # floating point must fall on the side of an edge that k·dt is on.
+        return any(start - 1e-9 <= t < end - 1e-9 for start, end in self._intervals)
 
     def _calc_estimated_state(self, context, output):
         if self.dropped(context.get_time()):

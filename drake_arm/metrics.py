@@ -165,6 +165,10 @@ def metrics_from_run(result) -> dict:
     """:func:`compute_metrics` of a :class:`~drake_arm.diagram.RunResult`."""
     spec = result.scenario.controller
     is_nmpc = spec.kind == "nmpc"
+    if is_nmpc:
+        # Solve times and failures are over the samples where the solver ran: a NaN
+        # measurement or reference skips the solve (counted under "faults" instead).
+        solved = (result.stat("measurement_fault") < 0.5) & (result.stat("reference_fault") < 0.5)
     return compute_metrics(
         name=result.name,
         controller=spec.kind,
@@ -176,8 +180,8 @@ def metrics_from_run(result) -> dict:
         u=result.u,
         torque_limit=spec.torque_limit,
         wall_time=result.wall_time,
-        solve_time=result.stat("solve_time") if is_nmpc else None,
-        success=result.stat("success") if is_nmpc else None,
+        solve_time=result.stat("solve_time")[solved] if is_nmpc else None,
+        success=result.stat("success")[solved] if is_nmpc else None,
         stopped_reason=result.stopped_reason,
         faults=fault_summary(
             result.stats,

@@ -129,7 +129,7 @@ def _urdf_params(plant: MultibodyPlant, model) -> ArmParams:
     )
 
 
-def _urdf_with_params(params: ArmParams) -> str:
+def urdf_with_params(params: ArmParams) -> str:
     """The URDF of ``models/`` with the masses and link lengths of ``params``.
 
     The arm is two massless rods with point masses at their ends, so a change of
@@ -185,7 +185,7 @@ def AddMultibodyArm(
     if params == table1:
         (model,) = parser.AddModels(str(URDF_PATH))
     else:
-        (model,) = parser.AddModelsFromString(_urdf_with_params(params), "urdf")
+        (model,) = parser.AddModelsFromString(urdf_with_params(params), "urdf")
     plant.mutable_gravity_field().set_gravity_vector([0.0, 0.0, -params.g])
     # The URDF's effort="20" is the motors' rating, which the controllers
     # enforce (and the metrics audit). Drake would also clip the actuation to it,

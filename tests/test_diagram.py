@@ -4,6 +4,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.trajectories import PiecewisePolynomial
 
@@ -64,6 +65,27 @@ def test_runs_are_repeatable():
     first, second = SimulateClosedLoop(_pid_scenario()), SimulateClosedLoop(_pid_scenario())
     np.testing.assert_array_equal(first.x, second.x)
     np.testing.assert_array_equal(first.u, second.u)
+
+
+@pytest.mark.parametrize("controller", [PD, NmpcSpec(dt=0.1)])
+def test_one_diagram_simulated_twice_in_fresh_contexts_gives_the_same_answers(controller):
+    # Everything a controller remembers must live in the Context: a second
+    # Simulator on the *same* diagram (same system objects) starts from scratch.
+    builder = DiagramBuilder()
+    scenario = _pid_scenario(controller=controller, plant="lagrange", duration=1.0)
+    loop = BuildClosedLoop(scenario=scenario, builder=builder)
+    diagram = builder.Build()
+
+    def run():
+        simulator = Simulator(diagram)
+        loop.SetInitialState(simulator.get_mutable_context(), [0.45, 0.25, 0.0, 0.0])
+        simulator.AdvanceTo(scenario.duration)
+        log = loop.state_logger.FindLog(simulator.get_context())
+        return log.data().copy()
+
+    first, second = run(), run()
+    assert first.shape[1] >= 10
+    np.testing.assert_array_equal(first, second)
 
 
 def test_a_falling_arm_stops_cleanly_with_its_reason():

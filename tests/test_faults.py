@@ -155,6 +155,8 @@ def test_pid_holds_the_last_torque_and_integrator_on_a_non_finite_input():
     good = np.array([0.1, -0.5, 0.0, 0.0])
     torque, fault = pid_sample(pid, context, good, np.zeros(4))
     np.testing.assert_array_equal(torque, [-1.0, 4.0])  # joint 2 clipped at the limit
+    saturated = pid.get_output_port_saturated()
+    np.testing.assert_array_equal(saturated.Eval(context), [0.0, 1.0])
     integral = pid.get_integral(context)
     for bad_x, bad_ref, flag in [
         ([0.0, math.nan, 0, 0], np.zeros(4), "measurement_fault"),
@@ -165,6 +167,8 @@ def test_pid_holds_the_last_torque_and_integrator_on_a_non_finite_input():
         np.testing.assert_array_equal(held, torque)
         np.testing.assert_array_equal(pid.get_integral(context), integral)
         assert fault[flag] == 1.0
+        # A held sample clips nothing: the saturation flags do not go stale.
+        np.testing.assert_array_equal(saturated.Eval(context), [0.0, 0.0])
     assert fault["held_samples"] == 3 and fault["samples"] == 4
     _, fault = pid_sample(pid, context, good, np.zeros(4))  # recovers, flags drop
     assert fault["measurement_fault"] == 0 and fault["reference_fault"] == 0

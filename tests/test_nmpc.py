@@ -208,6 +208,11 @@ def test_controller_iteration_limit_and_nan_measurement_give_finite_in_limit_tor
         torques.append(torque)
         assert stats["failures"] == k + 1
         assert stats["status"] == STATUSES.index("Maximum_Iterations_Exceeded")
+        # No good plan yet: the reference's feed-forward torque M(q)v̇ + C + G at t_k,
+        # by hand from the dynamics, within the limits (zero would let the arm fall).
+        q, v, vdot = Sinusoid().evaluate(k * alone.config.dt)
+        feedforward = dynamics.inverse_dynamics(q, v, vdot)
+        np.testing.assert_allclose(torque, np.clip(feedforward, -20, 20), rtol=0, atol=1e-12)
     nan_torque, stats = alone.step(3, np.array([np.nan, 0.0, 0.0, 0.0]))
     assert stats["status"] == STATUSES.index("NonFinite_Measurement")
     assert stats["failures"] == 4

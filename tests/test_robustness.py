@@ -124,6 +124,15 @@ def test_sensor_dropout_is_detected_and_handled_by_both_controllers():
         expected = round(0.2 / controller.dt)  # samples at 0.5, 0.5 + dt, ... < 0.7
         assert record["faults"]["measurement_faults"] == expected, record["faults"]
         assert record["faults"][handled] == expected
+        if controller is NMPC:
+            # Skipped samples are faults, not solver failures, and no solve time.
+            solved = result.stat("measurement_fault") < 0.5
+            assert np.count_nonzero(~solved) == expected
+            assert record["solver_failures"] == 0
+            assert record["solve_time"]["mean"] == pytest.approx(
+                np.mean(result.stat("solve_time")[solved])
+            )
+            assert np.all(result.stat("solve_time")[solved] > 0.0)
 
 
 def test_destabilising_pid_ends_cleanly_and_says_when_the_state_left_its_bounds():

@@ -219,7 +219,8 @@ class NmpcController(LeafSystem):
         """The last good plan advanced to the current time, with X_0 = x̂."""
         if memory.plan is None:
             return None
-        # One node per h of elapsed time; with dt = h (the default) exactly one per sample.
+        # One node per h of elapsed time (the nearest node); with dt = h (the default)
+        # exactly one per sample.
         elapsed = (memory.age + 1) * self._config.dt
         shifts = min(round(elapsed / self._config.h), self._config.horizon + 1)
         warm = memory.plan
@@ -231,13 +232,22 @@ class NmpcController(LeafSystem):
             warm = dataclasses.replace(warm, X=X)
         return warm
 
-    def _fallback_torque(self, memory: _Memory, held: np.ndarray) -> np.ndarray:
-        """The previous good plan's input for the current time, else the held torque."""
+    def _fallback_torque(self, memory: _Memory, held: np.ndarray, problem) -> np.ndarray:
+        """The previous good plan's input for the current time, else the held torque.
+
+        Before any good plan (failures from the first sample on) the held torque
+        is zero, which lets the upright arm fall: then the reference's torque
+        u_ref,0 (the feed-forward, within the limits) is applied when the
+        reference is finite.
+        """
         if memory.plan is not None:
+            # The interval of the old plan that contains the current time (floor);
+            # the warm start instead starts from the nearest node (round).
             node = math.floor((memory.age + 1) * self._config.dt / self._config.h + 1e-9)
             if node < self._config.horizon:
                 return memory.plan.U[node]
-        return held
+            return held
+        return problem.u_ref[0] if problem is not None else held
 
     def _update(self, context, state):
         start = time.perf_counter()
@@ -275,7 +285,7 @@ class NmpcController(LeafSystem):
             torque = solution.u0
             new_memory = _Memory(plan=solution, age=0, last_solution=solution)
         else:
-            torque = self._fallback_torque(memory, held)
+            torque = self._fallback_torque(memory, held, problem)
             new_memory = _Memory(plan=memory.plan, age=memory.age + 1, last_solution=solution)
         torque = np.clip(np.nan_to_num(np.asarray(torque, dtype=float), nan=0.0), -limit, limit)
 

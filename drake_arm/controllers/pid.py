@@ -274,6 +274,7 @@ class PidController(LeafSystem):
             # and the integrator: a NaN must reach neither the torque nor the memory.
             fault[FAULT_INDEX["held_samples"]] += 1.0
             discrete_state.set_value(self._fault_index, fault)
+            discrete_state.set_value(self._saturated_index, np.zeros(NUM_JOINTS))  # none clipped
             return
         clipped = np.clip(x_ref, -self._reference_limit, self._reference_limit)
         if np.any(clipped != x_ref):
@@ -296,6 +297,7 @@ class PidController(LeafSystem):
             fault[FAULT_INDEX["numerical_fault"]] = 1.0
             fault[FAULT_INDEX["held_samples"]] += 1.0
             discrete_state.set_value(self._fault_index, fault)
+            discrete_state.set_value(self._saturated_index, np.zeros(NUM_JOINTS))
             return
         discrete_state.set_value(self._fault_index, fault)
         discrete_state.set_value(self._integral_index, new_integral)
