@@ -450,34 +450,27 @@ class SqpBackend(CasadiBackend):
         X = w[:num_x].reshape(N + 1, NX)
         U = w[num_x:].reshape(N, NU)
         status = self._reject_reason(stats, w)
-        if status is None:
+        accepted = status is None
+        if accepted:
             status = RTI_STATUS if stats is None else str(stats["return_status"])
+        if accepted or not options.fallback:
             limit = self._config.torque_limit
-            return SqpSolution(
-                u0=np.clip(U[0], -limit, limit),
-                U=U,
-                X=X,
-                cost=float(outputs["f"][0]),
-                success=True,
-                status=status,
-                iterations=iterations,
-                solve_time=fast_time,
-                warm_start_data=_Multipliers(outputs["lam_x"].copy(), outputs["lam_g"].copy()),
-                fast_status=status,
-                fast_iterations=iterations,
-                fast_solve_time=fast_time,
-            )
-        if not options.fallback:
-            limit = self._config.torque_limit
+            # An accepted plan is finite and within the bounds; a rejected one (kept
+            # because the fallback is off) may not be, hence nan_to_num before the clip.
             return SqpSolution(
                 u0=np.clip(np.nan_to_num(U[0], nan=0.0), -limit, limit),
                 U=U,
                 X=X,
                 cost=float(outputs["f"][0]),
-                success=False,
+                success=accepted,
                 status=status,
                 iterations=iterations,
                 solve_time=fast_time,
+                warm_start_data=(
+                    _Multipliers(outputs["lam_x"].copy(), outputs["lam_g"].copy())
+                    if accepted
+                    else None
+                ),
                 fast_status=status,
                 fast_iterations=iterations,
                 fast_solve_time=fast_time,
