@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from pathlib import Path
 
 import numpy as np
 from pydrake.geometry import SceneGraph
@@ -25,9 +24,10 @@ from pydrake.systems.scalar_conversion import TemplateSystem
 
 from drake_arm import dynamics
 from drake_arm.params import ArmParams
+from drake_arm.resources import MODELS_DIR as MODELS_DIR  # re-exported: the shipped models
+from drake_arm.resources import PAPER_ARM_URL, ResolveModelPath
 
-MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
-URDF_PATH = MODELS_DIR / "two_link_arm.urdf"
+URDF_PATH = ResolveModelPath(PAPER_ARM_URL)  # drake_arm/models/two_link_arm.urdf
 
 
 @TemplateSystem.define("TwoLinkArm_")
@@ -130,7 +130,7 @@ def _urdf_params(plant: MultibodyPlant, model) -> ArmParams:
 
 
 def urdf_with_params(params: ArmParams) -> str:
-    """The URDF of ``models/`` with the masses and link lengths of ``params``.
+    """The URDF of ``drake_arm/models/`` with the masses and link lengths of ``params``.
 
     The arm is two massless rods with point masses at their ends, so a change of
     M_i is the ``<mass>`` of link i, and a change of L_i moves link i's point mass
@@ -165,7 +165,7 @@ def AddMultibodyArm(
     time_step: float = 0.0,
     model_name: str = "two_link_arm",
 ) -> MultibodyArm:
-    """Add the URDF arm of ``models/`` as a MultibodyPlant (with a SceneGraph).
+    """Add the URDF arm of ``drake_arm/models/`` as a MultibodyPlant (with a SceneGraph).
 
     The plant is continuous (``time_step = 0``) by default, so its state
     derivatives are those of eqs. (5)-(15) with the ``"lagrange"`` Coriolis

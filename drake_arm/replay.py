@@ -155,7 +155,8 @@ def _check_lengths(params: ArmParams) -> None:
         if not math.isclose(getattr(params, name), getattr(ArmParams(), name)):
             raise ValueError(
                 f"params.{name} = {getattr(params, name)!r} is not allowed: the replay draws "
-                f"the URDF arm of models/, whose {name} is {getattr(ArmParams(), name)!r} m"
+                f"the URDF arm of drake_arm/models, whose {name} is "
+                f"{getattr(ArmParams(), name)!r} m"
             )
 
 
