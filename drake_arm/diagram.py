@@ -241,7 +241,10 @@ def _add_faults(builder: DiagramBuilder, scenario: Scenario, state_port, control
         added["measurement_noise"] = noise
     if spec.sensor_dropouts:
         dropout = builder.AddSystem(
-            SensorDropout([tuple(interval) for interval in spec.sensor_dropouts])
+            SensorDropout(
+                [tuple(interval) for interval in spec.sensor_dropouts],
+                num_states=state_port.size(),
+            )
         )
         dropout.set_name("sensor_dropout")
         builder.Connect(measured, dropout.get_input_port_state())

@@ -28,18 +28,28 @@ from collections.abc import Sequence
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
 
-NUM_JOINTS = 2
-NUM_STATES = 4
-
 # A one-shot timed event is a periodic event whose second firing lies beyond any
 # run (Drake has no one-shot timed event in pydrake): 1e9 s is 31 years.
 _ONE_SHOT_PERIOD = 1e9
 
 
-def _finite_vector(owner: str, name: str, value, size: int, *, non_negative=False):
+def _finite_vector(owner: str, name: str, value, size: int | None, *, non_negative=False):
+    """A scalar (broadcast to ``size``) or a flat sequence of ``size`` entries (any size >= 1
+    when ``size`` is None; a scalar then stays a float), each finite (and >= 0)."""
     try:
-        entries = np.broadcast_to(np.asarray(value, dtype=float), (size,)).copy()
+        array = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
+        array = None
+    if array is not None and size is None and array.ndim == 1 and array.size >= 1:
+        entries = array
+    elif array is not None and size is None and array.ndim == 0:
+        entries = array.reshape(1)
+    elif array is not None and size is not None:
+        try:
+            entries = np.broadcast_to(array, (size,)).copy()
+        except ValueError:
+            entries = None
+    else:
         entries = None
     allowed = "finite and >= 0" if non_negative else "finite"
     if (
@@ -47,10 +57,21 @@ def _finite_vector(owner: str, name: str, value, size: int, *, non_negative=Fals
         or not np.all(np.isfinite(entries))
         or (non_negative and np.any(entries < 0))
     ):
+        count = "one per entry" if size is None else f"{size}"
         raise ValueError(
-            f"{owner}.{name} = {value!r} is not allowed: give one number or {size}, each {allowed}"
+            f"{owner}.{name} = {value!r} is not allowed: give one number or {count}, each {allowed}"
         )
+    if size is None and array.ndim == 0:
+        return float(entries[0])
     return tuple(float(v) for v in entries)
+
+
+def _check_size(owner: str, name: str, value, *, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(
+            f"{owner}.{name} = {value!r} is not allowed: it must be an integer >= {minimum}"
+        )
+    return int(value)
 
 
 def _check_time(owner: str, name: str, value, *, positive: bool) -> float:
@@ -66,11 +87,15 @@ def _check_time(owner: str, name: str, value, *, positive: bool) -> float:
 
 @dataclasses.dataclass(frozen=True)
 class TorquePulse:
-    """A constant torque added on [start, start + duration)."""
+    """A constant torque added on [start, start + duration).
+
+    ``torque`` is one number per joint (stored as a tuple; its length must be
+    the disturbance's n) or one number for every joint (stored as a float).
+    """
 
     start: float  # s, >= 0
     duration: float  # s, > 0
-    torque: tuple[float, float]  # N·m, added to [τ1, τ2] (one number: both joints)
+    torque: float | tuple[float, ...]  # N·m, added to [τ1, ..., τn] (one number: every joint)
 
     def __post_init__(self):
         object.__setattr__(
@@ -80,7 +105,7 @@ class TorquePulse:
             self, "duration", _check_time("TorquePulse", "duration", self.duration, positive=True)
         )
         object.__setattr__(
-            self, "torque", _finite_vector("TorquePulse", "torque", self.torque, NUM_JOINTS)
+            self, "torque", _finite_vector("TorquePulse", "torque", self.torque, None)
         )
 
     @property
@@ -103,7 +128,10 @@ class TorqueDisturbance(LeafSystem):
         output_ports:
         - torque
 
-    ``control`` and ``torque`` are [τ1, τ2] (N·m). The disturbance d(t) is
+    ``control`` and ``torque`` are [τ1, ..., τn] (N·m). n is the length of
+    the pulses' torques (all must agree; a one-number torque acts on every
+    joint) or ``num_joints``, which is needed when no pulse fixes n (no pulses,
+    or only one-number torques) and must agree with them otherwise. The disturbance d(t) is
     discrete state, set by a timed event at each pulse's start and end, so
     the integrator stops exactly at the edges and never steps over a pulse
     however short. The output adds it to the input (direct feedthrough).
@@ -111,7 +139,7 @@ class TorqueDisturbance(LeafSystem):
     torque beyond the controller's limit, as an external push would.
     """
 
-    def __init__(self, pulses: Sequence[TorquePulse] = ()):
+    def __init__(self, pulses: Sequence[TorquePulse] = (), *, num_joints: int | None = None):
         super().__init__()
         pulses = tuple(pulses)
         for index, pulse in enumerate(pulses):
@@ -119,12 +147,33 @@ class TorqueDisturbance(LeafSystem):
                 raise TypeError(
                     f"TorqueDisturbance.pulses[{index}] = {pulse!r}: expected a TorquePulse"
                 )
+        n, fixed_by = None, None
+        if num_joints is not None:
+            n = _check_size("TorqueDisturbance", "num_joints", num_joints)
+            fixed_by = f"num_joints = {n}"
+        for index, pulse in enumerate(pulses):
+            if isinstance(pulse.torque, float):
+                continue
+            if n is None:
+                n, fixed_by = len(pulse.torque), f"pulses[{index}].torque has {len(pulse.torque)}"
+            elif len(pulse.torque) != n:
+                raise ValueError(
+                    f"TorqueDisturbance.pulses[{index}].torque = {pulse.torque!r} is not allowed:"
+                    f" it has {len(pulse.torque)} entries; give one number or one per joint"
+                    f" ({n}, as {fixed_by})"
+                )
+        if n is None:
+            raise ValueError(
+                "TorqueDisturbance.num_joints = None is not allowed when no pulse has one "
+                "torque per joint: give num_joints, an integer >= 1"
+            )
+        self._num_joints = n
         self._pulses = pulses
-        self._control = self.DeclareVectorInputPort("control", NUM_JOINTS)
+        self._control = self.DeclareVectorInputPort("control", n)
         self._disturbance_index = self.DeclareDiscreteState(BasicVector(self.disturbance_at(0.0)))
         self._torque = self.DeclareVectorOutputPort(
             "torque",
-            NUM_JOINTS,
+            n,
             self._calc_torque,
             {self._control.ticket(), self.discrete_state_ticket(self._disturbance_index)},
         )
@@ -137,17 +186,22 @@ class TorqueDisturbance(LeafSystem):
     def pulses(self) -> tuple[TorquePulse, ...]:
         return self._pulses
 
+    @property
+    def num_joints(self) -> int:
+        """n, the size of ``control`` and ``torque``."""
+        return self._num_joints
+
     def get_input_port_control(self):
-        """The ``control`` input port (2, N·m), the controller's torque."""
+        """The ``control`` input port (n, N·m), the controller's torque."""
         return self._control
 
     def get_output_port_torque(self):
-        """The ``torque`` output port (2, N·m): control plus the active pulses."""
+        """The ``torque`` output port (n, N·m): control plus the active pulses."""
         return self._torque
 
     def disturbance_at(self, t: float) -> np.ndarray:
-        """d(t) = Σ torques of the pulses active at t (2, N·m)."""
-        total = np.zeros(NUM_JOINTS)
+        """d(t) = Σ torques of the pulses active at t (n, N·m)."""
+        total = np.zeros(self._num_joints)
         for pulse in self._pulses:
             if pulse.active(t):
                 total += pulse.torque
@@ -172,30 +226,44 @@ class MeasurementNoise(LeafSystem):
         output_ports:
         - estimated_state
 
-    ``state`` and ``estimated_state`` are [θ1, θ2, θ̇1, θ̇2] (rad, rad/s).
-    n_k ~ N(0, diag(std²)) is drawn from a generator seeded with (seed, k),
-    k = floor(t / period): a pure function of the seed and the sample index,
-    so it needs no state, does not depend on how often or in which order the
-    output is evaluated, and two runs with the same seed are identical. A
+    ``state`` and ``estimated_state`` are [θ1, ..., θn, θ̇1, ..., θ̇n] (rad,
+    rad/s): ``std`` has 2n entries, or is one number for all with
+    ``num_joints`` = n given. n_k ~ N(0, diag(std²)) is drawn from a
+    generator seeded with (seed, k), k = floor(t / period): a pure function
+    of the seed and the sample index, so it needs no state, does not depend
+    on how often or in which order the output is evaluated, and two runs
+    with the same seed are identical. A
     controller sampling at multiples of ``period`` sees one fresh draw per
     sample; ``std`` = 0 entries are noise-free.
     """
 
-    def __init__(self, std, *, seed: int, period: float):
+    def __init__(self, std, *, seed: int, period: float, num_joints: int | None = None):
         super().__init__()
-        self._std = np.array(
-            _finite_vector("MeasurementNoise", "std", std, NUM_STATES, non_negative=True)
-        )
+        owner = "MeasurementNoise"
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise ValueError(
-                f"MeasurementNoise.seed = {seed!r} is not allowed: it must be an integer >= 0"
-            )
+            raise ValueError(f"{owner}.seed = {seed!r} is not allowed: it must be an integer >= 0")
         self._seed = int(seed)
-        self._period = _check_time("MeasurementNoise", "period", period, positive=True)
-        self._state = self.DeclareVectorInputPort("state", NUM_STATES)
+        self._period = _check_time(owner, "period", period, positive=True)
+        if num_joints is not None:
+            num_joints = _check_size(owner, "num_joints", num_joints)
+        size = None if num_joints is None else 2 * num_joints
+        checked = _finite_vector(owner, "std", std, size, non_negative=True)
+        if isinstance(checked, float):  # one number and no num_joints: the size is unknown
+            raise ValueError(
+                f"{owner}.std = {std!r} is not allowed without num_joints: give one number per "
+                "state entry (2n: [θ; θ̇]), each finite and >= 0, or one number and num_joints"
+            )
+        if len(checked) % 2:
+            raise ValueError(
+                f"{owner}.std = {std!r} is not allowed: it has {len(checked)} entries; give "
+                "2n (one per entry of the state [θ; θ̇] of n joints), each finite and >= 0"
+            )
+        self._std = np.array(checked)
+        num_states = len(checked)
+        self._state = self.DeclareVectorInputPort("state", num_states)
         self._estimated_state = self.DeclareVectorOutputPort(
             "estimated_state",
-            NUM_STATES,
+            num_states,
             self._calc_estimated_state,
             {self._state.ticket(), self.time_ticket()},
         )
@@ -208,12 +276,17 @@ class MeasurementNoise(LeafSystem):
     def period(self) -> float:
         return self._period
 
+    @property
+    def num_joints(self) -> int:
+        """n: the state has 2n entries."""
+        return self._std.size // 2
+
     def get_input_port_state(self):
-        """The ``state`` input port (4: rad, rad/s), the true state."""
+        """The ``state`` input port (2n: rad, rad/s), the true state."""
         return self._state
 
     def get_output_port_estimated_state(self):
-        """The ``estimated_state`` output port (4: rad, rad/s), state plus noise."""
+        """The ``estimated_state`` output port (2n: rad, rad/s), state plus noise."""
         return self._estimated_state
 
     def sample_index(self, t: float) -> int:
@@ -221,9 +294,9 @@ class MeasurementNoise(LeafSystem):
         return math.floor(t / self._period + 1e-9)
 
     def noise(self, k: int) -> np.ndarray:
-        """n_k (4: rad, rad/s), the noise of sample k."""
+        """n_k (2n: rad, rad/s), the noise of sample k."""
         generator = np.random.default_rng((self._seed, k))
-        return self._std * generator.standard_normal(NUM_STATES)
+        return self._std * generator.standard_normal(self._std.size)
 
     def _calc_estimated_state(self, context, output):
         k = self.sample_index(context.get_time())
@@ -241,14 +314,22 @@ class SensorDropout(LeafSystem):
         output_ports:
         - estimated_state
 
-    ``intervals`` are (start, duration) pairs in s; on [start, start +
-    duration) ``estimated_state`` is ``value`` in every entry, elsewhere it
-    is ``state``. It models a sensor that returns garbage; the controllers
+    ``state`` and ``estimated_state`` have ``num_states`` entries (2n for an
+    arm of n joints). ``intervals`` are (start, duration) pairs in s; on
+    [start, start + duration) ``estimated_state`` is ``value`` in every
+    entry, elsewhere it is ``state``. It models a sensor that returns garbage; the controllers
     must detect it and hold a safe torque.
     """
 
-    def __init__(self, intervals: Sequence[tuple[float, float]], *, value: float = math.nan):
+    def __init__(
+        self,
+        intervals: Sequence[tuple[float, float]],
+        *,
+        num_states: int,
+        value: float = math.nan,
+    ):
         super().__init__()
+        num_states = _check_size("SensorDropout", "num_states", num_states)
         checked = []
         for index, interval in enumerate(intervals):
             try:
@@ -265,10 +346,11 @@ class SensorDropout(LeafSystem):
             checked.append((start, start + duration))
         self._intervals = tuple(checked)
         self._value = float(value)
-        self._state = self.DeclareVectorInputPort("state", NUM_STATES)
+        self._num_states = num_states
+        self._state = self.DeclareVectorInputPort("state", num_states)
         self._estimated_state = self.DeclareVectorOutputPort(
             "estimated_state",
-            NUM_STATES,
+            num_states,
             self._calc_estimated_state,
             {self._state.ticket(), self.time_ticket()},
         )
@@ -279,6 +361,11 @@ class SensorDropout(LeafSystem):
     def get_output_port_estimated_state(self):
         return self._estimated_state
 
+    @property
+    def num_states(self) -> int:
+        """The size of ``state`` and ``estimated_state``."""
+        return self._num_states
+
     def dropped(self, t: float) -> bool:
         """True if the sensor is out at time t."""
         # A 1e-9 s tolerance (as MeasurementNoise.sample_index has): a sample at k·dt computed in
@@ -287,6 +374,6 @@ class SensorDropout(LeafSystem):
 
     def _calc_estimated_state(self, context, output):
         if self.dropped(context.get_time()):
-            output.SetFromVector(np.full(NUM_STATES, self._value))
+            output.SetFromVector(np.full(self._num_states, self._value))
         else:
             output.SetFromVector(self._state.Eval(context))

@@ -231,6 +231,12 @@ class PidSpec:
         config = pid_preset(name)
         if len(set(_pair(config.torque_limit))) != 1:
             raise ValueError(f"PID preset {name!r} has per-joint torque limits; PidSpec has one")
+        if (
+            len(set(config.velocity_limit)) != 1
+            or len(set(config.position_upper)) != 1
+            or (config.position_lower != tuple(-upper for upper in config.position_upper))
+        ):
+            raise ValueError(f"PID preset {name!r} has per-joint bounds; PidSpec has one each")
         return PidSpec(
             kp=_pair(config.kp),
             ki=_pair(config.ki),
@@ -238,8 +244,8 @@ class PidSpec:
             dt=float(config.dt),
             torque_limit=_pair(config.torque_limit)[0],
             anti_windup=str(config.anti_windup),
-            angle_limit=float(config.angle_limit),
-            velocity_limit=float(config.velocity_limit),
+            angle_limit=config.position_upper[0],
+            velocity_limit=config.velocity_limit[0],
         )
 
     def to_config(self):
@@ -253,7 +259,8 @@ class PidSpec:
             dt=self.dt,
             torque_limit=self.torque_limit,
             anti_windup=self.anti_windup,
-            angle_limit=self.angle_limit,
+            position_lower=-self.angle_limit,
+            position_upper=self.angle_limit,
             velocity_limit=self.velocity_limit,
         )
 

@@ -13,7 +13,12 @@ import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import ConstantVectorSource, Integrator, LogVectorOutput
+from pydrake.systems.primitives import (
+    ConstantVectorSource,
+    Integrator,
+    LinearSystem,
+    LogVectorOutput,
+)
 
 from drake_arm.controllers import ocp
 from drake_arm.controllers.casadi_backend import CasadiBackend
@@ -115,7 +120,7 @@ def test_measurement_noise_validation():
     with pytest.raises(ValueError, match=r"MeasurementNoise\.std = -0\.1 .*>= 0"):
         MeasurementNoise(-0.1, seed=0, period=0.01)
     with pytest.raises(ValueError, match=r"MeasurementNoise\.std = \(0\.1, 0\.1\).*4"):
-        MeasurementNoise((0.1, 0.1), seed=0, period=0.01)
+        MeasurementNoise((0.1, 0.1), seed=0, period=0.01, num_joints=2)
     with pytest.raises(ValueError, match=r"MeasurementNoise\.seed = -3 .*integer >= 0"):
         MeasurementNoise(0.1, seed=-3, period=0.01)
     with pytest.raises(ValueError, match=r"MeasurementNoise\.period = 0 .*> 0"):
@@ -123,7 +128,7 @@ def test_measurement_noise_validation():
 
 
 def test_sensor_dropout_gives_nan_inside_its_intervals_only():
-    dropout = SensorDropout([(0.2, 0.1)])
+    dropout = SensorDropout([(0.2, 0.1)], num_states=4)
     x = np.array([0.1, 0.2, 0.3, 0.4])
     for t, out in [(0.19, False), (0.2, True), (0.29, True), (0.3001, False)]:
         context = dropout.CreateDefaultContext()
@@ -132,7 +137,7 @@ def test_sensor_dropout_gives_nan_inside_its_intervals_only():
         value = dropout.get_output_port_estimated_state().Eval(context)
         assert np.all(np.isnan(value)) if out else np.array_equal(value, x), (t, value)
     with pytest.raises(ValueError, match=r"intervals\[0\]\.duration = -1"):
-        SensorDropout([(0.0, -1)])
+        SensorDropout([(0.0, -1)], num_states=4)
 
 
 # --- PID faults -------------------------------------------------------------------------
@@ -211,7 +216,7 @@ def test_pid_closed_loop_through_a_sensor_dropout_stays_finite_and_in_limits():
     builder = DiagramBuilder()
     arm = builder.AddSystem(TwoLinkArm())
     pid = builder.AddSystem(PidController(config))
-    dropout = builder.AddSystem(SensorDropout([(0.5, 0.05)]))
+    dropout = builder.AddSystem(SensorDropout([(0.5, 0.05)], num_states=4))
     source = builder.AddSystem(ReferenceSource(Sinusoid()))
     builder.Connect(arm.get_output_port_state(), dropout.get_input_port_state())
     builder.Connect(dropout.get_output_port_estimated_state(), pid.get_input_port_estimated_state())
@@ -448,3 +453,176 @@ def test_pid_on_a_reference_the_torque_limit_cannot_follow_saturates_safely():
     assert_safe(torque)
     assert np.all(np.isfinite(x))
     assert np.mean(saturated) > 0.05
+
+
+# --- n joints ---------------------------------------------------------------------------
+
+
+def test_three_joint_torque_disturbance_impulse_and_pulse_timing():
+    pulses = [
+        TorquePulse(0.2, 0.3, (1.0, -2.0, 4.0)),
+        TorquePulse(0.4, 1e-4, 7.0),  # one number: every joint
+        TorquePulse(0.7, 0.1, (0.0, 0.0, -3.0)),
+    ]
+    disturbance = TorqueDisturbance(pulses)
+    assert disturbance.num_joints == 3
+    assert disturbance.get_input_port_control().size() == 3
+    assert disturbance.get_output_port_torque().size() == 3
+    # Exact impulse through an integrator: the edges are timed events.
+    builder = DiagramBuilder()
+    control = builder.AddSystem(ConstantVectorSource([0.5, -1.0, 2.0]))
+    builder.AddSystem(disturbance)
+    integrator = builder.AddSystem(Integrator(3))
+    builder.Connect(control.get_output_port(), disturbance.get_input_port_control())
+    builder.Connect(disturbance.get_output_port_torque(), integrator.get_input_port())
+    simulator = Simulator(builder.Build())
+    simulator.AdvanceTo(1.0)
+    impulse = integrator.get_output_port().Eval(
+        integrator.GetMyContextFromRoot(simulator.get_context())
+    )
+    expected = (
+        np.array([0.5, -1.0, 2.0])
+        + 0.3 * np.array([1.0, -2.0, 4.0])
+        + 1e-4 * 7.0
+        + 0.1 * np.array([0.0, 0.0, -3.0])
+    )
+    np.testing.assert_allclose(impulse, expected, rtol=0, atol=1e-14)
+    # d(t) on each side of each edge, [start, end).
+    for t, d in [
+        (0.1999, [0, 0, 0]),
+        (0.2, [1, -2, 4]),
+        (0.4, [8, 5, 11]),
+        (0.4001, [1, -2, 4]),
+        (0.5, [0, 0, 0]),
+        (0.75, [0, 0, -3]),
+        (0.8, [0, 0, 0]),
+    ]:
+        np.testing.assert_array_equal(disturbance.disturbance_at(t), d, err_msg=f"t = {t}")
+
+
+def test_torque_disturbance_size_comes_from_the_pulses_or_num_joints():
+    idle = TorqueDisturbance(num_joints=3)
+    context = idle.CreateDefaultContext()
+    idle.get_input_port_control().FixValue(context, [1.0, 2.0, 3.0])
+    np.testing.assert_array_equal(idle.get_output_port_torque().Eval(context), [1, 2, 3])
+    assert TorqueDisturbance([TorquePulse(0, 1, 2.0)], num_joints=4).disturbance_at(0.5).shape == (
+        4,
+    )
+    with pytest.raises(ValueError, match=r"num_joints = None .*no pulse has one torque per joint"):
+        TorqueDisturbance()
+    with pytest.raises(ValueError, match=r"num_joints = None"):
+        TorqueDisturbance([TorquePulse(0, 1, 2.0)])
+    with pytest.raises(
+        ValueError,
+        match=r"pulses\[1\]\.torque = \(1\.0, 2\.0\) .*2 entries"
+        r".*\(3, as pulses\[0\]\.torque has 3\)",
+    ):
+        TorqueDisturbance([TorquePulse(0, 1, (1.0, 2.0, 3.0)), TorquePulse(1, 1, (1.0, 2.0))])
+    with pytest.raises(ValueError, match=r"pulses\[0\]\.torque = .*3 entries.*\(2, as num_joints"):
+        TorqueDisturbance([TorquePulse(0, 1, (1.0, 2.0, 3.0))], num_joints=2)
+    with pytest.raises(ValueError, match=r"TorqueDisturbance\.num_joints = 0 .*integer >= 1"):
+        TorqueDisturbance(num_joints=0)
+
+
+def test_three_joint_measurement_noise_statistics_follow_the_seed():
+    std = (0.01, 0.0, 0.03, 0.2, 0.5, 0.0)  # [θ1..θ3, θ̇1..θ̇3]
+    noise = MeasurementNoise(std, seed=11, period=0.02)
+    assert noise.num_joints == 3
+    assert noise.get_input_port_state().size() == noise.get_output_port_estimated_state().size()
+    assert noise.get_input_port_state().size() == 6
+    x = np.linspace(-1.0, 1.0, 6)
+    # The draw of sample k is numpy's generator seeded with (seed, k), scaled by std.
+    for k in (0, 1, 17):
+        draw = np.array(std) * np.random.default_rng((11, k)).standard_normal(6)
+        np.testing.assert_array_equal(noise.noise(k), draw)
+        np.testing.assert_allclose(noisy(noise, k * 0.02 + 0.001, x) - x, draw, atol=1e-15)
+    twin = MeasurementNoise(std, seed=11, period=0.02)
+    np.testing.assert_array_equal(noisy(noise, 0.5, x), noisy(twin, 0.5, x))
+    other = MeasurementNoise(std, seed=12, period=0.02)
+    assert not np.array_equal(noisy(noise, 0.5, x), noisy(other, 0.5, x))
+    draws = np.array([noise.noise(k) for k in range(4000)])
+    assert np.all(draws[:, [1, 5]] == 0.0)  # zero std: exact
+    noisy_entries = [0, 2, 3, 4]
+    # Standard error of a std estimate from n draws is std/√(2n) ≈ 1.1 %: allow 6 %.
+    np.testing.assert_allclose(
+        draws.std(axis=0)[noisy_entries], np.array(std)[noisy_entries], rtol=0.06
+    )
+    scaled = draws[:, noisy_entries] / np.array(std)[noisy_entries]
+    np.testing.assert_allclose(scaled.mean(axis=0), 0.0, atol=0.06)  # 4σ of 1/√4000
+    correlation = np.corrcoef(scaled.T) - np.eye(4)
+    assert np.max(np.abs(correlation)) < 0.07  # independent entries
+    same = MeasurementNoise(0.1, seed=11, period=0.02, num_joints=3)
+    np.testing.assert_array_equal(
+        same.noise(4), 0.1 * np.random.default_rng((11, 4)).standard_normal(6)
+    )
+
+
+def test_measurement_noise_size_errors():
+    with pytest.raises(ValueError, match=r"MeasurementNoise\.std = 0\.1 .*without num_joints"):
+        MeasurementNoise(0.1, seed=0, period=0.01)
+    with pytest.raises(ValueError, match=r"std = \(0\.1, 0\.1, 0\.1\) .*3 entries; give 2n"):
+        MeasurementNoise((0.1, 0.1, 0.1), seed=0, period=0.01)
+    with pytest.raises(
+        ValueError, match=r"std = \(0\.1, 0\.1, 0\.1, 0\.1\) .*give one number or 6"
+    ):
+        MeasurementNoise((0.1,) * 4, seed=0, period=0.01, num_joints=3)
+    with pytest.raises(ValueError, match=r"MeasurementNoise\.num_joints = 2\.0 .*integer >= 1"):
+        MeasurementNoise(0.1, seed=0, period=0.01, num_joints=2.0)
+
+
+def test_sensor_dropout_of_a_three_joint_state():
+    dropout = SensorDropout([(0.2, 0.1), (0.5, 0.05)], num_states=6)
+    assert dropout.num_states == 6 and dropout.get_input_port_state().size() == 6
+    x = np.arange(1.0, 7.0)
+    for t, out in [(0.0, False), (0.2, True), (0.3001, False), (0.52, True), (0.55, False)]:
+        context = dropout.CreateDefaultContext()
+        context.SetTime(t)
+        dropout.get_input_port_state().FixValue(context, x)
+        value = dropout.get_output_port_estimated_state().Eval(context)
+        assert value.shape == (6,)
+        assert np.all(np.isnan(value)) if out else np.array_equal(value, x), (t, value)
+    with pytest.raises(ValueError, match=r"SensorDropout\.num_states = 0 .*integer >= 1"):
+        SensorDropout([], num_states=0)
+
+
+def test_three_joint_pid_through_all_three_faults_on_double_integrators():
+    # n = 3 end to end: every fault system sized by n, the PID holds its torque
+    # while the sensor is out and never leaves its limits.
+    n, dt = 3, 0.01
+    config = PidConfig(kp=(40.0, 30.0, 20.0), ki=5.0, kd=(12.0, 10.0, 8.0), dt=dt, torque_limit=8.0)
+    A = np.block([[np.zeros((n, n)), np.eye(n)], [np.zeros((n, 2 * n))]])
+    B = np.vstack([np.zeros((n, n)), np.eye(n)])
+    builder = DiagramBuilder()
+    plant = builder.AddSystem(LinearSystem(A, B, np.eye(2 * n), np.zeros((2 * n, n))))
+    pid = builder.AddSystem(PidController(config))
+    noise = builder.AddSystem(MeasurementNoise(1e-3, seed=2, period=dt, num_joints=n))
+    dropout = builder.AddSystem(SensorDropout([(0.5, 0.05)], num_states=2 * n))
+    pulse = TorquePulse(0.3, 0.1, (5.0, 0.0, -5.0))
+    disturbance = builder.AddSystem(TorqueDisturbance([pulse]))
+    reference = Sinusoid(offset=0.0, amplitude=(0.3, 0.2, 0.1), frequency=(1, 2, 3), phase=0.0)
+    source = builder.AddSystem(ReferenceSource(reference))
+    builder.Connect(plant.get_output_port(), noise.get_input_port_state())
+    builder.Connect(noise.get_output_port_estimated_state(), dropout.get_input_port_state())
+    builder.Connect(dropout.get_output_port_estimated_state(), pid.get_input_port_estimated_state())
+    builder.Connect(source.get_output_port_desired_state(), pid.get_input_port_desired_state())
+    builder.Connect(pid.get_output_port_control(), disturbance.get_input_port_control())
+    builder.Connect(disturbance.get_output_port_torque(), plant.get_input_port())
+    control_log = LogVectorOutput(pid.get_output_port_control(), builder, dt)
+    applied_log = LogVectorOutput(disturbance.get_output_port_torque(), builder, dt)
+    fault_log = LogVectorOutput(pid.get_output_port_fault(), builder, dt)
+    simulator = Simulator(builder.Build())
+    simulator.AdvanceTo(1.0)
+    context = simulator.get_context()
+    times = control_log.FindLog(context).sample_times()
+    control = control_log.FindLog(context).data().T
+    applied = applied_log.FindLog(context).data().T
+    faults = fault_log.FindLog(context).data()
+    assert control.shape == (len(times), 3) and np.all(np.abs(control) <= 8.0)
+    assert faults[FAULT_INDEX["held_samples"], -1] == 5  # samples 0.50 .. 0.54 s
+    out = (times > 0.5 + 1e-9) & (times < 0.55 - 1e-9)
+    np.testing.assert_array_equal(control[out], np.repeat(control[[50]], out.sum(), axis=0))
+    during = (times > 0.3 + 1e-9) & (times < 0.4 - 1e-9)
+    np.testing.assert_allclose(applied[during] - control[during], [[5.0, 0.0, -5.0]] * 9)
+    np.testing.assert_array_equal(
+        applied[~during & (times > 0.41)], control[~during & (times > 0.41)]
+    )

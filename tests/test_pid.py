@@ -1,6 +1,7 @@
 """The sampled PID baseline: its formula sample by sample, the hold, saturation,
 anti-windup, and the closed loop against Drake's continuous PidController."""
 
+import dataclasses
 import math
 import os
 import subprocess
@@ -12,11 +13,17 @@ import pytest
 from pydrake.systems.analysis import DiscreteTimeApproximation, Simulator
 from pydrake.systems.controllers import PidController as DrakePidController
 from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import ConstantVectorSource, Linearize, LogVectorOutput
+from pydrake.systems.primitives import (
+    ConstantVectorSource,
+    Linearize,
+    LinearSystem,
+    LogVectorOutput,
+)
 
 from drake_arm import TwoLinkArm
 from drake_arm.controllers.pid import (
     ANTI_WINDUP_MODES,
+    FAULT_INDEX,
     PID_PRESETS,
     PidConfig,
     PidController,
@@ -56,8 +63,11 @@ def test_config_broadcasts_scalars_to_pairs():
         ({"kp": -1.0}, r"PidConfig\.kp = -1\.0 .*joint 1 has -1\.0.*finite and >= 0"),
         ({"ki": (1.0, math.nan)}, r"PidConfig\.ki = \(1\.0, nan\).*joint 2 has nan"),
         ({"kd": math.inf}, r"PidConfig\.kd = inf.*finite and >= 0"),
-        ({"kp": (1.0, 2.0, 3.0)}, r"PidConfig\.kp = \(1\.0, 2\.0, 3\.0\).*3 entries.*2 numbers"),
-        ({"kp": [5.0]}, r"PidConfig\.kp = \[5\.0\].*1 entries"),
+        (
+            {"kp": (1.0, 2.0, 3.0), "ki": (1.0, 2.0)},
+            r"PidConfig\.ki = \(1\.0, 2\.0\).*2 entries.*3 numbers, as kp has",
+        ),
+        ({"kp": []}, r"PidConfig\.kp = \[\].*0 entries"),
         ({"kd": "20"}, r"PidConfig\.kd = '20'.*an entry is not a real number"),
         ({"ki": None}, r"PidConfig\.ki = None.*neither a number nor a sequence"),
         ({"kp": True}, r"PidConfig\.kp = True"),
@@ -392,3 +402,199 @@ def test_benchmark_script_runs(tmp_path):
     for name in PID_PRESETS:
         assert f"{name}:" in result.stdout
     assert "table1 gains at dt=0.1" in result.stdout and "spectral radius" in result.stdout
+
+
+# --- n joints ---------------------------------------------------------------------------
+
+
+def test_config_takes_n_from_the_sequences_and_broadcasts_scalars():
+    config = PidConfig(kp=(1.0, 2.0, 3.0), ki=0.5, kd=np.array([0.0, 1.0, 2.0]), dt=0.01)
+    assert config.num_joints == 3
+    assert config.ki == (0.5, 0.5, 0.5) and config.kd == (0.0, 1.0, 2.0)
+    assert config.torque_limit == (20.0,) * 3 and config.velocity_limit == (10.0,) * 3
+    assert config.position_lower == (-math.pi,) * 3 and config.position_upper == (math.pi,) * 3
+    # The first sequence among the per-joint fields fixes n, whatever field it is.
+    assert PidConfig(kp=1, ki=1, kd=1, dt=0.01, torque_limit=(1, 2, 3, 4)).kp == (1.0,) * 4
+    one = PidConfig(kp=[5.0], ki=0, kd=0, dt=0.1, position_lower=-1.0, position_upper=[2.0])
+    assert one.num_joints == 1 and one.position_lower == (-1.0,)
+    # All scalars: the paper's two joints.
+    assert PidConfig(kp=1, ki=1, kd=1, dt=0.01).num_joints == 2
+
+
+@pytest.mark.parametrize(
+    "changes, expected",
+    [
+        (
+            {"kp": (1.0, 2.0, 3.0), "kd": (1.0, 2.0)},
+            r"PidConfig\.kd = \(1\.0, 2\.0\) .*2 entries.*3 numbers, as kp has.*>= 0",
+        ),
+        (
+            {"kp": (1.0,) * 7, "torque_limit": (20.0,) * 6},
+            r"PidConfig\.torque_limit = \(20\.0, .*6 entries.*7 numbers, as kp has.*> 0",
+        ),
+        (
+            {"torque_limit": (5.0, 5.0, 5.0), "velocity_limit": (1.0, 2.0)},
+            r"PidConfig\.velocity_limit = \(1\.0, 2\.0\).*3 numbers, as torque_limit has",
+        ),
+        (
+            {"kp": (1.0, 2.0, 3.0), "velocity_limit": (1.0, 0.0, 1.0)},
+            r"PidConfig\.velocity_limit = \(1\.0, 0\.0, 1\.0\).*joint 2 has 0\.0.*number > 0",
+        ),
+        (
+            {"kp": (1.0, 2.0, 3.0), "position_lower": (-1.0, 0.5, -1.0), "position_upper": 0.5},
+            r"PidConfig\.position_upper = 0\.5 .*joint 2 has 0\.5.*> position_lower",
+        ),
+        (
+            {"position_lower": (-1.0, -math.inf)},
+            r"PidConfig\.position_lower = \(-1\.0, -inf\).*joint 2 has -inf.*finite",
+        ),
+        ({"position_upper": math.nan}, r"PidConfig\.position_upper = nan .*joint 1 has nan"),
+    ],
+)
+def test_n_joint_config_errors_name_field_value_and_allowed_range(changes, expected):
+    arguments = dict(kp=1.0, ki=1.0, kd=1.0, dt=0.01) | changes
+    with pytest.raises(ValueError, match=expected):
+        PidConfig(**arguments)
+
+
+@pytest.mark.parametrize("n", [1, 3, 7])
+def test_ports_are_sized_from_the_config(n):
+    pid = PidController(PidConfig(kp=(1.0,) * n, ki=0, kd=0, dt=0.01))
+    assert pid.num_joints == n
+    assert [pid.get_input_port(i).size() for i in range(2)] == [2 * n, 2 * n]
+    assert [pid.get_output_port(i).size() for i in range(2)] == [n, n]
+    assert pid.get_output_port_fault().size() == 6
+    context = pid.CreateDefaultContext()
+    pid.set_integral(context, np.arange(n, dtype=float))
+    np.testing.assert_array_equal(pid.get_integral(context), np.arange(n))
+    with pytest.raises(ValueError, match=rf"integral = .* must be {n} finite numbers"):
+        pid.set_integral(context, np.zeros(n + 1))
+
+
+@pytest.mark.parametrize("anti_windup", ANTI_WINDUP_MODES)
+def test_five_joints_sample_by_sample_against_a_scalar_per_joint_law(rng, anti_windup):
+    # The law written out for one joint at a time with Python floats, independent of
+    # the vectorised code: u = Kp e + Ki I + Kd ė, clip, conditional integration.
+    n, dt = 5, 0.02
+    kp, ki = rng.uniform(0, 60, n), rng.uniform(0, 40, n)
+    kd, limit = rng.uniform(0, 5, n), rng.uniform(2, 30, n)
+    config = PidConfig(
+        kp=tuple(kp), ki=tuple(ki), kd=tuple(kd), dt=dt, torque_limit=tuple(limit),
+        anti_windup=anti_windup, position_lower=-10.0, position_upper=10.0, velocity_limit=50.0,
+    )  # fmt: skip
+    pid = PidController(config)
+    context = pid.CreateDefaultContext()
+    integral = [0.0] * n
+    saturations = 0
+    for _ in range(200):
+        x, x_ref = rng.uniform(-2, 2, 2 * n), rng.uniform(-2, 2, 2 * n)
+        torque, saturated = sample(pid, context, x, x_ref)
+        for i in range(n):
+            e, e_rate = float(x_ref[i] - x[i]), float(x_ref[n + i] - x[n + i])
+            u = float(kp[i]) * e + float(ki[i]) * integral[i] + float(kd[i]) * e_rate
+            tau = max(-float(limit[i]), min(float(limit[i]), u))
+            is_saturated = abs(u) > limit[i]
+            assert torque[i] == pytest.approx(tau, rel=1e-12, abs=1e-12)
+            assert saturated[i] == float(is_saturated)
+            if not (anti_windup == "clamp" and is_saturated and e * u > 0):
+                integral[i] += e * dt
+            saturations += is_saturated
+        np.testing.assert_allclose(pid.get_integral(context), integral, rtol=1e-12, atol=1e-14)
+    assert 100 < saturations < 900  # both regimes were exercised
+
+
+def test_reference_is_clipped_into_per_joint_bounds():
+    # P-only (Kp = 1) on θ = 0: τ_i = clip(θ_ref,i, lower_i, upper_i); Kd = 0 so the
+    # velocity clip shows in the flag only. Asymmetric bounds per joint.
+    lower, upper = (-0.5, 0.2, -3.0), (0.5, 1.0, -1.0)
+    config = PidConfig(
+        kp=1.0, ki=0.0, kd=(0.0, 0.0, 0.0), dt=0.1, torque_limit=1e3,
+        position_lower=lower, position_upper=upper, velocity_limit=(1.0, 2.0, 3.0),
+    )  # fmt: skip
+    pid = PidController(config)
+    context = pid.CreateDefaultContext()
+    fault = pid.get_output_port_fault()
+    x = np.zeros(6)
+    torque, _ = sample(pid, context, x, [0.4, 0.5, -2.0, 0.0, 0.0, 0.0])  # all inside
+    np.testing.assert_array_equal(torque, [0.4, 0.5, -2.0])
+    assert fault.Eval(context)[FAULT_INDEX["reference_clipped"]] == 0.0
+    torque, _ = sample(pid, context, x, [0.9, 0.0, -0.5, 0.0, 0.0, 0.0])  # each joint outside
+    np.testing.assert_array_equal(torque, [0.5, 0.2, -1.0])
+    assert fault.Eval(context)[FAULT_INDEX["reference_clipped"]] == 1.0
+    torque, _ = sample(pid, context, x, [0.0, 0.5, -2.0, 0.0, 0.0, 3.5])  # joint 3's velocity
+    np.testing.assert_array_equal(torque, [0.0, 0.5, -2.0])
+    assert fault.Eval(context)[FAULT_INDEX["reference_clipped"]] == 1.0
+    # With Kd, the clipped velocity reaches the torque: τ = Kd·clip(θ̇_ref).
+    pid = PidController(dataclasses.replace(config, kp=0.0, kd=(1.0, 1.0, 1.0)))
+    context = pid.CreateDefaultContext()
+    torque, _ = sample(pid, context, x, [0.0, 0.5, -2.0, -4.0, 1.5, 3.5])
+    np.testing.assert_array_equal(torque, [-1.0, 1.5, 3.0])
+
+
+def double_integrators(inverse_mass):
+    """n decoupled double integrators q̈_i = u_i / m_i as a LinearSystem, state [q; q̇]."""
+    n = len(inverse_mass)
+    A = np.block([[np.zeros((n, n)), np.eye(n)], [np.zeros((n, n)), np.zeros((n, n))]])
+    B = np.vstack([np.zeros((n, n)), np.diag(inverse_mass)])
+    return LinearSystem(A, B, np.eye(2 * n), np.zeros((2 * n, n)))
+
+
+def linear_closed_loop(controller, plant, reference, duration, log_period=1e-3):
+    """(times, plant states, controls) of ``controller`` on ``plant`` from rest at q_ref(0)."""
+    builder = DiagramBuilder()
+    builder.AddSystem(plant)
+    builder.AddSystem(controller)
+    source = builder.AddSystem(ReferenceSource(reference))
+    builder.Connect(plant.get_output_port(), controller.GetInputPort("estimated_state"))
+    builder.Connect(
+        source.get_output_port_desired_state(), controller.GetInputPort("desired_state")
+    )
+    builder.Connect(controller.GetOutputPort("control"), plant.get_input_port())
+    state_log = LogVectorOutput(plant.get_output_port(), builder, log_period)
+    control_log = LogVectorOutput(controller.GetOutputPort("control"), builder, log_period)
+    simulator = Simulator(builder.Build())
+    context = simulator.get_mutable_context()
+    q0 = reference.evaluate(0.0)[0]
+    plant.GetMyMutableContextFromRoot(context).SetContinuousState(
+        np.concatenate([q0, np.zeros_like(q0)])
+    )
+    simulator.get_mutable_integrator().set_target_accuracy(1e-10)
+    simulator.AdvanceTo(duration)
+    states, controls = state_log.FindLog(context), control_log.FindLog(context)
+    return states.sample_times(), states.data().T, controls.data().T
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("n", [3, 7])
+def test_n_joint_pid_matches_drakes_continuous_pid_on_double_integrators(n):
+    # Per-joint gains and masses all different, so a mixed-up joint would show. For
+    # q̈ = u/m the loop s³ + (kd/m)s² + (kp/m)s + ki/m is stable when kd·kp > ki·m.
+    i = np.arange(n)
+    kp, ki, kd = 20.0 + 10.0 * i, 5.0 + 3.0 * i, 8.0 + i
+    inverse_mass = 1.0 / (1.0 + 0.2 * i)
+    reference = Sinusoid(
+        offset=tuple(0.1 * i - 0.2), amplitude=tuple(0.3 + 0.05 * i),
+        frequency=tuple(1.0 + 0.3 * i), phase=tuple(0.5 * i),
+    )  # fmt: skip
+    duration = 2.0
+    _, x_drake, u_drake = linear_closed_loop(
+        DrakePidController(kp=kp, ki=ki, kd=kd), double_integrators(inverse_mass), reference,
+        duration,
+    )  # fmt: skip
+    q_ref = reference.evaluate_many(np.linspace(0.0, duration, len(x_drake)))[:, :n]
+    tracking = np.max(np.abs(x_drake[:, :n] - q_ref))
+    assert tracking > 1e-2  # the loop works, so agreement is not trivial
+    difference = {}
+    for dt in (1e-3, 2e-3):
+        config = PidConfig(kp=tuple(kp), ki=tuple(ki), kd=tuple(kd), dt=dt, torque_limit=1e3)
+        times, x_ours, u_ours = linear_closed_loop(
+            PidController(config), double_integrators(inverse_mass), reference, duration
+        )
+        assert len(times) == 2001 and x_ours.shape == (2001, 2 * n)
+        assert np.max(np.abs(u_ours)) < 0.5 * 1e3  # unsaturated
+        difference[dt] = np.max(np.abs(x_ours[:, :n] - x_drake[:, :n]), axis=0)
+    print(f"n = {n}: max |q_sampled − q_continuous| per joint: {difference}; {tracking=:.3f}")
+    assert np.all(difference[1e-3] < 1e-3)  # measured 0.9e-4 to 5.3e-4 rad (n = 7)
+    # A zero-order hold and a forward-Euler integral are first-order in dt, per joint.
+    ratio = difference[2e-3] / difference[1e-3]
+    assert np.all((1.8 < ratio) & (ratio < 2.2)), ratio

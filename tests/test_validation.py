@@ -61,7 +61,7 @@ CASES = {
         ["PidConfig.ki", "(1.0, nan)", "joint 2", ">= 0"],
     ),
     "pid kd three entries": (
-        pid(kd=(1.0, 2.0, 3.0)),
+        pid(kp=(1.0, 2.0), kd=(1.0, 2.0, 3.0)),
         ValueError,
         ["PidConfig.kd", "(1.0, 2.0, 3.0)", "3 entries", "2 numbers"],
     ),
@@ -77,10 +77,10 @@ CASES = {
         ValueError,
         ["PidConfig.anti_windup", "'back-calculation'", "'clamp'", "'none'"],
     ),
-    "pid angle limit negative": (
-        pid(angle_limit=-1.0),
+    "pid position bounds crossed": (
+        pid(position_lower=1.0, position_upper=-1.0),
         ValueError,
-        ["PidConfig.angle_limit", "-1.0", POSITIVE],
+        ["PidConfig.position_upper", "-1.0", "joint 1", "> position_lower"],
     ),
     "pid velocity limit nan": (
         pid(velocity_limit=NAN),
@@ -357,7 +357,7 @@ CASES = {
         ["MeasurementNoise.seed", "1.5", "integer >= 0"],
     ),
     "dropout start negative": (
-        lambda: SensorDropout([(-1.0, 0.1)]),
+        lambda: SensorDropout([(-1.0, 0.1)], num_states=4),
         ValueError,
         ["SensorDropout.intervals[0].start", "-1.0", ">= 0"],
     ),

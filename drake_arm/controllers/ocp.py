@@ -32,7 +32,7 @@ import numpy as np
 
 from drake_arm import dynamics
 from drake_arm.params import ArmParams, check_positive_finite
-from drake_arm.references import PREVIEW_WIDTH, unpack_preview
+from drake_arm.references import preview_width, unpack_preview
 
 TERMINAL_COSTS = ("lqr", "stage")
 TORQUE_REFERENCES = ("feedforward", "zero")
@@ -166,7 +166,7 @@ class NmpcConfig:
     @property
     def preview_size(self) -> int:
         """Size of the reference preview the controller reads: 6·(N + 1)."""
-        return PREVIEW_WIDTH * (self.horizon + 1)
+        return preview_width(NU) * (self.horizon + 1)
 
     def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """(x_min, x_max) for nodes 1..N, rad and rad/s."""
@@ -468,12 +468,12 @@ def _preview_nodes(preview, config: NmpcConfig) -> np.ndarray:
             f"reference preview has {preview.size} entries; expected 6·(N + 1) = "
             f"{config.preview_size} for horizon N = {config.horizon}"
         )
-    return preview.reshape(-1, PREVIEW_WIDTH)
+    return preview.reshape(-1, preview_width(NU))
 
 
 def _feedforward(nodes: np.ndarray, config: NmpcConfig, params: ArmParams) -> np.ndarray:
     """(N, 2) inverse-dynamics torque M(q)v̇ + C(q, v) + G(q) of the reference, unclipped."""
-    q_ref, v_ref, vdot_ref = unpack_preview(nodes)
+    q_ref, v_ref, vdot_ref = unpack_preview(nodes, NU)
     N = config.horizon
     # dynamics is vectorised along trailing axes: rows are joints, columns nodes.
     tau = dynamics.inverse_dynamics(

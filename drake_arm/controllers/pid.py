@@ -48,7 +48,6 @@ import numbers
 import numpy as np
 from pydrake.systems.framework import LeafSystem
 
-NUM_JOINTS = 2
 ANTI_WINDUP_MODES = ("clamp", "none")
 
 # Layout of the ``fault`` output, one entry per name (append new names at the end).
@@ -62,73 +61,116 @@ FAULT_NAMES = (
 )
 FAULT_INDEX = {name: i for i, name in enumerate(FAULT_NAMES)}
 
+# The per-joint fields, in the order in which the first sequence among them fixes n.
+_PER_JOINT_FIELDS = (
+    "kp",
+    "ki",
+    "kd",
+    "torque_limit",
+    "velocity_limit",
+    "position_lower",
+    "position_upper",
+)
+_DEFAULT_NUM_JOINTS = 2  # the paper's arm: the number of joints when every field is one number
+
 
 def _is_real(value) -> bool:
     return isinstance(value, numbers.Real) and not isinstance(value, bool)
 
 
-def _per_joint(field: str, value, *, strictly_positive: bool) -> tuple[float, float]:
-    """Broadcast a scalar or check a pair; every entry finite and >= 0 (or > 0)."""
-    allowed = "finite and > 0" if strictly_positive else "finite and >= 0"
+def _sequence_length(value) -> int | None:
+    """len(value) if ``value`` is a non-empty sequence (not a string), else None."""
+    if isinstance(value, str | bytes) or _is_real(value):
+        return None
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        return None
+    try:
+        length = len(tuple(value))
+    except TypeError:
+        return None
+    return length or None
+
+
+def _per_joint(field: str, value, num_joints: int, fixed_by: str | None, allowed: str, ok):
+    """Broadcast a scalar to ``num_joints`` or check a sequence of that length;
+    ``ok(entry)`` must hold for each entry (``allowed`` says what that is)."""
+    source = f", as {fixed_by} has" if fixed_by and fixed_by != field else ""
 
     def error(reason: str) -> ValueError:
         return ValueError(
             f"PidConfig.{field} = {value!r} is not allowed: {reason}; give one number or "
-            f"one per joint ({NUM_JOINTS} numbers), each {allowed}"
+            f"one per joint ({num_joints} numbers{source}), each {allowed}"
         )
 
     if isinstance(value, np.ndarray) and value.ndim == 0:
         value = value.item()
     if _is_real(value):
-        entries = (value,) * NUM_JOINTS
+        entries = (value,) * num_joints
     else:
         try:
             entries = tuple(value)
         except TypeError:
             raise error("it is neither a number nor a sequence of numbers") from None
-        if len(entries) != NUM_JOINTS:
+        if len(entries) != num_joints:
             raise error(f"it has {len(entries)} entries")
         if not all(_is_real(entry) for entry in entries):
             raise error("an entry is not a real number")
     result = tuple(float(entry) for entry in entries)
     for joint, entry in enumerate(result, start=1):
-        if not math.isfinite(entry) or entry < 0 or (strictly_positive and entry == 0):
+        if not ok(entry, joint - 1):
             raise error(f"joint {joint} has {entry!r}")
     return result
 
 
 @dataclasses.dataclass(frozen=True)
 class PidConfig:
-    """Gains, sample period, torque limit and anti-windup of :class:`PidController`.
+    """Gains, sample period, limits and anti-windup of :class:`PidController` for n joints.
 
-    Gains and the torque limit take one number (used for both joints) or one
-    per joint; they are stored as pairs. ``anti_windup`` is ``"clamp"``
+    Every per-joint field (gains, ``torque_limit``, ``velocity_limit``,
+    ``position_lower``, ``position_upper``) takes one number (used for every
+    joint) or one per joint; they are stored as n-tuples. n is the length of
+    the first of them, in that order, given as a sequence (n = len(kp) when kp
+    is one), and every other sequence must have n entries; when all are single
+    numbers n = 2, the paper's arm. ``anti_windup`` is ``"clamp"``
     (conditional integration: a joint's integrator does not integrate at a
     sample where its torque is saturated and its error has the sign of the
     torque, i.e. where integrating would deepen the saturation) or ``"none"``
     (the integrator always integrates, the saturation acts after the PID, as
-    in the paper).
+    in the paper). A reference outside [position_lower, position_upper] or
+    ±velocity_limit is clipped into them (and flagged).
     """
 
-    kp: float | tuple[float, float]  # Kp, N·m/rad, >= 0
-    ki: float | tuple[float, float]  # Ki, N·m/(rad·s), >= 0
-    kd: float | tuple[float, float]  # Kd, N·m·s/rad, >= 0
+    kp: float | tuple[float, ...]  # Kp, N·m/rad, >= 0
+    ki: float | tuple[float, ...]  # Ki, N·m/(rad·s), >= 0
+    kd: float | tuple[float, ...]  # Kd, N·m·s/rad, >= 0
     dt: float  # s, sample period of the periodic update (> 0)
-    torque_limit: float | tuple[float, float] = 20.0  # N·m, |τ_i| <= limit (paper §4.1)
+    torque_limit: float | tuple[float, ...] = 20.0  # N·m, |τ_i| <= limit (paper §4.1)
     anti_windup: str = "clamp"  # "clamp" (conditional integration) or "none"
-    angle_limit: float = math.pi  # rad, |θ_ref| beyond it is clipped (and flagged)
-    velocity_limit: float = 10.0  # rad/s, |θ̇_ref| beyond it is clipped (and flagged)
+    position_lower: float | tuple[float, ...] = -math.pi  # rad, θ_ref,i below it is clipped
+    position_upper: float | tuple[float, ...] = math.pi  # rad, θ_ref,i above it is clipped
+    velocity_limit: float | tuple[float, ...] = 10.0  # rad/s, |θ̇_ref,i| beyond it is clipped
 
     def __post_init__(self):
+        num_joints, fixed_by = _DEFAULT_NUM_JOINTS, None
+        for name in _PER_JOINT_FIELDS:
+            length = _sequence_length(getattr(self, name))
+            if length is not None:
+                num_joints, fixed_by = length, name
+                break
+
+        def check(name, allowed, ok):
+            value = _per_joint(name, getattr(self, name), num_joints, fixed_by, allowed, ok)
+            object.__setattr__(self, name, value)
+
+        def non_negative(entry, _):
+            return math.isfinite(entry) and entry >= 0
+
+        def positive(entry, _):
+            return math.isfinite(entry) and entry > 0
+
         for name in ("kp", "ki", "kd"):
-            object.__setattr__(
-                self, name, _per_joint(name, getattr(self, name), strictly_positive=False)
-            )
-        object.__setattr__(
-            self,
-            "torque_limit",
-            _per_joint("torque_limit", self.torque_limit, strictly_positive=True),
-        )
+            check(name, "finite and >= 0", non_negative)
+        check("torque_limit", "finite and > 0", positive)
         if not (_is_real(self.dt) and math.isfinite(self.dt) and self.dt > 0):
             raise ValueError(
                 f"PidConfig.dt = {self.dt!r} is not allowed: it must be a finite number > 0 (s)"
@@ -139,13 +181,19 @@ class PidConfig:
                 f"PidConfig.anti_windup = {self.anti_windup!r} is not allowed: "
                 f"choose one of {ANTI_WINDUP_MODES}"
             )
-        for name in ("angle_limit", "velocity_limit"):
-            value = getattr(self, name)
-            if not (_is_real(value) and math.isfinite(value) and value > 0):
-                raise ValueError(
-                    f"PidConfig.{name} = {value!r} is not allowed: it must be a finite number > 0"
-                )
-            object.__setattr__(self, name, float(value))
+        check("position_lower", "finite (rad)", lambda entry, _: math.isfinite(entry))
+        lower = self.position_lower
+        check(
+            "position_upper",
+            "finite and > position_lower of its joint (rad)",
+            lambda entry, joint: math.isfinite(entry) and entry > lower[joint],
+        )
+        check("velocity_limit", "a finite number > 0 (rad/s)", positive)
+
+    @property
+    def num_joints(self) -> int:
+        """n, the number of joints (the length of every per-joint field)."""
+        return len(self.kp)
 
 
 class PidController(LeafSystem):
@@ -162,9 +210,10 @@ class PidController(LeafSystem):
         - saturated
         - fault
 
-    ``estimated_state`` is x = [θ1, θ2, θ̇1, θ̇2] and ``desired_state`` is
-    [θ_ref; θ̇_ref] (rad, rad/s), as for Drake's ``PidController``.
-    ``control`` is τ = [τ1, τ2] (N·m); ``saturated`` is 1.0 for a joint whose
+    For n = ``config.num_joints`` joints, ``estimated_state`` is x = [θ; θ̇]
+    (2n) and ``desired_state`` is [θ_ref; θ̇_ref] (2n, rad, rad/s), as for
+    Drake's ``PidController``. ``control`` is τ (n, N·m); ``saturated`` (n) is
+    1.0 for a joint whose
     torque was clipped at the last sample, else 0.0 (its mean over a run is
     the fraction of samples in saturation). ``fault`` is laid out by
     :data:`FAULT_NAMES` (flags of the last sample and counters).
@@ -193,10 +242,10 @@ class PidController(LeafSystem):
     ``estimated_state`` or ``desired_state`` has a NaN or an infinity holds
     the previous torque (already within the limit; 0 before any good
     sample), leaves the integrator unchanged, and raises its flag in
-    ``fault``. A finite ``desired_state`` outside ±angle_limit, ±velocity_limit
-    is clipped into them before use and flagged ``reference_clipped``. Finite
-    inputs so large that the law overflows hold the torque too
-    (``numerical_fault``).
+    ``fault``. A finite ``desired_state`` outside [position_lower,
+    position_upper], ±velocity_limit is clipped into them before use and
+    flagged ``reference_clipped``. Finite inputs so large that the law
+    overflows hold the torque too (``numerical_fault``).
     """
 
     def __init__(self, config: PidConfig):
@@ -209,19 +258,20 @@ class PidController(LeafSystem):
         self._kd = np.array(config.kd)
         self._torque_limit = np.array(config.torque_limit)
         self._clamp = config.anti_windup == "clamp"
+        n = self._num_joints = config.num_joints
 
-        self._estimated_state = self.DeclareVectorInputPort("estimated_state", 2 * NUM_JOINTS)
-        self._desired_state = self.DeclareVectorInputPort("desired_state", 2 * NUM_JOINTS)
-        self._integral_index = self.DeclareDiscreteState(NUM_JOINTS)  # I, rad·s
-        self._control_index = self.DeclareDiscreteState(NUM_JOINTS)  # held τ, N·m
-        self._saturated_index = self.DeclareDiscreteState(NUM_JOINTS)  # s, 0.0 or 1.0
+        self._estimated_state = self.DeclareVectorInputPort("estimated_state", 2 * n)
+        self._desired_state = self.DeclareVectorInputPort("desired_state", 2 * n)
+        self._integral_index = self.DeclareDiscreteState(n)  # I, rad·s
+        self._control_index = self.DeclareDiscreteState(n)  # held τ, N·m
+        self._saturated_index = self.DeclareDiscreteState(n)  # s, 0.0 or 1.0
         self._control = self.DeclareStateOutputPort("control", self._control_index)
         self._saturated = self.DeclareStateOutputPort("saturated", self._saturated_index)
         self._fault_index = self.DeclareDiscreteState(len(FAULT_NAMES))
         self._fault = self.DeclareStateOutputPort("fault", self._fault_index)
-        self._reference_limit = np.array(
-            [config.angle_limit] * NUM_JOINTS + [config.velocity_limit] * NUM_JOINTS
-        )
+        velocity_limit = np.array(config.velocity_limit)
+        self._reference_lower = np.concatenate([config.position_lower, -velocity_limit])
+        self._reference_upper = np.concatenate([config.position_upper, velocity_limit])
         self.DeclarePeriodicDiscreteUpdateEvent(config.dt, 0.0, self._update)
 
     @property
@@ -229,20 +279,25 @@ class PidController(LeafSystem):
         """The configuration this controller was built with."""
         return self._config
 
+    @property
+    def num_joints(self) -> int:
+        """n, the number of joints (``config.num_joints``)."""
+        return self._num_joints
+
     def get_input_port_estimated_state(self):
-        """The ``estimated_state`` input port (4: rad, rad/s)."""
+        """The ``estimated_state`` input port (2n: rad, rad/s)."""
         return self._estimated_state
 
     def get_input_port_desired_state(self):
-        """The ``desired_state`` input port (4: θ_ref in rad, θ̇_ref in rad/s)."""
+        """The ``desired_state`` input port (2n: θ_ref in rad, θ̇_ref in rad/s)."""
         return self._desired_state
 
     def get_output_port_control(self):
-        """The ``control`` output port (2, N·m), held between samples."""
+        """The ``control`` output port (n, N·m), held between samples."""
         return self._control
 
     def get_output_port_saturated(self):
-        """The ``saturated`` output port (2: 1.0 where clipped at the last sample)."""
+        """The ``saturated`` output port (n: 1.0 where clipped at the last sample)."""
         return self._saturated
 
     def get_output_port_fault(self):
@@ -250,17 +305,22 @@ class PidController(LeafSystem):
         return self._fault
 
     def get_integral(self, context) -> np.ndarray:
-        """The integrator state I = dt·Σ e (2, rad·s) in ``context``."""
+        """The integrator state I = dt·Σ e (n, rad·s) in ``context``."""
         return context.get_discrete_state(self._integral_index).CopyToVector()
 
     def set_integral(self, context, integral) -> None:
-        """Set the integrator state I (2, rad·s) in ``context``, e.g. to start warm."""
+        """Set the integrator state I (n, rad·s) in ``context``, e.g. to start warm."""
         integral = np.asarray(integral, dtype=float)
-        if integral.shape != (NUM_JOINTS,) or not np.all(np.isfinite(integral)):
-            raise ValueError(f"integral = {integral!r}: must be {NUM_JOINTS} finite numbers")
+        n = self._num_joints
+        if integral.shape != (n,) or not np.all(np.isfinite(integral)):
+            raise ValueError(
+                f"integral = {integral!r} is not allowed: it must be {n} finite numbers"
+                " (one per joint, rad·s)"
+            )
         context.SetDiscreteState(self._integral_index, integral)
 
     def _update(self, context, discrete_state):
+        n = self._num_joints
         x = self._estimated_state.Eval(context)
         x_ref = self._desired_state.Eval(context)
         fault = np.array(context.get_discrete_state(self._fault_index).get_value())
@@ -274,19 +334,19 @@ class PidController(LeafSystem):
             # and the integrator: a NaN must reach neither the torque nor the memory.
             fault[FAULT_INDEX["held_samples"]] += 1.0
             discrete_state.set_value(self._fault_index, fault)
-            discrete_state.set_value(self._saturated_index, np.zeros(NUM_JOINTS))  # none clipped
+            discrete_state.set_value(self._saturated_index, np.zeros(n))  # none clipped
             return
-        clipped = np.clip(x_ref, -self._reference_limit, self._reference_limit)
+        clipped = np.clip(x_ref, self._reference_lower, self._reference_upper)
         if np.any(clipped != x_ref):
             fault[FAULT_INDEX["reference_clipped"]] = 1.0
             x_ref = clipped
         integral = context.get_discrete_state(self._integral_index).get_value()
-        error = x_ref[:NUM_JOINTS] - x[:NUM_JOINTS]
-        error_rate = x_ref[NUM_JOINTS:] - x[NUM_JOINTS:]
+        error = x_ref[:n] - x[:n]
+        error_rate = x_ref[n:] - x[n:]
         unsaturated = self._kp * error + self._ki * integral + self._kd * error_rate
         torque = np.clip(unsaturated, -self._torque_limit, self._torque_limit)
         saturated = np.abs(unsaturated) > self._torque_limit
-        integrate = np.ones(NUM_JOINTS, dtype=bool)
+        integrate = np.ones(n, dtype=bool)
         if self._clamp:
             # Ki >= 0, so integrating e moves u towards sign(e): skip it when
             # that deepens a saturation, and only then (conditional integration).
@@ -297,7 +357,7 @@ class PidController(LeafSystem):
             fault[FAULT_INDEX["numerical_fault"]] = 1.0
             fault[FAULT_INDEX["held_samples"]] += 1.0
             discrete_state.set_value(self._fault_index, fault)
-            discrete_state.set_value(self._saturated_index, np.zeros(NUM_JOINTS))
+            discrete_state.set_value(self._saturated_index, np.zeros(n))
             return
         discrete_state.set_value(self._fault_index, fault)
         discrete_state.set_value(self._integral_index, new_integral)
