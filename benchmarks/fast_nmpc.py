@@ -44,6 +44,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from drake_arm import dynamics  # noqa: E402
+from drake_arm.arm_model import ArmModel, EquationsArmModel  # noqa: E402
 from drake_arm.controllers import ocp  # noqa: E402
 from drake_arm.controllers.casadi_backend import CasadiBackend  # noqa: E402
 from drake_arm.controllers.fast_backend import (  # noqa: E402
@@ -52,7 +53,6 @@ from drake_arm.controllers.fast_backend import (  # noqa: E402
     SqpOptions,
 )
 from drake_arm.controllers.ocp import NmpcConfig, OcpBackend  # noqa: E402
-from drake_arm.params import ArmParams  # noqa: E402
 from drake_arm.references import ReferenceSource, Sinusoid  # noqa: E402
 
 HORIZONS = (3, 5, 8, 10, 20, 50, 100)
@@ -110,7 +110,7 @@ class BackendLoop:
             step_times[k] = time.perf_counter() - start
             solve_times[k] = solve_end - solve_start
             fallbacks += int(getattr(solution, "fallback", False))
-            x = np.asarray(dynamics.rk4_step(x, torque, config.dt, backend.params), dtype=float)
+            x = np.asarray(backend.model.rk4_step(x, torque, config.dt), dtype=float)
             xs.append(x)
         return Run(name, step_times, solve_times, np.array(xs), fallbacks, failures, build_time)
 
@@ -122,7 +122,7 @@ def do_mpc_available() -> bool:
 class DoMpcLoop:
     """The same OCP in do-mpc: discrete RK4 model, the same cost, bounds and horizon."""
 
-    def __init__(self, config: NmpcConfig, params: ArmParams, all_previews):
+    def __init__(self, config: NmpcConfig, params: ArmModel, all_previews):
         import casadi as ca
 
         with warnings.catch_warnings():
@@ -134,7 +134,7 @@ class DoMpcLoop:
         u = model.set_variable("_u", "u", (2, 1))
         x_ref = model.set_variable("_tvp", "x_ref", (4, 1))
         u_ref = model.set_variable("_tvp", "u_ref", (2, 1))
-        model.set_rhs("x", dynamics.rk4_step(x, u, config.h, params, config.coriolis))
+        model.set_rhs("x", params.rk4_step(x, u, config.h))
         model.setup()
         mpc = do_mpc.controller.MPC(model)
         mpc.settings.n_horizon = config.horizon
@@ -158,8 +158,8 @@ class DoMpcLoop:
         x_min, x_max = config.state_bounds()
         mpc.bounds["lower", "_x", "x"] = x_min
         mpc.bounds["upper", "_x", "x"] = x_max
-        mpc.bounds["lower", "_u", "u"] = -config.torque_limit
-        mpc.bounds["upper", "_u", "u"] = config.torque_limit
+        mpc.bounds["lower", "_u", "u"] = -np.array(config.torque_limit)
+        mpc.bounds["upper", "_u", "u"] = np.array(config.torque_limit)
         self._template = mpc.get_tvp_template()
         self._references = [ocp.reference_from_preview(p, config, params) for p in all_previews]
         mpc.set_tvp_fun(self._tvp)
@@ -219,7 +219,7 @@ def run_all(
 ) -> list[Run]:
     """Every solver (or those named in ``only``) on the same closed loop, ``repeats``
     times; timings pooled."""
-    params = ArmParams()
+    params = EquationsArmModel()
     all_previews = previews(config, Sinusoid(), steps)
     x0 = np.zeros(4)
     makers = {
@@ -353,7 +353,9 @@ def horizon_scaling(config: NmpcConfig, steps: int, horizons) -> None:
         cells = []
         for name in names:
             if name == "do-mpc":
-                loop, build_time = built(lambda c=cfg, p=all_previews: DoMpcLoop(c, ArmParams(), p))
+                loop, build_time = built(
+                    lambda c=cfg, p=all_previews: DoMpcLoop(c, EquationsArmModel(), p)
+                )
                 run = loop.run(name, np.zeros(4))
             else:
                 backend, build_time = built(lambda c=cfg, m=makers[name]: m(c))
@@ -377,7 +379,7 @@ def diagram_overhead(config: NmpcConfig, duration: float) -> None:
         """Delegates to ``inner`` and records the wall time of every solve call."""
 
         def __init__(self, inner):
-            super().__init__(inner.config, inner.params)
+            super().__init__(inner.config, inner.model)
             self.inner, self.times = inner, []
 
         def solve(self, problem, warm_start=None):

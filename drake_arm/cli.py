@@ -97,7 +97,8 @@ def _run_all(scenarios: Sequence[Scenario], *, progress: bool):
 def _trace(result):
     from drake_arm.plotting import Trace
 
-    spec = result.scenario.controller
+    scenario = result.scenario
+    spec = scenario.controller
     return Trace(
         name=f"{spec.kind.upper()} dt={spec.dt:g}",
         controller=spec.kind,
@@ -106,13 +107,22 @@ def _trace(result):
         x=result.x,
         x_ref=result.x_ref,
         u=result.u,
-        torque_limit=spec.torque_limit,
+        torque_limit=scenario.torque_limit,
         solve_time=result.stat("solve_time") if spec.kind == "nmpc" else None,
         control_period=spec.dt,
+        joint_names=scenario.joint_names,
     )
 
 
-def _write_replay(path: Path, results, params) -> Path | None:
+def _end_effector(scenario) -> dict:
+    """The end effector drawn for ``scenario``'s simulated arm: the paper's arm's point mass
+    at the end of link2 (L2 along it), else the origin of the model's last body."""
+    if scenario.is_paper_arm:
+        return {"body": "link2", "offset": (0.0, 0.0, scenario.plant_params.L2)}
+    return {}
+
+
+def _write_replay(path: Path, results, robot) -> Path | None:
     """replay.html with the arms of ``results`` (one dt) beside the reference.
 
     Arms in the plots' colours; a run that stopped early ends the replay there.
@@ -122,7 +132,7 @@ def _write_replay(path: Path, results, params) -> Path | None:
     traces = [_trace(result) for result in results if len(result.t) > 1]
     if not traces:
         return None
-    return WriteTraceReplayHtml(path, traces, params=params)
+    return WriteTraceReplayHtml(path, traces, robot=robot)
 
 
 def _replay_runs(results):
@@ -141,7 +151,9 @@ def write_outputs(out_dir: Path, results, *, title: str) -> tuple[list[dict], li
     from drake_arm.replay import WriteDiagramPicture
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    params = results[0].scenario.arm.to_params()
+    # The figures and the replay draw the simulated arm (faults and payloads included).
+    robot = results[0].scenario.plant_robot
+    end_effector = _end_effector(results[0].scenario)
     records = [metrics.metrics_from_run(result) for result in results]
     files = [metrics.write_metrics_json(out_dir / "metrics.json", records)]
     table = metrics.table2_markdown(records)
@@ -160,12 +172,14 @@ def write_outputs(out_dir: Path, results, *, title: str) -> tuple[list[dict], li
     plotted = [r for r in results if len(r.t) > 1]
     completed = [r for r in plotted if r.completed]
     if completed:
-        files += write_comparison_plots(out_dir, [_trace(r) for r in completed], params)
+        files += write_comparison_plots(
+            out_dir, [_trace(r) for r in completed], robot, **end_effector
+        )
     if len(completed) < len(plotted):
         files += write_comparison_plots(
-            out_dir / "stopped_runs", [_trace(r) for r in plotted], params
+            out_dir / "stopped_runs", [_trace(r) for r in plotted], robot, **end_effector
         )
-    replay = _write_replay(out_dir / "replay.html", _replay_runs(results), params)
+    replay = _write_replay(out_dir / "replay.html", _replay_runs(results), robot)
     if replay is not None:
         files.append(replay)
     files.append(WriteDiagramPicture(results[0].diagram, out_dir / "diagram.svg"))

@@ -25,7 +25,6 @@ from collections.abc import Callable
 
 import numpy as np
 from pydrake.geometry import Meshcat, MeshcatVisualizer, SceneGraph
-from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.systems.analysis import (
     ApplySimulatorConfig,
@@ -44,13 +43,19 @@ from pydrake.systems.framework import (
 from pydrake.systems.primitives import LogVectorOutput, Multiplexer, VectorLogSink
 from pydrake.systems.rendering import MultibodyPositionToGeometryPose
 
+from drake_arm.arm_model import ArmModel
 from drake_arm.faults import MeasurementNoise, SensorDropout, TorqueDisturbance
-from drake_arm.params import ArmParams
-from drake_arm.plant import AddMultibodyArm, TwoLinkArm, urdf_with_params
+from drake_arm.plant import TwoLinkArm
 from drake_arm.references import JointReference, ReferenceSource
 from drake_arm.scenario import NmpcSpec, PidSpec, Scenario
 
-PID_STAT_NAMES = ("saturated_1", "saturated_2")  # the PID's `saturated` output, 1.0 = clipped
+
+def pid_stat_names(num_joints: int) -> tuple[str, ...]:
+    """The PID's `saturated` output, one per joint (1.0 = clipped): saturated_1, ..."""
+    return tuple(f"saturated_{i + 1}" for i in range(num_joints))
+
+
+PID_STAT_NAMES = pid_stat_names(2)  # the paper's arm
 
 
 @dataclasses.dataclass
@@ -58,12 +63,12 @@ class ClosedLoop:
     """Handles to one closed loop added to a builder by :func:`BuildClosedLoop`."""
 
     scenario: Scenario
-    plant: LeafSystem  # TwoLinkArm or the MultibodyPlant
+    plant: LeafSystem  # the MultibodyPlant (or the paper arm's TwoLinkArm)
     scene_graph: SceneGraph | None  # the multibody plant's (or the visual one's), else None
     controller: LeafSystem  # NmpcController or PidController
     reference_source: ReferenceSource
-    state_output_port: OutputPort  # x = [θ1, θ2, θ̇1, θ̇2], rad and rad/s
-    torque_input_port: InputPort  # u = [τ1, τ2], N·m
+    state_output_port: OutputPort  # x = [q; v] (2n), rad and rad/s
+    torque_input_port: InputPort  # u = τ (n), N·m
     state_logger: VectorLogSink  # x at every sample
     reference_logger: VectorLogSink  # x_ref = [q_ref; v_ref] at every sample
     torque_logger: VectorLogSink  # the controller's output (see the module docstring)
@@ -81,7 +86,7 @@ class ClosedLoop:
         return self.scenario.controller.kind
 
     def SetInitialState(self, root_context, x0) -> None:
-        """Set the arm's state x0 = [θ1, θ2, θ̇1, θ̇2] in the diagram's context."""
+        """Set the arm's state x0 = [q; v] in the diagram's context."""
         x0 = np.asarray(x0, dtype=float)
         plant_context = self.plant.GetMyMutableContextFromRoot(root_context)
         if isinstance(self.plant, MultibodyPlant):
@@ -91,26 +96,28 @@ class ClosedLoop:
 
 
 def _add_plant(builder: DiagramBuilder, scenario: Scenario):
-    params = scenario.plant_params  # the controller's model may differ (model mismatch)
     if scenario.plant == "multibody":
-        arm = AddMultibodyArm(builder, params=params)
-        arm.plant.set_name("arm")
-        return arm.plant, arm.scene_graph, arm.state_output_port, arm.torque_input_port
-    plant = builder.AddSystem(TwoLinkArm(params, coriolis=scenario.plant))
+        # The controller's model may differ (faults.plant_arm, faults.plant_payloads).
+        plant, scene_graph, instance = scenario.plant_robot.AddToBuilder(builder)
+        plant.set_name("arm")
+        return (
+            plant,
+            scene_graph,
+            plant.get_state_output_port(instance),
+            plant.get_actuation_input_port(instance),
+        )
+    plant = builder.AddSystem(TwoLinkArm(scenario.plant_params, coriolis=scenario.plant))
     plant.set_name("arm")
     return plant, None, plant.get_output_port_state(), plant.get_input_port_torque()
 
 
-def _add_visual_arm(
-    builder: DiagramBuilder, state_output_port: OutputPort, params: ArmParams
-) -> SceneGraph:
-    """Geometry for a Lagrangian arm: the URDF's shapes (with the plant's link
-    lengths) posed from the arm's state."""
+def _add_visual_arm(builder: DiagramBuilder, state_output_port: OutputPort, robot) -> SceneGraph:
+    """Geometry for a hand-written (Lagrangian) arm: the model's shapes posed from its state."""
     scene_graph = builder.AddSystem(SceneGraph())
     scene_graph.set_name("scene_graph")
     visual_plant = MultibodyPlant(0.0)
     visual_plant.RegisterAsSourceForSceneGraph(scene_graph)
-    Parser(visual_plant).AddModelsFromString(urdf_with_params(params), "urdf")
+    robot.AddToPlant(visual_plant)
     visual_plant.Finalize()
     to_pose = builder.AddSystem(
         MultibodyPositionToGeometryPose(visual_plant, input_multibody_state=True)
@@ -123,14 +130,20 @@ def _add_visual_arm(
     return scene_graph
 
 
-def _add_controller(builder: DiagramBuilder, scenario: Scenario, reference: JointReference):
+def _add_controller(
+    builder: DiagramBuilder,
+    scenario: Scenario,
+    reference: JointReference,
+    model: ArmModel | None,
+):
     """The controller and the reference source that feeds it, both added to builder."""
     spec = scenario.controller
-    config = spec.to_config()
+    config = scenario.controller_config()
     if isinstance(spec, NmpcSpec):
         from drake_arm.controllers.nmpc import STAT_NAMES, NmpcController
 
-        controller = builder.AddSystem(NmpcController(config, scenario.arm.to_params()))
+        model = scenario.controller_model() if model is None else model
+        controller = builder.AddSystem(NmpcController(config, model))
         source = builder.AddSystem(
             ReferenceSource(reference, horizon_steps=config.horizon, step=config.h)
         )
@@ -140,22 +153,21 @@ def _add_controller(builder: DiagramBuilder, scenario: Scenario, reference: Join
         statistics_port = controller.GetOutputPort("solver_statistics")
         names = tuple(STAT_NAMES)
     elif isinstance(spec, PidSpec):
-        from drake_arm.controllers.pid import PidController
+        from drake_arm.controllers.pid import FAULT_NAMES, PidController
 
         controller = builder.AddSystem(PidController(config))
         source = builder.AddSystem(ReferenceSource(reference))
         builder.Connect(
             source.get_output_port_desired_state(), controller.GetInputPort("desired_state")
         )
-        from drake_arm.controllers.pid import FAULT_NAMES
-
-        # One statistics vector: [saturated (2), fault (FAULT_NAMES)].
-        mux = builder.AddSystem(Multiplexer([len(PID_STAT_NAMES), len(FAULT_NAMES)]))
+        saturated = pid_stat_names(scenario.num_joints)
+        # One statistics vector: [saturated (n), fault (FAULT_NAMES)].
+        mux = builder.AddSystem(Multiplexer([len(saturated), len(FAULT_NAMES)]))
         mux.set_name("pid_statistics")
         builder.Connect(controller.GetOutputPort("saturated"), mux.get_input_port(0))
         builder.Connect(controller.GetOutputPort("fault"), mux.get_input_port(1))
         statistics_port = mux.get_output_port(0)
-        names = (*PID_STAT_NAMES, *FAULT_NAMES)
+        names = (*saturated, *FAULT_NAMES)
     else:  # Scenario.__post_init__ rules this out
         raise TypeError(f"unknown controller spec {type(spec).__name__}")
     controller.set_name(f"{spec.kind}_controller")
@@ -169,31 +181,44 @@ def BuildClosedLoop(
     builder: DiagramBuilder,
     meshcat: Meshcat | None = None,
     reference: JointReference | None = None,
+    controller_model: ArmModel | None = None,
 ) -> ClosedLoop:
     """Add the scenario's arm, controller, reference and loggers to ``builder``.
 
     ``reference`` replaces the scenario's sinusoids by any
     :class:`~drake_arm.references.JointReference` (e.g. a
     ``TrajectoryReference`` of a ``PiecewisePolynomial``); it must stay inside
-    the angle bounds over the scenario's duration. With ``meshcat``, the arm
-    is drawn there as it moves (for the Lagrangian plant through the URDF's
-    geometry posed from its state). All loggers publish every ``dt``.
+    the position bounds over the scenario's duration. ``controller_model``
+    replaces the NMPC's prediction model (default: the scenario's, generated
+    from its model file). With ``meshcat``, the arm is drawn there as it
+    moves (for the Lagrangian plant through the URDF's geometry posed from
+    its state). All loggers publish every ``dt``.
     """
     if not isinstance(scenario, Scenario):
         raise TypeError(f"scenario must be a Scenario, got {type(scenario).__name__}")
+    limits = scenario.limits
     if reference is None:
-        reference = scenario.reference.to_reference()
+        reference = scenario.joint_reference()
     else:
-        reference.check_within(scenario.angle_limit, scenario.duration)
+        if reference.num_joints != scenario.num_joints:
+            raise ValueError(
+                f"reference has {reference.num_joints} joints; the model "
+                f"({scenario.model_label}) has {scenario.num_joints}"
+            )
+        reference.check_within(
+            t_end=scenario.duration, lower=limits.position_lower, upper=limits.position_upper
+        )
     plant, scene_graph, state_port, torque_port = _add_plant(builder, scenario)
-    controller, source, statistics_port, names = _add_controller(builder, scenario, reference)
+    controller, source, statistics_port, names = _add_controller(
+        builder, scenario, reference, controller_model
+    )
     faults = _add_faults(builder, scenario, state_port, controller.GetOutputPort("control"))
     builder.Connect(faults["measured_state_port"], controller.GetInputPort("estimated_state"))
     builder.Connect(faults.pop("applied_torque_port"), torque_port)
 
     if meshcat is not None:
         if scene_graph is None:
-            scene_graph = _add_visual_arm(builder, state_port, scenario.plant_params)
+            scene_graph = _add_visual_arm(builder, state_port, scenario.plant_robot)
         MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat)
 
     dt = scenario.dt
@@ -228,13 +253,13 @@ def _add_faults(builder: DiagramBuilder, scenario: Scenario, state_port, control
     With no faults both ports are the originals and nothing is added.
     """
     spec = scenario.faults
+    n = scenario.num_joints
     added = dict(torque_disturbance=None, measurement_noise=None, sensor_dropout=None)
     measured = state_port
     if any(spec.noise_std):
         period = scenario.dt if spec.noise_period is None else spec.noise_period
-        noise = builder.AddSystem(
-            MeasurementNoise(tuple(spec.noise_std), seed=scenario.seed, period=period)
-        )
+        std = spec.noise_std * (2 * n) if len(spec.noise_std) == 1 else spec.noise_std
+        noise = builder.AddSystem(MeasurementNoise(tuple(std), seed=scenario.seed, period=period))
         noise.set_name("measurement_noise")
         builder.Connect(measured, noise.get_input_port_state())
         measured = noise.get_output_port_estimated_state()
@@ -253,7 +278,7 @@ def _add_faults(builder: DiagramBuilder, scenario: Scenario, state_port, control
     applied = control_port
     if spec.torque_pulses:
         disturbance = builder.AddSystem(
-            TorqueDisturbance([pulse.to_pulse() for pulse in spec.torque_pulses])
+            TorqueDisturbance([pulse.to_pulse(n) for pulse in spec.torque_pulses], num_joints=n)
         )
         disturbance.set_name("torque_disturbance")
         builder.Connect(control_port, disturbance.get_input_port_control())
@@ -273,9 +298,9 @@ class RunResult:
 
     scenario: Scenario
     t: np.ndarray  # (K,), s
-    x: np.ndarray  # (K, 4), rad and rad/s
-    x_ref: np.ndarray  # (K, 4), rad and rad/s
-    u: np.ndarray  # (K, 2), N·m
+    x: np.ndarray  # (K, 2n), rad and rad/s
+    x_ref: np.ndarray  # (K, 2n), rad and rad/s
+    u: np.ndarray  # (K, n), N·m
     stats: np.ndarray  # (K, len(stat_names))
     stat_names: tuple[str, ...]
     wall_time: float  # s, Simulator.Initialize + AdvanceTo
@@ -324,11 +349,13 @@ class RunResult:
 
     def save_csv(self, path) -> None:
         """Write the time series as CSV, one row per sample, with a header line."""
+        joints = range(1, self.u.shape[1] + 1)
+        state = [f"theta{i}" for i in joints] + [f"theta{i}_dot" for i in joints]
         columns = (
             ["t"]
-            + ["theta1", "theta2", "theta1_dot", "theta2_dot"]
-            + ["theta1_ref", "theta2_ref", "theta1_dot_ref", "theta2_dot_ref"]
-            + ["tau1", "tau2"]
+            + state
+            + [f"{name}_ref" for name in state]
+            + [f"tau{i}" for i in joints]
             + list(self.stat_names)
         )
         table = np.column_stack([self.t, self.x, self.x_ref, self.u, self.stats])
@@ -355,21 +382,32 @@ def _aligned(closed_loop: ClosedLoop, context) -> dict[str, np.ndarray]:
     )
 
 
-def _bounds_exit(x, angle_limit: float, velocity_limit: float) -> str | None:
-    """Which bound x violates first (by name), or None inside the bounds."""
-    names = ("θ1", "θ2", "θ̇1", "θ̇2")
-    limits = (angle_limit, angle_limit, velocity_limit, velocity_limit)
-    units = ("rad", "rad", "rad/s", "rad/s")
-    for name, value, limit, unit in zip(names, x, limits, units, strict=True):
-        if abs(value) > limit:
-            return f"|{name}| = {abs(value):.6g} {unit} > {limit:.6g} {unit}"
+def _bounds_exit(x, limits) -> str | None:
+    """Which bound x = [q; v] violates first (by name), or None inside the bounds."""
+    n = limits.num_joints
+    for i in range(2 * n):
+        joint = i % n + 1
+        name, unit = (f"θ{joint}", "rad") if i < n else (f"θ̇{joint}", "rad/s")
+        if i < n:
+            lower, upper = limits.position_lower[i], limits.position_upper[i]
+        else:
+            lower, upper = -limits.velocity[i - n], limits.velocity[i - n]
+        value = float(x[i])
+        if lower <= value <= upper:
+            continue
+        if lower == -upper:  # symmetric: the paper's |θ| <= π
+            return f"|{name}| = {abs(value):.6g} {unit} > {upper:.6g} {unit}"
+        if value > upper:
+            return f"{name} = {value:.6g} {unit} > {upper:.6g} {unit}"
+        return f"{name} = {value:.6g} {unit} < {lower:.6g} {unit}"
     return None
 
 
 def _make_monitor(closed_loop: ClosedLoop, diagram, outcome: dict, progress, duration):
     scenario = closed_loop.scenario
     abort_angle = scenario.abort_angle
-    angle_limit, velocity_limit = scenario.angle_limit, scenario.velocity_limit
+    limits = scenario.limits
+    n = limits.num_joints
     plant = closed_loop.plant
     port = closed_loop.state_output_port
     next_report = [0.0]
@@ -392,10 +430,10 @@ def _make_monitor(closed_loop: ClosedLoop, diagram, outcome: dict, progress, dur
         if outcome["left_bounds"] is None:
             # The first integration step that ends outside the controller's bounds
             # (steps are at most SimulatorSpec.max_step_size long).
-            exit = _bounds_exit(x, angle_limit, velocity_limit)
+            exit = _bounds_exit(x, limits)
             if exit is not None:
                 outcome["left_bounds"], outcome["left_bounds_time"] = exit, t
-        worst = float(np.max(np.abs(x[:2])))
+        worst = float(np.max(np.abs(x[:n])))
         if worst > abort_angle:
             return stop(
                 f"|θ| = {worst:.4g} rad exceeds the abort angle {abort_angle:.4g} rad "
@@ -415,6 +453,7 @@ def SimulateClosedLoop(
     progress: Callable[[float, float], None] | None = None,
     reference: JointReference | None = None,
     meshcat: Meshcat | None = None,
+    controller_model: ArmModel | None = None,
 ) -> RunResult:
     """Build the scenario's closed loop, simulate it for its duration, return the logs.
 
@@ -425,7 +464,11 @@ def SimulateClosedLoop(
     """
     builder = DiagramBuilder()
     closed_loop = BuildClosedLoop(
-        scenario=scenario, builder=builder, meshcat=meshcat, reference=reference
+        scenario=scenario,
+        builder=builder,
+        meshcat=meshcat,
+        reference=reference,
+        controller_model=controller_model,
     )
     diagram = builder.Build()
     diagram.set_name(f"closed_loop_{scenario.name}")

@@ -44,12 +44,13 @@ PAPER_TABLE2 = {
 
 
 def tracking_errors(x: np.ndarray, x_ref: np.ndarray) -> dict[str, list[float]]:
-    """Per-joint mean, max and RMS of |θ − θ_ref| (rad) over the rows of x, x_ref (K, ≥2)."""
+    """Per-joint mean, max and RMS of |θ − θ_ref| (rad) over the rows of x, x_ref (K, 2n)."""
     x, x_ref = np.asarray(x, dtype=float), np.asarray(x_ref, dtype=float)
+    n = x.shape[1] // 2
     if x.shape[0] == 0:
-        nan = [math.nan, math.nan]
+        nan = [math.nan] * n
         return {"mean": nan, "max": list(nan), "rms": list(nan)}
-    error = np.abs(x[:, :2] - x_ref[:, :2])
+    error = np.abs(x[:, :n] - x_ref[:, :n])
     return {
         "mean": error.mean(axis=0).tolist(),
         "max": error.max(axis=0).tolist(),
@@ -57,13 +58,18 @@ def tracking_errors(x: np.ndarray, x_ref: np.ndarray) -> dict[str, list[float]]:
     }
 
 
-def torque_summary(u: np.ndarray, torque_limit: float) -> dict:
-    """Largest |τ_i| per joint (N·m) and the violations of |τ_i| ≤ torque_limit."""
-    u = np.abs(np.asarray(u, dtype=float).reshape(-1, 2))
+def torque_summary(u: np.ndarray, torque_limit) -> dict:
+    """Largest |τ_i| per joint (N·m) and the violations of |τ_i| ≤ torque_limit_i.
+
+    ``u`` is (K, n); ``torque_limit`` one number or one per joint (N·m).
+    """
+    torque_limit = np.atleast_1d(np.asarray(torque_limit, dtype=float))
+    n = torque_limit.size if np.ndim(u) < 2 or np.shape(u)[0] == 0 else np.shape(u)[1]
+    u = np.abs(np.asarray(u, dtype=float).reshape(-1, n))
     excess = u - torque_limit
     violated = excess > TORQUE_TOLERANCE
     return {
-        "torque_abs_max": u.max(axis=0).tolist() if len(u) else [math.nan, math.nan],
+        "torque_abs_max": u.max(axis=0).tolist() if len(u) else [math.nan] * n,
         "torque_violations": int(np.count_nonzero(violated)),
         "torque_violation_max": float(excess[violated].max()) if violated.any() else 0.0,
     }
@@ -94,8 +100,9 @@ def compute_metrics(
     x: np.ndarray,
     x_ref: np.ndarray,
     u: np.ndarray,
-    torque_limit: float,
+    torque_limit,
     wall_time: float,
+    joint_names: Sequence[str] | None = None,
     solve_time: np.ndarray | None = None,
     success: np.ndarray | None = None,
     stopped_reason: str | None = None,
@@ -109,12 +116,15 @@ def compute_metrics(
         "dt": float(dt),
         "duration": float(duration),
         "samples": int(np.asarray(x).shape[0]),
+        "joint_names": None if joint_names is None else list(joint_names),
         "completed": stopped_reason is None,
         "stopped_reason": stopped_reason,
         "error": tracking_errors(x, x_ref),
     }
     record.update(torque_summary(u, torque_limit))
-    record["torque_limit"] = float(torque_limit)
+    limit = np.atleast_1d(np.asarray(torque_limit, dtype=float))
+    n = len(record["torque_abs_max"])
+    record["torque_limit"] = np.broadcast_to(limit, (n,)).tolist()
     record["solve_time"] = timing_summary(solve_time)
     record["solver_failures"] = (
         0 if success is None else int(np.count_nonzero(np.asarray(success) < 0.5))
@@ -154,7 +164,7 @@ def fault_summary(stats: np.ndarray, stat_names: Sequence[str], **extra) -> dict
         summary["unfollowable_reference_samples"] = int(np.sum(excess > 0.0))
     if "held_samples" in column:
         summary["held_samples"] = int(column["held_samples"].max(initial=0))
-    saturated = [name for name in ("saturated_1", "saturated_2") if name in column]
+    saturated = [name for name in stat_names if name.startswith("saturated_")]
     if saturated:
         summary["saturated_fraction"] = [float(np.mean(column[name])) for name in saturated]
     summary.update(extra)
@@ -178,8 +188,9 @@ def metrics_from_run(result) -> dict:
         x=result.x,
         x_ref=result.x_ref,
         u=result.u,
-        torque_limit=spec.torque_limit,
+        torque_limit=result.scenario.torque_limit,
         wall_time=result.wall_time,
+        joint_names=result.scenario.joint_names,
         solve_time=result.stat("solve_time")[solved] if is_nmpc else None,
         success=result.stat("success")[solved] if is_nmpc else None,
         stopped_reason=result.stopped_reason,
@@ -223,9 +234,9 @@ def _number(value, digits=4) -> str:
     return f"{value:.{digits}f}" if abs(value) >= 10 ** (-digits) or value == 0 else f"{value:.2e}"
 
 
-def _error_cells(run: dict) -> list[str]:
+def _error_cells(run: dict, n: int) -> list[str]:
     e = run["error"]
-    return [_number(e[stat][joint]) for joint in (0, 1) for stat in ("mean", "max", "rms")]
+    return [_number(e[stat][joint]) for joint in range(n) for stat in ("mean", "max", "rms")]
 
 
 def _timing_cells(run: dict) -> list[str]:
@@ -235,24 +246,28 @@ def _timing_cells(run: dict) -> list[str]:
     return [_number(timing["mean"]), _number(timing["max"])]
 
 
-_HEADER = (
-    "| dt (s) | run | J1 mean | J1 max | J1 RMS | J2 mean | J2 max | J2 RMS "
-    "| solve mean (s) | solve max (s) |\n" + "| --- " * 10 + "|"
-)
+def _header(n: int) -> str:
+    joints = " ".join(f"| J{i} mean | J{i} max | J{i} RMS" for i in range(1, n + 1))
+    columns = 4 + 3 * n
+    return (
+        f"| dt (s) | run {joints} | solve mean (s) | solve max (s) |\n" + "| --- " * columns + "|"
+    )
 
 
 def table2_markdown(runs: Sequence[dict]) -> str:
     """A table laid out like the paper's Table 2: errors in rad, solve times in s.
 
-    Runs are grouped by dt; where a dt has one NMPC and one PID run, an
+    One group of columns per joint (as many as the runs' arm has). Runs are
+    grouped by dt; where a dt has one NMPC and one PID run, an
     "improvement (%)" row gives 100·(PID − NMPC)/PID for each error column.
     """
-    lines = [_HEADER]
+    n = max((len(run["error"]["mean"]) for run in runs), default=2)
+    lines = [_header(n)]
     for dt in sorted({run["dt"] for run in runs}):
         group = [run for run in runs if run["dt"] == dt]
         for run in group:
             label = run["name"] + ("" if run.get("completed", True) else " (stopped early)")
-            cells = [f"{dt:g}", label, *_error_cells(run), *_timing_cells(run)]
+            cells = [f"{dt:g}", label, *_error_cells(run, n), *_timing_cells(run)]
             lines.append("| " + " | ".join(cells) + " |")
         nmpc = [run for run in group if run["controller"] == "nmpc"]
         pid = [run for run in group if run["controller"] == "pid"]
@@ -263,7 +278,7 @@ def table2_markdown(runs: Sequence[dict]) -> str:
                 f"{improvement(nmpc[0]['error'][stat][joint], pid[0]['error'][stat][joint]):.2f}"
                 if comparable
                 else "–"
-                for joint in (0, 1)
+                for joint in range(n)
                 for stat in ("mean", "max", "rms")
             ]
             label = "improvement (%)" if comparable else "improvement (%): n/a, a run stopped"

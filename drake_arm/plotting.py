@@ -1,11 +1,23 @@
-"""The comparison figures of the paper (Figs. 3-7) and solver timing, as PNG files.
+"""The comparison figures of the paper (Figs. 3-7) and solver timing, as PNG files, for any arm.
 
-Each closed-loop run is a :class:`Trace`. Every ``*_figure`` function builds a
-matplotlib :class:`~matplotlib.figure.Figure` from a list of traces (so tests
-and notebooks can read the plotted data back); every ``plot_*`` function
-writes that figure to one PNG and returns its path. Figures are drawn with
-the Agg canvas directly, never through ``pyplot``: no global figure state,
-no window, safe on a headless machine.
+Each closed-loop run is a :class:`Trace` of an n-joint arm (states
+x = [q; v], 2n columns; torques u, n columns). Every ``*_figure`` function
+builds a matplotlib :class:`~matplotlib.figure.Figure` from a list of traces
+(so tests and notebooks can read the plotted data back); every ``plot_*``
+function writes that figure to one PNG and returns its path. Figures are
+drawn with the Agg canvas directly, never through ``pyplot``: no global
+figure state, no window, safe on a headless machine.
+
+The time figures (joint angles, tracking errors, torques) have one row per
+joint, titled with the joint's name where known (``Trace.joint_names`` or the
+``joint_names`` argument); the torque rows draw each joint's own ±limit. The
+end-effector figure takes the arm as a
+:class:`~drake_arm.robot_model.RobotModel` and a point fixed in one of its
+bodies: for a planar arm (every point at one y) it is the paper's Fig. 3, the
+path in the world x-z plane; for a spatial arm it is three orthographic
+projections of the path (top x-y, front x-z, side y-z), each with equal
+scales, so that lengths and small tracking errors read off a still PNG as on
+the planar figure (a perspective 3-D axes hides depth and distorts lengths).
 
 Styles: with one trace per (controller, dt), the hue names the controller
 (NMPC blues, PID reds/oranges) and the shade and line style name the sampling
@@ -26,8 +38,8 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from drake_arm import dynamics
-from drake_arm.params import ArmParams, check_positive_finite
+from drake_arm.params import check_positive_finite
+from drake_arm.robot_model import LoadRobotModel, RobotModel
 
 CONTROLLERS = ("nmpc", "pid")
 
@@ -39,6 +51,12 @@ FIGURE_FILES: Mapping[str, str] = {
     "torques": "torques.png",
     "solve_times": "solve_times.png",
 }
+
+# The paper's arm (robot = None): its end effector is the point mass M2 at the end of
+# link2, 1 m along the link's z axis (drake_arm/models/two_link_arm.urdf).
+PAPER_END_EFFECTOR = ("link2", (0.0, 0.0, 1.0))
+# An arm is planar (drawn in the x-z plane) when its points' y spread no more than this, m.
+PLANAR_TOLERANCE = 1e-9
 
 # Shades per controller, darkest for the smallest dt.
 CONTROLLER_COLORS: Mapping[str, tuple[str, ...]] = {
@@ -58,23 +76,26 @@ _SAME_REFERENCE_TOL = 1e-3
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Trace:
-    """The logged time series of one closed-loop run, as the figures need them.
+    """The logged time series of one closed-loop run of an n-joint arm, as the figures need them.
 
-    Arrays are copied to float arrays; shapes are checked in ``__post_init__``.
-    ``t``, ``x``, ``x_ref`` and ``u`` share their first (time) axis; ``u`` is
-    the torque applied over [t_k, t_k+1) (drawn as steps).
+    Arrays are copied to float arrays; shapes are checked in ``__post_init__``
+    (n is half the number of columns of ``x``). ``t``, ``x``, ``x_ref`` and ``u``
+    share their first (time) axis; ``u`` is the torque applied over
+    [t_k, t_k+1) (drawn as steps). ``torque_limit`` is one number (every
+    joint) or n numbers; it is stored as a tuple of n.
     """
 
     name: str  # label in legends, e.g. "NMPC dt=0.01"
     controller: str  # "nmpc" or "pid"
     dt: float  # s, the controller's sampling period (picks the line style)
     t: np.ndarray  # (T,) s, sample times, increasing
-    x: np.ndarray  # (T, 4) [θ1, θ2, θ̇1, θ̇2], rad and rad/s
-    x_ref: np.ndarray  # (T, 4) desired state, rad and rad/s
-    u: np.ndarray  # (T, 2) applied torque [τ1, τ2], N·m
-    torque_limit: float  # N·m, the bound |τ_i| <= torque_limit (drawn as lines)
+    x: np.ndarray  # (T, 2n) [q; v], rad and rad/s (m and m/s for prismatic joints)
+    x_ref: np.ndarray  # (T, 2n) desired state
+    u: np.ndarray  # (T, n) applied torque (force for prismatic joints), N·m (N)
+    torque_limit: float | Sequence[float]  # the bound |u_i| <= torque_limit_i (drawn as lines)
     solve_time: np.ndarray | None = None  # (K,) s, one per control step (NMPC); None for PID
     control_period: float | None = None  # s, drawn on the solve-time plot; None means dt
+    joint_names: Sequence[str] | None = None  # n names for the figures' rows; None: numbers
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name:
@@ -87,7 +108,6 @@ class Trace:
                 f"choose one of {CONTROLLERS}"
             )
         check_positive_finite("Trace", "dt", self.dt)
-        check_positive_finite("Trace", "torque_limit", self.torque_limit)
         if self.control_period is None:
             object.__setattr__(self, "control_period", float(self.dt))
         check_positive_finite("Trace", "control_period", self.control_period)
@@ -97,14 +117,39 @@ class Trace:
         if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
             raise ValueError("Trace.t is not allowed: it must be finite and strictly increasing")
         object.__setattr__(self, "t", t)
-        for field, width in (("x", 4), ("x_ref", 4), ("u", 2)):
+        x = np.array(self.x, dtype=float)
+        if x.ndim != 2 or x.shape[0] != t.size or x.shape[1] < 2 or x.shape[1] % 2:
+            raise ValueError(
+                f"Trace.x has shape {x.shape}; expected ({t.size}, 2n) (one row per sample "
+                "time, [q; v] of the n joints)"
+            )
+        n = x.shape[1] // 2
+        for field, width in (("x", 2 * n), ("x_ref", 2 * n), ("u", n)):
             value = np.array(getattr(self, field), dtype=float)
             if value.shape != (t.size, width):
                 raise ValueError(
                     f"Trace.{field} has shape {value.shape}; expected ({t.size}, {width}) "
-                    f"(one row per sample time)"
+                    f"(one row per sample time, for the {n} joints of x)"
                 )
             object.__setattr__(self, field, value)
+        limit = self.torque_limit
+        limits = [limit] * n if np.ndim(limit) == 0 else list(limit)
+        if len(limits) != n:
+            raise ValueError(
+                f"Trace.torque_limit = {limit!r} is not allowed: give one number or {n} "
+                "(one per joint)"
+            )
+        for value in limits:
+            check_positive_finite("Trace", "torque_limit", value)
+        object.__setattr__(self, "torque_limit", tuple(float(value) for value in limits))
+        if self.joint_names is not None:
+            names = tuple(self.joint_names)
+            if len(names) != n or not all(isinstance(s, str) and s for s in names):
+                raise ValueError(
+                    f"Trace.joint_names = {self.joint_names!r} is not allowed: give {n} "
+                    "non-empty names (one per joint) or None"
+                )
+            object.__setattr__(self, "joint_names", names)
         if self.solve_time is not None:
             solve_time = np.array(self.solve_time, dtype=float)
             if solve_time.ndim != 1:
@@ -112,9 +157,24 @@ class Trace:
             object.__setattr__(self, "solve_time", solve_time)
 
     @property
+    def num_joints(self) -> int:
+        """n, the number of joints (columns of ``u``, half those of ``x``)."""
+        return self.u.shape[1]
+
+    @property
+    def q(self) -> np.ndarray:
+        """(T, n) joint positions."""
+        return self.x[:, : self.num_joints]
+
+    @property
+    def q_ref(self) -> np.ndarray:
+        """(T, n) desired joint positions."""
+        return self.x_ref[:, : self.num_joints]
+
+    @property
     def error(self) -> np.ndarray:
-        """(T, 2) tracking error θ − θ_ref, rad."""
-        return self.x[:, :2] - self.x_ref[:, :2]
+        """(T, n) tracking error q − q_ref."""
+        return self.q - self.q_ref
 
     @property
     def solve_step_times(self) -> np.ndarray:
@@ -124,13 +184,122 @@ class Trace:
         return np.arange(self.solve_time.size) * self.control_period
 
 
-def end_effector_path(x: np.ndarray, params: ArmParams = ArmParams()) -> np.ndarray:
-    """(T, 2) end-effector positions [x, z] (m, world frame) of states x (T, 4) or (T, 2)."""
+def _robot_and_point(robot: RobotModel | None, body: str | None, offset):
+    """(robot, body, offset) with the defaults filled in (see :func:`end_effector_path`)."""
+    if robot is None:
+        from drake_arm.resources import PAPER_ARM_URL
+
+        robot = LoadRobotModel(PAPER_ARM_URL)
+        default_body, default_offset = PAPER_END_EFFECTOR
+    else:
+        if not isinstance(robot, RobotModel):
+            raise TypeError(f"robot must be a RobotModel or None, got {type(robot).__name__}")
+        default_body, default_offset = robot.end_effector_body, (0.0, 0.0, 0.0)
+    if body is None:
+        body = default_body
+        offset = default_offset if offset is None else offset
+    elif offset is None:
+        offset = (0.0, 0.0, 0.0)
+    if body not in robot.body_names():
+        raise ValueError(
+            f"body = {body!r} is not a body of {robot.name}; its bodies are "
+            + ", ".join(robot.body_names())
+        )
+    offset = np.asarray(offset, dtype=float)
+    if offset.shape != (3,) or not np.all(np.isfinite(offset)):
+        raise ValueError(f"offset = {offset.tolist()!r} is not allowed: 3 finite numbers (m)")
+    return robot, body, offset
+
+
+def end_effector_path(
+    x: np.ndarray,
+    robot: RobotModel | None = None,
+    *,
+    body: str | None = None,
+    offset=None,
+) -> np.ndarray:
+    """(T, 3) world positions [x, y, z] (m) of the end effector for states x (T, 2n) or (T, n).
+
+    The end effector is the point ``offset`` (m, in the body's frame) fixed in
+    ``body`` (default: ``robot.end_effector_body``, the body moved by the last
+    joint; offset default 0). ``robot`` None is the paper's arm, whose end
+    effector is the point mass at the end of link2 (:data:`PAPER_END_EFFECTOR`).
+    """
+    robot, body, offset = _robot_and_point(robot, body, offset)
     q = np.asarray(x, dtype=float)
-    if q.ndim != 2 or q.shape[1] < 2:
-        raise ValueError(f"x has shape {q.shape}; expected (T, 4) states or (T, 2) angles")
-    _, tip = dynamics.forward_kinematics(q[:, :2].T, params)  # vectorised over T
-    return np.asarray(tip).T
+    n = robot.num_joints
+    if q.ndim != 2 or q.shape[1] not in (n, 2 * n):
+        raise ValueError(
+            f"x has shape {q.shape}; expected (T, {2 * n}) states or (T, {n}) positions of "
+            f"the {n} joints of {robot.name}"
+        )
+    return robot.end_effector_positions(q[:, :n], body=body, offset=offset)
+
+
+def _movable_joints(robot: RobotModel) -> list:
+    plant = robot.plant
+    joints = [plant.GetJointByName(name, robot.model_instance) for name in robot.joint_names]
+    return joints
+
+
+def moving_bodies(robot: RobotModel) -> tuple[str, ...]:
+    """The arm's bodies that a joint moves (the links); the others are welded to the world."""
+    plant = robot.plant
+    joints = [joint.index() for joint in _movable_joints(robot)]
+    moved = set(plant.GetBodiesKinematicallyAffectedBy(joints))
+    return tuple(
+        plant.get_body(b).name() for b in plant.GetBodyIndices(robot.model_instance) if b in moved
+    )
+
+
+def arm_origin(robot: RobotModel) -> np.ndarray:
+    """(3,) m, the world position of the first joint (the shoulder) at the default pose."""
+    plant = robot.plant
+    context = plant.CreateDefaultContext()
+    first = _movable_joints(robot)[0]
+    return np.asarray(first.frame_on_child().CalcPoseInWorld(context).translation())
+
+
+def arm_reach(robot: RobotModel) -> float:
+    """m, a bound on how far the arm's joints and masses get from its first joint.
+
+    Along the kinematic tree: the distances between successive joints' origins
+    (at the default pose), plus each moving body's centre of mass from its own
+    joint; the largest such sum over the bodies. For the paper's arm it is
+    L1 + L2 (its point masses are at the ends of the links). Prismatic joints'
+    travel is not counted.
+    """
+    plant = robot.plant
+    context = plant.CreateDefaultContext()
+    inboard = {}  # body index -> its inboard joint (movable or weld)
+    for j in plant.GetJointIndices(robot.model_instance):
+        joint = plant.get_joint(j)
+        inboard[joint.child_body().index()] = joint
+    origin = arm_origin(robot)
+    moved = set(moving_bodies(robot))
+    reach = 0.0
+    for b in plant.GetBodyIndices(robot.model_instance):
+        body = plant.get_body(b)
+        if body.name() not in moved:
+            continue
+        # The movable joints from this body down to the root, their origins in the world.
+        points = []
+        index = b
+        while index in inboard:
+            joint = inboard[index]
+            if joint.num_velocities() > 0:
+                points.append(joint.frame_on_child().CalcPoseInWorld(context).translation())
+            index = joint.parent_body().index()
+        points = [origin, *reversed(points)]
+        length = sum(
+            float(np.linalg.norm(b2 - b1)) for b1, b2 in zip(points, points[1:], strict=False)
+        )
+        if body.get_mass(context) > 0:
+            com = body.EvalPoseInWorld(context) @ body.CalcCenterOfMassInBodyFrame(context)
+            if np.all(np.isfinite(com)):
+                length += float(np.linalg.norm(com - points[-1]))
+        reach = max(reach, length)
+    return reach
 
 
 @dataclasses.dataclass(frozen=True)
@@ -171,7 +340,30 @@ def _check_traces(traces: Sequence[Trace]) -> list[Trace]:
     names = [trace.name for trace in traces]
     if len(set(names)) != len(names):
         raise ValueError(f"trace names must be unique, got {names}")
+    counts = {trace.name: trace.num_joints for trace in traces}
+    if len(set(counts.values())) != 1:
+        raise ValueError(f"the traces must be of one arm; their numbers of joints are {counts}")
     return traces
+
+
+def _joint_names(traces: Sequence[Trace], joint_names) -> tuple[str, ...] | None:
+    """The rows' joint names: ``joint_names``, else the traces' (if they agree), else None."""
+    n = traces[0].num_joints
+    if joint_names is not None:
+        names = tuple(joint_names)
+        if len(names) != n or not all(isinstance(s, str) and s for s in names):
+            raise ValueError(
+                f"joint_names = {joint_names!r} is not allowed: give {n} non-empty names "
+                "(one per joint of the traces) or None"
+            )
+        return names
+    known = {trace.joint_names for trace in traces if trace.joint_names is not None}
+    return known.pop() if len(known) == 1 else None
+
+
+def _joint_title(j: int, names, suffix: str = "") -> str:
+    name = f"Joint {j + 1}" if names is None else f"Joint {j + 1} ({names[j]})"
+    return name + suffix
 
 
 def _distinct_references(traces: Sequence[Trace]) -> list[Trace]:
@@ -188,9 +380,9 @@ def _distinct_references(traces: Sequence[Trace]) -> list[Trace]:
             if not np.all(inside):
                 continue
             interpolated = np.column_stack(
-                [np.interp(trace.t, other.t, other.x_ref[:, j]) for j in range(2)]
+                [np.interp(trace.t, other.t, other.q_ref[:, j]) for j in range(trace.num_joints)]
             )
-            if np.max(np.abs(interpolated - trace.x_ref[:, :2])) < _SAME_REFERENCE_TOL:
+            if np.max(np.abs(interpolated - trace.q_ref)) < _SAME_REFERENCE_TOL:
                 same = True
                 break
         if not same:
@@ -209,6 +401,11 @@ def _new_figure(nrows: int, ncols: int = 1, *, size=(10.0, 6.0), sharex=True):
     return figure, axes[:, 0] if ncols == 1 else axes
 
 
+def _joint_rows(n: int):
+    """A figure with one row of axes per joint: 10 × 6 in for the paper's 2, taller for more."""
+    return _new_figure(n, size=(10.0, max(6.0, 1.9 * n + 2.2)))
+
+
 def _save(figure: Figure, path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -223,10 +420,14 @@ def _finish_time_axes(axes, title: str) -> None:
     axes[-1].set_xlabel("time t [s]")
 
 
-def _figure_legend(figure: Figure, ax) -> None:
-    """One legend for the whole figure, below the axes, from ``ax``'s lines."""
-    handles, labels = ax.get_legend_handles_labels()
-    unique = dict(zip(labels, handles, strict=True))
+def _figure_legend(figure: Figure, axes) -> None:
+    """One legend for the whole figure, below the axes, from the lines of ``axes`` (one
+    entry per label, in the order of the first axes that has it)."""
+    unique = {}
+    for ax in np.atleast_1d(axes).ravel():
+        handles, labels = ax.get_legend_handles_labels()
+        for label, handle in zip(labels, handles, strict=True):
+            unique.setdefault(label, handle)
     figure.legend(
         unique.values(),
         unique.keys(),
@@ -236,80 +437,132 @@ def _figure_legend(figure: Figure, ax) -> None:
     )
 
 
-def end_effector_figure(traces: Sequence[Trace], params: ArmParams = ArmParams()) -> Figure:
-    """Fig. 3: the end-effector paths in the world (x, z) plane against the reference path.
+# The spatial end-effector figure's panels: (title, horizontal axis, vertical axis).
+_PROJECTIONS = (("top view", 0, 1), ("front view", 0, 2), ("side view", 1, 2))
+_AXIS_NAMES = ("x", "y", "z")
 
-    Equal scales on x and z; the figure's height follows the paths' extent so
-    a flat arc near the top of the workspace is not a thin line in a square.
+
+def is_planar_path(points: np.ndarray) -> bool:
+    """True when every point (K, 3) has the same y (to :data:`PLANAR_TOLERANCE`): the arm
+    moves in an x-z plane, as the paper's does."""
+    points = np.asarray(points, dtype=float)
+    return bool(points.size == 0 or np.ptp(points[:, 1]) <= PLANAR_TOLERANCE)
+
+
+def end_effector_figure(
+    traces: Sequence[Trace],
+    robot: RobotModel | None = None,
+    *,
+    body: str | None = None,
+    offset=None,
+) -> Figure:
+    """Fig. 3: the end-effector paths in the world frame against the reference path.
+
+    ``robot`` is the arm of the traces (None: the paper's arm); the end
+    effector is the point ``offset`` of ``body`` (see :func:`end_effector_path`).
+    If every point of every path has the same y (a planar arm, as the
+    paper's), one axes shows the x-z plane, equal scales on x and z, the
+    figure's height following the paths' extent so a flat arc near the top of
+    the workspace is not a thin line in a square. Otherwise three axes show
+    the orthographic projections on x-y (top), x-z (front) and y-z (side),
+    equal scales in each.
     """
     traces = _check_traces(traces)
+    robot, body, offset = _robot_and_point(robot, body, offset)
     references = _distinct_references(traces)
-    reference_paths = [end_effector_path(ref.x_ref, params) for ref in references]
-    paths = [end_effector_path(trace.x, params) for trace in traces]
+    reference_paths = [
+        end_effector_path(ref.x_ref, robot, body=body, offset=offset) for ref in references
+    ]
+    paths = [end_effector_path(trace.x, robot, body=body, offset=offset) for trace in traces]
     points = np.vstack(reference_paths + paths)
-    extent = np.ptp(points, axis=0) + 0.05 * (params.L1 + params.L2)  # m, x and z
-    width = 9.0  # in
-    axes_height = float(np.clip(0.8 * width * extent[1] / extent[0], 2.5, 8.0))
-    figure, (ax,) = _new_figure(1, size=(width, axes_height + 1.8))
-    for reference, path in zip(references, reference_paths, strict=True):
-        ax.plot(
-            path[:, 0],
-            path[:, 1],
-            label=_reference_label(reference, references),
-            **_REFERENCE_STYLE,
-        )
-    for trace, style, path in zip(traces, _styles(traces), paths, strict=True):
-        ax.plot(
-            path[:, 0],
-            path[:, 1],
-            color=style.color,
-            linestyle=style.linestyle,
-            linewidth=1.2,
-            label=trace.name,
-        )
-        ax.plot(path[0, 0], path[0, 1], marker="o", color=style.color, markersize=5)
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x [m] (horizontal, shoulder at 0)")
-    ax.set_ylabel("z [m] (up, shoulder at 0)")
-    ax.set_title("End-effector path in the world frame (○ marks the start)")
-    ax.grid(True, alpha=0.3)
-    _figure_legend(figure, ax)
+    margin = 0.05 * max(arm_reach(robot), float(np.max(np.ptp(points, axis=0))), 1e-3)
+    at_origin = bool(np.allclose(arm_origin(robot), 0.0, atol=1e-12))
+    if is_planar_path(points):
+        extent = np.ptp(points[:, [0, 2]], axis=0) + margin  # m, x and z
+        width = 9.0  # in
+        axes_height = float(np.clip(0.8 * width * extent[1] / extent[0], 2.5, 8.0))
+        figure, axes = _new_figure(1, size=(width, axes_height + 1.8))
+        panels = [(axes[0], 0, 2)]
+        title = "End-effector path in the world frame (○ marks the start)"
+    else:
+        figure, grid = _new_figure(1, 3, size=(14.0, 5.6), sharex=False)
+        panels = [(ax, h, v) for ax, (_, h, v) in zip(grid[0], _PROJECTIONS, strict=True)]
+        title = "End-effector path in the world frame, three projections (○ marks the start)"
+    for ax, h, v in panels:
+        for reference, path in zip(references, reference_paths, strict=True):
+            ax.plot(
+                path[:, h],
+                path[:, v],
+                label=_reference_label(reference, references),
+                **_REFERENCE_STYLE,
+            )
+        for trace, style, path in zip(traces, _styles(traces), paths, strict=True):
+            ax.plot(
+                path[:, h],
+                path[:, v],
+                color=style.color,
+                linestyle=style.linestyle,
+                linewidth=1.2,
+                label=trace.name,
+            )
+            ax.plot(path[0, h], path[0, v], marker="o", color=style.color, markersize=5)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(True, alpha=0.3)
+        if len(panels) == 1:
+            where = ", shoulder at 0" if at_origin else ""
+            ax.set_xlabel(f"x [m] (horizontal{where})")
+            ax.set_ylabel(f"z [m] (up{where})")
+            ax.set_title(title)
+        else:
+            ax.set_xlabel(f"{_AXIS_NAMES[h]} [m]")
+            ax.set_ylabel(f"{_AXIS_NAMES[v]} [m]")
+            view = next(name for name, hh, vv in _PROJECTIONS if (hh, vv) == (h, v))
+            ax.set_title(f"{view} ({_AXIS_NAMES[h]}-{_AXIS_NAMES[v]})", fontsize="medium")
+    if len(panels) > 1:
+        figure.suptitle(title)
+    _figure_legend(figure, panels[0][0])
     return figure
 
 
-def joint_angles_figure(traces: Sequence[Trace]) -> Figure:
-    """Fig. 4: each joint's angle θ_i and reference θ_ref,i against time."""
+def joint_angles_figure(traces: Sequence[Trace], joint_names=None) -> Figure:
+    """Fig. 4: each joint's angle q_i and reference q_ref,i against time, one row per joint.
+
+    ``joint_names`` (n names) title the rows; None takes the traces'
+    ``joint_names`` when they agree, else the rows are numbered only.
+    """
     traces = _check_traces(traces)
-    figure, axes = _new_figure(2)
+    names = _joint_names(traces, joint_names)
+    figure, axes = _joint_rows(traces[0].num_joints)
     references = _distinct_references(traces)
     for j, ax in enumerate(axes):
         for reference in references:
             ax.plot(
                 reference.t,
-                reference.x_ref[:, j],
+                reference.q_ref[:, j],
                 label=_reference_label(reference, references),
                 **_REFERENCE_STYLE,
             )
         for trace, style in zip(traces, _styles(traces), strict=True):
             ax.plot(
                 trace.t,
-                trace.x[:, j],
+                trace.q[:, j],
                 color=style.color,
                 linestyle=style.linestyle,
                 linewidth=1.1,
                 label=trace.name,
             )
         ax.set_ylabel(f"θ{j + 1} [rad]")
-        ax.set_title(f"Joint {j + 1}", loc="left", fontsize="medium")
+        ax.set_title(_joint_title(j, names), loc="left", fontsize="medium")
     _finish_time_axes(axes, "Joint angles")
-    _figure_legend(figure, axes[0])
+    _figure_legend(figure, axes)
     return figure
 
 
-def tracking_errors_figure(traces: Sequence[Trace]) -> Figure:
-    """Fig. 5: each joint's tracking error θ_i − θ_ref,i against time."""
+def tracking_errors_figure(traces: Sequence[Trace], joint_names=None) -> Figure:
+    """Fig. 5: each joint's tracking error q_i − q_ref,i against time, one row per joint."""
     traces = _check_traces(traces)
-    figure, axes = _new_figure(2)
+    names = _joint_names(traces, joint_names)
+    figure, axes = _joint_rows(traces[0].num_joints)
     for j, ax in enumerate(axes):
         ax.axhline(0.0, color="0.4", linewidth=0.8)
         for trace, style in zip(traces, _styles(traces), strict=True):
@@ -322,17 +575,21 @@ def tracking_errors_figure(traces: Sequence[Trace]) -> Figure:
                 label=trace.name,
             )
         ax.set_ylabel(f"θ{j + 1} − θ{j + 1},ref [rad]")
-        ax.set_title(f"Joint {j + 1}", loc="left", fontsize="medium")
+        ax.set_title(_joint_title(j, names), loc="left", fontsize="medium")
     _finish_time_axes(axes, "Tracking errors")
-    _figure_legend(figure, axes[0])
+    _figure_legend(figure, axes)
     return figure
 
 
-def torques_figure(traces: Sequence[Trace]) -> Figure:
-    """Figs. 6-7: each joint's applied torque against time, with ±torque_limit drawn."""
+def torques_figure(traces: Sequence[Trace], joint_names=None) -> Figure:
+    """Figs. 6-7: each joint's applied torque against time, one row per joint, with that
+    joint's ±torque_limit drawn (every distinct limit of the traces)."""
     traces = _check_traces(traces)
-    figure, axes = _new_figure(2)
-    limits = sorted({trace.torque_limit for trace in traces})
+    names = _joint_names(traces, joint_names)
+    n = traces[0].num_joints
+    figure, axes = _joint_rows(n)
+    per_joint = [sorted({trace.torque_limit[j] for trace in traces}) for j in range(n)]
+    same_everywhere = all(limits == per_joint[0] for limits in per_joint)
     for j, ax in enumerate(axes):
         for trace, style in zip(traces, _styles(traces), strict=True):
             ax.plot(
@@ -344,14 +601,24 @@ def torques_figure(traces: Sequence[Trace]) -> Figure:
                 drawstyle="steps-post",
                 label=trace.name,
             )
-        for limit in limits:
-            label = "torque limit ±" + f"{limit:g} N·m"
+        for limit in per_joint[j]:
+            # Limits that differ between joints are named in their rows' titles.
+            label = (
+                "torque limit ±" + f"{limit:g} N·m"
+                if same_everywhere
+                else "torque limit (each row's, in its title)"
+            )
             ax.axhline(limit, label=label, **_LIMIT_STYLE)
             ax.axhline(-limit, **_LIMIT_STYLE)
+        suffix = (
+            " torque"
+            if same_everywhere
+            else (" torque, limit " + ", ".join(f"±{limit:g} N·m" for limit in per_joint[j]))
+        )
         ax.set_ylabel(f"τ{j + 1} [N·m]")
-        ax.set_title(f"Joint {j + 1} torque", loc="left", fontsize="medium")
+        ax.set_title(_joint_title(j, names, suffix), loc="left", fontsize="medium")
     _finish_time_axes(axes, "Control torques")
-    _figure_legend(figure, axes[0])
+    _figure_legend(figure, axes)
     return figure
 
 
@@ -408,24 +675,31 @@ def solve_times_figure(traces: Sequence[Trace]) -> Figure:
     return figure
 
 
-def plot_end_effector_paths(path, traces: Sequence[Trace], params: ArmParams = ArmParams()) -> Path:
+def plot_end_effector_paths(
+    path,
+    traces: Sequence[Trace],
+    robot: RobotModel | None = None,
+    *,
+    body: str | None = None,
+    offset=None,
+) -> Path:
     """Write Fig. 3 (end-effector paths, :func:`end_effector_figure`) to the PNG ``path``."""
-    return _save(end_effector_figure(traces, params), path)
+    return _save(end_effector_figure(traces, robot, body=body, offset=offset), path)
 
 
-def plot_joint_angles(path, traces: Sequence[Trace]) -> Path:
+def plot_joint_angles(path, traces: Sequence[Trace], joint_names=None) -> Path:
     """Write Fig. 4 (joint angles, :func:`joint_angles_figure`) to the PNG ``path``."""
-    return _save(joint_angles_figure(traces), path)
+    return _save(joint_angles_figure(traces, joint_names), path)
 
 
-def plot_tracking_errors(path, traces: Sequence[Trace]) -> Path:
+def plot_tracking_errors(path, traces: Sequence[Trace], joint_names=None) -> Path:
     """Write Fig. 5 (tracking errors, :func:`tracking_errors_figure`) to the PNG ``path``."""
-    return _save(tracking_errors_figure(traces), path)
+    return _save(tracking_errors_figure(traces, joint_names), path)
 
 
-def plot_torques(path, traces: Sequence[Trace]) -> Path:
+def plot_torques(path, traces: Sequence[Trace], joint_names=None) -> Path:
     """Write Figs. 6-7 (torques and limits, :func:`torques_figure`) to the PNG ``path``."""
-    return _save(torques_figure(traces), path)
+    return _save(torques_figure(traces, joint_names), path)
 
 
 def plot_solve_times(path, traces: Sequence[Trace]) -> Path:
@@ -434,20 +708,30 @@ def plot_solve_times(path, traces: Sequence[Trace]) -> Path:
 
 
 def write_comparison_plots(
-    out_dir, traces: Sequence[Trace], params: ArmParams = ArmParams()
+    out_dir,
+    traces: Sequence[Trace],
+    robot: RobotModel | None = None,
+    *,
+    body: str | None = None,
+    offset=None,
+    joint_names=None,
 ) -> list[Path]:
     """Write every figure into ``out_dir`` under the names of :data:`FIGURE_FILES`.
 
-    Returns the paths in the order end effector, joint angles, tracking
-    errors, torques, solve times.
+    ``robot``, ``body`` and ``offset`` pick the arm and its end effector
+    (:func:`end_effector_figure`; None: the paper's arm), ``joint_names`` the
+    rows' titles (None: the traces'). Returns the paths in the order end
+    effector, joint angles, tracking errors, torques, solve times.
     """
     out_dir = Path(out_dir)
     traces = _check_traces(traces)
     return [
-        plot_end_effector_paths(out_dir / FIGURE_FILES["end_effector"], traces, params),
-        plot_joint_angles(out_dir / FIGURE_FILES["joint_angles"], traces),
-        plot_tracking_errors(out_dir / FIGURE_FILES["tracking_errors"], traces),
-        plot_torques(out_dir / FIGURE_FILES["torques"], traces),
+        plot_end_effector_paths(
+            out_dir / FIGURE_FILES["end_effector"], traces, robot, body=body, offset=offset
+        ),
+        plot_joint_angles(out_dir / FIGURE_FILES["joint_angles"], traces, joint_names),
+        plot_tracking_errors(out_dir / FIGURE_FILES["tracking_errors"], traces, joint_names),
+        plot_torques(out_dir / FIGURE_FILES["torques"], traces, joint_names),
         plot_solve_times(out_dir / FIGURE_FILES["solve_times"], traces),
     ]
 
@@ -455,10 +739,16 @@ def write_comparison_plots(
 __all__ = [
     "CONTROLLERS",
     "FIGURE_FILES",
+    "PAPER_END_EFFECTOR",
+    "PLANAR_TOLERANCE",
     "Trace",
+    "arm_origin",
+    "arm_reach",
     "end_effector_figure",
     "end_effector_path",
+    "is_planar_path",
     "joint_angles_figure",
+    "moving_bodies",
     "plot_end_effector_paths",
     "plot_joint_angles",
     "plot_solve_times",

@@ -1,9 +1,11 @@
-"""Meshcat replays of closed-loop runs as one self-contained HTML file, and diagram pictures.
+"""Meshcat replays of closed-loop runs of any arm as one self-contained HTML file, and diagrams.
 
-:func:`WriteReplayHtml` loads the URDF arm once per run into a
-visualisation-only diagram (MultibodyPlant + SceneGraph + MeshcatVisualizer,
-no dynamics), recolours each copy, records the logged joint angles into a
-Meshcat animation and saves ``Meshcat.StaticHtml()``: the page carries
+:func:`WriteReplayHtml` parses the arm (a
+:class:`~drake_arm.robot_model.RobotModel`; the paper's arm by default) once
+per run into one visualisation-only diagram (MultibodyPlant + SceneGraph +
+MeshcatVisualizer, no dynamics), each copy under its own model name, moves
+each copy's base to its place, recolours its links, records the logged joint
+positions into a Meshcat animation and saves ``Meshcat.StaticHtml()``: the page carries
 Meshcat's JavaScript and every scene command inline (``data:`` URIs), so it
 plays offline in any WebGL browser. Drake's own Meshcat is used (a local
 server on ``localhost``); the separate meshcat-python package is not needed.
@@ -25,7 +27,13 @@ from pathlib import Path
 import numpy as np
 from matplotlib.colors import to_rgba
 from pydrake.geometry import (
+    Box,
+    Capsule,
+    Convex,
+    Cylinder,
+    Ellipsoid,
     IllustrationProperties,
+    Mesh,
     Meshcat,
     MeshcatAnimation,
     MeshcatParams,
@@ -34,23 +42,21 @@ from pydrake.geometry import (
     Rgba,
     Role,
     RoleAssign,
+    Sphere,
 )
 from pydrake.math import RigidTransform
-from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.systems.framework import DiagramBuilder
 
-from drake_arm import dynamics
-from drake_arm.params import ArmParams, check_positive_finite
-from drake_arm.plant import URDF_PATH
-from drake_arm.plotting import Trace, trace_colors
+from drake_arm.params import check_positive_finite
+from drake_arm.plotting import Trace, arm_reach, moving_bodies, trace_colors
+from drake_arm.robot_model import LoadRobotModel, RobotModel
 
 # Meshcat path under which the replay's geometry lives (/drake/<prefix>/...).
 REPLAY_PREFIX = "drake_arm_replay"
 # The translucent arm that shows the reference θ_ref(t).
 REFERENCE_COLOR = Rgba(0.55, 0.55, 0.55, 0.3)
 _REFERENCE_MODEL = "reference"
-_ARM_BODIES = ("link1", "link2")  # recoloured; the base keeps its URDF grey
 # m along +y (away from the camera) between arms drawn at one place: more than a
 # link's radius (no z-fighting), little enough to hide the parallax in the front view.
 _DEPTH_STEP = 0.07
@@ -72,16 +78,16 @@ def _as_rgba(name: str, color) -> Rgba:
     return Rgba(*values)
 
 
-def _angles(name: str, states, num_samples: int) -> np.ndarray:
+def _angles(name: str, states, num_samples: int, n: int) -> np.ndarray:
     states = np.asarray(states, dtype=float)
-    if states.ndim != 2 or states.shape[0] != num_samples or states.shape[1] not in (2, 4):
+    if states.ndim != 2 or states.shape[0] != num_samples or states.shape[1] not in (n, 2 * n):
         raise ValueError(
-            f"{name} has shape {states.shape}; expected ({num_samples}, 4) states "
-            f"(or ({num_samples}, 2) angles), one row per entry of t"
+            f"{name} has shape {states.shape}; expected ({num_samples}, {2 * n}) states "
+            f"(or ({num_samples}, {n}) positions) of the arm's {n} joints, one row per entry of t"
         )
-    if not np.all(np.isfinite(states[:, :2])):
-        raise ValueError(f"{name} holds non-finite joint angles")
-    return states[:, :2]
+    if not np.all(np.isfinite(states[:, :n])):
+        raise ValueError(f"{name} holds non-finite joint positions")
+    return states[:, :n]
 
 
 def _slug(name: str) -> str:
@@ -140,24 +146,69 @@ def _recolor(plant, scene_graph, model, color: Rgba, body_names: Sequence[str]) 
             scene_graph.AssignRole(source_id, geometry_id, properties, RoleAssign.kNew)
 
 
-def _add_arm(plant, scene_graph, model_name: str, X_WB: RigidTransform, color: Rgba, bodies):
-    (model,) = Parser(plant, model_name).AddModels(str(URDF_PATH))
-    # The URDF welds its base to the world at the origin; move the weld.
-    plant.RemoveJoint(plant.GetJointByName("base_weld", model))
-    plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("base", model), X_WB)
-    _recolor(plant, scene_graph, model, color, bodies)
-    return model
+def _move_base(plant, robot: RobotModel, model, X_WB: RigidTransform) -> None:
+    """Move the joints by which ``model`` (a copy of ``robot``) hangs from the world by X_WB.
 
+    A weld to the world (the usual URDF ``world`` link and fixed joint) is
+    removed and the child welded anew at X_WB times its pose in ``robot``; a
+    revolute or prismatic joint on the world is rebuilt on a world frame moved
+    by X_WB.
+    """
+    from pydrake.multibody.tree import FixedOffsetFrame, PrismaticJoint, RevoluteJoint
 
-def _check_lengths(params: ArmParams) -> None:
-    # The replay draws the URDF arm, whose links are 1 m; other lengths would be drawn wrong.
-    for name in ("L1", "L2"):
-        if not math.isclose(getattr(params, name), getattr(ArmParams(), name)):
+    original = robot.plant
+    context = original.CreateDefaultContext()
+    world = plant.world_body().index()
+    on_world = [
+        plant.get_joint(j)
+        for j in plant.GetJointIndices(model)
+        if plant.get_joint(j).parent_body().index() == world
+    ]
+    for joint in on_world:
+        name = joint.name()
+        source = original.GetJointByName(name, robot.model_instance)
+        if joint.num_velocities() == 0:
+            child = joint.child_body()
+            X_WC = source.child_body().EvalPoseInWorld(context)
+            plant.RemoveJoint(joint)
+            plant.WeldFrames(plant.world_frame(), child.body_frame(), X_WB @ X_WC)
+            continue
+        X_WF = source.frame_on_parent().CalcPoseInWorld(context)
+        frame_on_child = joint.frame_on_child()
+        damping = joint.default_damping_vector()[0]
+        if isinstance(source, RevoluteJoint):
+            axis = source.revolute_axis()
+        elif isinstance(source, PrismaticJoint):
+            axis = source.translation_axis()
+        else:
             raise ValueError(
-                f"params.{name} = {getattr(params, name)!r} is not allowed: the replay draws "
-                f"the URDF arm of drake_arm/models, whose {name} is "
-                f"{getattr(ArmParams(), name)!r} m"
+                f"{robot.source}: joint {name!r} ({joint.type_name()}) holds the arm to the "
+                "world; the replay can move only welds, revolute and prismatic joints"
             )
+        # Its actuator goes first (Drake refuses to remove an actuated joint); the
+        # replay applies no force, and sets the positions of the rebuilt joint by name.
+        for index in plant.GetJointActuatorIndices():
+            actuator = plant.get_joint_actuator(index)
+            if actuator.joint().index() == joint.index():
+                plant.RemoveJointActuator(actuator)
+        plant.RemoveJoint(joint)
+        parent = plant.AddFrame(
+            FixedOffsetFrame(f"{name}_replay_parent", plant.world_frame(), X_WB @ X_WF, model)
+        )
+        kind = RevoluteJoint if isinstance(source, RevoluteJoint) else PrismaticJoint
+        plant.AddJoint(kind(name, parent, frame_on_child, axis, damping))
+
+
+def _add_arms(plant, scene_graph, robot: RobotModel, copies) -> list:
+    """Parse ``robot`` into ``plant`` once per (model name, X_WB, colour, bodies) of
+    ``copies``, each base moved to its X_WB and its ``bodies`` recoloured; the instances."""
+    models = [robot.AddToPlant(plant, name) for name, *_ in copies]
+    # Moved only once every copy is parsed: a parse walks the plant's actuator indices,
+    # which a removed actuator (of a joint on the world, _move_base) would leave with a gap.
+    for model, (_, X_WB, color, bodies) in zip(models, copies, strict=True):
+        _move_base(plant, robot, model, X_WB)
+        _recolor(plant, scene_graph, model, color, bodies)
+    return models
 
 
 def _legend_html(entries: Sequence[tuple[str, Rgba]], duration: float, overlap: bool) -> str:
@@ -185,16 +236,68 @@ def _legend_html(entries: Sequence[tuple[str, Rgba]], duration: float, overlap: 
     )
 
 
-def _scene_bounds(layout: Sequence[tuple[float, np.ndarray]], params: ArmParams):
-    """(xmin, xmax, zmin, zmax) in m of everything the arms reach, base included."""
-    xs, zs = [-0.2], [-0.25]  # the base box
-    for offset, q in layout:
-        elbow, tip = dynamics.forward_kinematics(q.T, params)
-        xs += [offset + np.min(elbow[0]), offset + np.max(elbow[0])]
-        xs += [offset + np.min(tip[0]), offset + np.max(tip[0]), offset - 0.2, offset + 0.2]
-        zs += [np.min(elbow[1]), np.max(elbow[1]), np.min(tip[1]), np.max(tip[1])]
-    radius = 0.1  # m, the spheres at the elbow and the tip
-    return min(xs) - radius, max(xs) + radius, min(zs) - radius, max(zs) + radius
+def _half_extents(shape) -> np.ndarray | None:
+    """(3,) half sizes of a box around ``shape`` in its frame, or None (then its vertices)."""
+    if isinstance(shape, Box):
+        return np.array([shape.width(), shape.depth(), shape.height()]) / 2
+    if isinstance(shape, Sphere):
+        return np.full(3, shape.radius())
+    if isinstance(shape, Cylinder):
+        return np.array([shape.radius(), shape.radius(), shape.length() / 2])
+    if isinstance(shape, Capsule):
+        return np.array([shape.radius(), shape.radius(), shape.length() / 2 + shape.radius()])
+    if isinstance(shape, Ellipsoid):
+        return np.array([shape.a(), shape.b(), shape.c()])
+    return None
+
+
+def _shape_points(shape) -> np.ndarray:
+    """(m, 3) points in the shape's frame whose hull holds the shape (its box's corners, a
+    mesh's convex hull); the origin alone for a shape of unknown size."""
+    half = _half_extents(shape)
+    if half is not None:
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+        return signs * half
+    if isinstance(shape, Mesh | Convex):
+        try:
+            hull = shape.GetConvexHull()
+            return np.array([hull.vertex(i) for i in range(hull.num_vertices())])
+        except Exception:  # an unreadable mesh file: Meshcat will not draw it either
+            pass
+    return np.zeros((1, 3))
+
+
+def _body_points(plant, scene_graph, model) -> list[tuple[object, np.ndarray]]:
+    """(body, (m, 3) points in its frame) covering each body's visual geometry and origin."""
+    inspector = scene_graph.model_inspector()
+    out = []
+    for b in plant.GetBodyIndices(model):
+        body = plant.get_body(b)
+        points = [np.zeros((1, 3))]
+        for geometry_id in plant.GetVisualGeometriesForBody(body):
+            X_BG = inspector.GetPoseInFrame(geometry_id)
+            local = _shape_points(inspector.GetShape(geometry_id))
+            points.append((X_BG.rotation().matrix() @ local.T).T + X_BG.translation())
+        out.append((body, np.vstack(points)))
+    return out
+
+
+def _scene_bounds(plant, scene_graph, plant_context, models, position_indices, kept):
+    """(xmin, xmax, ymin, ymax, zmin, zmax) in m of every drawn geometry at the kept samples."""
+    geometry = [_body_points(plant, scene_graph, model) for model, _ in models]
+    q_full = plant.GetPositions(plant_context).copy()
+    low, high = np.full(3, np.inf), np.full(3, -np.inf)
+    for k in kept:
+        for indices, (_, q) in zip(position_indices, models, strict=True):
+            q_full[indices] = q[k]
+        plant.SetPositions(plant_context, q_full)
+        for bodies in geometry:
+            for body, points in bodies:
+                X_WB = plant.EvalBodyPoseInWorld(plant_context, body)
+                world = (X_WB.rotation().matrix() @ points.T).T + X_WB.translation()
+                low = np.minimum(low, world.min(axis=0))
+                high = np.maximum(high, world.max(axis=0))
+    return low[0], high[0], low[1], high[1], low[2], high[2]
 
 
 def WriteReplayHtml(
@@ -204,7 +307,7 @@ def WriteReplayHtml(
     arms: Mapping[str, np.ndarray],
     colors: Mapping[str, object],
     reference: np.ndarray | None = None,
-    params: ArmParams = ArmParams(),
+    robot: RobotModel | None = None,
     meshcat: Meshcat | None = None,
     spacing: float | None = None,
     frames_per_second: float = 30.0,
@@ -219,35 +322,50 @@ def WriteReplayHtml(
         t: (T,) s, increasing sample times shared by every arm (put runs
             logged at other rates on it with :func:`resample_states`).
             The animation's time is ``t - t[0]``.
-        arms: display name -> (T, 4) states [θ1, θ2, θ̇1, θ̇2] (or (T, 2)
-            angles), one URDF arm each, in the given order.
+        arms: display name -> (T, 2n) states [q; v] (or (T, n) joint
+            positions) of ``robot``'s n joints, one copy of the arm each, in
+            the given order.
         colors: display name -> colour (``Rgba`` or 3-4 numbers in [0, 1])
-            for every arm. The links and joints take it; the base stays grey.
-        reference: (T, 4) desired states, drawn as a translucent arm in
+            for every arm. The bodies its joints move take it; the bodies
+            welded to the world (the base) keep the model's colours.
+        reference: (T, 2n) desired states, drawn as a translucent arm in
             ``reference_color`` (alpha ~0.3) behind each arm; None for none.
-        params: the arm's parameters; its lengths must be the URDF's (1 m).
+        robot: the arm to draw (a :class:`~drake_arm.robot_model.RobotModel`,
+            parsed once per copy, payloads included); None is the paper's arm.
         meshcat: a Meshcat to record into; None starts a private one on
             localhost. A given Meshcat keeps its other content (it goes into
             the HTML too), but its camera, background and recording are
             changed, and ``/drake/drake_arm_replay`` is replaced.
-        spacing: m between the shoulders of neighbouring arms along x; None
+        spacing: m between the bases of neighbouring arms along x; None
             means side by side with room for a stretched arm,
-            1.25·(L1 + L2). 0 overlaps all arms (the first nearest to the
+            1.25 · :func:`~drake_arm.plotting.arm_reach` (2.5 m for the
+            paper's arm). 0 overlaps all arms (the first nearest to the
             camera, one reference arm behind them all).
         frames_per_second: the animation's frame rate; longer logs are
             downsampled to at most one sample per frame.
         loop: replay the animation over and over (else play once and hold).
         legend: overlay a legend naming each arm's colour (plain HTML).
 
-    The camera looks at the arms' x-z plane from -y (x to the right, z up)
-    and frames every position they reach, for windows at least 4:3 wide.
-    The animation starts playing when the page is loaded; Meshcat's
-    "Open Controls" panel holds the player (pause, scrub, speed).
+    Each copy is the model instance ``<arm name made safe>::<robot name>``
+    (Meshcat path ``/drake/drake_arm_replay/<arm>/<robot>/<body>``); the
+    reference copies are ``reference_<k>``. The camera looks at the x-z plane
+    from -y (x to the right, z up), the paper's arm's plane, and frames every
+    drawn geometry at every shown pose, for windows at least 4:3 wide; a
+    spatial arm is seen from the front (drag to turn the view). The animation
+    starts playing when the page is loaded; Meshcat's "Open Controls" panel
+    holds the player (pause, scrub, speed).
 
     Returns:
         ``path`` as a Path.
     """
     path = Path(path)
+    if robot is None:
+        from drake_arm.resources import PAPER_ARM_URL
+
+        robot = LoadRobotModel(PAPER_ARM_URL)
+    elif not isinstance(robot, RobotModel):
+        raise TypeError(f"robot must be a RobotModel or None, got {type(robot).__name__}")
+    n = robot.num_joints
     t = np.asarray(t, dtype=float)
     if t.ndim != 1 or t.size < 1 or not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
         raise ValueError(
@@ -256,25 +374,26 @@ def WriteReplayHtml(
         )
     if not arms:
         raise ValueError("arms is empty: give at least one arm to replay")
-    angles = {name: _angles(f"arms[{name!r}]", x, t.size) for name, x in arms.items()}
+    angles = {name: _angles(f"arms[{name!r}]", x, t.size, n) for name, x in arms.items()}
     missing = [name for name in angles if name not in colors]
     if missing:
         raise ValueError(f"colors has no entry for the arms {missing}")
     arm_colors = {name: _as_rgba(name, colors[name]) for name in angles}
     reference_color = _as_rgba("reference", reference_color)
-    reference_angles = None if reference is None else _angles("reference", reference, t.size)
+    reference_angles = None if reference is None else _angles("reference", reference, t.size, n)
     check_positive_finite("WriteReplayHtml", "frames_per_second", frames_per_second)
-    _check_lengths(params)
     if spacing is None:
-        spacing = 1.25 * (params.L1 + params.L2)
+        spacing = 1.25 * arm_reach(robot)
     if not math.isfinite(spacing) or spacing < 0:
         raise ValueError(f"spacing = {spacing!r} is not allowed: it must be finite and >= 0 m")
 
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlant(MultibodyPlantConfig(time_step=0.0), builder)
     overlap = spacing == 0.0
-    models = []  # (model instance, (T, 2) angles)
-    layout = []  # (x offset m, angles) of every arm drawn, for framing
+    arm_bodies = moving_bodies(robot)  # recoloured; the base keeps the model's colours
+    copies = []  # (model name, X_WB, colour, recoloured bodies) of every arm drawn
+    positions = []  # (T, n) joint positions of each copy
+    offsets = []  # x offset (m) of every arm
     # Model names (and Meshcat paths): the arms' names made safe, and unique
     # among themselves and the reference arms.
     slugs = {f"{_REFERENCE_MODEL}_{k}" for k in range(len(angles))}
@@ -286,21 +405,23 @@ def WriteReplayHtml(
         offset = 0.0 if overlap else i * spacing
         # Overlapping arms sit one behind the other so they do not z-fight.
         depth = i * _DEPTH_STEP if overlap else 0.0
-        X_WB = RigidTransform([offset, depth, 0.0])
-        models.append((_add_arm(plant, scene_graph, slug, X_WB, arm_colors[name], _ARM_BODIES), q))
-        layout.append((offset, q))
+        copies.append((slug, RigidTransform([offset, depth, 0.0]), arm_colors[name], arm_bodies))
+        positions.append(q)
+        offsets.append(offset)
     if reference_angles is not None:
-        ghost_offsets = [0.0] if overlap else [offset for offset, _ in layout]
+        ghost_offsets = [0.0] if overlap else list(offsets)
         behind = (len(angles) if overlap else 1) * _DEPTH_STEP
         for k, offset in enumerate(ghost_offsets):
             X_WB = RigidTransform([offset, behind, 0.0])
-            ghost_bodies = ("base", *_ARM_BODIES)
-            model = _add_arm(
-                plant, scene_graph, f"{_REFERENCE_MODEL}_{k}", X_WB, reference_color, ghost_bodies
-            )
-            models.append((model, reference_angles))
-            layout.append((offset, reference_angles))
+            copies.append((f"{_REFERENCE_MODEL}_{k}", X_WB, reference_color, robot.body_names()))
+            positions.append(reference_angles)
+    models = list(zip(_add_arms(plant, scene_graph, robot, copies), positions, strict=True))
     plant.Finalize()
+    # Where each copy's joints sit in the plant's q, in the order of robot.joint_names.
+    position_indices = [
+        np.array([plant.GetJointByName(name, model).position_start() for name in robot.joint_names])
+        for model, _ in models
+    ]
 
     if meshcat is None:
         meshcat = Meshcat(MeshcatParams(host="localhost"))
@@ -312,27 +433,32 @@ def WriteReplayHtml(
     diagram = builder.Build()
     context = diagram.CreateDefaultContext()
     plant_context = plant.GetMyContextFromRoot(context)
+    kept, kept_frames = replay_frames(t, frames_per_second)
 
-    _frame_camera(meshcat, _scene_bounds(layout, params))
+    bounds = _scene_bounds(plant, scene_graph, plant_context, models, position_indices, kept)
+    _frame_camera(meshcat, bounds)
     meshcat.SetProperty("/Background", "visible", False)  # white: the arms' true colours
     meshcat.SetProperty("/Axes", "visible", False)
     meshcat.SetProperty("/Grid", "visible", False)  # seen edge-on, it is only clutter
 
     # Publish the first pose live (it is the still scene of the HTML), then
     # record every kept sample without sending it to a browser.
+    q_full = plant.GetPositions(plant_context).copy()
+
     def publish(k: int, frame: int) -> None:
         # Meshcat files a publish at time s under frame floor(s · fps): publish
         # mid-frame so that rounding cannot move a sample to a neighbour frame.
         context.SetTime((frame + 0.5) / frames_per_second)
-        for model, q in models:
-            plant.SetPositions(plant_context, model, q[k])
+        for indices, (_, q) in zip(position_indices, models, strict=True):
+            q_full[indices] = q[k]
+        plant.SetPositions(plant_context, q_full)
         diagram.ForcedPublish(context)
 
     publish(0, 0)
     meshcat.StartRecording(
         frames_per_second=frames_per_second, set_visualizations_while_recording=False
     )
-    for k, frame in zip(*replay_frames(t, frames_per_second), strict=True):
+    for k, frame in zip(kept, kept_frames, strict=True):
         publish(int(k), int(frame))
     meshcat.StopRecording()
     animation: MeshcatAnimation = meshcat.get_mutable_recording()
@@ -360,13 +486,14 @@ def _insert_before_body_end(page: str, fragment: str) -> str:
 
 
 def _frame_camera(meshcat: Meshcat, bounds) -> None:
-    """Look along +y at the box ``bounds`` (xmin, xmax, zmin, zmax) so all of it is in view."""
-    xmin, xmax, zmin, zmax = bounds
-    center = np.array([(xmin + xmax) / 2, 0.0, (zmin + zmax) / 2])
+    """Look along +y at the box ``bounds`` (x, y and z ranges) so all of it is in view."""
+    xmin, xmax, ymin, ymax, zmin, zmax = bounds
+    center = np.array([(xmin + xmax) / 2, (ymin + ymax) / 2, (zmin + zmax) / 2])
     half_height = 1.08 * max((zmax - zmin) / 2, (xmax - xmin) / 2 / _MIN_ASPECT)  # 8% margin
-    distance = half_height / math.tan(math.radians(_CAMERA_FOV) / 2)
+    # From the box's near face (y = ymin), which must fill no more than the view.
+    distance = half_height / math.tan(math.radians(_CAMERA_FOV) / 2) + (ymax - ymin) / 2
     camera = Meshcat.PerspectiveCamera(
-        fov=_CAMERA_FOV, aspect=_MIN_ASPECT, near=0.1, far=distance + 20.0, zoom=1.0
+        fov=_CAMERA_FOV, aspect=_MIN_ASPECT, near=0.1, far=distance + 20.0 + (ymax - ymin), zoom=1.0
     )
     meshcat.SetCamera(camera)
     meshcat.SetCameraPose(center - [0.0, distance, 0.0], center)
@@ -376,18 +503,19 @@ def WriteTraceReplayHtml(
     path,
     traces: Sequence[Trace],
     *,
-    params: ArmParams = ArmParams(),
+    robot: RobotModel | None = None,
     meshcat: Meshcat | None = None,
     **options,
 ) -> Path:
     """:func:`WriteReplayHtml` for :class:`~drake_arm.plotting.Trace` runs, in the plots' colours.
 
-    Runs logged at different rates share one time base: the samples of the
-    trace with the most samples, within the span every trace covers; the
-    others are linearly interpolated onto it (:func:`resample_states`). The
-    translucent reference arm follows that densest trace's ``x_ref``. Each
-    arm is named by its trace and coloured as in :mod:`drake_arm.plotting`'s
-    figures. ``options`` go to :func:`WriteReplayHtml` (``spacing``,
+    ``robot`` is the arm of the traces (None: the paper's arm). Runs logged at
+    different rates share one time base: the samples of the trace with the
+    most samples, within the span every trace covers; the others are linearly
+    interpolated onto it (:func:`resample_states`). The translucent reference
+    arm follows that densest trace's ``x_ref``. Each arm is named by its
+    trace and coloured as in :mod:`drake_arm.plotting`'s figures.
+    ``options`` go to :func:`WriteReplayHtml` (``spacing``,
     ``frames_per_second``, ``loop``, ``legend``, ``reference_color``).
     """
     traces = list(traces)
@@ -405,7 +533,7 @@ def WriteTraceReplayHtml(
         arms=arms,
         colors={name: to_rgba(color) for name, color in colors.items()},
         reference=resample_states(densest.t, densest.x_ref, t),
-        params=params,
+        robot=robot,
         meshcat=meshcat,
         **options,
     )

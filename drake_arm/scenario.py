@@ -7,13 +7,20 @@ initial state, the duration and the seed. It is loaded with Drake's
 scenarios are) through :func:`load_scenario`, and saved with
 :func:`save_scenario`::
 
-    plant: multibody            # or lagrange / paper (the Lagrangian TwoLinkArm)
+    model: package://drake_arm/iiwa14.urdf   # or a URDF/SDF path relative to this file;
+                                             # left out: the paper's two-link arm
     controller: !PidSpec        # the tag picks the controller; no tag means NMPC
-      kp: [400.0, 400.0]
+      kp: [400.0, 400.0]        # one entry per joint (one number: every joint)
       dt: 0.01
     reference:
       amplitude: [0.4, 0.3]
     duration: 50.0
+
+Sizes come from the model: every per-joint list (gains, R, limits, the
+reference's sinusoids, torque pulses) has n entries, Q and ``initial_state``
+2n (angles then velocities), ``noise_std`` 2n. Per-joint lists also take a
+single number for every joint. Limits left out are the model's (URDF
+``lower``/``upper``, ``velocity``, ``effort``; ±π for a continuous joint).
 
 Why these dataclasses rather than the controllers' own configs: the YAML
 loader sets fields one by one (so it cannot fill frozen dataclasses), reads
@@ -35,11 +42,15 @@ NMPC keeps Table 1's Q = diag(55, 55, 0.1, 0.1), R = diag(1e-3, 1e-3).
 """
 
 import dataclasses
+import functools
 import math
 import types
 import typing
 from pathlib import Path
 
+import numpy as np
+
+from drake_arm.arm_model import JointLimits
 from drake_arm.controllers.ocp import BACKENDS
 from drake_arm.params import ArmParams
 from drake_arm.references import Sinusoid
@@ -80,14 +91,40 @@ def _check_positive(owner: str, name: str, value, *, allow_inf=False) -> None:
         raise ValueError(f"{owner}.{name} = {value!r} is not allowed: it must be a number {bound}")
 
 
-def _check_vector(owner: str, name: str, value, size: int, *, minimum=-math.inf, strict=False):
-    """Check a list of ``size`` finite numbers (each >= or > ``minimum``)."""
-    if not isinstance(value, list | tuple) or len(value) != size:
-        raise ValueError(
-            f"{owner}.{name} = {value!r} is not allowed: give a list of {size} numbers"
-        )
+def _check_vector(
+    owner: str, name: str, value, size: int | None, *, minimum=-math.inf, strict=False, what=""
+):
+    """Check a list of ``size`` finite numbers (each >= or > ``minimum``); ``size`` None:
+    any non-empty length (checked against the model later)."""
+    if not isinstance(value, list | tuple) or (len(value) != size if size else not value):
+        count = f"{size} numbers" if size else "numbers"
+        raise ValueError(f"{owner}.{name} = {value!r} is not allowed: give a list of {count}{what}")
     for i, entry in enumerate(value):
         _check_finite(owner, f"{name}[{i}]", entry, minimum=minimum, strict=strict)
+
+
+def _listify(spec, names) -> None:
+    """One number given for a per-joint field (Python API or YAML) is a one-entry list."""
+    for name in names:
+        value = getattr(spec, name)
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            setattr(spec, name, [float(value)])
+        elif isinstance(value, tuple):
+            setattr(spec, name, list(value))
+
+
+def _per_joint(owner: str, name: str, value, n: int, *, model: str) -> list[float]:
+    """A per-joint list of n entries: one entry applies to every joint."""
+    if value is None:
+        return None
+    if len(value) == 1:
+        return [float(value[0])] * n
+    if len(value) != n:
+        raise ValueError(
+            f"{owner}.{name} = {list(value)!r} is not allowed: the model ({model}) has {n} "
+            f"joints; give {n} numbers (or one for every joint)"
+        )
+    return [float(v) for v in value]
 
 
 def _pair(value) -> list[float]:
@@ -116,20 +153,49 @@ class ArmSpec:
 
 
 @dataclasses.dataclass
+class PayloadSpec:
+    """A point mass fixed to a body of the arm (see robot_model.Payload)."""
+
+    body: str = ""  # the body (URDF link) it is fixed to
+    mass: float = 0.0  # kg, > 0
+    position: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])  # m
+
+    def __post_init__(self):
+        self.to_payload()
+
+    def to_payload(self):
+        from drake_arm.robot_model import Payload
+
+        try:
+            return Payload(body=self.body, mass=self.mass, position=tuple(self.position))
+        except (TypeError, ValueError) as error:
+            raise ValueError(str(error).replace("Payload.", "PayloadSpec.")) from None
+
+
+@dataclasses.dataclass
 class NmpcSpec:
     """Settings of the NMPC (mirrors ``controllers.ocp.NmpcConfig``; defaults: Table 1)."""
 
     horizon: int = 5  # N, prediction nodes
     dt: float = 0.1  # s, control (sampling) period
     prediction_step: float | None = None  # s, RK4 step h of the prediction; None: h = dt
+    # RK4 steps per prediction interval; None: as few as keep h·λ <= 1 per step for the
+    # model's fastest joint-damping rate λ (1 for the paper's undamped arm).
+    prediction_substeps: int | None = None
     Q: list[float] = dataclasses.field(default_factory=lambda: [55.0, 55.0, 0.1, 0.1])  # diag
     R: list[float] = dataclasses.field(default_factory=lambda: [1e-3, 1e-3])  # diag, 1/(N·m)²
     terminal_cost: str = "lqr"  # "lqr" (DARE of the linearisation) or "stage" (Q_N = Q)
     torque_reference: str = "feedforward"  # "feedforward" (inverse dynamics) or "zero"
-    angle_limit: float = math.pi  # rad, hard bound |θ_i|
-    velocity_limit: float = 10.0  # rad/s, hard bound |θ̇_i|
-    torque_limit: float = 20.0  # N·m, hard bound |τ_i|
-    coriolis: str = "lagrange"  # the prediction model's Coriolis term: "lagrange" or "paper"
+    # Hard bounds, per joint (one number: every joint); left out: the model's (URDF).
+    angle_limit: list[float] | None = None  # rad, |θ_i| <= angle_limit_i (±π: continuous)
+    velocity_limit: list[float] | None = None  # rad/s, |θ̇_i| bound
+    torque_limit: list[float] | None = None  # N·m, |τ_i| bound
+    # The prediction model: "lagrange" generated from the model file (as the plant);
+    # "paper" (the paper's arm only) its hand-written equations with eq. (11) as printed.
+    coriolis: str = "lagrange"
+    # rad (n), the pose at rest of the LQR terminal weight; left out: the reference's
+    # centre (a sinusoid's offset; q = 0, upright, for the paper's default).
+    terminal_pose: list[float] | None = None
     backend: str = "casadi"  # "casadi" (IPOPT), "fast" (SQP + IPOPT fallback) or "drake"
     max_iter: int = 100  # solver iteration limit per sample
     tolerance: float = 1e-8  # solver convergence tolerance (IPOPT's tol)
@@ -139,17 +205,31 @@ class NmpcSpec:
 
     def __post_init__(self):
         owner = "NmpcSpec"
+        _listify(self, ("Q", "R", "angle_limit", "velocity_limit", "torque_limit", "terminal_pose"))
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
             raise ValueError(f"{owner}.horizon = {self.horizon!r} is not allowed: an integer >= 1")
         _check_finite(owner, "dt", self.dt, minimum=0.0, strict=True)
         if self.prediction_step is not None:
             _check_finite(owner, "prediction_step", self.prediction_step, minimum=0.0, strict=True)
-        _check_vector(owner, "Q", self.Q, 4, minimum=0.0)
-        _check_vector(owner, "R", self.R, 2, minimum=0.0, strict=True)
+        _check_vector(owner, "Q", self.Q, None, minimum=0.0)
+        _check_vector(owner, "R", self.R, None, minimum=0.0, strict=True)
         _check_choice(owner, "terminal_cost", self.terminal_cost, ("lqr", "stage"))
         _check_choice(owner, "torque_reference", self.torque_reference, ("feedforward", "zero"))
         for name in ("angle_limit", "velocity_limit", "torque_limit"):
-            _check_finite(owner, name, getattr(self, name), minimum=0.0, strict=True)
+            value = getattr(self, name)
+            if value is not None:
+                _check_vector(owner, name, value, None, minimum=0.0, strict=True)
+        if self.terminal_pose is not None:
+            _check_vector(owner, "terminal_pose", self.terminal_pose, None)
+        if self.prediction_substeps is not None and (
+            isinstance(self.prediction_substeps, bool)
+            or not isinstance(self.prediction_substeps, int)
+            or not 1 <= self.prediction_substeps <= 1000
+        ):
+            raise ValueError(
+                f"{owner}.prediction_substeps = {self.prediction_substeps!r} is not allowed: an "
+                "integer from 1 to 1000, or null (chosen from the model's joint damping)"
+            )
         _check_choice(owner, "coriolis", self.coriolis, ("lagrange", "paper"))
         _check_choice(owner, "backend", self.backend, BACKENDS)
         if (
@@ -177,47 +257,108 @@ class NmpcSpec:
 
     @staticmethod
     def from_preset(name: str) -> "NmpcSpec":
-        """A spec with the settings of ``controllers.ocp.nmpc_preset(name)``."""
+        """A spec with the settings of ``controllers.ocp.nmpc_preset(name)`` (its limits left
+        to the model: the paper's arm has the presets' ±π, 10 rad/s, 20 N·m)."""
         from drake_arm.controllers.ocp import nmpc_preset
 
-        values = dataclasses.asdict(nmpc_preset(name))
-        values["Q"], values["R"] = list(values["Q"]), list(values["R"])
+        config = nmpc_preset(name)
+        names = {f.name for f in dataclasses.fields(NmpcSpec)}
+        values = {
+            k: list(v) if isinstance(v, tuple) else v
+            for k, v in dataclasses.asdict(config).items()
+            if k in names and k not in ("velocity_limit", "torque_limit", "terminal_pose")
+        }
         return NmpcSpec(**values)
 
-    def to_config(self):
-        """The controller's ``NmpcConfig`` (imports the NMPC lazily)."""
+    def to_config(
+        self,
+        limits: JointLimits,
+        *,
+        terminal_pose=None,
+        prediction_substeps: int = 1,
+        model: str = "the model",
+    ):
+        """The controller's ``NmpcConfig`` for an arm with the model's ``limits`` (imports
+        the NMPC lazily). ``terminal_pose`` and ``prediction_substeps`` are the defaults of
+        the fields of those names."""
         from drake_arm.controllers.ocp import NmpcConfig
 
-        values = dataclasses.asdict(self)
-        values["Q"], values["R"] = tuple(self.Q), tuple(self.R)
-        return NmpcConfig(**values)
+        n = limits.num_joints
+        owner = "NmpcSpec"
+        if len(self.R) != n or len(self.Q) != 2 * n:
+            raise ValueError(
+                f"{owner}.Q has {len(self.Q)} and R {len(self.R)} entries; the model ({model}) "
+                f"has {n} joints: give Q with {2 * n} (angles, then velocities) and R with {n}"
+            )
+        lower, upper = _position_bounds(owner, self.angle_limit, limits, model)
+        velocity = _per_joint(owner, "velocity_limit", self.velocity_limit, n, model=model)
+        torque = _per_joint(owner, "torque_limit", self.torque_limit, n, model=model)
+        pose = _per_joint(owner, "terminal_pose", self.terminal_pose, n, model=model)
+        pose = pose if pose is not None else terminal_pose
+        return NmpcConfig(
+            horizon=self.horizon,
+            dt=self.dt,
+            prediction_step=self.prediction_step,
+            prediction_substeps=(
+                prediction_substeps
+                if self.prediction_substeps is None
+                else self.prediction_substeps
+            ),
+            Q=tuple(self.Q),
+            R=tuple(self.R),
+            terminal_cost=self.terminal_cost,
+            torque_reference=self.torque_reference,
+            position_lower=lower,
+            position_upper=upper,
+            velocity_limit=tuple(velocity) if velocity else limits.velocity,
+            torque_limit=tuple(torque) if torque else limits.effort,
+            terminal_pose=None if pose is None else tuple(pose),
+            backend=self.backend,
+            max_iter=self.max_iter,
+            tolerance=self.tolerance,
+            warm_start=self.warm_start,
+            max_solve_time=self.max_solve_time,
+        )
+
+
+def _position_bounds(owner: str, angle_limit, limits: JointLimits, model: str):
+    """(lower, upper): ±angle_limit_i where given, else the model's bounds."""
+    n = limits.num_joints
+    symmetric = _per_joint(owner, "angle_limit", angle_limit, n, model=model)
+    if symmetric is None:
+        return limits.position_lower, limits.position_upper
+    return tuple(-a for a in symmetric), tuple(symmetric)
 
 
 @dataclasses.dataclass
 class PidSpec:
-    """Settings of the decentralised PID (mirrors ``controllers.pid.PidConfig``).
+    """Settings of the decentralised PID (see ``controllers.pid.PidConfig``).
 
-    Gains are per joint [joint 1, joint 2]; the defaults are Table 2's at dt = 0.01 s.
+    Gains are per joint (one number: every joint); the defaults are Table 2's at
+    dt = 0.01 s for the paper's two joints.
     """
 
     kp: list[float] = dataclasses.field(default_factory=lambda: [400.0, 400.0])  # N·m/rad
     ki: list[float] = dataclasses.field(default_factory=lambda: [100.0, 100.0])  # N·m/(rad·s)
     kd: list[float] = dataclasses.field(default_factory=lambda: [20.0, 20.0])  # N·m·s/rad
     dt: float = 0.01  # s, sampling period
-    torque_limit: float = 20.0  # N·m, the output saturation |τ_i| (both joints)
+    # Per joint (one number: every joint); left out: the model's (URDF).
+    torque_limit: list[float] | None = None  # N·m, the output saturation |τ_i|
     anti_windup: str = "none"  # "none" (saturation after the PID, the paper's) or "clamp"
-    angle_limit: float = math.pi  # rad, |θ_ref| beyond it is clipped (and flagged)
-    velocity_limit: float = 10.0  # rad/s, |θ̇_ref| beyond it is clipped (and flagged)
+    angle_limit: list[float] | None = None  # rad, θ_ref beyond ±angle_limit_i is clipped
+    velocity_limit: list[float] | None = None  # rad/s, |θ̇_ref| beyond it is clipped
 
     def __post_init__(self):
         owner = "PidSpec"
+        _listify(self, ("kp", "ki", "kd", "torque_limit", "angle_limit", "velocity_limit"))
         for name in ("kp", "ki", "kd"):
-            _check_vector(owner, name, getattr(self, name), 2, minimum=0.0)
+            _check_vector(owner, name, getattr(self, name), None, minimum=0.0)
         _check_finite(owner, "dt", self.dt, minimum=0.0, strict=True)
-        _check_finite(owner, "torque_limit", self.torque_limit, minimum=0.0, strict=True)
         _check_choice(owner, "anti_windup", self.anti_windup, ("none", "clamp"))
-        for name in ("angle_limit", "velocity_limit"):
-            _check_finite(owner, name, getattr(self, name), minimum=0.0, strict=True)
+        for name in ("torque_limit", "angle_limit", "velocity_limit"):
+            value = getattr(self, name)
+            if value is not None:
+                _check_vector(owner, name, value, None, minimum=0.0, strict=True)
 
     @property
     def kind(self) -> str:
@@ -225,43 +366,39 @@ class PidSpec:
 
     @staticmethod
     def from_preset(name: str) -> "PidSpec":
-        """A spec with the gains of ``controllers.pid.pid_preset(name)``."""
+        """A spec with the gains of ``controllers.pid.pid_preset(name)`` (limits: the model's)."""
         from drake_arm.controllers.pid import pid_preset
 
         config = pid_preset(name)
-        if len(set(_pair(config.torque_limit))) != 1:
-            raise ValueError(f"PID preset {name!r} has per-joint torque limits; PidSpec has one")
-        if (
-            len(set(config.velocity_limit)) != 1
-            or len(set(config.position_upper)) != 1
-            or (config.position_lower != tuple(-upper for upper in config.position_upper))
-        ):
-            raise ValueError(f"PID preset {name!r} has per-joint bounds; PidSpec has one each")
         return PidSpec(
-            kp=_pair(config.kp),
-            ki=_pair(config.ki),
-            kd=_pair(config.kd),
+            kp=list(config.kp),
+            ki=list(config.ki),
+            kd=list(config.kd),
             dt=float(config.dt),
-            torque_limit=_pair(config.torque_limit)[0],
             anti_windup=str(config.anti_windup),
-            angle_limit=config.position_upper[0],
-            velocity_limit=config.velocity_limit[0],
         )
 
-    def to_config(self):
-        """The controller's ``PidConfig`` (imports the PID lazily)."""
+    def to_config(self, limits: JointLimits, *, model: str = "the model"):
+        """The controller's ``PidConfig`` for an arm with the model's ``limits``."""
         from drake_arm.controllers.pid import PidConfig
 
+        n = limits.num_joints
+        owner = "PidSpec"
+        gains = {
+            name: tuple(_per_joint(owner, name, getattr(self, name), n, model=model))
+            for name in ("kp", "ki", "kd")
+        }
+        lower, upper = _position_bounds(owner, self.angle_limit, limits, model)
+        velocity = _per_joint(owner, "velocity_limit", self.velocity_limit, n, model=model)
+        torque = _per_joint(owner, "torque_limit", self.torque_limit, n, model=model)
         return PidConfig(
-            kp=tuple(self.kp),
-            ki=tuple(self.ki),
-            kd=tuple(self.kd),
+            **gains,
             dt=self.dt,
-            torque_limit=self.torque_limit,
+            torque_limit=tuple(torque) if torque else limits.effort,
             anti_windup=self.anti_windup,
-            position_lower=-self.angle_limit,
-            position_upper=self.angle_limit,
-            velocity_limit=self.velocity_limit,
+            position_lower=lower,
+            position_upper=upper,
+            velocity_limit=tuple(velocity) if velocity else limits.velocity,
         )
 
 
@@ -279,17 +416,19 @@ class SinusoidSpec:
     phase: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0])  # φ_i, rad
 
     def __post_init__(self):
+        _listify(self, [field.name for field in dataclasses.fields(self)])
         for field in dataclasses.fields(self):
-            _check_vector("SinusoidSpec", field.name, getattr(self, field.name), 2)
+            _check_vector("SinusoidSpec", field.name, getattr(self, field.name), None)
 
-    def to_reference(self) -> Sinusoid:
-        """The :class:`Sinusoid` reference of this spec."""
-        return Sinusoid(
-            offset=tuple(self.offset),
-            amplitude=tuple(self.amplitude),
-            frequency=tuple(self.frequency),
-            phase=tuple(self.phase),
-        )
+    def to_reference(self, num_joints: int | None = None, *, model: str = "the model") -> Sinusoid:
+        """The :class:`Sinusoid` reference of this spec, for ``num_joints`` joints (one entry
+        of a list applies to every joint; None: the lists' own length)."""
+        n = num_joints or max(len(getattr(self, f.name)) for f in dataclasses.fields(self))
+        values = {
+            f.name: tuple(_per_joint("SinusoidSpec", f.name, getattr(self, f.name), n, model=model))
+            for f in dataclasses.fields(self)
+        }
+        return Sinusoid(**values)
 
 
 def default_reference() -> SinusoidSpec:
@@ -331,23 +470,31 @@ class TorquePulseSpec:
 
     def __post_init__(self):
         owner = "TorquePulseSpec"
+        _listify(self, ("torque",))
         _check_finite(owner, "start", self.start, minimum=0.0)
         _check_finite(owner, "duration", self.duration, minimum=0.0, strict=True)
-        _check_vector(owner, "torque", self.torque, 2)
+        _check_vector(owner, "torque", self.torque, None)
 
-    def to_pulse(self):
+    def to_pulse(self, num_joints: int | None = None, *, model: str = "the model"):
         from drake_arm.faults import TorquePulse
 
-        return TorquePulse(start=self.start, duration=self.duration, torque=tuple(self.torque))
+        torque = self.torque
+        if num_joints is not None:
+            torque = _per_joint("TorquePulseSpec", "torque", torque, num_joints, model=model)
+        return TorquePulse(start=self.start, duration=self.duration, torque=tuple(torque))
 
 
 @dataclasses.dataclass
 class FaultSpec:
     """Faults injected into the closed loop (see drake_arm/faults.py); none by default.
 
-    - ``plant_arm``: model mismatch. The simulated arm has these parameters,
-      the controller's model keeps the scenario's ``arm`` (e.g. ``{M2: 1.5}``:
-      a payload making the end mass 50 % heavier, the paper's future work iv).
+    - ``plant_arm``: model mismatch on the paper's arm. The simulated arm has
+      these parameters, the controller's model keeps the scenario's ``arm``
+      (e.g. ``{M2: 1.5}``: a payload making the end mass 50 % heavier, the
+      paper's future work iv).
+    - ``plant_payloads``: model mismatch on any arm: point masses the plant
+      carries and the controller does not know (on top of the scenario's
+      ``payloads``, which both know).
     - ``torque_pulses``: torques added between the controller and the plant.
     - ``noise_std``: Gaussian noise on the measured state [θ1, θ2, θ̇1, θ̇2]
       (rad, rad/s), seeded with the scenario's ``seed``, a fresh draw every
@@ -357,13 +504,16 @@ class FaultSpec:
     """
 
     plant_arm: ArmSpec | None = None  # None: the plant is the controller's model
+    plant_payloads: list[PayloadSpec] = dataclasses.field(default_factory=list)  # plant only
     torque_pulses: list[TorquePulseSpec] = dataclasses.field(default_factory=list)
-    noise_std: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
+    # rad, rad/s: one per state entry (2n), or one number for every entry; 0: no noise.
+    noise_std: list[float] = dataclasses.field(default_factory=lambda: [0.0])
     noise_period: float | None = None  # s; None: the controller's dt
     sensor_dropouts: list[list[float]] = dataclasses.field(default_factory=list)  # [start, s]
 
     def __post_init__(self):
         owner = "FaultSpec"
+        _listify(self, ("noise_std",))
         if self.plant_arm is not None and not isinstance(self.plant_arm, ArmSpec):
             raise ValueError(f"{owner}.plant_arm = {self.plant_arm!r} is not allowed: an ArmSpec")
         for i, pulse in enumerate(self.torque_pulses):
@@ -372,7 +522,13 @@ class FaultSpec:
                     f"{owner}.torque_pulses[{i}] = {pulse!r} is not allowed: "
                     "a mapping {start, duration, torque}"
                 )
-        _check_vector(owner, "noise_std", self.noise_std, 4, minimum=0.0)
+        for i, payload in enumerate(self.plant_payloads):
+            if not isinstance(payload, PayloadSpec):
+                raise ValueError(
+                    f"{owner}.plant_payloads[{i}] = {payload!r} is not allowed: a mapping "
+                    "{body, mass, position}"
+                )
+        _check_vector(owner, "noise_std", self.noise_std, None, minimum=0.0)
         if self.noise_period is not None:
             _check_positive(owner, "noise_period", self.noise_period)
         for i, interval in enumerate(self.sensor_dropouts):
@@ -384,6 +540,7 @@ class FaultSpec:
         """True if any fault is configured."""
         return bool(
             self.plant_arm is not None
+            or self.plant_payloads
             or self.torque_pulses
             or any(self.noise_std)
             or self.sensor_dropouts
@@ -395,13 +552,21 @@ class Scenario:
     """One closed-loop run: arm, plant model, controller, reference, start, length."""
 
     name: str = "default"  # label of the run in tables, plots and metrics.json
-    arm: ArmSpec = dataclasses.field(default_factory=ArmSpec)
-    plant: str = "multibody"  # "multibody" (URDF MultibodyPlant), "lagrange" or "paper"
+    # The arm: a URDF/SDF file (a path, relative to the scenario file when loaded from one)
+    # or a package://drake_arm/... URI; None (left out): the paper's two-link arm of `arm`.
+    model: str | None = None
+    arm: ArmSpec = dataclasses.field(default_factory=ArmSpec)  # the paper's arm only
+    # Point masses fixed to bodies of the arm, carried by the plant and known to the
+    # controller's model (faults.plant_payloads: the plant's alone).
+    payloads: list[PayloadSpec] = dataclasses.field(default_factory=list)
+    # "multibody" (the model's MultibodyPlant); the paper's arm also "lagrange" or "paper"
+    # (its hand-written equations as a LeafSystem, eq. (11) as derived or as printed).
+    plant: str = "multibody"
     # The controller; in YAML a `!PidSpec` tag picks the PID, no tag (or `!NmpcSpec`) the NMPC.
     controller: NmpcSpec | PidSpec = dataclasses.field(default_factory=NmpcSpec)
     # The default reference: cosines (phase π/2), so that it starts at rest, as the arm does.
     reference: SinusoidSpec = dataclasses.field(default_factory=lambda: default_reference())
-    # x0 = [θ1, θ2, θ̇1, θ̇2] (rad, rad/s); None (the default): at rest at q_ref(0).
+    # x0 = [q; v] (2n: rad, rad/s); None (the default): at rest at q_ref(0).
     initial_state: list[float] | None = None
     duration: float = 10.0  # s, simulated time
     seed: int = 0  # seeds any randomness of the run (faults.noise_std; none by default)
@@ -414,56 +579,186 @@ class Scenario:
         owner = "Scenario"
         if not isinstance(self.name, str) or not self.name:
             raise ValueError(f"{owner}.name = {self.name!r} is not allowed: a non-empty string")
+        if self.model is not None and (not isinstance(self.model, str) or not self.model):
+            raise ValueError(
+                f"{owner}.model = {self.model!r} is not allowed: a URDF/SDF path or a "
+                "package:// URI"
+            )
         _check_choice(owner, "plant", self.plant, PLANTS)
+        if self.plant != "multibody" and not self.is_paper_arm:
+            raise ValueError(
+                f"{owner}.plant = {self.plant!r} is not allowed with model = {self.model!r}: the "
+                "hand-written plants are the paper's arm; use plant = multibody"
+            )
+        for i, payload in enumerate(self.payloads):
+            if not isinstance(payload, PayloadSpec):
+                raise ValueError(
+                    f"{owner}.payloads[{i}] = {payload!r} is not allowed: a mapping "
+                    "{body, mass, position}"
+                )
+        if self.plant != "multibody" and (self.payloads or self.faults.plant_payloads):
+            raise ValueError(
+                f"{owner}.plant = {self.plant!r} takes no payloads: use plant = multibody"
+            )
         if not isinstance(self.controller, NmpcSpec | PidSpec):
             raise ValueError(
                 f"{owner}.controller = {self.controller!r} is not allowed: an NmpcSpec or a PidSpec"
             )
-        if self.initial_state is not None:
-            _check_vector(owner, "initial_state", self.initial_state, 4)
-            q_limit, v_limit = self.angle_limit, self.velocity_limit
-            if max(map(abs, self.initial_state[:2])) > q_limit or (
-                max(map(abs, self.initial_state[2:])) > v_limit
-            ):
-                raise ValueError(
-                    f"{owner}.initial_state = {self.initial_state!r} is not allowed: it must be "
-                    f"inside the controller's bounds |θ_i| <= {q_limit:.4g} rad, "
-                    f"|θ̇_i| <= {v_limit:.4g} rad/s"
-                )
         if not isinstance(self.faults, FaultSpec):
             raise ValueError(f"{owner}.faults = {self.faults!r} is not allowed: a FaultSpec")
+        if self.faults.plant_arm is not None and not self.is_paper_arm:
+            raise ValueError(
+                f"{owner}.faults.plant_arm is the paper's arm's parameters; with model = "
+                f"{self.model!r} use faults.plant_payloads"
+            )
+        if (
+            isinstance(self.controller, NmpcSpec)
+            and self.controller.coriolis == "paper"
+            and not self.is_paper_arm
+        ):
+            raise ValueError(
+                f"{owner}.controller.coriolis = 'paper' is the paper's arm's printed eq. (11); "
+                f"with model = {self.model!r} use 'lagrange'"
+            )
         _check_finite(owner, "duration", self.duration, minimum=0.0, strict=True)
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise ValueError(f"{owner}.seed = {self.seed!r} is not allowed: an integer")
         _check_finite(owner, "abort_angle", self.abort_angle, minimum=0.0, strict=True)
-        # The reference must stay inside the angle bounds the controller (the
-        # NMPC's hard bound) or the paper (±π, Sect. 4.1) allows.
+        # Everything sized by the model: parse it (once per file, cached) and resolve.
+        robot = self.robot  # a ModelError names the file and the joint
+        n, where = robot.num_joints, self.model_label
+        reference = self.joint_reference()
+        limits = self.limits
+        if self.initial_state is not None:
+            _check_vector(
+                owner,
+                "initial_state",
+                self.initial_state,
+                2 * n,
+                what=f" (2n for the model's n = {n} joints: angles, then velocities)",
+            )
+            x0 = np.array(self.initial_state)
+            x_min, x_max = _state_bounds(limits)
+            outside = np.flatnonzero((x0 < x_min) | (x0 > x_max))
+            if outside.size:
+                i = int(outside[0])
+                unit = "rad" if i < n else "rad/s"
+                raise ValueError(
+                    f"{owner}.initial_state = {[float(v) for v in x0]!r} is not allowed: entry "
+                    f"{i} ({float(x0[i]):.6g} {unit}) must be inside the controller's bounds, "
+                    f"from {x_min[i]:.4g} {unit} to {x_max[i]:.4g} {unit}"
+                )
+        _per_joint("FaultSpec", "noise_std", self.faults.noise_std, 2 * n, model=where)
+        for pulse in self.faults.torque_pulses:
+            pulse.to_pulse(n, model=where)
+        # The reference must stay inside the position bounds of the controller (the NMPC's
+        # hard bound; the paper's ±π, Sect. 4.1).
         try:
-            self.reference.to_reference().check_within(self.angle_limit, self.duration)
+            _check_reference_within(reference, limits, self.duration)
         except ValueError as e:
             raise ValueError(f"{owner}.reference: {e}") from None
+
+    # -- the arm -------------------------------------------------------------------------
+
+    @property
+    def is_paper_arm(self) -> bool:
+        """True for the paper's two-link arm (``model`` left out)."""
+        return self.model is None
+
+    @property
+    def model_label(self) -> str:
+        """The model's name for messages: its file, or the paper's arm."""
+        return "the paper's two-link arm" if self.model is None else str(self.model)
+
+    @property
+    def robot(self):
+        """The controller's :class:`~drake_arm.robot_model.RobotModel`: the model file with
+        ``payloads`` (for the paper's arm, with the masses and lengths of ``arm``)."""
+        payloads = tuple(p.to_payload() for p in self.payloads)
+        return _robot_model(self.model, self.arm.to_params(), payloads)
+
+    @property
+    def plant_robot(self):
+        """The simulated arm's RobotModel: ``robot`` with ``faults.plant_arm`` (the paper's
+        arm) and ``faults.plant_payloads`` applied."""
+        payloads = tuple(p.to_payload() for p in (*self.payloads, *self.faults.plant_payloads))
+        return _robot_model(self.model, self.plant_params, payloads)
+
+    @property
+    def num_joints(self) -> int:
+        return self.robot.num_joints
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return self.robot.joint_names
+
+    def controller_model(self):
+        """The NMPC's prediction model (an ArmModel): generated from the model file, or for
+        ``coriolis: paper`` the paper's hand-written equations."""
+        from drake_arm.arm_model import EquationsArmModel
+
+        if isinstance(self.controller, NmpcSpec) and self.controller.coriolis == "paper":
+            return EquationsArmModel(self.arm.to_params(), "paper")
+        return self.robot.arm_model()
+
+    def controller_config(self):
+        """The controller's own config (NmpcConfig or PidConfig), sized and bounded by the
+        model (limits the scenario leaves out are the model's)."""
+        robot = self.robot
+        limits = _model_limits(robot)
+        if isinstance(self.controller, NmpcSpec):
+            from drake_arm.controllers.ocp import prediction_substeps_for
+
+            spec = self.controller
+            # The LQR terminal weight's rest pose: the reference's centre.
+            pose = tuple(self.joint_reference().offset)
+            if spec.terminal_pose is not None:
+                pose = tuple(
+                    _per_joint(
+                        "NmpcSpec",
+                        "terminal_pose",
+                        spec.terminal_pose,
+                        robot.num_joints,
+                        model=self.model_label,
+                    )
+                )
+            substeps = 1
+            if spec.prediction_substeps is None and spec.coriolis != "paper":
+                substeps = prediction_substeps_for(robot.arm_model(), spec.h, pose)
+            return spec.to_config(
+                limits,
+                terminal_pose=pose,
+                prediction_substeps=substeps,
+                model=self.model_label,
+            )
+        return self.controller.to_config(limits, model=self.model_label)
+
+    @property
+    def limits(self) -> JointLimits:
+        """The controller's bounds (position, velocity, torque) per joint."""
+        config = self.controller_config()
+        return JointLimits(
+            position_lower=config.position_lower,
+            position_upper=config.position_upper,
+            velocity=config.velocity_limit,
+            effort=config.torque_limit,
+        )
+
+    def joint_reference(self):
+        """The reference as a :class:`~drake_arm.references.JointReference` of n joints."""
+        return self.reference.to_reference(self.num_joints, model=self.model_label)
 
     @property
     def x0(self) -> list[float]:
         """The initial state: ``initial_state``, or at rest at q_ref(0) when that is None."""
         if self.initial_state is not None:
             return list(self.initial_state)
-        q_ref, _, _ = self.reference.to_reference().evaluate(0.0)
-        return [float(q_ref[0]), float(q_ref[1]), 0.0, 0.0]
-
-    @property
-    def angle_limit(self) -> float:
-        """The joint-angle bound (rad) the reference must respect."""
-        return getattr(self.controller, "angle_limit", math.pi)
-
-    @property
-    def velocity_limit(self) -> float:
-        """The joint-velocity bound (rad/s) of the controller."""
-        return getattr(self.controller, "velocity_limit", 10.0)
+        q_ref, _, _ = self.joint_reference().evaluate(0.0)
+        return [float(q) for q in q_ref] + [0.0] * len(q_ref)
 
     @property
     def plant_params(self) -> ArmParams:
-        """The simulated arm's parameters: ``faults.plant_arm``, else ``arm``."""
+        """The simulated paper arm's parameters: ``faults.plant_arm``, else ``arm``."""
         plant_arm = self.faults.plant_arm
         return (self.arm if plant_arm is None else plant_arm).to_params()
 
@@ -473,9 +768,57 @@ class Scenario:
         return self.controller.dt
 
     @property
-    def torque_limit(self) -> float:
-        """The controller's torque bound (N·m)."""
-        return self.controller.torque_limit
+    def torque_limit(self) -> tuple[float, ...]:
+        """The controller's torque bound per joint (N·m)."""
+        return self.limits.effort
+
+
+def _state_bounds(limits: JointLimits) -> tuple[np.ndarray, np.ndarray]:
+    velocity = np.array(limits.velocity)
+    return (
+        np.concatenate([limits.position_lower, -velocity]),
+        np.concatenate([limits.position_upper, velocity]),
+    )
+
+
+def _check_reference_within(reference, limits: JointLimits, duration: float) -> None:
+    reference.check_within(t_end=duration, lower=limits.position_lower, upper=limits.position_upper)
+
+
+@functools.lru_cache(maxsize=64)
+def _paper_arm_text(params: ArmParams) -> str:
+    from drake_arm.plant import urdf_with_params
+
+    return urdf_with_params(params)
+
+
+@functools.lru_cache(maxsize=64)
+def _robot_model(model: str | None, params: ArmParams, payloads: tuple):
+    """The RobotModel of a scenario's arm, parsed once per (file, params, payloads)."""
+    from drake_arm.robot_model import LoadRobotModel, RobotModel
+
+    if model is not None:
+        return LoadRobotModel(model, payloads=payloads)
+    from drake_arm.resources import PAPER_ARM_URL
+
+    if params == ArmParams(g=params.g):
+        robot = LoadRobotModel(PAPER_ARM_URL, payloads=payloads, gravity=params.g)
+    else:  # other masses or lengths: the URDF rewritten (plant.urdf_with_params)
+        robot = RobotModel(
+            "the paper's two-link arm with "
+            + ", ".join(
+                f"{f.name} = {getattr(params, f.name)!r}" for f in dataclasses.fields(params)
+            ),
+            text=_paper_arm_text(params),
+            payloads=payloads,
+            gravity=params.g,
+        )
+    return robot
+
+
+def _model_limits(robot) -> JointLimits:
+    """The model's limits, with a ModelError (a ValueError) naming a missing one."""
+    return robot.limits
 
 
 def _revalidate(value):
@@ -560,16 +903,58 @@ def _check_yaml_node(node, schema, path: str) -> None:
             _check_yaml_node(value, fields[key], where)
 
 
-def _load(*, data=None, filename=None) -> Scenario:
-    from pydrake.common.yaml import yaml_load, yaml_load_typed
+# Fields that take one number for every joint as well as a list: a scalar in the YAML
+# becomes a one-entry list (applied to every joint when the model's n is known).
+_BROADCAST_FIELDS = {
+    "kp",
+    "ki",
+    "kd",
+    "angle_limit",
+    "velocity_limit",
+    "torque_limit",
+    "terminal_pose",
+    "offset",
+    "amplitude",
+    "frequency",
+    "phase",
+    "torque",
+    "noise_std",
+}
 
-    _check_yaml_node(yaml_load(data=data, filename=filename), Scenario, "")
-    scenario = _revalidate(yaml_load_typed(schema=Scenario, data=data, filename=filename))
-    config = scenario.controller.to_config()  # the controller's own checks
+
+def _scalars_to_lists(node):
+    """The raw YAML with a number in a broadcast field turned into a one-entry list."""
+    if isinstance(node, dict):
+        return {
+            key: [value]
+            if key in _BROADCAST_FIELDS
+            and isinstance(value, int | float)
+            and not isinstance(value, bool)
+            else _scalars_to_lists(value)
+            for key, value in node.items()
+        }
+    if isinstance(node, list):
+        return [_scalars_to_lists(item) for item in node]
+    return node
+
+
+def _load(*, data=None, filename=None, folder: Path | None = None) -> Scenario:
+    from pydrake.common.yaml import yaml_dump, yaml_load, yaml_load_typed
+
+    raw = yaml_load(data=data, filename=filename)
+    if isinstance(raw, dict):
+        raw = _scalars_to_lists(raw)
+        model = raw.get("model")
+        if isinstance(model, str) and model and "://" not in model and folder is not None:
+            # A model path is relative to the scenario file's folder.
+            raw["model"] = str((folder / model).resolve())
+    _check_yaml_node(raw, Scenario, "")
+    scenario = _revalidate(yaml_load_typed(schema=Scenario, data=yaml_dump(raw)))
+    config = scenario.controller_config()  # the controller's own checks
     if scenario.controller.kind == "nmpc" and config.terminal_cost == "lqr":
         from drake_arm.controllers.ocp import terminal_weight
 
-        terminal_weight(config, scenario.arm.to_params())  # Q_N exists (e.g. not for Q = 0)
+        terminal_weight(config, scenario.controller_model())  # Q_N exists (e.g. not for Q = 0)
     return scenario
 
 
@@ -589,7 +974,7 @@ def load_scenario(filename) -> Scenario:
     if not path.is_file():
         raise ScenarioError(f"scenario file {str(path)!r} does not exist")
     try:
-        return _load(filename=str(path))
+        return _load(filename=str(path), folder=path.resolve().parent)
     except ImportError:
         raise
     except Exception as e:  # yaml errors, RuntimeError/ValueError/TypeError of the loader
@@ -599,7 +984,7 @@ def load_scenario(filename) -> Scenario:
 def loads_scenario(data: str) -> Scenario:
     """Load a :class:`Scenario` from a YAML string (as :func:`load_scenario`)."""
     try:
-        return _load(data=data)
+        return _load(data=data, folder=Path.cwd())
     except ImportError:
         raise
     except Exception as e:

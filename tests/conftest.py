@@ -6,7 +6,7 @@ import pytest
 from drake_arm.references import ReferenceSource
 
 # NMPC bounds so wide that no constraint is ever active: the OCP is unconstrained.
-UNCONSTRAINED = dict(angle_limit=1e3, velocity_limit=1e3, torque_limit=1e3)
+UNCONSTRAINED = dict(position_lower=-1e3, position_upper=1e3, velocity_limit=1e3, torque_limit=1e3)
 
 
 @pytest.fixture

@@ -7,8 +7,6 @@ Oracles: ``CalcTimeDerivatives`` (forward dynamics), ``CalcMassMatrix``,
 largest entry of the reference value.
 """
 
-import glob
-import os
 
 import casadi as ca
 import numpy as np
@@ -20,6 +18,7 @@ from pydrake.multibody.plant import MultibodyPlant
 from drake_arm import dynamics
 from drake_arm.casadi_dynamics import CasadiDynamics
 from drake_arm.plant import URDF_PATH
+from drake_arm.resources import MODELS_DIR
 
 RTOL_DRAKE = 1e-9  # against Drake's own O(n) algorithms, in double precision
 RTOL_HAND = 1e-12  # against the hand-written two-link equations
@@ -181,20 +180,6 @@ TREE_3DOF = _robot(
 )
 
 
-def _find_iiwa14():
-    """Drake's iiwa14 URDF if it is on this machine (not in the pip wheel; never downloaded)."""
-    patterns = [
-        os.path.expanduser("~/.cache/drake/package_map/drake_models-*/iiwa_description/urdf/"),
-        "/opt/drake/share/drake/manipulation/models/iiwa_description/urdf/",
-        "/usr/share/drake/manipulation/models/iiwa_description/urdf/",
-    ]
-    for pattern in patterns:
-        found = sorted(glob.glob(pattern + "iiwa14_no_collision.urdf"))
-        if found:
-            return found[0]
-    return None
-
-
 def _parse(source, weld=None, clip=False) -> MultibodyPlant:
     """A continuous plant of a URDF file or string; effort limits removed unless ``clip``.
 
@@ -222,14 +207,15 @@ MODELS = {
     "tree_3dof": lambda: _parse(TREE_3DOF),
     "arm_7dof": lambda: _parse(ARM_7DOF),
     "iiwa_like_7dof": lambda: _parse(IIWA_LIKE),
-    "iiwa14": lambda: _parse(_find_iiwa14(), weld="base"),
+    # The shipped models (drake_arm/models): the 3-DOF arm and the KUKA iiwa14 with Drake's
+    # published inertias and damping 0.5 N·m·s/rad on every joint.
+    "three_link_arm": lambda: _parse(str(MODELS_DIR / "three_link_arm.urdf")),
+    "iiwa14": lambda: _parse(str(MODELS_DIR / "iiwa14.urdf")),
 }
 
 
 @pytest.fixture(params=list(MODELS))
 def model(request):
-    if request.param == "iiwa14" and _find_iiwa14() is None:
-        pytest.skip("Drake's iiwa14 URDF is not on this machine (not shipped in the pip wheel)")
     plant = MODELS[request.param]()
     return plant, CasadiDynamics(plant)
 

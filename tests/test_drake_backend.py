@@ -70,8 +70,8 @@ def assert_feasible(config, problem, solution, tolerance=1e-7):
         assert np.max(np.abs(defect)) <= tolerance
     x_min, x_max = config.state_bounds()
     assert np.all(X[1:] >= x_min - tolerance) and np.all(X[1:] <= x_max + tolerance)
-    assert np.all(np.abs(U) <= config.torque_limit + tolerance)
-    assert np.all(np.abs(solution.u0) <= config.torque_limit)
+    assert np.all(np.abs(U) <= np.array(config.torque_limit) + tolerance)
+    assert np.all(np.abs(solution.u0) <= np.array(config.torque_limit))
 
 
 def test_make_backend_builds_the_drake_backend():
@@ -137,7 +137,7 @@ def test_active_torque_bounds_agree_with_casadi():
     def active_set(U):
         # Multipliers of size 1e2 make a bound either clearly active or clearly not:
         # 1e-6 N·m separates the two for both solvers.
-        return np.sign(U) * (np.abs(U) >= config.torque_limit - 1e-6)
+        return np.sign(U) * (np.abs(U) >= np.array(config.torque_limit) - 1e-6)
 
     active = active_set(solution.U)
     assert np.count_nonzero(active) >= 2  # the test has teeth
@@ -171,7 +171,7 @@ def test_iteration_limit_is_reported_as_failure():
     assert not solution.success
     assert solution.status == "kIterationLimit"
     assert np.all(np.isfinite(solution.u0))
-    assert np.all(np.abs(solution.u0) <= config.torque_limit)
+    assert np.all(np.abs(solution.u0) <= np.array(config.torque_limit))
 
 
 @pytest.mark.parametrize("solver", ["snopt", "ipopt"])
@@ -185,7 +185,7 @@ def test_infeasible_problem_is_reported_as_failure(solver):
     assert not solution.success
     assert solution.status != "kSolutionFound"
     assert np.all(np.isfinite(solution.u0))
-    assert np.all(np.abs(solution.u0) <= config.torque_limit)
+    assert np.all(np.abs(solution.u0) <= np.array(config.torque_limit))
 
 
 # --- Closed loops: the two backends drive the arm along the same path -------------------

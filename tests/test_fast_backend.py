@@ -18,6 +18,7 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import VectorLogSink
 
 from drake_arm import dynamics
+from drake_arm.arm_model import EquationsArmModel
 from drake_arm.controllers import ocp
 from drake_arm.controllers.casadi_backend import CasadiBackend
 from drake_arm.controllers.fast_backend import (
@@ -102,7 +103,7 @@ def test_converged_sqp_finds_ipopt_optimum_on_random_problems(dt, rng):
                 solution.X[k], solution.U[k], config.h, ArmParams()
             )
             assert np.max(np.abs(defect)) <= 1e-8
-        assert np.all(np.abs(solution.U) <= config.torque_limit + 1e-9)
+        assert np.all(np.abs(solution.U) <= np.array(config.torque_limit) + 1e-9)
 
 
 def test_exact_hessian_and_no_jit_reach_the_same_optimum(rng):
@@ -140,8 +141,9 @@ def test_unconstrained_linear_ocp_reproduces_lqr(rng):
     # The inherited linear-model variant: u_0 = u* − K (x_0 − x*) exactly (see test_nmpc).
     config, q_rest = NmpcConfig(**UNCONSTRAINED), (0.4, -0.7)
     backend = SqpBackend(config, linearize_about=q_rest)
-    x_rest, u_rest = ocp.rest_point(q_rest, ArmParams())
-    A, B = ocp.linearize_rk4(config, ArmParams(), x_rest, u_rest)
+    model = EquationsArmModel()
+    x_rest, u_rest = ocp.rest_point(q_rest, model)
+    A, B = ocp.linearize_rk4(config, model, x_rest, u_rest)
     K, _ = DiscreteTimeLinearQuadraticRegulator(A, B, np.diag(config.Q), np.diag(config.R))
     preview = preview_at(Sinusoid(offset=q_rest, amplitude=0.0), 0.0, config)
     for _ in range(3):
@@ -211,11 +213,11 @@ def test_failed_fast_solves_fall_back_to_ipopt_in_the_same_call():
         # The applied torque is within the limits whatever happened.
         for answer in (unchecked, solution):
             assert np.all(np.isfinite(answer.u0))
-            assert np.all(np.abs(answer.u0) <= config.torque_limit)
+            assert np.all(np.abs(answer.u0) <= np.array(config.torque_limit))
         if unchecked.success:
             assert not solution.fallback
             continue
-        out_of_bounds += int(np.max(np.abs(unchecked.U)) > config.torque_limit)
+        out_of_bounds += int(np.max(np.abs(unchecked.U)) > np.max(config.torque_limit))
         assert solution.fallback and solution.fast_status == unchecked.status
         assert solution.solve_time >= solution.fast_solve_time
         expected = reference.solve(problem)
@@ -238,7 +240,7 @@ def test_infeasible_problem_fails_with_in_limit_torque():
         solution = SqpBackend(config, options=options).solve(problem)
         assert not solution.success
         assert solution.fallback == options.fallback
-        assert np.all(np.abs(solution.u0) <= config.torque_limit)
+        assert np.all(np.abs(solution.u0) <= np.array(config.torque_limit))
 
 
 # --- In the NmpcController, in closed loop -------------------------------------------
@@ -285,7 +287,7 @@ def test_converged_mode_gives_the_ipopt_closed_loop(dt):
     assert fast["stats"].shape[1] == len(STAT_NAMES)
     # Measured: 1e-9 rad at dt = 0.01 and 3e-10 rad at dt = 0.1.
     np.testing.assert_allclose(fast["x"][:, :2], expected["x"][:, :2], rtol=0, atol=1e-4)
-    assert np.max(np.abs(fast["torque"])) <= config.torque_limit
+    assert np.max(np.abs(fast["torque"])) <= np.max(config.torque_limit)
 
 
 def tracking_cost(logs, config):
@@ -304,7 +306,7 @@ def test_rti_mode_tracks_like_the_converged_mode():
         config, SqpBackend(config, options=SqpOptions(mode="rti")), 3.0, reference
     )
     assert np.all(rti["stats"][:, STAT_INDEX["failures"]] == 0.0)
-    assert np.max(np.abs(rti["torque"])) <= config.torque_limit
+    assert np.max(np.abs(rti["torque"])) <= np.max(config.torque_limit)
     costs = tracking_cost(converged, config), tracking_cost(rti, config)
     # Measured: RTI's closed-loop cost within 0.1 % of the converged one here
     # (benchmarks/fast_nmpc.py prints it for more references and dt = 0.01).

@@ -438,7 +438,7 @@ def test_nmpc_on_a_reference_the_torque_limit_cannot_follow():
     assert np.all(np.isfinite(x))
     excess = stats[1:, STAT_INDEX["torque_reference_excess"]]
     assert np.max(excess) > 5.0
-    assert np.any(np.abs(torque) > config.torque_limit - 1e-6)  # the limit is active
+    assert np.any(np.abs(torque) > np.array(config.torque_limit) - 1e-6)  # the limit is active
     failures = stats[-1, STAT_INDEX["failures"]]
     assert failures == np.sum(stats[1:, STAT_INDEX["success"]] == 0.0) > 0
     assert np.sum(stats[1:, STAT_INDEX["infeasible"]]) > 0

@@ -16,11 +16,11 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import VectorLogSink
 
 from drake_arm import dynamics
+from drake_arm.arm_model import EquationsArmModel
 from drake_arm.controllers import ocp
 from drake_arm.controllers.casadi_backend import CasadiBackend
 from drake_arm.controllers.nmpc import STAT_INDEX, STAT_NAMES, STATUSES, NmpcController
 from drake_arm.controllers.ocp import NmpcConfig
-from drake_arm.params import ArmParams
 from drake_arm.plant import TwoLinkArm
 from drake_arm.references import ReferenceSource, Sinusoid
 from tests.conftest import UNCONSTRAINED, preview_at, random_states
@@ -60,7 +60,7 @@ def test_make_backend_builds_the_casadi_backend():
 @pytest.mark.parametrize("dt", [0.01, 0.1])
 @pytest.mark.parametrize("q_rest", [(0.0, 0.0), (0.4, -0.7)])
 def test_unconstrained_linear_ocp_reproduces_lqr(dt, q_rest, rng):
-    config, params = NmpcConfig(dt=dt, **UNCONSTRAINED), ArmParams()
+    config, params = NmpcConfig(dt=dt, **UNCONSTRAINED), EquationsArmModel()
     backend = CasadiBackend(config, params, linearize_about=q_rest)
     x_rest, u_rest = ocp.rest_point(q_rest, params)
     A, B = ocp.linearize_rk4(config, params, x_rest, u_rest)
@@ -76,7 +76,7 @@ def test_unconstrained_linear_ocp_reproduces_lqr(dt, q_rest, rng):
 def test_unconstrained_nonlinear_ocp_matches_lqr_to_second_order(rng):
     config = NmpcConfig(dt=0.1, **UNCONSTRAINED)
     backend = CasadiBackend(config)  # RK4 model; Q_N at upright rest
-    A, B = ocp.linearize_rk4(config, ArmParams(), np.zeros(4), np.zeros(2))
+    A, B = ocp.linearize_rk4(config, EquationsArmModel(), np.zeros(4), np.zeros(2))
     K, _ = DiscreteTimeLinearQuadraticRegulator(A, B, np.diag(config.Q), np.diag(config.R))
     preview = preview_at(Sinusoid(amplitude=0.0), 0.0, config)
     direction = rng.normal(size=4)
@@ -98,8 +98,8 @@ def test_unconstrained_nonlinear_ocp_matches_lqr_to_second_order(rng):
 
 @pytest.mark.parametrize("dt", [0.01, 0.1])
 def test_random_problems_are_feasible_and_beat_their_shifted_warm_start(dt, rng):
-    config, params = NmpcConfig(dt=dt), ArmParams()
-    backend = CasadiBackend(config, params)
+    config, model = NmpcConfig(dt=dt), EquationsArmModel()
+    backend = CasadiBackend(config, model)
     active, compared = 0, 0
     for x0 in random_states(rng, 20, angle=1.0, speed=3.0):
         reference = Sinusoid(
@@ -108,17 +108,17 @@ def test_random_problems_are_feasible_and_beat_their_shifted_warm_start(dt, rng)
             phase=rng.uniform(0.0, 2 * np.pi, 2),
         )
         t = rng.uniform(0.0, 10.0)
-        problem = ocp.make_problem(x0, preview_at(reference, t, config), config, params)
+        problem = ocp.make_problem(x0, preview_at(reference, t, config), config, model)
         solution = backend.solve(problem)
         assert solution.success, solution.status
         X, U = solution.X, solution.U
         np.testing.assert_allclose(X[0], x0, rtol=0, atol=1e-8)
         for k in range(config.horizon):
-            defect = X[k + 1] - dynamics.rk4_step(X[k], U[k], config.h, params)
+            defect = X[k + 1] - dynamics.rk4_step(X[k], U[k], config.h)
             assert np.max(np.abs(defect)) <= 1e-8
         assert within_bounds(config, X, U)
         assert solution.cost == pytest.approx(backend.plan_cost(problem, X, U), rel=1e-9)
-        active += int(np.sum(np.abs(U) > 0.999 * config.torque_limit))
+        active += int(np.sum(np.abs(U) > 0.999 * np.array(config.torque_limit)))
 
         # The next problem, if the plant did exactly as planned: the shifted plan is
         # feasible there, so the optimum cannot cost more than it.
@@ -146,7 +146,7 @@ def test_iteration_limit_is_reported_as_failure():
     assert not solution.success
     assert solution.status == "Maximum_Iterations_Exceeded"
     assert solution.iterations == 1
-    assert np.all(np.abs(solution.u0) <= config.torque_limit)
+    assert np.all(np.abs(solution.u0) <= np.array(config.torque_limit))
 
 
 def test_infeasible_problem_is_reported_as_failure():
@@ -333,7 +333,7 @@ def test_default_nmpc_tracks_the_default_sinusoid(dt):
     logs = run_closed_loop(config, 5.0, log_period=0.01)
     assert np.all(logs.stats[:, STAT_INDEX["failures"]] == 0.0)
     assert logs.stats.shape[0] == round(5.0 / dt)
-    assert np.max(np.abs(logs.torque)) <= config.torque_limit
+    assert np.max(np.abs(logs.torque)) <= np.max(config.torque_limit)
     # Measured: about (0.0022, 0.0009) rad at dt = 0.01 and (0.0025, 0.0012) at dt = 0.1.
     assert np.all(tracking_error(logs) < 0.02), tracking_error(logs)
 
@@ -349,6 +349,6 @@ def test_literal_paper_variant_at_dt_001_lets_the_arm_fall():
     """
     config = NmpcConfig(dt=0.01, terminal_cost="stage", torque_reference="zero")
     logs = run_closed_loop(config, 5.0, log_period=0.01)
-    assert np.max(np.abs(logs.torque)) <= config.torque_limit
+    assert np.max(np.abs(logs.torque)) <= np.max(config.torque_limit)
     assert np.all(np.isfinite(logs.torque))
     assert np.max(tracking_error(logs)) > 0.5, tracking_error(logs)

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from drake_arm import dynamics
+from drake_arm.arm_model import EquationsArmModel
 from drake_arm.controllers import ocp
 from drake_arm.controllers.ocp import NmpcConfig, OcpProblem, OcpSolution
 from drake_arm.params import ArmParams
@@ -18,7 +19,9 @@ def test_config_defaults_are_table_1():
     config = NmpcConfig()
     assert config.horizon == 5 and config.dt == 0.1 and config.h == 0.1
     assert config.Q == (55.0, 55.0, 0.1, 0.1) and config.R == (1e-3, 1e-3)
-    assert (config.angle_limit, config.velocity_limit, config.torque_limit) == (math.pi, 10, 20)
+    assert config.position_lower == (-math.pi, -math.pi)
+    assert config.position_upper == (math.pi, math.pi)
+    assert (config.velocity_limit, config.torque_limit) == ((10, 10), (20, 20))
     assert config.preview_size == 36
 
 
@@ -49,10 +52,10 @@ def test_config_accepts_lists_and_stores_tuples():
         ("R", 1e-3),
         ("terminal_cost", "riccati"),
         ("torque_reference", "gravity"),
-        ("angle_limit", 0.0),
+        ("position_upper", -4.0),
         ("velocity_limit", math.inf),
         ("torque_limit", -20.0),
-        ("coriolis", "christoffel"),
+        ("terminal_pose", (0.0, math.nan)),
         ("backend", "acados"),
         ("max_iter", 0),
         ("tolerance", 0.0),
@@ -91,7 +94,7 @@ def test_problem_checks_shapes_and_finiteness():
 def test_linearize_rk4_matches_central_differences(rng):
     config, params = NmpcConfig(), ArmParams(M1=1.3, L2=0.8)
     x, u = rng.uniform(-1, 1, 4), rng.uniform(-5, 5, 2)
-    A, B = ocp.linearize_rk4(config, params, x, u)
+    A, B = ocp.linearize_rk4(config, EquationsArmModel(params), x, u)
     eps = 1e-6
 
     def f(x_, u_):
@@ -108,7 +111,7 @@ def test_linearize_rk4_matches_central_differences(rng):
 def test_lqr_terminal_weight_solves_the_dare(dt):
     config = NmpcConfig(dt=dt)
     P = ocp.terminal_weight(config)
-    A, B = ocp.linearize_rk4(config, ArmParams(), np.zeros(4), np.zeros(2))
+    A, B = ocp.linearize_rk4(config, EquationsArmModel(), np.zeros(4), np.zeros(2))
     Q, R = np.diag(config.Q), np.diag(config.R)
     # Independent oracle: the Riccati identity, written out with numpy.
     gain = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
@@ -125,7 +128,7 @@ def test_stage_terminal_weight_is_q():
 
 def test_rest_point_holds_the_arm():
     params = ArmParams()
-    x_rest, u_rest = ocp.rest_point((0.3, -0.5), params)
+    x_rest, u_rest = ocp.rest_point((0.3, -0.5), EquationsArmModel(params))
     xdot = dynamics.forward_dynamics(x_rest, u_rest, params)
     np.testing.assert_allclose(xdot, 0.0, atol=1e-12)
 
@@ -133,7 +136,9 @@ def test_rest_point_holds_the_arm():
 def test_feedforward_reference_is_inverse_dynamics_per_node():
     config, params = NmpcConfig(dt=0.05, prediction_step=0.1), ArmParams()
     reference = Sinusoid()
-    x_ref, u_ref = ocp.reference_from_preview(preview_at(reference, 1.7, config), config, params)
+    x_ref, u_ref = ocp.reference_from_preview(
+        preview_at(reference, 1.7, config), config, EquationsArmModel(params)
+    )
     assert x_ref.shape == (6, 4) and u_ref.shape == (5, 2)
     for k in range(config.horizon + 1):
         q, v, vdot = reference.evaluate(1.7 + k * config.h)
@@ -154,7 +159,7 @@ def test_feedforward_reference_is_clipped_and_zero_variant_is_zero():
         preview, dataclasses.replace(config, torque_reference="zero")
     )
     np.testing.assert_array_equal(u_zero, 0.0)
-    with pytest.raises(ValueError, match="expected 6·\\(N \\+ 1\\) = 36"):
+    with pytest.raises(ValueError, match="expected 3n·\\(N \\+ 1\\) = 36"):
         ocp.reference_from_preview(preview[:-6], config)
 
 
@@ -267,7 +272,9 @@ def test_backend_base_class_provides_q_n_cost_and_shift(rng):
 @pytest.mark.parametrize("torque_reference", ["feedforward", "zero"])
 def test_checked_problem_equals_check_then_make(rng, torque_reference):
     # The NMPC's one-pass path against the two public steps it fuses.
-    config = ocp.NmpcConfig(torque_reference=torque_reference, angle_limit=1.0)
+    config = ocp.NmpcConfig(
+        torque_reference=torque_reference, position_lower=-1.0, position_upper=1.0
+    )
     for t in rng.uniform(0, 20, size=10):
         reference = Sinusoid(amplitude=rng.uniform(0.2, 1.5, 2), frequency=rng.uniform(0.5, 3, 2))
         preview = preview_at(reference, t, config)

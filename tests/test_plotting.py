@@ -1,8 +1,10 @@
 """Tests of drake_arm.plotting: files written, valid PNGs, plotted data equal to the inputs.
 
-Oracles: hand-written forward kinematics for the end-effector path; the
-figure objects' own line data (what matplotlib draws) compared with the
-arrays that went in; PNG headers read by hand.
+Oracles: hand-written forward kinematics for the end-effector path (the
+paper's eqs. (16)-(17) in drake_arm.dynamics, and trigonometry written here
+for a spatial 3-DOF arm); the figure objects' own line data (what matplotlib
+draws) compared with the arrays that went in; PNG headers read by hand.
+Traces are synthetic (sinusoids plus noise): no controller runs here.
 """
 
 import math
@@ -12,11 +14,14 @@ import numpy as np
 import pytest
 from matplotlib.colors import to_hex
 
+from drake_arm import dynamics
 from drake_arm.params import ArmParams
+from drake_arm.plant import urdf_with_params
 from drake_arm.plotting import (
     CONTROLLER_COLORS,
     FIGURE_FILES,
     Trace,
+    arm_reach,
     end_effector_figure,
     end_effector_path,
     joint_angles_figure,
@@ -26,6 +31,8 @@ from drake_arm.plotting import (
     tracking_errors_figure,
     write_comparison_plots,
 )
+from drake_arm.resources import PAPER_ARM_URL
+from drake_arm.robot_model import LoadRobotModel, RobotModel
 
 
 def _reference(t):
@@ -83,6 +90,19 @@ def test_trace_validation_names_the_field(rng):
         Trace("a", "pid", 0.1, good.t, good.x, good.x_ref, good.u[:, :1], 20.0)
     with pytest.raises(ValueError, match="torque_limit"):
         Trace("a", "pid", 0.1, good.t, good.x, good.x_ref, good.u, -1.0)
+    with pytest.raises(ValueError, match=r"torque_limit = \(20.0, 20.0, 20.0\)"):
+        Trace("a", "pid", 0.1, good.t, good.x, good.x_ref, good.u, (20.0, 20.0, 20.0))
+    with pytest.raises(ValueError, match=r"Trace\.x has shape"):
+        Trace("a", "pid", 0.1, good.t, good.x[:, :3], good.x_ref, good.u, 20.0)
+    with pytest.raises(ValueError, match="joint_names"):
+        Trace("a", "pid", 0.1, good.t, good.x, good.x_ref, good.u, 20.0, joint_names=("a",))
+    # One limit is every joint's; n limits are per joint.
+    assert Trace("a", "pid", 0.1, good.t, good.x, good.x_ref, good.u, 20).torque_limit == (
+        20.0,
+        20.0,
+    )
+    per_joint = Trace("a", "pid", 0.1, good.t, good.x, good.x_ref, good.u, (20, 7))
+    assert per_joint.torque_limit == (20.0, 7.0) and per_joint.num_joints == 2
     with pytest.raises(ValueError, match="increasing"):
         Trace("a", "pid", 0.1, good.t[::-1], good.x, good.x_ref, good.u, 20.0)
     # control_period None means the sampling period.
@@ -101,8 +121,35 @@ def test_end_effector_path_equals_hand_kinematics():
         ]
     )
     params = ArmParams(L1=1.0, L2=0.5)
+    robot = RobotModel("short forearm", text=urdf_with_params(params))
     expected = np.array([[0.0, 1.5], [1.5, 0.0], [1.0, 0.5], [0.0, -1.5], [0.0, 0.5]])
-    np.testing.assert_allclose(end_effector_path(x, params), expected, atol=1e-12)
+    path = end_effector_path(x, robot, body="link2", offset=(0.0, 0.0, 0.5))
+    np.testing.assert_allclose(path[:, [0, 2]], expected, atol=1e-12)
+    np.testing.assert_allclose(path[:, 1], 0.0, atol=1e-12)  # the x-z plane
+    # Joint positions alone (T, n) are accepted too; other widths are not.
+    np.testing.assert_allclose(
+        end_effector_path(x[:, :2], robot, body="link2", offset=(0, 0, 0.5)), path
+    )
+    with pytest.raises(ValueError, match=r"expected \(T, 4\) states or \(T, 2\)"):
+        end_effector_path(x[:, :3], robot)
+    with pytest.raises(ValueError, match="not a body"):
+        end_effector_path(x, robot, body="link9")
+
+
+@pytest.mark.parametrize("params", [ArmParams(), ArmParams(L1=0.7, L2=1.3)])
+def test_paper_arm_end_effector_via_the_robot_model_equals_eqs_16_17(rng, params):
+    # drake_arm.dynamics.forward_kinematics is the paper's eqs. (16)-(17), written by hand.
+    q = rng.uniform(-math.pi, math.pi, (50, 2))
+    _, tip = dynamics.forward_kinematics(q.T, params)
+    if params == ArmParams():
+        robot = LoadRobotModel(PAPER_ARM_URL)
+        np.testing.assert_allclose(end_effector_path(q)[:, [0, 2]], np.asarray(tip).T, atol=1e-12)
+    else:
+        robot = RobotModel("other lengths", text=urdf_with_params(params))
+    path = end_effector_path(q, robot, body="link2", offset=(0.0, 0.0, params.L2))
+    np.testing.assert_allclose(path[:, [0, 2]], np.asarray(tip).T, atol=1e-12)
+    np.testing.assert_allclose(path[:, 1], 0.0, atol=1e-12)
+    assert arm_reach(robot) == pytest.approx(params.L1 + params.L2)
 
 
 def test_end_effector_figure_draws_the_paths_of_each_trace(paper_traces):
@@ -123,6 +170,14 @@ def test_end_effector_figure_draws_the_paths_of_each_trace(paper_traces):
     )
     assert ax.get_aspect() == 1.0
     assert "x [m]" in ax.get_xlabel() and "z [m]" in ax.get_ylabel()
+    # The paper's arm, given explicitly, draws the same figure.
+    robot = LoadRobotModel(PAPER_ARM_URL)
+    again = end_effector_figure(paper_traces, robot, body="link2", offset=(0, 0, 1.0))
+    for trace in paper_traces:
+        np.testing.assert_array_equal(
+            _lines_by_label(again.axes[0])[trace.name].get_xydata(),
+            lines[trace.name].get_xydata(),
+        )
 
 
 def test_distinct_references_are_drawn_separately(rng):
@@ -160,6 +215,11 @@ def test_joint_angles_errors_and_torques_plot_the_inputs(paper_traces):
         assert "[rad]" in angles.axes[j].get_ylabel()
         assert "[N·m]" in torques.axes[j].get_ylabel()
     assert angles.axes[1].get_xlabel() == "time t [s]"
+    # The paper's figures keep their layout: two rows, 10 × 6 in.
+    for figure in (angles, errors, torques):
+        assert len(figure.axes) == 2
+        np.testing.assert_allclose(figure.get_size_inches(), (10.0, 6.0))
+    assert angles.axes[0].get_title(loc="left") == "Joint 1"
 
 
 def test_paper_runs_get_one_style_each_with_the_controller_hue(paper_traces):
@@ -209,3 +269,178 @@ def test_plot_functions_return_the_path_and_reject_empty_input(paper_traces, tmp
         plot_torques(tmp_path / "x.png", [])
     with pytest.raises(ValueError, match="unique"):
         plot_torques(tmp_path / "x.png", [paper_traces[0], paper_traces[0]])
+
+
+# --- Arms of more than two joints.
+def _spatial_urdf(height=0.3, l1=0.8, l2=0.6):
+    """A 3-DOF arm: a base yaw about z, then a shoulder and an elbow pitching about y."""
+
+    def link(name, z):
+        return f"""
+  <link name="{name}">
+    <inertial><origin xyz="0 0 {z}"/><mass value="1"/>
+      <inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.01"/></inertial>
+    <visual><origin xyz="0 0 {z / 2}"/><geometry><cylinder length="{z}" radius="0.03"/>
+      </geometry></visual>
+  </link>"""
+
+    def joint(name, parent, child, z, axis):
+        return f"""
+  <joint name="{name}" type="revolute">
+    <parent link="{parent}"/><child link="{child}"/>
+    <origin xyz="0 0 {z}"/><axis xyz="{axis}"/>
+    <limit lower="-3" upper="3" effort="30" velocity="5"/>
+  </joint>
+  <transmission type="SimpleTransmission" name="{name}_t">
+    <actuator name="{name}_m"/><joint name="{name}"/><mechanicalReduction>1</mechanicalReduction>
+  </transmission>"""
+
+    return f"""<?xml version="1.0"?>
+<robot name="yaw_arm">
+  <link name="world"/>
+  <link name="base"><visual><geometry><box size="0.2 0.2 0.1"/></geometry></visual></link>
+  <joint name="base_weld" type="fixed"><parent link="world"/><child link="base"/></joint>
+  {link("turntable", height)}{link("upper", l1)}{link("fore", l2)}
+  {joint("yaw", "base", "turntable", 0.0, "0 0 1")}
+  {joint("shoulder", "turntable", "upper", height, "0 1 0")}
+  {joint("elbow", "upper", "fore", l1, "0 1 0")}
+</robot>"""
+
+
+def _spatial_tip(q, height=0.3, l1=0.8, l2=0.6):
+    """Hand-written kinematics of _spatial_urdf's forearm tip (l2 along the forearm)."""
+    yaw, q1, q2 = q[:, 0], q[:, 1], q[:, 2]
+    reach = l1 * np.sin(q1) + l2 * np.sin(q1 + q2)  # in the arm's vertical plane
+    z = height + l1 * np.cos(q1) + l2 * np.cos(q1 + q2)
+    return np.column_stack([np.cos(yaw) * reach, np.sin(yaw) * reach, z])
+
+
+@pytest.fixture(scope="module")
+def spatial_robot():
+    return RobotModel("yaw_arm", text=_spatial_urdf())
+
+
+def _trace3(rng, controller, dt, *, duration=2.0, limits=(30.0, 20.0, 10.0), names=None):
+    t = np.arange(0.0, duration, dt)
+    amplitude, omega = np.array([0.8, 0.4, 0.3]), np.array([0.7, 1.1, 1.9])
+    q_ref = amplitude * np.sin(np.outer(t, omega))
+    x_ref = np.hstack([q_ref, amplitude * omega * np.cos(np.outer(t, omega))])
+    x = x_ref + rng.normal(0.0, 0.02, x_ref.shape)
+    u = rng.uniform(-1.0, 1.0, (t.size, 3)) * np.array(limits)
+    return Trace(
+        f"{controller.upper()} dt={dt:g}",
+        controller,
+        dt,
+        t,
+        x,
+        x_ref,
+        u,
+        limits,
+        solve_time=rng.uniform(0.001, 0.01, t.size) if controller == "nmpc" else None,
+        joint_names=names,
+    )
+
+
+@pytest.fixture
+def traces3(rng):
+    names = ("yaw", "shoulder", "elbow")
+    return [_trace3(rng, c, dt, names=names) for c in ("nmpc", "pid") for dt in (0.01, 0.1)]
+
+
+def test_three_joint_traces_make_figures_with_three_rows(traces3):
+    limits = traces3[0].torque_limit
+    for make in (joint_angles_figure, tracking_errors_figure, torques_figure):
+        figure = make(traces3)
+        assert len(figure.axes) == 3, make.__name__
+        for j, ax in enumerate(figure.axes):
+            # The rows carry the joints' names (from the traces).
+            assert ax.get_title(loc="left").startswith(
+                f"Joint {j + 1} ({traces3[0].joint_names[j]})"
+            )
+            lines = _lines_by_label(ax)
+            for trace in traces3:
+                column = {
+                    "joint_angles_figure": trace.x[:, j],
+                    "tracking_errors_figure": trace.x[:, j] - trace.x_ref[:, j],
+                    "torques_figure": trace.u[:, j],
+                }[make.__name__]
+                np.testing.assert_array_equal(lines[trace.name].get_ydata(), column)
+        assert figure.axes[2].get_xlabel() == "time t [s]"
+    # Each torque row draws its own joint's ±limit, and names it in its title.
+    torques = torques_figure(traces3)
+    for j, ax in enumerate(torques.axes):
+        levels = {
+            float(line.get_ydata()[0])
+            for line in ax.get_lines()
+            if np.ptp(line.get_ydata()) == 0 and len(line.get_ydata()) == 2
+        }
+        assert levels == {limits[j], -limits[j]}
+        assert f"±{limits[j]:g} N·m" in ax.get_title(loc="left")
+    # The legend has one entry for the limits; the rows' titles say which.
+    (legend,) = torques.legends
+    texts = [text.get_text() for text in legend.get_texts()]
+    assert [t for t in texts if t.startswith("torque limit")] == [
+        "torque limit (each row's, in its title)"
+    ]
+
+
+def test_joint_names_argument_overrides_the_traces(traces3):
+    figure = joint_angles_figure(traces3, joint_names=("a", "b", "c"))
+    assert [ax.get_title(loc="left") for ax in figure.axes] == [
+        "Joint 1 (a)",
+        "Joint 2 (b)",
+        "Joint 3 (c)",
+    ]
+    with pytest.raises(ValueError, match="joint_names"):
+        joint_angles_figure(traces3, joint_names=("a", "b"))
+
+
+def test_traces_of_different_arms_are_refused(rng, paper_traces, traces3):
+    with pytest.raises(ValueError, match="numbers of joints"):
+        joint_angles_figure([paper_traces[0], traces3[1]])
+
+
+def test_spatial_end_effector_figure_has_three_projections(traces3, spatial_robot):
+    figure = end_effector_figure(traces3, spatial_robot, offset=(0.0, 0.0, 0.6))
+    assert len(figure.axes) == 3
+    projections = {"x-y": (0, 1), "x-z": (0, 2), "y-z": (1, 2)}
+    for ax in figure.axes:
+        (view,) = [name for name in projections if f"({name})" in ax.get_title()]
+        h, v = projections[view]
+        assert ax.get_aspect() == 1.0
+        assert ax.get_xlabel() == f"{'xyz'[h]} [m]" and ax.get_ylabel() == f"{'xyz'[v]} [m]"
+        lines = _lines_by_label(ax)
+        for trace in traces3:
+            tip = _spatial_tip(trace.x)
+            np.testing.assert_allclose(lines[trace.name].get_xdata(), tip[:, h], atol=1e-12)
+            np.testing.assert_allclose(lines[trace.name].get_ydata(), tip[:, v], atol=1e-12)
+        tip_ref = _spatial_tip(traces3[0].x_ref)
+        np.testing.assert_allclose(lines["reference"].get_xdata(), tip_ref[:, h], atol=1e-12)
+    # The default end effector is the origin of the last joint's body (the elbow here).
+    elbow = end_effector_path(traces3[0].x, spatial_robot)
+    np.testing.assert_allclose(elbow, _spatial_tip(traces3[0].x, l2=0.0), atol=1e-12)
+
+
+def test_a_planar_arm_of_three_joints_is_drawn_in_the_x_z_plane(rng, spatial_robot):
+    # The yaw held at 0: every point at y = 0, so one x-z axes as for the paper's arm.
+    trace = _trace3(rng, "pid", 0.1)
+    flat = np.array(trace.x)
+    flat[:, [0, 3]] = 0.0
+    planar = Trace("flat", "pid", 0.1, trace.t, flat, flat, trace.u, trace.torque_limit)
+    (ax,) = end_effector_figure([planar], spatial_robot, offset=(0, 0, 0.6)).axes
+    tip = _spatial_tip(flat)
+    np.testing.assert_allclose(_lines_by_label(ax)["flat"].get_xdata(), tip[:, 0], atol=1e-12)
+    np.testing.assert_allclose(_lines_by_label(ax)["flat"].get_ydata(), tip[:, 2], atol=1e-12)
+    assert "z [m]" in ax.get_ylabel()
+
+
+def test_write_comparison_plots_of_a_three_joint_arm(traces3, spatial_robot, tmp_path):
+    paths = write_comparison_plots(tmp_path, traces3, spatial_robot, offset=(0, 0, 0.6))
+    assert [p.name for p in paths] == list(FIGURE_FILES.values())
+    for path in paths:
+        width, height, size = _png_size(path)
+        assert 600 <= width <= 2000 and 300 <= height <= 2000, (path.name, width, height)
+        assert size > 10_000, f"{path.name} is suspiciously small ({size} bytes)"
+    # The default robot is the paper's 2-joint arm: a 3-joint trace needs its own.
+    with pytest.raises(ValueError, match=r"expected \(T, 4\) states"):
+        end_effector_figure(traces3)

@@ -2,8 +2,9 @@
 
 Oracles: the HTML's own scene commands (msgpack, decoded here by a minimal
 independent reader) compared with hand-written kinematics of the logged
-angles; a real browser (headless Chromium with SwiftShader WebGL) showing
-the arms' colours and moving them between two screenshots.
+angles (for the paper's arm, for the paper's arm with other link lengths and
+for 3-joint arms given as URDF strings); a real browser (headless Chromium
+with SwiftShader WebGL) showing the arms' colours and moving them between two screenshots.
 """
 
 import base64
@@ -21,7 +22,7 @@ from pydrake.systems.primitives import ConstantVectorSource
 
 from drake_arm import replay
 from drake_arm.params import ArmParams
-from drake_arm.plant import TwoLinkArm
+from drake_arm.plant import URDF_PATH, TwoLinkArm, urdf_with_params
 from drake_arm.plotting import Trace, trace_colors
 from drake_arm.replay import (
     REPLAY_PREFIX,
@@ -31,6 +32,7 @@ from drake_arm.replay import (
     replay_frames,
     resample_states,
 )
+from drake_arm.robot_model import RobotModel
 
 FPS = 30.0
 NMPC_COLOR = (0.1, 0.35, 0.95, 1.0)  # blue, hue ≈ 224°
@@ -261,8 +263,10 @@ def test_replay_rejects_bad_input(run, tmp_path):
     with pytest.raises(ValueError, match=r"arms\['PID dt=0.01'\] has shape"):
         arms = {**good["arms"], "PID dt=0.01": good["arms"]["PID dt=0.01"][:-1]}
         WriteReplayHtml(tmp_path / "a.html", **{**good, "arms": arms})
-    with pytest.raises(ValueError, match="L2"):
-        WriteReplayHtml(tmp_path / "a.html", **{**good, "params": ArmParams(L2=0.5)})
+    with pytest.raises(ValueError, match=r"has shape \(400, 4\); expected \(400, 6\) states"):
+        WriteReplayHtml(tmp_path / "a.html", **{**good, "robot": _three_link_robot()})
+    with pytest.raises(TypeError, match="RobotModel"):
+        WriteReplayHtml(tmp_path / "a.html", **{**good, "robot": ArmParams()})
     with pytest.raises(ValueError, match="increasing"):
         WriteReplayHtml(tmp_path / "a.html", **{**good, "t": good["t"][::-1]})
     with pytest.raises(ValueError, match=r"colors\['NMPC dt=0.01'\]"):
@@ -325,6 +329,167 @@ def test_trace_replay_puts_runs_of_two_rates_on_one_time_base(tmp_path):
         [(expected >> s) & 0xFF for s in (16, 8, 0)],
         atol=1,
     )
+
+
+# --- Other models: the replay draws the arm it is given.
+def _three_link_urdf(*, on_world: bool = False) -> str:
+    """The paper's URDF with a third link (0.5 m, a 0.5 kg point mass at its end) on a
+    "wrist" joint about +y at the end of link2; ``on_world``: without the base, the
+    shoulder's revolute joint hung directly on the world."""
+    text = URDF_PATH.read_text(encoding="utf-8")
+    text = text.replace('<robot name="two_link_arm">', '<robot name="three_link_arm">')
+    link3 = """
+  <link name="link3">
+    <inertial><origin xyz="0 0 0.5"/><mass value="0.5"/>
+      <inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/></inertial>
+    <visual><origin xyz="0 0 0.25"/><geometry><cylinder length="0.5" radius="0.02"/></geometry>
+    </visual>
+    <visual><origin xyz="0 0 0.5"/><geometry><sphere radius="0.05"/></geometry></visual>
+  </link>
+  <joint name="wrist" type="continuous">
+    <parent link="link2"/><child link="link3"/>
+    <origin xyz="0 0 1.0"/><axis xyz="0 1 0"/><limit effort="10" velocity="10"/>
+  </joint>
+  <transmission type="SimpleTransmission" name="wrist_trans">
+    <actuator name="wrist_motor"/><joint name="wrist"/>
+    <mechanicalReduction>1</mechanicalReduction>
+  </transmission>
+</robot>"""
+    text = text.replace("</robot>", link3)
+    if on_world:
+        text = re.sub(r'<link name="base">.*?</link>', "", text, flags=re.DOTALL)
+        text = re.sub(r'<joint name="base_weld".*?</joint>', "", text, flags=re.DOTALL)
+        text = text.replace('<parent link="base"/>', '<parent link="world"/>')
+    return text
+
+
+def _three_link_robot(*, on_world: bool = False) -> RobotModel:
+    return RobotModel("three_link_arm", text=_three_link_urdf(on_world=on_world))
+
+
+def _angles3(t, phase):
+    return np.column_stack([_angles(t, phase), 0.8 * np.sin(2 * np.pi * t / 3 + phase)])
+
+
+def _planar_angle(quaternions):
+    """The rotation angle about +y of quaternions [x, y, z, w] that turn about +y only."""
+    np.testing.assert_allclose(quaternions[:, [0, 2]], 0.0, atol=1e-12)
+    return 2 * np.arctan2(quaternions[:, 1], quaternions[:, 3])
+
+
+def _same_angle(a, b):
+    np.testing.assert_allclose(np.angle(np.exp(1j * (a - b))), 0.0, atol=1e-9)
+
+
+def _geometry_bodies(page, robot_name):
+    """Model -> {body: {(colour, opacity)}} of the geometry the page's scene draws."""
+    bodies = {}
+    for message in _messages(page):
+        if message["type"] != "set_object" or f"/{robot_name}/" not in message["path"]:
+            continue
+        parts = message["path"].split("/")  # /drake/<prefix>/<model>/<robot>/<body>/...
+        (material,) = message["object"]["materials"]
+        entry = bodies.setdefault(parts[3], {}).setdefault(parts[5], set())
+        entry.add((material["color"], material["opacity"]))
+    return bodies
+
+
+@pytest.fixture(scope="module")
+def three_link_run(run):
+    t = run["t"]
+    return {
+        "t": t,
+        "arms": {
+            "NMPC dt=0.01": _states(_angles3(t, 0.0)),
+            "PID dt=0.01": _angles3(t, 0.4),  # positions alone are fine too
+        },
+        "colors": run["colors"],
+        "reference": _states(_angles3(t, 0.0) * 0.9),
+    }
+
+
+@pytest.mark.parametrize("on_world", [False, True], ids=["welded_base", "joint_on_world"])
+def test_a_three_joint_model_is_drawn_and_moved_for_each_arm(three_link_run, tmp_path, on_world):
+    robot = _three_link_robot(on_world=on_world)
+    assert robot.num_joints == 3
+    path = WriteReplayHtml(tmp_path / "three.html", robot=robot, **three_link_run)
+    page = path.read_text(encoding="utf-8")
+    (animation,) = [m for m in _messages(page) if m["type"] == "set_animation"]
+    spacing = 1.25 * (1.0 + 1.0 + 0.5)  # the default: 1.25 × the arm's reach
+    x_ref = three_link_run["reference"]
+    slots = [
+        ("NMPC_dt_0_01", three_link_run["arms"]["NMPC dt=0.01"], 0.0, NMPC_COLOR),
+        ("PID_dt_0_01", three_link_run["arms"]["PID dt=0.01"], spacing, PID_COLOR),
+        ("reference_0", x_ref, 0.0, None),
+        ("reference_1", x_ref, spacing, None),
+    ]
+    # Every arm, and every reference arm, draws the geometry of all three links.
+    geometry = _geometry_bodies(page, "three_link_arm")
+    assert set(geometry) == {slot[0] for slot in slots}
+    links = {"link1", "link2", "link3"}
+    for model, *_ in slots:
+        assert links <= set(geometry[model]), (model, sorted(geometry[model]))
+        assert ("base" in geometry[model]) is not on_world
+    for model, _, _, rgba in slots[:2]:
+        # The three links of an arm take its colour.
+        colours = set().union(*(geometry[model][link] for link in links))
+        ((colour, opacity),) = colours
+        channels = np.array([(colour >> 16) & 0xFF, (colour >> 8) & 0xFF, colour & 0xFF])
+        np.testing.assert_allclose(channels, 255 * np.array(rgba[:3]), atol=1.0)
+        assert opacity == 1.0
+    ((_, opacity),) = set().union(*(geometry["reference_0"][link] for link in links))
+    assert opacity == pytest.approx(replay.REFERENCE_COLOR.a())
+    # Each link moves as hand-written planar kinematics of the logged angles say.
+    kept, frames = replay_frames(three_link_run["t"], FPS)
+    for model, x, offset, _ in slots:
+        q = x[kept]
+        base = f"/drake/{REPLAY_PREFIX}/{model}/three_link_arm"
+        tracks = {link: _tracks(animation, f"{base}/{link}") for link in sorted(links)}
+        assert [key["time"] for key in tracks["link3"][".position"]] == frames.tolist()
+        shoulder = np.array([key["value"] for key in tracks["link1"][".position"]])
+        # The reference arms stand a little behind (+y, away from the camera) their arm.
+        depth = shoulder[0, 1]
+        assert depth == 0.0 if model.startswith(("NMPC", "PID")) else 0.0 < depth < 0.2
+        np.testing.assert_allclose(shoulder, np.tile([offset, depth, 0.0], (kept.size, 1)))
+        wrist = np.array([key["value"] for key in tracks["link3"][".position"]])
+        np.testing.assert_allclose(
+            wrist[:, 0], offset + np.sin(q[:, 0]) + np.sin(q[:, 0] + q[:, 1]), atol=1e-9
+        )
+        np.testing.assert_allclose(wrist[:, 1], depth, atol=1e-9)
+        np.testing.assert_allclose(
+            wrist[:, 2], np.cos(q[:, 0]) + np.cos(q[:, 0] + q[:, 1]), atol=1e-9
+        )
+        for j, link in enumerate(sorted(links)):
+            quaternions = np.array([key["value"] for key in tracks[link][".quaternion"]])
+            _same_angle(_planar_angle(quaternions), np.sum(q[:, : j + 1], axis=1))
+
+
+def test_the_replay_draws_other_link_lengths_as_given(run, tmp_path):
+    # The paper's arm with a 0.5 m upper arm: drawn as such (no refusal).
+    params = ArmParams(L1=0.5)
+    robot = RobotModel("short upper arm", text=urdf_with_params(params))
+    path = WriteReplayHtml(tmp_path / "short.html", robot=robot, legend=False, **run)
+    (animation,) = [m for m in _messages(path.read_text()) if m["type"] == "set_animation"]
+    kept, _ = replay_frames(run["t"], FPS)
+    spacing = 1.25 * (params.L1 + params.L2)
+    for model, x, offset in (("PID_dt_0_01", run["arms"]["PID dt=0.01"], spacing),):
+        keys = _tracks(animation, f"/drake/{REPLAY_PREFIX}/{model}/two_link_arm/link2")
+        elbow = np.array([key["value"] for key in keys[".position"]])
+        q1 = x[kept, 0]
+        np.testing.assert_allclose(elbow[:, 0], offset + 0.5 * np.sin(q1), atol=1e-9)
+        np.testing.assert_allclose(elbow[:, 2], 0.5 * np.cos(q1), atol=1e-9)
+
+
+def test_trace_replay_of_a_three_joint_arm(tmp_path):
+    t = np.arange(0.0, 1.0, 0.05)
+    q = _angles3(t, 0.2)
+    trace = Trace("nmpc 3", "nmpc", 0.05, t, _states(q), _states(q), np.zeros((t.size, 3)), 10.0)
+    path = WriteTraceReplayHtml(tmp_path / "t3.html", [trace], robot=_three_link_robot())
+    (animation,) = [m for m in _messages(path.read_text()) if m["type"] == "set_animation"]
+    keys = _tracks(animation, f"/drake/{REPLAY_PREFIX}/nmpc_3/three_link_arm/link3")
+    quaternions = np.array([key["value"] for key in keys[".quaternion"]])
+    kept, _ = replay_frames(t, FPS)
+    _same_angle(_planar_angle(quaternions), np.sum(q[kept], axis=1))
 
 
 # --- The real-browser test.

@@ -77,7 +77,10 @@ def test_nmpc_keeps_its_own_model_under_model_mismatch():
     builder = DiagramBuilder()
     faults = FaultSpec(plant_arm=ArmSpec(M2=1.5))
     loop = BuildClosedLoop(scenario=scenario(NMPC, faults=faults), builder=builder)
-    assert loop.controller.backend.params.M2 == 1.0  # the controller's model
+    # The controller's model: generated from the URDF with the scenario's arm (M2 = 1 kg),
+    # so its gravity torque at the horizontal pose is the nominal one; the plant's is heavier.
+    horizontal = [np.pi / 2, 0.0]
+    assert loop.controller.model.gravity_torque(horizontal)[1] == pytest.approx(-9.81)
     assert loop.plant.GetBodyByName("link2").default_mass() == 1.5  # the arm
 
 

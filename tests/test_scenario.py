@@ -56,7 +56,18 @@ def test_shipped_scenarios_load():
     assert files, "scenarios/ holds no YAML file"
     for path in files:
         load_scenario(path)
-    assert load_scenario(SCENARIOS_DIR / "default.yaml") == Scenario()
+    default = load_scenario(SCENARIOS_DIR / "default.yaml")
+    # The file states Table 1's limits, the scenario leaves them to the URDF: the same config.
+    assert default.controller_config() == Scenario().controller_config()
+    assert (
+        dataclasses.replace(
+            default,
+            controller=dataclasses.replace(
+                default.controller, angle_limit=None, velocity_limit=None, torque_limit=None
+            ),
+        )
+        == Scenario()
+    )
 
 
 @pytest.mark.parametrize(
@@ -65,7 +76,7 @@ def test_shipped_scenarios_load():
         ("durations: 3\n", ["unknown key", "durations", "duration"]),
         ("controller: !PidSpec\n  kq: [1, 1]\n", ["controller.kq", "PidSpec"]),
         ("duration: soon\n", ["duration", "'soon'", "number"]),
-        ("controller: !PidSpec\n  kp: 400\n", ["controller.kp", "list"]),
+        ("controller: !PidSpec\n  kp: fast\n", ["controller.kp", "list"]),
         ("controller: {horizon: 2.5}\n", ["controller.horizon", "integer"]),
         ("controller: !Lqr {}\n", ["!Lqr", "!NmpcSpec", "!PidSpec"]),
         ("plant: rigid\n", ["Scenario.plant", "'rigid'", "multibody"]),
@@ -104,18 +115,25 @@ def test_reference_outside_the_angle_bounds_is_rejected():
 
 
 def test_specs_mirror_the_controllers_configs():
+    from drake_arm.arm_model import PAPER_LIMITS
     from drake_arm.controllers.ocp import NmpcConfig
     from drake_arm.controllers.pid import pid_preset
 
-    assert NmpcSpec().to_config() == NmpcConfig()
-    assert {f.name for f in dataclasses.fields(NmpcSpec)} == {
-        f.name for f in dataclasses.fields(NmpcConfig)
-    }
-    assert PidSpec().to_config() == PidSpec.from_preset("table2_dt0.01").to_config()
-    assert PidSpec.from_preset("table2_dt0.01").to_config() == pid_preset("table2_dt0.01")
+    # The specs leave the limits to the model: the paper's arm's are the configs' defaults.
+    assert NmpcSpec().to_config(PAPER_LIMITS) == NmpcConfig()
+    # ... and its terminal pose is the reference's centre, upright.
+    assert Scenario().controller_config() == NmpcConfig(terminal_pose=(0.0, 0.0))
+    assert PidSpec().to_config(PAPER_LIMITS) == PidSpec.from_preset("table2_dt0.01").to_config(
+        PAPER_LIMITS
+    )
+    assert PidSpec.from_preset("table2_dt0.01").to_config(PAPER_LIMITS) == pid_preset(
+        "table2_dt0.01"
+    )
     from drake_arm.controllers.ocp import nmpc_preset
 
-    assert NmpcSpec.from_preset("table2_dt0.1").to_config() == nmpc_preset("table2_dt0.1")
+    assert NmpcSpec.from_preset("table2_dt0.1").to_config(PAPER_LIMITS) == nmpc_preset(
+        "table2_dt0.1"
+    )
 
 
 def test_paper_scenarios():

@@ -18,7 +18,7 @@ from drake_arm.faults import MeasurementNoise, SensorDropout, TorquePulse
 from drake_arm.params import ArmParams
 from drake_arm.plant import AddMultibodyArm
 from drake_arm.references import ReferenceSource, Sinusoid
-from drake_arm.scenario import ScenarioError, load_scenario, loads_scenario
+from drake_arm.scenario import NmpcSpec, ScenarioError, load_scenario, loads_scenario
 
 NAN, INF = math.nan, math.inf
 POSITIVE = "finite number > 0"
@@ -132,9 +132,9 @@ CASES = {
         ["NmpcConfig.R", "(0.001, 0.0)", "not positive definite", "> 0"],
     ),
     "nmpc R wrong size": (
-        nmpc(R=(1.0, 1.0, 1.0)),
+        nmpc(R=(1.0, 1.0, 1.0)),  # R sets n = 3 joints; Q keeps the 2-joint default
         ValueError,
-        ["NmpcConfig.R", "(1.0, 1.0, 1.0)", "3 entries", "2 diagonal entries"],
+        ["NmpcConfig.Q", "(55.0, 55.0, 0.1, 0.1)", "4 entries", "6 diagonal entries"],
     ),
     "nmpc Q_N has no stabilising DARE solution": (
         lambda: NmpcController(NmpcConfig(Q=(0.0, 0.0, 0.0, 0.0))),
@@ -143,9 +143,9 @@ CASES = {
     ),
     # Symmetric bounds ±limit: min < max is limit > 0.
     "nmpc angle bound empty": (
-        nmpc(angle_limit=0.0),
+        nmpc(position_lower=0.0, position_upper=0.0),
         ValueError,
-        ["NmpcConfig.angle_limit", "0.0", POSITIVE],
+        ["NmpcConfig.position_upper", "0.0", "must be > position_lower[0] = 0.0"],
     ),
     "nmpc velocity bound negative": (
         nmpc(velocity_limit=-10.0),
@@ -168,9 +168,9 @@ CASES = {
         ["NmpcConfig.torque_reference", "'gravity'", "'feedforward'", "'zero'"],
     ),
     "nmpc coriolis name": (
-        nmpc(coriolis="christoffel"),
+        lambda: NmpcSpec(coriolis="christoffel"),
         ValueError,
-        ["NmpcConfig.coriolis", "'christoffel'", "'lagrange'", "'paper'"],
+        ["NmpcSpec.coriolis", "'christoffel'", "lagrange", "paper"],
     ),
     "nmpc backend name": (
         nmpc(backend="acados"),
@@ -298,12 +298,12 @@ CASES = {
     "scenario initial angle outside the bounds": (
         scenario_yaml("initial_state: [3.5, 0, 0, 0]\n"),
         ScenarioError,
-        ["Scenario.initial_state", "[3.5, 0.0, 0.0, 0.0]", "|θ_i| <= 3.142 rad"],
+        ["Scenario.initial_state", "[3.5, 0.0, 0.0, 0.0]", "3.142 rad"],
     ),
     "scenario initial speed outside the bounds": (
         scenario_yaml("initial_state: [0, 0, -12, 0]\n"),
         ScenarioError,
-        ["Scenario.initial_state", "-12.0", "|θ̇_i| <= 10 rad/s"],
+        ["Scenario.initial_state", "-12.0", "10 rad/s"],
     ),
     "scenario reference outside the bounds": (
         scenario_yaml("reference: {amplitude: [3.5, 0.0]}\n"),
@@ -367,9 +367,9 @@ CASES = {
         ["time_step", "-0.001", ">= 0"],
     ),
     "controller params wrong type": (
-        lambda: NmpcController(NmpcConfig(), params={"M1": 1.0}),
+        lambda: NmpcController(NmpcConfig(), model={"M1": 1.0}),
         TypeError,
-        ["params", "ArmParams", "dict"],
+        ["model", "ArmModel", "dict"],
     ),
 }
 

@@ -1,9 +1,9 @@
 """The NMPC's OCP as a parametric CasADi NLP solved by IPOPT.
 
 The NLP is built once per controller: decision variables w = [vec(X); vec(U)]
-(X is 4 × (N + 1), U is 2 × N, stored node by node), parameters
+(X is 2n × (N + 1), U is n × N, stored node by node), parameters
 p = [x̂; vec(X_ref); vec(U_ref)], constraints g = [x_0 − x̂; x_{k+1} − RK4(x_k, u_k, h)],
-with CasADi's exact derivatives (the SX graph of :mod:`drake_arm.dynamics`).
+with CasADi's exact derivatives (the SX graph of the arm model's forward dynamics).
 IPOPT runs with its output silenced and, when a warm start with multipliers is
 given, from that primal-dual point (``warm_start_init_point = yes`` with the
 push and fraction options at 1e-9, so IPOPT does not move the guess back into
@@ -20,10 +20,8 @@ import dataclasses
 import casadi as ca
 import numpy as np
 
-from drake_arm import dynamics
+from drake_arm.arm_model import ArmModel
 from drake_arm.controllers.ocp import (
-    NU,
-    NX,
     NmpcConfig,
     OcpBackend,
     OcpProblem,
@@ -33,7 +31,6 @@ from drake_arm.controllers.ocp import (
     shift_solution,
     terminal_weight,
 )
-from drake_arm.params import ArmParams
 
 # IPOPT options for every solve: silent, exact Hessian (IPOPT's default when
 # CasADi provides it, stated for the reader).
@@ -86,20 +83,22 @@ class CasadiBackend(OcpBackend):
     def __init__(
         self,
         config: NmpcConfig,
-        params: ArmParams = ArmParams(),
+        model: ArmModel | None = None,
         *,
         linearize_about=None,
     ):
-        super().__init__(config, params)
+        super().__init__(config, model)
+        model = self._model
         N, h = config.horizon, config.h
+        NX, NU = config.nx, config.nu
         if linearize_about is None:
             self._linear = None
-            self._Q_N = terminal_weight(config, params)
+            self._Q_N = terminal_weight(config, model)
         else:
-            x_rest, u_rest = rest_point(linearize_about, params)
-            A, B = linearize_rk4(config, params, x_rest, u_rest)
+            x_rest, u_rest = rest_point(linearize_about, model)
+            A, B = linearize_rk4(config, model, x_rest, u_rest)
             self._linear = (A, B, x_rest, u_rest)
-            self._Q_N = terminal_weight(config, params, q_rest=linearize_about)
+            self._Q_N = terminal_weight(config, model, q_rest=linearize_about)
 
         X = ca.SX.sym("X", NX, N + 1)
         U = ca.SX.sym("U", NU, N)
@@ -113,14 +112,14 @@ class CasadiBackend(OcpBackend):
         for k in range(N):
             dx, du = X[:, k] - X_ref[:, k], U[:, k] - U_ref[:, k]
             cost += ca.dot(dx, Q @ dx) + ca.dot(du, R @ du)  # eq. (18)
-            constraints.append(X[:, k + 1] - self._model(X[:, k], U[:, k], h))  # eq. (20)
+            constraints.append(X[:, k + 1] - self._transition(X[:, k], U[:, k], h))  # eq. (20)
         dx_N = X[:, N] - X_ref[:, N]
         cost += ca.dot(dx_N, Q_N @ dx_N)
 
         x_sym, u_sym = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
         # The model as a CasADi Function (fast from Python), for the warm start's last node.
         self._step_function = ca.Function(
-            "model_step", [x_sym, u_sym], [self._model(x_sym, u_sym, h)]
+            "model_step", [x_sym, u_sym], [self._transition(x_sym, u_sym, h)]
         )
 
         nlp = {
@@ -152,9 +151,9 @@ class CasadiBackend(OcpBackend):
         self._g_zero = ca.DM.zeros(NX * (N + 1))
         self._num_x = NX * (N + 1)
 
-    def _model(self, x, u, h):
+    def _transition(self, x, u, h):
         if self._linear is None:
-            return dynamics.rk4_step(x, u, h, self._params, self._config.coriolis)
+            return self._model.rk4_step(x, u, h, self._config.prediction_substeps)
         A, B, x_rest, u_rest = self._linear
         return x_rest + ca.DM(A) @ (x - x_rest) + ca.DM(B) @ (u - u_rest)
 
@@ -193,10 +192,11 @@ class CasadiBackend(OcpBackend):
         )
         stats = solver.stats()
         w = np.asarray(result["x"]).ravel()
-        X = w[: self._num_x].reshape(N + 1, NX)
-        U = w[self._num_x :].reshape(N, NU)
+        X = w[: self._num_x].reshape(N + 1, self._config.nx)
+        U = w[self._num_x :].reshape(N, self._config.nu)
         cost = float(result["f"])
-        u0 = np.clip(U[0], -self._config.torque_limit, self._config.torque_limit)
+        u_min, u_max = self._config.torque_bounds()
+        u0 = np.clip(U[0], u_min, u_max)
         solution = OcpSolution(
             u0=u0,
             U=U,
@@ -220,7 +220,7 @@ class CasadiBackend(OcpBackend):
         data = solution.warm_start_data
         if not isinstance(data, _Multipliers):
             return shifted
-        N = self._config.horizon
+        N, NX, NU = self._config.horizon, self._config.nx, self._config.nu
         lam_X = _shift_columns(data.lam_x[: self._num_x].reshape(N + 1, NX))
         lam_X[0] = 0.0  # x_0 has no bounds
         lam_U = _shift_columns(data.lam_x[self._num_x :].reshape(N, NU))

@@ -2,7 +2,7 @@
 
 The program is built once per backend, with the same transcription as
 :mod:`drake_arm.controllers.casadi_backend` (direct multiple shooting,
-decision variables X (N + 1) × 4 and U N × 2):
+decision variables X (N + 1) × 2n and U N × n):
 
 - cost (eq. (18)): one ``QuadraticCost`` per node, (x_k − x_ref,k)ᵀ Q
   (x_k − x_ref,k) for k < N, with Q_N at k = N, and (u_k − u_ref,k)ᵀ R
@@ -14,7 +14,7 @@ decision variables X (N + 1) × 4 and U N × 2):
   with ``set_bounds``;
 - |θ|, |θ̇| bounds on x_1..x_N and |τ| bounds on U: fixed ``BoundingBoxConstraint`` s;
 - RK4 defects x_{k+1} − RK4(x_k, u_k, h) = 0 (eq. (20)), from
-  :func:`drake_arm.dynamics.rk4_step`, in one of three forms (``gradients``):
+  the arm model's ``rk4_step``, in one of three forms (``gradients``):
 
   ``"casadi"`` (default): one Python constraint on all of X and U. Value and
   exact Jacobian come from a CasADi ``Function`` of the N defects (the SX
@@ -99,17 +99,14 @@ from pydrake.solvers import (
     SolverOptions,
 )
 
-from drake_arm import dynamics
+from drake_arm.arm_model import ArmModel
 from drake_arm.controllers.ocp import (
-    NU,
-    NX,
     NmpcConfig,
     OcpBackend,
     OcpProblem,
     OcpSolution,
     terminal_weight,
 )
-from drake_arm.params import ArmParams
 
 SOLVERS = ("snopt", "ipopt")
 GRADIENTS = ("casadi", "autodiff", "symbolic")
@@ -154,16 +151,16 @@ class _DefectCallback:
 class _AutoDiffDefect:
     """d = x⁺ − RK4(x, u, h) for z = [x; u; x⁺], on floats or AutoDiffXd (one interval)."""
 
-    def __init__(self, h: float, params: ArmParams, coriolis: str):
-        self._h, self._params, self._coriolis = h, params, coriolis
+    def __init__(self, h: float, model: ArmModel, substeps: int = 1):
+        self._h, self._model, self._substeps = h, model, substeps
+        self._nx, self._nu = 2 * model.num_joints, model.num_joints
         self.calls = 0
 
     def __call__(self, z):
         self.calls += 1
+        NX, NU = self._nx, self._nu
         x, u, x_next = z[:NX], z[NX : NX + NU], z[NX + NU :]
-        return x_next - np.asarray(
-            dynamics.rk4_step(x, u, self._h, self._params, self._coriolis)
-        ).reshape(NX)
+        return x_next - np.asarray(self._model.rk4_step(x, u, self._h, self._substeps)).reshape(NX)
 
 
 class DrakeBackend(OcpBackend):
@@ -171,25 +168,39 @@ class DrakeBackend(OcpBackend):
 
     ``solver``: ``"snopt"`` (default) or ``"ipopt"``. ``gradients``:
     ``"casadi"`` (default, a Python constraint with CasADi's exact Jacobian)
-    or ``"symbolic"`` (RK4 slopes as decision variables, symbolic constraints).
+    or ``"symbolic"`` (RK4 slopes as decision variables, symbolic constraints);
+    ``"autodiff"`` and ``"symbolic"`` need a model whose dynamics run on Drake's
+    scalars (``model.supports_drake_scalars``: the paper's equations).
     """
 
     def __init__(
         self,
         config: NmpcConfig,
-        params: ArmParams = ArmParams(),
+        model: ArmModel | None = None,
         *,
         solver: str = "snopt",
         gradients: str = "casadi",
     ):
-        super().__init__(config, params)
+        super().__init__(config, model)
         if solver not in SOLVERS:
             raise ValueError(f"DrakeBackend solver = {solver!r}: choose one of {SOLVERS}")
         if gradients not in GRADIENTS:
             raise ValueError(f"DrakeBackend gradients = {gradients!r}: choose one of {GRADIENTS}")
+        if gradients != "casadi" and not self._model.supports_drake_scalars:
+            raise ValueError(
+                f"DrakeBackend gradients = {gradients!r} needs a model that runs on Drake's "
+                f"AutoDiffXd and Expression; {type(self._model).__name__} runs on CasADi only: "
+                "use gradients = 'casadi'"
+            )
+        if gradients == "symbolic" and config.prediction_substeps != 1:
+            raise ValueError(
+                "DrakeBackend gradients = 'symbolic' takes one RK4 step per interval; "
+                f"NmpcConfig.prediction_substeps = {config.prediction_substeps}: use 'casadi'"
+            )
         self._solver_name, self._gradients = solver, gradients
         N = config.horizon
-        self._Q_N = terminal_weight(config, params)
+        NX, NU = config.nx, config.nu
+        self._Q_N = terminal_weight(config, self._model)
 
         prog = MathematicalProgram()
         self._X = prog.NewContinuousVariables(N + 1, NX, "x")
@@ -231,7 +242,7 @@ class DrakeBackend(OcpBackend):
         elif gradients == "autodiff":
             # One constraint per interval on (x_k, u_k, x_{k+1}), evaluated by the
             # shared dynamics on whatever scalar Drake passes (float or AutoDiffXd).
-            self._callback = _AutoDiffDefect(config.h, params, config.coriolis)
+            self._callback = _AutoDiffDefect(config.h, self._model, config.prediction_substeps)
             for k in range(N):
                 prog.AddConstraint(
                     self._callback,
@@ -279,13 +290,11 @@ class DrakeBackend(OcpBackend):
         the Jacobian's structural non-zeros (row, column) for SNOPT.
         """
         N, h = self._config.horizon, self._config.h
-        X, U = ca.SX.sym("X", NX, N + 1), ca.SX.sym("U", NU, N)
+        X = ca.SX.sym("X", self._config.nx, N + 1)
+        U = ca.SX.sym("U", self._config.nu, N)
+        m = self._config.prediction_substeps
         g = ca.vertcat(
-            *[
-                X[:, k + 1]
-                - dynamics.rk4_step(X[:, k], U[:, k], h, self._params, self._config.coriolis)
-                for k in range(N)
-            ]
+            *[X[:, k + 1] - self._model.rk4_step(X[:, k], U[:, k], h, m) for k in range(N)]
         )
         w = ca.vertcat(ca.vec(X), ca.vec(U))
         jacobian = ca.jacobian(g, w)
@@ -295,8 +304,8 @@ class DrakeBackend(OcpBackend):
 
     def _add_symbolic_defects(self, prog: MathematicalProgram) -> np.ndarray:
         """RK4 with the slopes k1..k4 of every interval as variables K (N, 4, 4)."""
-        N, h = self._config.horizon, self._config.h
-        params, coriolis = self._params, self._config.coriolis
+        N, h, NX = self._config.horizon, self._config.h, self._config.nx
+        model = self._model
         K = prog.NewContinuousVariables(N * 4, NX, "k").reshape(N, 4, NX)
         # numpy's object loops report a floating-point "invalid" flag that Drake's
         # symbolic arithmetic leaves set; the Expressions themselves are exact.
@@ -305,7 +314,7 @@ class DrakeBackend(OcpBackend):
                 x, u = self._X[k], self._U[k]
                 for i, c in enumerate(_RK4_NODES):
                     stage = x if i == 0 else x + (c * h) * K[k, i - 1]
-                    f = np.asarray(dynamics.forward_dynamics(stage, u, params, coriolis))
+                    f = np.asarray(model.forward_dynamics(stage, u))
                     prog.AddConstraint(eq(K[k, i], f))
                 k1, k2, k3, k4 = K[k]
                 prog.AddLinearEqualityConstraint(
@@ -315,13 +324,13 @@ class DrakeBackend(OcpBackend):
 
     def _slopes(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
         """The RK4 slopes (N, 4, 4) of the guess (X, U), as the guess for K."""
-        N, h = self._config.horizon, self._config.h
-        params, coriolis = self._params, self._config.coriolis
+        N, h, NX = self._config.horizon, self._config.h, self._config.nx
+        model = self._model
         K = np.empty((N, 4, NX))
         for k in range(N):
             for i, c in enumerate(_RK4_NODES):
                 stage = X[k] if i == 0 else X[k] + (c * h) * K[k, i - 1]
-                K[k, i] = np.asarray(dynamics.forward_dynamics(stage, U[k], params, coriolis))
+                K[k, i] = np.asarray(model.forward_dynamics(stage, U[k]))
         return K
 
     def _update_costs(self, problem: OcpProblem) -> None:
@@ -348,7 +357,9 @@ class DrakeBackend(OcpBackend):
         self._prog.SetDecisionVariableValueInVector(self._U, U_guess, guess)
         if self._K is not None:
             self._prog.SetDecisionVariableValueInVector(
-                self._K.reshape(-1, NX), self._slopes(X_guess, U_guess).reshape(-1, NX), guess
+                self._K.reshape(-1, self._config.nx),
+                self._slopes(X_guess, U_guess).reshape(-1, self._config.nx),
+                guess,
             )
 
         calls_before = self._callback.calls if self._callback is not None else 0
@@ -361,11 +372,10 @@ class DrakeBackend(OcpBackend):
             calls = self._callback.calls - calls_before
             evaluations = calls // N if self._gradients == "autodiff" else calls
 
-        X = np.asarray(result.GetSolution(self._X), dtype=float).reshape(N + 1, NX)
-        U = np.asarray(result.GetSolution(self._U), dtype=float).reshape(N, NU)
-        u0 = np.clip(
-            np.nan_to_num(U[0], nan=0.0), -self._config.torque_limit, self._config.torque_limit
-        )
+        X = np.asarray(result.GetSolution(self._X), dtype=float).reshape(N + 1, self._config.nx)
+        U = np.asarray(result.GetSolution(self._U), dtype=float).reshape(N, self._config.nu)
+        u_min, u_max = self._config.torque_bounds()
+        u0 = np.clip(np.nan_to_num(U[0], nan=0.0), u_min, u_max)
         status = result.get_solution_result().name
         solution = OcpSolution(
             u0=u0,

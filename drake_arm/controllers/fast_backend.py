@@ -69,9 +69,9 @@ import warnings
 import casadi as ca
 import numpy as np
 
+from drake_arm.arm_model import ArmModel
 from drake_arm.controllers.casadi_backend import CasadiBackend, _Multipliers
-from drake_arm.controllers.ocp import NU, NX, NmpcConfig, OcpProblem, OcpSolution, shift_solution
-from drake_arm.params import ArmParams
+from drake_arm.controllers.ocp import NmpcConfig, OcpProblem, OcpSolution, shift_solution
 
 MODES = ("converged", "rti")
 HESSIANS = ("gauss-newton", "exact")
@@ -166,7 +166,7 @@ class SqpSolution(OcpSolution):
         return self
 
 
-# Compiled solvers by (config, params, linearize_about, options): JIT costs about
+# Compiled solvers by (config, model key, linearize_about, options): JIT costs about
 # a second, and a process (tests, benchmarks) builds many backends for one config.
 _SOLVER_CACHE: dict[tuple, tuple[ca.Function, bool]] = {}
 _SOLVER_CACHE_SIZE = 32
@@ -211,12 +211,13 @@ class SqpBackend(CasadiBackend):
     def __init__(
         self,
         config: NmpcConfig,
-        params: ArmParams = ArmParams(),
+        model: ArmModel | None = None,
         *,
         options: SqpOptions = SqpOptions(),
         linearize_about=None,
     ):
-        super().__init__(config, params, linearize_about=linearize_about)
+        super().__init__(config, model, linearize_about=linearize_about)
+        NX, NU = config.nx, config.nu
         if not isinstance(options, SqpOptions):
             raise TypeError(f"options must be an SqpOptions, got {type(options).__name__}")
         if options.mode == "rti" and not config.warm_start:
@@ -228,10 +229,9 @@ class SqpBackend(CasadiBackend):
         # The NLP's bounds on w as numpy vectors (the parent may keep them as DM).
         self._lower = np.asarray(ca.DM(self._lbw), dtype=float).ravel()
         self._upper = np.asarray(ca.DM(self._ubw), dtype=float).ravel()
-        # |w| <= w_limit is every bound at once (x_0 free); NaN fails it too.
-        self._w_limit = (
-            np.maximum(np.abs(self._lower), np.abs(self._upper)) + options.bound_tolerance
-        )
+        # w_min <= w <= w_max is every bound at once (x_0 free); NaN fails it too.
+        self._w_min = self._lower - options.bound_tolerance
+        self._w_max = self._upper + options.bound_tolerance
         self._active_tolerance = 1e-6  # how close to a bound a warm start counts as on it
         rest = None if linearize_about is None else tuple(np.ravel(linearize_about).tolist())
         # Only the options that shape the solver; fallback and the checks do not.
@@ -240,7 +240,7 @@ class SqpBackend(CasadiBackend):
             jit = "off"
         self._jit_choice = jit
         solver_choice = (options.mode, options.hessian, options.qpsol, jit)
-        key = (config, params, rest, solver_choice, options.jit_flags)
+        key = (config, self._model.key, rest, solver_choice, options.jit_flags)
         if key not in _SOLVER_CACHE:
             if len(_SOLVER_CACHE) >= _SOLVER_CACHE_SIZE:
                 _SOLVER_CACHE.pop(next(iter(_SOLVER_CACHE)))
@@ -268,7 +268,7 @@ class SqpBackend(CasadiBackend):
         # The RK4 model for shifting warm starts, as a buffered CasADi Function:
         # ~3 µs a call against ~30 µs for the numpy evaluation of dynamics.py.
         x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
-        self._rk4 = ca.Function("rk4", [x, u], [self._model(x, u, config.h)])
+        self._rk4 = ca.Function("rk4", [x, u], [self._transition(x, u, config.h)])
         self._rk4_io = np.zeros(NX), np.zeros(NU), np.zeros(NX)
         self._rk4_buffer, self._rk4_evaluate = self._rk4.buffer()
         for i, array in enumerate(self._rk4_io[:2]):
@@ -416,6 +416,7 @@ class SqpBackend(CasadiBackend):
         inputs["x0"][:num_x] = X_guess.ravel()
         inputs["x0"][num_x:] = U_guess.ravel()
         p = inputs["p"]
+        NX = self._config.nx
         p[:NX] = problem.x0
         p[NX : NX + problem.x_ref.size] = problem.x_ref.ravel()
         p[NX + problem.x_ref.size :] = problem.u_ref.ravel()
@@ -447,14 +448,14 @@ class SqpBackend(CasadiBackend):
             iterations = int(stats["iter_count"])
 
         w = outputs["x"].copy()
-        X = w[:num_x].reshape(N + 1, NX)
-        U = w[num_x:].reshape(N, NU)
+        X = w[:num_x].reshape(N + 1, self._config.nx)
+        U = w[num_x:].reshape(N, self._config.nu)
         status = self._reject_reason(stats, w)
         accepted = status is None
         if accepted:
             status = RTI_STATUS if stats is None else str(stats["return_status"])
         if accepted or not options.fallback:
-            limit = self._config.torque_limit
+            limit = np.array(self._config.torque_limit)
             # An accepted plan is finite and within the bounds; a rejected one (kept
             # because the fallback is off) may not be, hence nan_to_num before the clip.
             return SqpSolution(
@@ -490,12 +491,13 @@ class SqpBackend(CasadiBackend):
         """Why the fast plan w = [vec(X); vec(U)] must not be used, or None if it may."""
         if stats is not None and not stats["success"]:
             return str(stats["return_status"])
-        if not np.all(np.abs(w) <= self._w_limit):
+        if not np.all((w >= self._w_min) & (w <= self._w_max)):
             return "NonFinite_Solution" if not np.all(np.isfinite(w)) else "Out_Of_Bounds"
         if self._options.mode == "rti":
             # A solved QP meets its linear constraints exactly: x_0 = x̂ and the
             # linearised dynamics; the nonlinear defects are second order in the step.
             g = self._outputs["g"]
+            NX = self._config.nx
             if np.max(np.abs(g[:NX])) > self._options.bound_tolerance:
                 return "RTI_QP_Failed"
             if np.max(np.abs(g[NX:])) > self._options.rti_defect_limit:
@@ -520,10 +522,9 @@ class FatropBackend(CasadiBackend):
     with ``success=False`` and a clipped u_0, as :class:`CasadiBackend` does.
     """
 
-    def __init__(
-        self, config: NmpcConfig, params: ArmParams = ArmParams(), *, linearize_about=None
-    ):
-        super().__init__(config, params, linearize_about=linearize_about)
+    def __init__(self, config: NmpcConfig, model: ArmModel | None = None, *, linearize_about=None):
+        super().__init__(config, model, linearize_about=linearize_about)
+        NX, NU = config.nx, config.nu
         N = config.horizon
         # order[i] = index in w of the i-th stage-wise variable z_i.
         order = []
@@ -585,10 +586,10 @@ class FatropBackend(CasadiBackend):
         stats = self._buffer.stats()
         w = np.empty_like(w_guess)
         w[self._order] = self._outputs["x"]
-        X = w[: self._num_x].reshape(N + 1, NX)
-        U = w[self._num_x :].reshape(N, NU)
+        X = w[: self._num_x].reshape(N + 1, self._config.nx)
+        U = w[self._num_x :].reshape(N, self._config.nu)
         success = bool(stats["success"]) and bool(np.all(np.isfinite(w)))
-        limit = self._config.torque_limit
+        limit = np.array(self._config.torque_limit)
         return OcpSolution(
             u0=np.clip(np.nan_to_num(U[0], nan=0.0), -limit, limit),
             U=U,

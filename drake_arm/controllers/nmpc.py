@@ -10,16 +10,15 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem
 
+from drake_arm.arm_model import ArmModel, EquationsArmModel
 from drake_arm.controllers.ocp import (
-    NU,
-    NX,
     NmpcConfig,
     OcpBackend,
     OcpSolution,
+    check_model,
     make_backend,
     make_checked_problem,
 )
-from drake_arm.params import ArmParams
 
 # Layout of the ``solver_statistics`` output, one entry per name.
 STAT_NAMES = (
@@ -125,10 +124,11 @@ class NmpcController(LeafSystem):
         - control
         - solver_statistics
 
-    ``estimated_state`` (4) is x̂ = [θ1, θ2, θ̇1, θ̇2] (rad, rad/s).
-    ``reference_preview`` (6·(N + 1)) is, for k = 0..N, [q_ref; v_ref; v̇_ref]
-    at t + k·h: connect ``ReferenceSource(ref, horizon_steps=config.horizon,
-    step=config.h).get_output_port_preview()``. ``control`` (2, N·m) is the
+    For an arm of n joints (``model.num_joints``): ``estimated_state`` (2n) is
+    x̂ = [q; v] (rad, rad/s). ``reference_preview`` (3n·(N + 1)) is, for
+    k = 0..N, [q_ref; v_ref; v̇_ref] at t + k·h: connect
+    ``ReferenceSource(ref, horizon_steps=config.horizon,
+    step=config.h).get_output_port_preview()``. ``control`` (n, N·m) is the
     held torque, ``solver_statistics`` the vector laid out by :data:`STAT_NAMES`.
 
     Every ``config.dt`` seconds from t = 0, a periodic unrestricted update
@@ -154,32 +154,38 @@ class NmpcController(LeafSystem):
     The torque is always finite and within ±torque_limit.
 
     All memory (held torque, plan and multipliers, statistics) lives in the
-    Context. The ``backend`` keyword swaps in a prebuilt :class:`OcpBackend`
-    for the same config (e.g. for tests); by default ``config.backend`` is built.
+    Context. ``model`` is the prediction model (an
+    :class:`~drake_arm.arm_model.ArmModel`; default: the paper's equations,
+    ``EquationsArmModel()``). The ``backend`` keyword swaps in a prebuilt
+    :class:`OcpBackend` for the same config (e.g. for tests); by default
+    ``config.backend`` is built for ``model``.
     """
 
     def __init__(
         self,
         config: NmpcConfig = NmpcConfig(),
-        params: ArmParams = ArmParams(),
+        model: ArmModel | None = None,
         *,
         backend: OcpBackend | None = None,
     ):
         super().__init__()
         if not isinstance(config, NmpcConfig):
             raise TypeError(f"config must be an NmpcConfig, got {type(config).__name__}")
+        if model is None:
+            model = EquationsArmModel() if backend is None else backend.model
+        check_model(config, model)
         self._config = config
-        self._params = params
-        self._backend = make_backend(config, params) if backend is None else backend
+        self._model = model
+        self._backend = make_backend(config, model) if backend is None else backend
         if self._backend.config.horizon != config.horizon:
             raise ValueError(
                 f"backend horizon {self._backend.config.horizon} != config.horizon {config.horizon}"
             )
-        self._estimated_state = self.DeclareVectorInputPort("estimated_state", NX)
+        self._estimated_state = self.DeclareVectorInputPort("estimated_state", config.nx)
         self._reference_preview = self.DeclareVectorInputPort(
             "reference_preview", config.preview_size
         )
-        self._torque_index = self.DeclareDiscreteState(NU)
+        self._torque_index = self.DeclareDiscreteState(config.nu)
         initial_stats = np.zeros(len(STAT_NAMES))
         initial_stats[STAT_INDEX["cost"]] = math.nan
         initial_stats[STAT_INDEX["status"]] = -1
@@ -198,6 +204,11 @@ class NmpcController(LeafSystem):
     @property
     def backend(self) -> OcpBackend:
         return self._backend
+
+    @property
+    def model(self) -> ArmModel:
+        """The prediction model."""
+        return self._model
 
     def get_input_port_estimated_state(self):
         return self._estimated_state
@@ -251,7 +262,7 @@ class NmpcController(LeafSystem):
 
     def _update(self, context, state):
         start = time.perf_counter()
-        limit = self._config.torque_limit
+        limit = np.array(self._config.torque_limit)
         memory = context.get_abstract_state(self._memory_index).get_value()
         held = context.get_discrete_state(self._torque_index).get_value()
         stats = np.array(context.get_discrete_state(self._stats_index).get_value())
@@ -262,7 +273,10 @@ class NmpcController(LeafSystem):
         # The reference is checked (and reported) whatever the measurement; a NaN
         # measurement only stands in for x0 here, the problem is then not solved.
         problem, reference = make_checked_problem(
-            x_hat if measurement_ok else np.zeros(NX), preview, self._config, self._params
+            x_hat if measurement_ok else np.zeros(self._config.nx),
+            preview,
+            self._config,
+            self._model,
         )
         solution, status = None, None
         if not measurement_ok:

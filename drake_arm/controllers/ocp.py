@@ -30,15 +30,13 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from drake_arm import dynamics
-from drake_arm.params import ArmParams, check_positive_finite
-from drake_arm.references import preview_width, unpack_preview
+from drake_arm.arm_model import ArmModel, EquationsArmModel, _per_joint
+from drake_arm.params import check_positive_finite
+from drake_arm.references import preview_width
 
 TERMINAL_COSTS = ("lqr", "stage")
 TORQUE_REFERENCES = ("feedforward", "zero")
 BACKENDS = ("casadi", "drake", "fast")
-NX = dynamics.NUM_STATES  # 4: [θ1, θ2, θ̇1, θ̇2]
-NU = dynamics.NUM_INPUTS  # 2: [τ1, τ2]
 
 # Lazily imported backend classes, by name: (module, class).
 _BACKEND_CLASSES = {
@@ -90,6 +88,11 @@ def _diagonal(name: str, value, size: int, strictly_positive: bool) -> tuple[flo
 class NmpcConfig:
     """Everything that defines the NMPC, with the paper's Table 1 as defaults.
 
+    Sizes follow the arm: n = len(R) joints, Q has 2n entries (angles then
+    velocities), and each limit one entry per joint (a scalar broadcasts to n).
+    The defaults are the paper's two-link arm; :func:`nmpc_config_for` fills
+    the limits from a model's URDF instead.
+
     Three time steps are kept apart: ``dt`` is the control period (how often
     the controller solves and holds u_0), ``prediction_step`` h the RK4 step
     and node spacing inside the OCP (None: h = dt), and the plant's own
@@ -107,14 +110,20 @@ class NmpcConfig:
     horizon: int = 5  # N, number of shooting intervals
     dt: float = 0.1  # s, control period (zero-order hold of u_0)
     prediction_step: float | None = None  # s, RK4 step h inside the OCP; None means dt
-    Q: tuple[float, float, float, float] = (55.0, 55.0, 0.1, 0.1)  # diag, 1/rad², s²/rad²
-    R: tuple[float, float] = (1e-3, 1e-3)  # diag, 1/(N·m)²
-    terminal_cost: str = "lqr"  # "lqr": Q_N = DARE at upright rest; "stage": Q_N = Q (paper)
+    # RK4 steps per prediction interval (each h / substeps long): more for stiff joint
+    # damping (see ArmModel.damping_rate and prediction_substeps_for).
+    prediction_substeps: int = 1
+    Q: tuple[float, ...] = (55.0, 55.0, 0.1, 0.1)  # diag (2n), 1/rad², s²/rad²
+    R: tuple[float, ...] = (1e-3, 1e-3)  # diag (n), 1/(N·m)²
+    terminal_cost: str = "lqr"  # "lqr": Q_N = DARE at rest at terminal_pose; "stage": Q_N = Q
     torque_reference: str = "feedforward"  # u_ref: "feedforward" inverse dynamics, or "zero"
-    angle_limit: float = math.pi  # rad, |θ_i| bound at nodes 1..N
-    velocity_limit: float = 10.0  # rad/s, |θ̇_i| bound at nodes 1..N
-    torque_limit: float = 20.0  # N·m, |τ_i| bound
-    coriolis: str = "lagrange"  # prediction model's Coriolis variant, see dynamics.py
+    position_lower: tuple[float, ...] = (-math.pi, -math.pi)  # rad, θ_i bound at nodes 1..N
+    position_upper: tuple[float, ...] = (math.pi, math.pi)  # rad (±inf: no bound)
+    velocity_limit: tuple[float, ...] = (10.0, 10.0)  # rad/s, |θ̇_i| bound at nodes 1..N
+    torque_limit: tuple[float, ...] = (20.0, 20.0)  # N·m, |τ_i| bound
+    # rad (n), the rest pose q* of the LQR terminal weight (linearised at [q*, 0] with its
+    # holding torque); None: q* = 0 (the paper's upright arm).
+    terminal_pose: tuple[float, ...] | None = None
     backend: str = "casadi"  # "casadi" (IPOPT), "drake" (MathematicalProgram), "fast" (SQP)
     max_iter: int = 100  # solver iteration limit per sample
     tolerance: float = 1e-8  # solver convergence tolerance (IPOPT's tol)
@@ -126,16 +135,51 @@ class NmpcConfig:
 
     def __post_init__(self):
         _check_int("horizon", self.horizon, 1)
+        _check_int("prediction_substeps", self.prediction_substeps, 1)
         check_positive_finite("NmpcConfig", "dt", self.dt)
         if self.prediction_step is not None:
             check_positive_finite("NmpcConfig", "prediction_step", self.prediction_step)
-        object.__setattr__(self, "Q", _diagonal("Q", self.Q, NX, strictly_positive=False))
-        object.__setattr__(self, "R", _diagonal("R", self.R, NU, strictly_positive=True))
+        try:
+            n = len(self.R)
+        except TypeError:
+            n = 0
+        if n < 1:
+            raise ValueError(
+                f"NmpcConfig.R = {self.R!r} is not allowed: give its diagonal, one entry per "
+                "joint, each finite and > 0"
+            )
+        object.__setattr__(self, "R", _diagonal("R", self.R, n, strictly_positive=True))
+        object.__setattr__(self, "Q", _diagonal("Q", self.Q, 2 * n, strictly_positive=False))
         _check_choice("terminal_cost", self.terminal_cost, TERMINAL_COSTS)
         _check_choice("torque_reference", self.torque_reference, TORQUE_REFERENCES)
-        for name in ("angle_limit", "velocity_limit", "torque_limit"):
-            check_positive_finite("NmpcConfig", name, getattr(self, name))
-        _check_choice("coriolis", self.coriolis, dynamics.CORIOLIS_VARIANTS)
+        for name, allow_inf, positive in (
+            ("position_lower", True, False),
+            ("position_upper", True, False),
+            ("velocity_limit", False, True),
+            ("torque_limit", False, True),
+        ):
+            value = _per_joint(
+                "NmpcConfig", name, getattr(self, name), n, allow_inf=allow_inf, positive=positive
+            )
+            object.__setattr__(self, name, value)
+        for i, (lower, upper) in enumerate(
+            zip(self.position_lower, self.position_upper, strict=True)
+        ):
+            if not lower < upper:
+                raise ValueError(
+                    f"NmpcConfig.position_upper = {self.position_upper!r} is not allowed: entry "
+                    f"{i} ({upper!r}) must be > position_lower[{i}] = {lower!r}"
+                )
+        if self.terminal_pose is not None:
+            pose = _per_joint(
+                "NmpcConfig",
+                "terminal_pose",
+                self.terminal_pose,
+                n,
+                allow_inf=False,
+                positive=False,
+            )
+            object.__setattr__(self, "terminal_pose", pose)
         _check_choice("backend", self.backend, BACKENDS)
         _check_int("max_iter", self.max_iter, 1)
         check_positive_finite("NmpcConfig", "tolerance", self.tolerance)
@@ -153,6 +197,21 @@ class NmpcConfig:
             object.__setattr__(self, "max_solve_time", float(value))
 
     @property
+    def num_joints(self) -> int:
+        """n, the number of joints (= len(R))."""
+        return len(self.R)
+
+    @property
+    def nx(self) -> int:
+        """2n, the size of the state x = [q; v]."""
+        return 2 * len(self.R)
+
+    @property
+    def nu(self) -> int:
+        """n, the size of the input u = τ."""
+        return len(self.R)
+
+    @property
     def solve_time_cap(self) -> float | None:
         """The cap on one solve's wall time (s), or None when there is none."""
         cap = self.max_solve_time
@@ -165,18 +224,36 @@ class NmpcConfig:
 
     @property
     def preview_size(self) -> int:
-        """Size of the reference preview the controller reads: 6·(N + 1)."""
-        return preview_width(NU) * (self.horizon + 1)
+        """Size of the reference preview the controller reads: 3n·(N + 1)."""
+        return preview_width(self.num_joints) * (self.horizon + 1)
 
     def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """(x_min, x_max) for nodes 1..N, rad and rad/s."""
-        x_max = np.array([self.angle_limit] * 2 + [self.velocity_limit] * 2)
-        return -x_max, x_max
+        """(x_min, x_max) for nodes 1..N, rad and rad/s (position bounds may be ±inf)."""
+        velocity = np.array(self.velocity_limit)
+        x_min = np.concatenate([self.position_lower, -velocity])
+        x_max = np.concatenate([self.position_upper, velocity])
+        return x_min, x_max
 
     def torque_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """(u_min, u_max), N·m."""
-        u_max = np.full(NU, self.torque_limit)
+        u_max = np.array(self.torque_limit)
         return -u_max, u_max
+
+
+def nmpc_config_for(model: ArmModel, **fields) -> NmpcConfig:
+    """An :class:`NmpcConfig` for ``model``: its limits unless ``fields`` give them.
+
+    Q and R must be given for a model that is not two-jointed (their
+    defaults are the paper's 2-joint weights).
+    """
+    limits = model.limits
+    defaults = dict(
+        position_lower=limits.position_lower,
+        position_upper=limits.position_upper,
+        velocity_limit=limits.velocity,
+        torque_limit=limits.effort,
+    )
+    return NmpcConfig(**{**defaults, **fields})
 
 
 # The paper's weight sets. Table 1 gives Q = diag(55, 55, 0.1, 0.1), R = diag(1e-3, 1e-3)
@@ -217,23 +294,27 @@ def load_nmpc_config(*, filename=None, data: str | None = None, child_name=None)
         data=data,
         child_name=child_name,
     )
-    values = dataclasses.asdict(mirror)
+    values = {
+        k: tuple(v) if isinstance(v, list) else v for k, v in dataclasses.asdict(mirror).items()
+    }
     return NmpcConfig(**values)
 
 
 def _mutable_config_schema():
     fields = []
+    hints = typing.get_type_hints(NmpcConfig)
     for field in dataclasses.fields(NmpcConfig):
-        is_tuple = typing.get_origin(field.type) is tuple
-        fields.append(
-            (
-                field.name,
-                list[float] if is_tuple else field.type,
-                dataclasses.field(default_factory=lambda d=field.default: list(d))
-                if is_tuple
-                else dataclasses.field(default=field.default),
-            )
+        kind = hints[field.name]
+        optional = type(None) in typing.get_args(kind)
+        is_tuple = typing.get_origin(kind) is tuple or any(
+            typing.get_origin(a) is tuple for a in typing.get_args(kind)
         )
+        schema = (list[float] | None if optional else list[float]) if is_tuple else kind
+        if is_tuple and field.default is not None:
+            default = dataclasses.field(default_factory=lambda d=field.default: list(d))
+        else:
+            default = dataclasses.field(default=field.default)
+        fields.append((field.name, schema, default))
     return dataclasses.make_dataclass("NmpcConfigYaml", fields)
 
 
@@ -249,8 +330,8 @@ def _frozen_array(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
 class OcpProblem:
     """One instance of the OCP: the measured state and the reference over the horizon.
 
-    ``x0`` (4,) is x̂ (rad, rad/s); ``x_ref`` (N + 1, 4) the reference state at
-    the nodes t + k·h, k = 0..N; ``u_ref`` (N, 2) the torque reference (N·m).
+    ``x0`` (2n,) is x̂ (rad, rad/s); ``x_ref`` (N + 1, 2n) the reference state at
+    the nodes t + k·h, k = 0..N; ``u_ref`` (N, n) the torque reference (N·m).
     """
 
     x0: np.ndarray
@@ -259,12 +340,12 @@ class OcpProblem:
 
     def __post_init__(self):
         x_ref = np.asarray(self.x_ref, dtype=float)
-        if x_ref.ndim != 2 or x_ref.shape[0] < 2:
-            raise ValueError(f"x_ref has shape {x_ref.shape}; expected (N + 1, {NX}), N >= 1")
-        horizon = x_ref.shape[0] - 1
-        object.__setattr__(self, "x0", _frozen_array("x0", self.x0, (NX,)))
-        object.__setattr__(self, "x_ref", _frozen_array("x_ref", x_ref, (horizon + 1, NX)))
-        object.__setattr__(self, "u_ref", _frozen_array("u_ref", self.u_ref, (horizon, NU)))
+        if x_ref.ndim != 2 or x_ref.shape[0] < 2 or x_ref.shape[1] % 2:
+            raise ValueError(f"x_ref has shape {x_ref.shape}; expected (N + 1, 2n), N >= 1")
+        horizon, nx = x_ref.shape[0] - 1, x_ref.shape[1]
+        object.__setattr__(self, "x0", _frozen_array("x0", self.x0, (nx,)))
+        object.__setattr__(self, "x_ref", _frozen_array("x_ref", x_ref, (horizon + 1, nx)))
+        object.__setattr__(self, "u_ref", _frozen_array("u_ref", self.u_ref, (horizon, nx // 2)))
         for name in ("x0", "x_ref", "u_ref"):
             if not np.all(np.isfinite(getattr(self, name))):
                 raise ValueError(f"{name} has non-finite entries: {getattr(self, name)}")
@@ -279,7 +360,7 @@ class OcpProblem:
 class OcpSolution:
     """What a backend returns: the plan, its cost, and how the solve went.
 
-    ``U`` (N, 2) N·m and ``X`` (N + 1, 4) are the planned torques and states,
+    ``U`` (N, n) N·m and ``X`` (N + 1, 2n) are the planned torques and states,
     ``u0`` = U[0] clipped into the torque bounds (what the controller applies).
     ``status`` is the solver's own word (e.g. IPOPT's "Solve_Succeeded");
     ``success`` is True only for a converged, finite solution. ``solve_time``
@@ -303,10 +384,10 @@ class OcpSolution:
 
     def __post_init__(self):
         # Read-only copies: a solution is a value, shared freely (e.g. in a Context).
-        N = np.shape(self.U)[0]
-        object.__setattr__(self, "u0", _frozen_array("u0", self.u0, (NU,)))
-        object.__setattr__(self, "U", _frozen_array("U", self.U, (N, NU)))
-        object.__setattr__(self, "X", _frozen_array("X", self.X, (N + 1, NX)))
+        N, nu = np.shape(self.U)
+        object.__setattr__(self, "u0", _frozen_array("u0", self.u0, (nu,)))
+        object.__setattr__(self, "U", _frozen_array("U", self.U, (N, nu)))
+        object.__setattr__(self, "X", _frozen_array("X", self.X, (N + 1, 2 * nu)))
         object.__setattr__(self, "cost", float(self.cost))
 
     @property
@@ -321,20 +402,22 @@ class OcpSolution:
 
 
 class OcpBackend(abc.ABC):
-    """A solver for :class:`OcpProblem` instances of one :class:`NmpcConfig`.
+    """A solver for :class:`OcpProblem` instances of one :class:`NmpcConfig` and arm model.
 
-    Subclasses are built once per controller (``Backend(config, params)``)
+    Subclasses are built once per controller (``Backend(config, model)``)
     and then called every sample; they may keep compiled solver objects, but
     no per-run memory (the controller keeps the warm start in its Context).
+    ``model`` is the prediction model (an :class:`~drake_arm.arm_model.ArmModel`;
+    default: the paper's equations).
     """
 
-    def __init__(self, config: NmpcConfig, params: ArmParams = ArmParams()):
+    def __init__(self, config: NmpcConfig, model: ArmModel | None = None):
         if not isinstance(config, NmpcConfig):
             raise TypeError(f"config must be an NmpcConfig, got {type(config).__name__}")
-        if not isinstance(params, ArmParams):
-            raise TypeError(f"params must be an ArmParams, got {type(params).__name__}")
+        model = EquationsArmModel() if model is None else model
+        check_model(config, model)
         self._config = config
-        self._params = params
+        self._model = model
         self._Q_N = None  # computed on first use; a subclass may set its own
 
     @property
@@ -342,14 +425,15 @@ class OcpBackend(abc.ABC):
         return self._config
 
     @property
-    def params(self) -> ArmParams:
-        return self._params
+    def model(self) -> ArmModel:
+        """The prediction model."""
+        return self._model
 
     @property
     def terminal_weight(self) -> np.ndarray:
-        """Q_N (4×4) of this backend's objective (default: :func:`terminal_weight`)."""
+        """Q_N (2n×2n) of this backend's objective (default: :func:`terminal_weight`)."""
         if self._Q_N is None:
-            self._Q_N = terminal_weight(self._config, self._params)
+            self._Q_N = terminal_weight(self._config, self._model)
         return self._Q_N
 
     def plan_cost(self, problem: OcpProblem, X, U) -> float:
@@ -385,13 +469,50 @@ class OcpBackend(abc.ABC):
 
     def model_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The prediction model x_{k+1} = RK4(x_k, u_k, h) in floats."""
-        return np.asarray(
-            dynamics.rk4_step(x, u, self._config.h, self._params, self._config.coriolis),
-            dtype=float,
+        if self._step_function is None:
+            import casadi as ca
+
+            x_sym = ca.SX.sym("x", self._config.nx)
+            u_sym = ca.SX.sym("u", self._config.nu)
+            self._step_function = ca.Function(
+                "model_step", [x_sym, u_sym], [prediction(self._config, self._model, x_sym, u_sym)]
+            )
+        return np.asarray(self._step_function(x, u)).ravel()
+
+    _step_function = None
+
+
+def prediction(config: NmpcConfig, model: ArmModel, x, u):
+    """The OCP's model x_{k+1} = RK4(x_k, u_k, h) (with the config's substeps), any scalar."""
+    return model.rk4_step(x, u, config.h, config.prediction_substeps)
+
+
+# RK4 substeps are chosen so that (h / substeps)·λ <= this, λ the fastest damping rate:
+# inside RK4's real-axis stability limit (2.79) with a margin for accuracy.
+SUBSTEP_RATE_LIMIT = 1.0
+
+
+def prediction_substeps_for(model: ArmModel, h: float, q=None) -> int:
+    """The RK4 substeps per interval of length h (s) that keep (h/m)·λ <= 1, with λ the
+    model's fastest joint-damping rate at pose q (default q = 0); 1 without damping."""
+    q = np.zeros(model.num_joints) if q is None else q
+    rate = model.damping_rate(q)
+    return max(1, math.ceil(h * rate / SUBSTEP_RATE_LIMIT - 1e-12))
+
+
+def check_model(config: NmpcConfig, model: ArmModel) -> None:
+    """Raise ValueError unless ``model`` is an ArmModel with the config's number of joints."""
+    if not isinstance(model, ArmModel):
+        raise TypeError(f"model must be an ArmModel, got {type(model).__name__}")
+    if model.num_joints != config.num_joints:
+        raise ValueError(
+            f"the model has {model.num_joints} joints ({', '.join(model.joint_names)}) but "
+            f"NmpcConfig.R has {config.num_joints} entries: give Q (2n) and R (n) for n = "
+            f"{model.num_joints}"
         )
 
 
-def make_backend(config: NmpcConfig, params: ArmParams = ArmParams()) -> OcpBackend:
+def make_backend(config: NmpcConfig, model: ArmModel | None = None) -> OcpBackend:
     """Build the backend ``config.backend`` names, importing its module only now."""
     try:
         module_name, class_name = _BACKEND_CLASSES[config.backend]
@@ -400,26 +521,26 @@ def make_backend(config: NmpcConfig, params: ArmParams = ArmParams()) -> OcpBack
             f"unknown NMPC backend {config.backend!r}: choose one of {tuple(_BACKEND_CLASSES)}"
         ) from None
     module = importlib.import_module(module_name)
-    return getattr(module, class_name)(config, params)
+    return getattr(module, class_name)(config, model)
 
 
-def rest_point(q_rest=(0.0, 0.0), params: ArmParams = ArmParams()):
+def rest_point(q_rest, model: ArmModel):
     """The rest state x* = [q*, 0] and its holding torque u* = G(q*), N·m."""
-    q_rest = np.asarray(q_rest, dtype=float).reshape(dynamics.NUM_POSITIONS)
-    x_rest = np.concatenate([q_rest, np.zeros(dynamics.NUM_POSITIONS)])
-    u_rest = np.asarray(dynamics.gravity_terms(q_rest, params), dtype=float)
+    q_rest = np.asarray(q_rest, dtype=float).reshape(model.num_joints)
+    x_rest = np.concatenate([q_rest, np.zeros(model.num_joints)])
+    u_rest = np.asarray(model.gravity_torque(q_rest), dtype=float)
     return x_rest, u_rest
 
 
 def linearize_rk4(
-    config: NmpcConfig, params: ArmParams, x_lin, u_lin
+    config: NmpcConfig, model: ArmModel, x_lin, u_lin
 ) -> tuple[np.ndarray, np.ndarray]:
     """(A, B) = ∂RK4/∂(x, u) at (x_lin, u_lin), with CasADi's exact derivatives."""
     import casadi as ca
 
-    x = ca.SX.sym("x", NX)
-    u = ca.SX.sym("u", NU)
-    x_next = dynamics.rk4_step(x, u, config.h, params, config.coriolis)
+    x = ca.SX.sym("x", config.nx)
+    u = ca.SX.sym("u", config.nu)
+    x_next = prediction(config, model, x, u)
     jacobians = ca.Function(
         "rk4_jacobians", [x, u], [ca.jacobian(x_next, x), ca.jacobian(x_next, u)]
     )
@@ -427,24 +548,32 @@ def linearize_rk4(
     return np.array(A), np.array(B)
 
 
-def terminal_weight(
-    config: NmpcConfig, params: ArmParams = ArmParams(), q_rest=(0.0, 0.0)
-) -> np.ndarray:
-    """Q_N (4×4): the discrete LQR cost-to-go, or Q itself for ``"stage"``.
+def terminal_pose(config: NmpcConfig) -> tuple[float, ...]:
+    """q* of the LQR terminal weight: ``config.terminal_pose``, or q = 0."""
+    if config.terminal_pose is None:
+        return (0.0,) * config.num_joints
+    return config.terminal_pose
+
+
+def terminal_weight(config: NmpcConfig, model: ArmModel | None = None, q_rest=None) -> np.ndarray:
+    """Q_N (2n×2n): the discrete LQR cost-to-go, or Q itself for ``"stage"``.
 
     For ``"lqr"``, Q_N = P solves the DARE P = AᵀPA − AᵀPB(R + BᵀPB)⁻¹BᵀPA + Q
-    for the RK4 model (step h) linearised at the rest state [q_rest, 0] with
-    the holding torque G(q_rest) (default: upright). Then the finite-horizon
-    cost approximates the infinite-horizon one near that rest state, which
-    is what keeps the arm up with a horizon as short as 5 × 0.01 s.
+    for the RK4 model (step h) linearised at the rest state [q*, 0] with
+    its holding torque G(q*), q* = ``q_rest`` or :func:`terminal_pose`
+    (default: q = 0, the paper's upright arm). Then the finite-horizon cost
+    approximates the infinite-horizon one near that rest state, which is
+    what keeps the arm up with a horizon as short as 5 × 0.01 s.
     """
     Q = np.diag(config.Q)
     if config.terminal_cost == "stage":
         return Q
     from pydrake.math import DiscreteAlgebraicRiccatiEquation
 
-    x_rest, u_rest = rest_point(q_rest, params)
-    A, B = linearize_rk4(config, params, x_rest, u_rest)
+    model = EquationsArmModel() if model is None else model
+    q_rest = terminal_pose(config) if q_rest is None else q_rest
+    x_rest, u_rest = rest_point(q_rest, model)
+    A, B = linearize_rk4(config, model, x_rest, u_rest)
     try:
         P = DiscreteAlgebraicRiccatiEquation(A, B, Q, np.diag(config.R))
     except (RuntimeError, ValueError, SystemExit) as error:
@@ -461,45 +590,44 @@ def terminal_weight(
 
 
 def _preview_nodes(preview, config: NmpcConfig) -> np.ndarray:
-    """The preview as an (N + 1, 6) float array, after checking its size."""
+    """The preview as an (N + 1, 3n) float array, after checking its size."""
     preview = np.asarray(preview, dtype=float).ravel()
     if preview.size != config.preview_size:
         raise ValueError(
-            f"reference preview has {preview.size} entries; expected 6·(N + 1) = "
-            f"{config.preview_size} for horizon N = {config.horizon}"
+            f"reference preview has {preview.size} entries; expected 3n·(N + 1) = "
+            f"{config.preview_size} for n = {config.num_joints} joints and horizon "
+            f"N = {config.horizon}"
         )
-    return preview.reshape(-1, preview_width(NU))
+    return preview.reshape(config.horizon + 1, -1)
 
 
-def _feedforward(nodes: np.ndarray, config: NmpcConfig, params: ArmParams) -> np.ndarray:
-    """(N, 2) inverse-dynamics torque M(q)v̇ + C(q, v) + G(q) of the reference, unclipped."""
-    q_ref, v_ref, vdot_ref = unpack_preview(nodes, NU)
-    N = config.horizon
-    # dynamics is vectorised along trailing axes: rows are joints, columns nodes.
-    tau = dynamics.inverse_dynamics(
-        q_ref[:N].T, v_ref[:N].T, vdot_ref[:N].T, params, config.coriolis
-    )
-    return np.asarray(tau, dtype=float).reshape(NU, N).T
+def _feedforward(nodes: np.ndarray, config: NmpcConfig, model: ArmModel) -> np.ndarray:
+    """(N, n) inverse-dynamics torque M(q)v̇ + C(q, v) + G(q) of the reference, unclipped."""
+    n, N = config.num_joints, config.horizon
+    q_ref, v_ref, vdot_ref = nodes[:N, :n], nodes[:N, n : 2 * n], nodes[:N, 2 * n :]
+    return model.inverse_dynamics(q_ref, v_ref, vdot_ref)
 
 
 def _x_u_ref(nodes: np.ndarray, feedforward: np.ndarray, config: NmpcConfig):
-    x_ref = np.ascontiguousarray(nodes[:, :NX])
+    x_ref = np.ascontiguousarray(nodes[:, : config.nx])
     if config.torque_reference == "zero":
-        return x_ref, np.zeros((config.horizon, NU))
-    return x_ref, np.clip(feedforward, -config.torque_limit, config.torque_limit)
+        return x_ref, np.zeros((config.horizon, config.nu))
+    limit = np.array(config.torque_limit)
+    return x_ref, np.clip(feedforward, -limit, limit)
 
 
 def reference_from_preview(
-    preview, config: NmpcConfig, params: ArmParams = ArmParams()
+    preview, config: NmpcConfig, model: ArmModel | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(x_ref (N + 1, 4), u_ref (N, 2)) from a ``ReferenceSource`` preview vector.
+    """(x_ref (N + 1, 2n), u_ref (N, n)) from a ``ReferenceSource`` preview vector.
 
     u_ref,k is the inverse-dynamics torque M(q)v̇ + C(q, v) + G(q) of the
     reference at node k (``"feedforward"``), clipped to the torque limit so
     the reference is admissible, or zero (``"zero"``, eq. (18) as printed).
     """
+    model = EquationsArmModel() if model is None else model
     nodes = _preview_nodes(preview, config)
-    feedforward = _feedforward(nodes, config, params) if config.torque_reference != "zero" else None
+    feedforward = _feedforward(nodes, config, model) if config.torque_reference != "zero" else None
     return _x_u_ref(nodes, feedforward, config)
 
 
@@ -509,7 +637,7 @@ class ReferenceReport:
 
     finite: bool  # every entry of the preview is finite
     clipped: bool  # some q_ref or v_ref was outside the state bounds and was clipped
-    torque_excess: float  # N·m, max over nodes and joints of |u_ff| − torque_limit, >= 0
+    torque_excess: float  # N·m, max over nodes and joints of |u_ff,i| − torque_limit_i, >= 0
 
     @property
     def unfollowable(self) -> bool:
@@ -517,13 +645,14 @@ class ReferenceReport:
         return self.torque_excess > 0.0
 
 
-def _checked_nodes(nodes: np.ndarray, config: NmpcConfig, params: ArmParams):
+def _checked_nodes(nodes: np.ndarray, config: NmpcConfig, model: ArmModel):
     """(clipped nodes, report, unclipped feedforward) of a finite preview."""
     x_min, x_max = config.state_bounds()
+    nx = config.nx
     checked = nodes.copy()
-    checked[:, :NX] = np.clip(nodes[:, :NX], x_min, x_max)
-    feedforward = _feedforward(checked, config, params)
-    excess = float(np.max(np.abs(feedforward)) - config.torque_limit)
+    checked[:, :nx] = np.clip(nodes[:, :nx], x_min, x_max)
+    feedforward = _feedforward(checked, config, model)
+    excess = float(np.max(np.abs(feedforward) - np.array(config.torque_limit)))
     report = ReferenceReport(
         finite=True, clipped=bool(np.any(checked != nodes)), torque_excess=max(excess, 0.0)
     )
@@ -534,7 +663,7 @@ _NON_FINITE = ReferenceReport(finite=False, clipped=False, torque_excess=0.0)
 
 
 def check_reference(
-    preview, config: NmpcConfig, params: ArmParams = ArmParams()
+    preview, config: NmpcConfig, model: ArmModel | None = None
 ) -> tuple[np.ndarray, ReferenceReport]:
     """The preview with q_ref, v_ref clipped into the state bounds, and a report.
 
@@ -544,31 +673,33 @@ def check_reference(
     a positive excess means no admissible torque can follow it. A non-finite
     preview is returned unchanged (there is nothing sound to clip it to).
     """
+    model = EquationsArmModel() if model is None else model
     nodes = _preview_nodes(preview, config)
     if not np.all(np.isfinite(nodes)):
         return nodes.ravel(), _NON_FINITE
-    checked, report, _ = _checked_nodes(nodes, config, params)
+    checked, report, _ = _checked_nodes(nodes, config, model)
     return checked.ravel(), report
 
 
-def make_problem(x0, preview, config: NmpcConfig, params: ArmParams = ArmParams()) -> OcpProblem:
+def make_problem(x0, preview, config: NmpcConfig, model: ArmModel | None = None) -> OcpProblem:
     """The :class:`OcpProblem` for measured state ``x0`` and a reference preview."""
-    x_ref, u_ref = reference_from_preview(preview, config, params)
+    x_ref, u_ref = reference_from_preview(preview, config, model)
     return OcpProblem(x0=x0, x_ref=x_ref, u_ref=u_ref)
 
 
 def make_checked_problem(
-    x0, preview, config: NmpcConfig, params: ArmParams = ArmParams()
+    x0, preview, config: NmpcConfig, model: ArmModel | None = None
 ) -> tuple[OcpProblem | None, ReferenceReport]:
     """:func:`check_reference` and :func:`make_problem` of its clipped preview in one pass.
 
     What the NMPC calls every sample: the reference's inverse dynamics is
     evaluated once. The problem is None when the preview is not finite.
     """
+    model = EquationsArmModel() if model is None else model
     nodes = _preview_nodes(preview, config)
     if not np.all(np.isfinite(nodes)):
         return None, _NON_FINITE
-    checked, report, feedforward = _checked_nodes(nodes, config, params)
+    checked, report, feedforward = _checked_nodes(nodes, config, model)
     x_ref, u_ref = _x_u_ref(checked, feedforward, config)
     return OcpProblem(x0=x0, x_ref=x_ref, u_ref=u_ref), report
 
@@ -598,7 +729,8 @@ def shift_solution(
     """
     U = np.vstack([solution.U[1:], solution.U[-1:]])
     tail = solution.X[-1] if step is None else np.asarray(step(solution.X[-1], solution.U[-1]))
-    X = np.vstack([solution.X[1:], tail.reshape(1, NX)])
+    nx = solution.X.shape[1]
+    X = np.vstack([solution.X[1:], tail.reshape(1, nx)])
     if x0 is not None:
-        X[0] = np.asarray(x0, dtype=float).reshape(NX)
+        X[0] = np.asarray(x0, dtype=float).reshape(nx)
     return dataclasses.replace(solution, u0=U[0].copy(), U=U, X=X, warm_start_data=None)
