@@ -59,6 +59,8 @@ PLANTS = ("multibody", "lagrange", "paper")  # "paper": Lagrangian arm with eq. 
 PAPER_PREDICTION_STEP = 0.1  # s, Table 1's sampling time T, the NMPC's RK4 step h
 PAPER_DT_VALUES = (0.01, 0.1)  # s, the two sampling periods of Table 2
 PAPER_DURATION = 50.0  # s, Table 1's simulation time
+# Beyond this many automatic RK4 substeps per prediction step, loading asks for a choice.
+MAX_AUTO_SUBSTEPS = 8
 
 
 class ScenarioError(ValueError):
@@ -182,6 +184,9 @@ class NmpcSpec:
     # RK4 steps per prediction interval; None: as few as keep h·λ <= 1 per step for the
     # model's fastest joint-damping rate λ (1 for the paper's undamped arm).
     prediction_substeps: int | None = None
+    # "rk4" (the paper's eq. (20)) or "implicit_midpoint" (A-stable: for stiff joint damping,
+    # e.g. the iiwa's, where RK4 would need more than MAX_AUTO_SUBSTEPS substeps).
+    prediction_method: str = "rk4"
     Q: list[float] = dataclasses.field(default_factory=lambda: [55.0, 55.0, 0.1, 0.1])  # diag
     R: list[float] = dataclasses.field(default_factory=lambda: [1e-3, 1e-3])  # diag, 1/(N·m)²
     terminal_cost: str = "lqr"  # "lqr" (DARE of the linearisation) or "stage" (Q_N = Q)
@@ -221,6 +226,9 @@ class NmpcSpec:
                 _check_vector(owner, name, value, None, minimum=0.0, strict=True)
         if self.terminal_pose is not None:
             _check_vector(owner, "terminal_pose", self.terminal_pose, None)
+        _check_choice(
+            owner, "prediction_method", self.prediction_method, ("rk4", "implicit_midpoint")
+        )
         if self.prediction_substeps is not None and (
             isinstance(self.prediction_substeps, bool)
             or not isinstance(self.prediction_substeps, int)
@@ -285,10 +293,11 @@ class NmpcSpec:
 
         n = limits.num_joints
         owner = "NmpcSpec"
-        if len(self.R) != n or len(self.Q) != 2 * n:
+        R = _per_joint(owner, "R", self.R, n, model=model)
+        if len(self.Q) != 2 * n:
             raise ValueError(
-                f"{owner}.Q has {len(self.Q)} and R {len(self.R)} entries; the model ({model}) "
-                f"has {n} joints: give Q with {2 * n} (angles, then velocities) and R with {n}"
+                f"{owner}.Q = {list(self.Q)!r} is not allowed: it has {len(self.Q)} entries; the "
+                f"model ({model}) has {n} joints: give {2 * n} (angles, then velocities)"
             )
         lower, upper = _position_bounds(owner, self.angle_limit, limits, model)
         velocity = _per_joint(owner, "velocity_limit", self.velocity_limit, n, model=model)
@@ -304,8 +313,9 @@ class NmpcSpec:
                 if self.prediction_substeps is None
                 else self.prediction_substeps
             ),
+            prediction_method=self.prediction_method,
             Q=tuple(self.Q),
-            R=tuple(self.R),
+            R=tuple(R),
             terminal_cost=self.terminal_cost,
             torque_reference=self.torque_reference,
             position_lower=lower,
@@ -723,8 +733,18 @@ class Scenario:
                     )
                 )
             substeps = 1
-            if spec.prediction_substeps is None and spec.coriolis != "paper":
+            auto = spec.prediction_substeps is None and spec.prediction_method == "rk4"
+            if auto and spec.coriolis != "paper":
                 substeps = prediction_substeps_for(robot.arm_model(), spec.h, pose)
+                if substeps > MAX_AUTO_SUBSTEPS:
+                    rate = robot.arm_model().damping_rate(pose)
+                    raise ValueError(
+                        f"NmpcSpec.prediction_step = {spec.h!r} s is too long for RK4 on "
+                        f"{self.model_label}: its joint damping decays at {rate:.4g}/s, so RK4 "
+                        f"needs {substeps} substeps per step (more than {MAX_AUTO_SUBSTEPS}); "
+                        "use prediction_method: implicit_midpoint, a shorter prediction_step, "
+                        "or set prediction_substeps"
+                    )
             return spec.to_config(
                 limits,
                 terminal_pose=pose,
@@ -906,6 +926,7 @@ def _check_yaml_node(node, schema, path: str) -> None:
 # Fields that take one number for every joint as well as a list: a scalar in the YAML
 # becomes a one-entry list (applied to every joint when the model's n is known).
 _BROADCAST_FIELDS = {
+    "R",
     "kp",
     "ki",
     "kd",

@@ -27,6 +27,8 @@ from drake_arm.controllers.ocp import (
     OcpProblem,
     OcpSolution,
     linearize_rk4,
+    prediction_defect,
+    prediction_function,
     rest_point,
     shift_solution,
     terminal_weight,
@@ -89,7 +91,7 @@ class CasadiBackend(OcpBackend):
     ):
         super().__init__(config, model)
         model = self._model
-        N, h = config.horizon, config.h
+        N = config.horizon
         NX, NU = config.nx, config.nu
         if linearize_about is None:
             self._linear = None
@@ -112,15 +114,12 @@ class CasadiBackend(OcpBackend):
         for k in range(N):
             dx, du = X[:, k] - X_ref[:, k], U[:, k] - U_ref[:, k]
             cost += ca.dot(dx, Q @ dx) + ca.dot(du, R @ du)  # eq. (18)
-            constraints.append(X[:, k + 1] - self._transition(X[:, k], U[:, k], h))  # eq. (20)
+            constraints.append(self._defect(X[:, k], U[:, k], X[:, k + 1]))  # eq. (20)
         dx_N = X[:, N] - X_ref[:, N]
         cost += ca.dot(dx_N, Q_N @ dx_N)
 
-        x_sym, u_sym = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
         # The model as a CasADi Function (fast from Python), for the warm start's last node.
-        self._step_function = ca.Function(
-            "model_step", [x_sym, u_sym], [self._transition(x_sym, u_sym, h)]
-        )
+        self._step_function = self._transition_function()
 
         nlp = {
             "x": ca.vertcat(ca.vec(X), ca.vec(U)),
@@ -151,11 +150,22 @@ class CasadiBackend(OcpBackend):
         self._g_zero = ca.DM.zeros(NX * (N + 1))
         self._num_x = NX * (N + 1)
 
-    def _transition(self, x, u, h):
+    def _defect(self, x, u, x_next):
+        """The interval's dynamics constraint (ocp.prediction_defect, or the linear model's)."""
         if self._linear is None:
-            return self._model.rk4_step(x, u, h, self._config.prediction_substeps)
+            return prediction_defect(self._config, self._model, x, u, x_next)
+        return x_next - self._linear_step(x, u)
+
+    def _linear_step(self, x, u):
         A, B, x_rest, u_rest = self._linear
         return x_rest + ca.DM(A) @ (x - x_rest) + ca.DM(B) @ (u - u_rest)
+
+    def _transition_function(self) -> ca.Function:
+        """x⁺ = F(x, u) of the NLP's model as a CasADi Function (x, u) -> x⁺."""
+        if self._linear is None:
+            return prediction_function(self._config, self._model)
+        x, u = ca.SX.sym("x", self._config.nx), ca.SX.sym("u", self._config.nu)
+        return ca.Function("model_step", [x, u], [self._linear_step(x, u)])
 
     def model_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The NLP's own model x_{k+1} = F(x_k, u_k) in floats (RK4, or its linearisation)."""

@@ -105,6 +105,7 @@ from drake_arm.controllers.ocp import (
     OcpBackend,
     OcpProblem,
     OcpSolution,
+    prediction_defect,
     terminal_weight,
 )
 
@@ -192,10 +193,13 @@ class DrakeBackend(OcpBackend):
                 f"AutoDiffXd and Expression; {type(self._model).__name__} runs on CasADi only: "
                 "use gradients = 'casadi'"
             )
-        if gradients == "symbolic" and config.prediction_substeps != 1:
+        if gradients != "casadi" and (
+            config.prediction_substeps != 1 or config.prediction_method != "rk4"
+        ):
             raise ValueError(
-                "DrakeBackend gradients = 'symbolic' takes one RK4 step per interval; "
-                f"NmpcConfig.prediction_substeps = {config.prediction_substeps}: use 'casadi'"
+                f"DrakeBackend gradients = {gradients!r} takes one RK4 step per interval; "
+                f"NmpcConfig.prediction_method = {config.prediction_method!r} with "
+                f"prediction_substeps = {config.prediction_substeps}: use gradients = 'casadi'"
             )
         self._solver_name, self._gradients = solver, gradients
         N = config.horizon
@@ -289,12 +293,14 @@ class DrakeBackend(OcpBackend):
         CasADi's column-major 4 × (N + 1) give the same order). Also returns
         the Jacobian's structural non-zeros (row, column) for SNOPT.
         """
-        N, h = self._config.horizon, self._config.h
+        N = self._config.horizon
         X = ca.SX.sym("X", self._config.nx, N + 1)
         U = ca.SX.sym("U", self._config.nu, N)
-        m = self._config.prediction_substeps
         g = ca.vertcat(
-            *[X[:, k + 1] - self._model.rk4_step(X[:, k], U[:, k], h, m) for k in range(N)]
+            *[
+                prediction_defect(self._config, self._model, X[:, k], U[:, k], X[:, k + 1])
+                for k in range(N)
+            ]
         )
         w = ca.vertcat(ca.vec(X), ca.vec(U))
         jacobian = ca.jacobian(g, w)

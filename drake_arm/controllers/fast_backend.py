@@ -267,8 +267,7 @@ class SqpBackend(CasadiBackend):
 
         # The RK4 model for shifting warm starts, as a buffered CasADi Function:
         # ~3 µs a call against ~30 µs for the numpy evaluation of dynamics.py.
-        x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
-        self._rk4 = ca.Function("rk4", [x, u], [self._transition(x, u, config.h)])
+        self._rk4 = self._transition_function()
         self._rk4_io = np.zeros(NX), np.zeros(NU), np.zeros(NX)
         self._rk4_buffer, self._rk4_evaluate = self._rk4.buffer()
         for i, array in enumerate(self._rk4_io[:2]):

@@ -35,6 +35,11 @@ from drake_arm.params import check_positive_finite
 from drake_arm.references import preview_width
 
 TERMINAL_COSTS = ("lqr", "stage")
+# The prediction over one interval of length h with u held: "rk4", x⁺ = RK4(x, u, h) in
+# prediction_substeps steps (explicit, 4th order; the paper's eq. (20)); "implicit_midpoint",
+# x⁺ = x + h·f((x + x⁺)/2, u) (A-stable, 2nd order, one dynamics evaluation per interval:
+# for stiff joint damping, where RK4 would need many substeps).
+PREDICTION_METHODS = ("rk4", "implicit_midpoint")
 TORQUE_REFERENCES = ("feedforward", "zero")
 BACKENDS = ("casadi", "drake", "fast")
 
@@ -113,6 +118,7 @@ class NmpcConfig:
     # RK4 steps per prediction interval (each h / substeps long): more for stiff joint
     # damping (see ArmModel.damping_rate and prediction_substeps_for).
     prediction_substeps: int = 1
+    prediction_method: str = "rk4"  # "rk4" or "implicit_midpoint" (PREDICTION_METHODS)
     Q: tuple[float, ...] = (55.0, 55.0, 0.1, 0.1)  # diag (2n), 1/rad², s²/rad²
     R: tuple[float, ...] = (1e-3, 1e-3)  # diag (n), 1/(N·m)²
     terminal_cost: str = "lqr"  # "lqr": Q_N = DARE at rest at terminal_pose; "stage": Q_N = Q
@@ -136,6 +142,12 @@ class NmpcConfig:
     def __post_init__(self):
         _check_int("horizon", self.horizon, 1)
         _check_int("prediction_substeps", self.prediction_substeps, 1)
+        _check_choice("prediction_method", self.prediction_method, PREDICTION_METHODS)
+        if self.prediction_method != "rk4" and self.prediction_substeps != 1:
+            raise ValueError(
+                f"NmpcConfig.prediction_substeps = {self.prediction_substeps!r} is not allowed "
+                f"with prediction_method = {self.prediction_method!r}: substeps are RK4's; give 1"
+            )
         check_positive_finite("NmpcConfig", "dt", self.dt)
         if self.prediction_step is not None:
             check_positive_finite("NmpcConfig", "prediction_step", self.prediction_step)
@@ -468,23 +480,40 @@ class OcpBackend(abc.ABC):
         return shift_solution(solution, x0=x0, step=self.model_step)
 
     def model_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """The prediction model x_{k+1} = RK4(x_k, u_k, h) in floats."""
+        """The prediction model x_{k+1} = F(x_k, u_k) over one interval h, in floats."""
         if self._step_function is None:
-            import casadi as ca
-
-            x_sym = ca.SX.sym("x", self._config.nx)
-            u_sym = ca.SX.sym("u", self._config.nu)
-            self._step_function = ca.Function(
-                "model_step", [x_sym, u_sym], [prediction(self._config, self._model, x_sym, u_sym)]
-            )
+            self._step_function = prediction_function(self._config, self._model)
         return np.asarray(self._step_function(x, u)).ravel()
 
     _step_function = None
 
 
-def prediction(config: NmpcConfig, model: ArmModel, x, u):
-    """The OCP's model x_{k+1} = RK4(x_k, u_k, h) (with the config's substeps), any scalar."""
-    return model.rk4_step(x, u, config.h, config.prediction_substeps)
+def prediction_defect(config: NmpcConfig, model: ArmModel, x, u, x_next):
+    """The OCP's dynamics constraint over one interval, zero when x_next follows (x, u):
+    x⁺ − RK4(x, u, h) for ``"rk4"`` (eq. (20)), x⁺ − x − h·f((x + x⁺)/2, u) for
+    ``"implicit_midpoint"``. CasADi SX/MX (and, for rk4, whatever the model takes)."""
+    h = config.h
+    if config.prediction_method == "rk4":
+        return x_next - model.rk4_step(x, u, h, config.prediction_substeps)
+    return x_next - x - h * model.forward_dynamics(0.5 * (x + x_next), u)
+
+
+def prediction_function(config: NmpcConfig, model: ArmModel):
+    """The prediction x⁺ = F(x, u) over one interval as a CasADi Function ("model_step"):
+    RK4 written out, or for the implicit method Newton's method on its defect (from x⁺ = x)."""
+    import casadi as ca
+
+    x = ca.SX.sym("x", config.nx)
+    u = ca.SX.sym("u", config.nu)
+    if config.prediction_method == "rk4":
+        return ca.Function("model_step", [x, u], [-prediction_defect(config, model, x, u, 0)])
+    x_next = ca.SX.sym("x_next", config.nx)
+    residual = ca.Function(
+        "defect", [x_next, ca.vertcat(x, u)], [prediction_defect(config, model, x, u, x_next)]
+    )
+    solver = ca.rootfinder("midpoint", "newton", residual, {"abstol": 1e-12, "max_iter": 50})
+    xm, um = ca.MX.sym("x", config.nx), ca.MX.sym("u", config.nu)
+    return ca.Function("model_step", [xm, um], [solver(xm, ca.vertcat(xm, um))])
 
 
 # RK4 substeps are chosen so that (h / substeps)·λ <= this, λ the fastest damping rate:
@@ -538,9 +567,13 @@ def linearize_rk4(
     """(A, B) = ∂RK4/∂(x, u) at (x_lin, u_lin), with CasADi's exact derivatives."""
     import casadi as ca
 
-    x = ca.SX.sym("x", config.nx)
-    u = ca.SX.sym("u", config.nu)
-    x_next = prediction(config, model, x, u)
+    if config.prediction_method == "rk4":
+        x = ca.SX.sym("x", config.nx)
+        u = ca.SX.sym("u", config.nu)
+        x_next = -prediction_defect(config, model, x, u, 0)
+    else:  # the implicit map's derivatives (implicit function theorem, through CasADi)
+        x, u = ca.MX.sym("x", config.nx), ca.MX.sym("u", config.nu)
+        x_next = prediction_function(config, model)(x, u)
     jacobians = ca.Function(
         "rk4_jacobians", [x, u], [ca.jacobian(x_next, x), ca.jacobian(x_next, u)]
     )
