@@ -72,7 +72,6 @@ def ResolveModelPath(url_or_path: str | Path, *, relative_to: str | Path | None 
         if not path.is_absolute() and relative_to is not None:
             path = Path(relative_to) / path
     if not path.is_file():
-        error = FileNotFoundError(f"model file not found: {path} (from {text!r})")
-        error.filename = str(path)
-        raise error
+        # One line: FileNotFoundError(message) (setting .filename would change str()).
+        raise FileNotFoundError(f"model file not found: {path} (from {text!r})")
     return path

@@ -162,9 +162,8 @@ class PayloadSpec:
     mass: float = 0.0  # kg, > 0
     position: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])  # m
 
-    def __post_init__(self):
-        self.to_payload()
-
+    # Checked where the scenario uses it (Scenario.__post_init__): Drake's YAML loader first
+    # builds this class with its defaults, which are no payload.
     def to_payload(self):
         from drake_arm.robot_model import Payload
 

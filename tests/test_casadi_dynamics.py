@@ -7,7 +7,6 @@ Oracles: ``CalcTimeDerivatives`` (forward dynamics), ``CalcMassMatrix``,
 largest entry of the reference value.
 """
 
-
 import casadi as ca
 import numpy as np
 import pytest

@@ -368,4 +368,4 @@ def test_resolve_model_path_missing_file_names_it(tmp_path, url, missing):
         ResolveModelPath(url, relative_to=tmp_path)
     message = str(error.value)
     assert str(missing) in message and "\n" not in message
-    assert error.value.filename == str(missing)
+    assert message.startswith("model file not found: ")

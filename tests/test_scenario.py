@@ -4,10 +4,13 @@ import dataclasses
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from drake_arm.scenario import (
+    FaultSpec,
     NmpcSpec,
+    PayloadSpec,
     PidSpec,
     Scenario,
     ScenarioError,
@@ -158,3 +161,97 @@ def test_paper_scenarios():
     short = paper_scenarios((0.1,), duration=2.0, backend="drake", prediction_step=None)
     assert len(short) == 2 and short[0].controller.backend == "drake"
     assert short[0].controller.h == 0.1 and short[0].duration == 2.0
+
+
+# --- Scenarios of other arms: sizes from the model, clear errors, relative model paths ---
+
+THREE_LINK = "model: package://drake_arm/three_link_arm.urdf\n"
+THREE_LINK_TASK = (
+    "reference: {offset: [0.0, 0.4, 0.6], amplitude: 0.2, frequency: 0.5, phase: 0.0}\n"
+)
+
+
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        (
+            THREE_LINK + THREE_LINK_TASK + "controller: {R: 0.001}\n",
+            ["NmpcSpec.Q", "4 entries", "3 joints", "give 6"],
+        ),
+        (
+            THREE_LINK + "controller: {Q: [1, 1, 1, 1, 1, 1], R: 0.001}\n",
+            ["SinusoidSpec.offset", "3 joints", "give 3 numbers"],
+        ),
+        (
+            THREE_LINK + THREE_LINK_TASK + "controller: !PidSpec {kp: [1, 2], dt: 0.01}\n",
+            ["PidSpec.kp", "[1.0, 2.0]", "3 joints"],
+        ),
+        (
+            THREE_LINK
+            + THREE_LINK_TASK
+            + "controller: !PidSpec {kp: 1, ki: 1, kd: 1, dt: 0.01}\ninitial_state: [0, 0, 0]\n",
+            ["Scenario.initial_state", "6 numbers", "n = 3"],
+        ),
+        (
+            THREE_LINK
+            + THREE_LINK_TASK
+            + "controller: !PidSpec {kp: 1, ki: 1, kd: 1, dt: 0.01}\n"
+            + "faults: {torque_pulses: [{torque: [1, 2]}]}\n",
+            ["TorquePulseSpec.torque", "3 joints"],
+        ),
+        (
+            THREE_LINK + THREE_LINK_TASK + "controller: !PidSpec {kp: 1, ki: 1, kd: 1, dt: 0.01}\n"
+            "payloads: [{body: hand, mass: 1.0}]\n",
+            ["payloads[0].body = 'hand'", "forearm"],
+        ),
+        (
+            "model: arms/none.urdf\n",
+            ["model file not found", "none.urdf"],
+        ),
+        (
+            THREE_LINK + THREE_LINK_TASK + "plant: lagrange\n",
+            ["Scenario.plant = 'lagrange'", "multibody"],
+        ),
+    ],
+)
+def test_bad_scenarios_of_other_arms_are_one_line_errors(text, words, tmp_path):
+    path = tmp_path / "scenario.yaml"
+    path.write_text(text)
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    message = str(info.value)
+    assert str(path) in message and "\n" not in message
+    for word in words:
+        assert word in message, message
+
+
+def test_model_path_is_relative_to_the_scenario_file(tmp_path):
+    from drake_arm.resources import MODELS_DIR
+
+    (tmp_path / "arms").mkdir()
+    (tmp_path / "arms" / "mine.urdf").write_text((MODELS_DIR / "three_link_arm.urdf").read_text())
+    path = tmp_path / "scenario.yaml"
+    path.write_text(
+        "model: arms/mine.urdf\ncontroller: !PidSpec {kp: 50, ki: 0, kd: 5, dt: 0.01}\n"
+        + THREE_LINK_TASK
+    )
+    scenario = load_scenario(path)
+    assert scenario.robot.joint_names == ("base_yaw", "shoulder", "elbow")
+    # One number for every joint, and the URDF's limits.
+    config = scenario.controller_config()
+    assert config.kp == (50.0, 50.0, 50.0)
+    assert config.torque_limit == (15.0, 30.0, 10.0)
+    assert scenario.x0 == [0.0, 0.4, 0.6, 0.0, 0.0, 0.0]
+    # The saved scenario reloads from another folder (the model path is absolute now).
+    save_scenario(scenario, tmp_path / "copy.yaml")
+    assert load_scenario(tmp_path / "copy.yaml") == scenario
+
+
+def test_plant_payload_is_the_plants_alone():
+    scenario = Scenario(
+        faults=FaultSpec(plant_payloads=[PayloadSpec(body="link2", mass=0.5, position=[0, 0, 1])])
+    )
+    horizontal = [np.pi / 2, 0.0]
+    controller = scenario.controller_model().gravity_torque(horizontal)
+    plant = scenario.plant_robot.arm_model().gravity_torque(horizontal)
+    assert controller[1] == pytest.approx(-9.81) and plant[1] == pytest.approx(-1.5 * 9.81)
