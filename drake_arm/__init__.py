@@ -1,45 +1,81 @@
-"""drake-arm: design, simulate and compare controllers for robot arms on Drake."""
+"""drake-arm: design, simulate and compare controllers for robot arms on Drake.
 
-import importlib
+The public API, by job:
 
+- the arm: :class:`RobotModel` / :func:`LoadRobotModel` (any fixed-base URDF/SDF, parsed
+  once by Drake), :class:`Payload`, :class:`ArmModel` (what the controllers know of it:
+  :class:`GeneratedArmModel` from the parse, :class:`EquationsArmModel` the paper's
+  hand-written two-link equations), :class:`JointLimits`; the paper's arm as Drake
+  systems (:class:`TwoLinkArm`, :func:`AddMultibodyArm`) with :class:`ArmParams`;
+- controllers: :class:`NmpcController` with :class:`NmpcConfig` (:func:`nmpc_config_for`
+  fills the limits from a model), :class:`PidController` with :class:`PidConfig`;
+- references: :class:`Sinusoid`, :class:`TrajectoryReference`, :class:`ReferenceSource`;
+- closed loops from scenarios: :class:`Scenario` (:func:`load_scenario`,
+  :func:`save_scenario`, :func:`paper_scenarios`), :func:`BuildClosedLoop`,
+  :func:`SimulateClosedLoop`, :class:`RunResult`.
+"""
+
+from drake_arm.arm_model import ArmModel, EquationsArmModel, JointLimits
+from drake_arm.controllers.nmpc import NmpcController
+from drake_arm.controllers.ocp import NmpcConfig, nmpc_config_for
+from drake_arm.controllers.pid import PidConfig, PidController
+from drake_arm.diagram import BuildClosedLoop, ClosedLoop, RunResult, SimulateClosedLoop
 from drake_arm.params import ArmParams
 from drake_arm.plant import AddMultibodyArm, MultibodyArm, TwoLinkArm, TwoLinkArm_
-
-# Imported on first use (they pull in the controllers and their solvers).
-_LAZY = {
-    "BuildClosedLoop": "drake_arm.diagram",
-    "ClosedLoop": "drake_arm.diagram",
-    "RunResult": "drake_arm.diagram",
-    "SimulateClosedLoop": "drake_arm.diagram",
-    "Scenario": "drake_arm.scenario",
-    "NmpcSpec": "drake_arm.scenario",
-    "PidSpec": "drake_arm.scenario",
-    "SinusoidSpec": "drake_arm.scenario",
-    "load_scenario": "drake_arm.scenario",
-    "save_scenario": "drake_arm.scenario",
-    "paper_scenarios": "drake_arm.scenario",
-    "PidConfig": "drake_arm.controllers.pid",
-    "PidController": "drake_arm.controllers.pid",
-    "NmpcConfig": "drake_arm.controllers.ocp",
-    "NmpcController": "drake_arm.controllers.nmpc",
-    "ReferenceSource": "drake_arm.references",
-    "Sinusoid": "drake_arm.references",
-    "TrajectoryReference": "drake_arm.references",
-}
-
-
-def __getattr__(name):
-    if name in _LAZY:
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module 'drake_arm' has no attribute {name!r}")
-
+from drake_arm.references import ReferenceSource, Sinusoid, TrajectoryReference
+from drake_arm.resources import IIWA14_URL, PAPER_ARM_URL, THREE_LINK_ARM_URL
+from drake_arm.robot_model import (
+    GeneratedArmModel,
+    LoadRobotModel,
+    ModelError,
+    Payload,
+    RobotModel,
+)
+from drake_arm.scenario import (
+    NmpcSpec,
+    PidSpec,
+    Scenario,
+    SinusoidSpec,
+    load_scenario,
+    paper_scenarios,
+    save_scenario,
+)
 
 __all__ = [
     "AddMultibodyArm",
+    "ArmModel",
     "ArmParams",
+    "BuildClosedLoop",
+    "ClosedLoop",
+    "EquationsArmModel",
+    "GeneratedArmModel",
+    "IIWA14_URL",
+    "JointLimits",
+    "LoadRobotModel",
+    "ModelError",
     "MultibodyArm",
+    "NmpcConfig",
+    "NmpcController",
+    "NmpcSpec",
+    "PAPER_ARM_URL",
+    "Payload",
+    "PidConfig",
+    "PidController",
+    "PidSpec",
+    "ReferenceSource",
+    "RobotModel",
+    "RunResult",
+    "Scenario",
+    "SimulateClosedLoop",
+    "Sinusoid",
+    "SinusoidSpec",
+    "THREE_LINK_ARM_URL",
+    "TrajectoryReference",
     "TwoLinkArm",
     "TwoLinkArm_",
-    *_LAZY,
+    "load_scenario",
+    "nmpc_config_for",
+    "paper_scenarios",
+    "save_scenario",
 ]
 __version__ = "0.1.0"

@@ -157,8 +157,13 @@ def write_outputs(out_dir: Path, results, *, title: str) -> tuple[list[dict], li
     records = [metrics.metrics_from_run(result) for result in results]
     files = [metrics.write_metrics_json(out_dir / "metrics.json", records)]
     table = metrics.table2_markdown(records)
-    text = f"# {title}\n\n{table}\n{READING_NOTE}\n## The paper's Table 2\n\n"
-    text += metrics.paper_table2_markdown()
+    text = f"# {title}\n\n{table}\n"
+    if all(result.scenario.is_paper_arm for result in results):
+        # The paper's own numbers beside ours only where the arm is the paper's.
+        text += f"{READING_NOTE}\n## The paper's Table 2\n\n" + metrics.paper_table2_markdown()
+    else:
+        names = ", ".join(results[0].scenario.joint_names)
+        text += f"Errors are |θ − θ_ref| in rad per joint ({names}); solve times in s.\n"
     stopped = [r for r in records if not r["completed"]]
     if stopped:
         text += "\n## Runs that stopped early\n\n"
