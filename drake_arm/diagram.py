@@ -135,15 +135,28 @@ def _add_controller(
     scenario: Scenario,
     reference: JointReference,
     model: ArmModel | None,
+    controller: LeafSystem | None,
 ):
-    """The controller and the reference source that feeds it, both added to builder."""
-    spec = scenario.controller
-    config = scenario.controller_config()
-    if isinstance(spec, NmpcSpec):
-        from drake_arm.controllers.nmpc import STAT_NAMES, NmpcController
+    """The controller (the scenario's, or ``controller``) and the reference source that
+    feeds it, both added to builder."""
+    from drake_arm.controllers.nmpc import STAT_NAMES, NmpcController
+    from drake_arm.controllers.pid import FAULT_NAMES, PidController
 
-        model = scenario.controller_model() if model is None else model
-        controller = builder.AddSystem(NmpcController(config, model))
+    spec = scenario.controller
+    if controller is None:
+        config = scenario.controller_config()
+        if isinstance(spec, NmpcSpec):
+            model = scenario.controller_model() if model is None else model
+            controller = NmpcController(config, model)
+        elif isinstance(spec, PidSpec):
+            controller = PidController(config)
+        else:  # Scenario.__post_init__ rules this out
+            raise TypeError(f"unknown controller spec {type(spec).__name__}")
+    else:
+        _check_given_controller(controller, scenario)
+    builder.AddSystem(controller)
+    if isinstance(controller, NmpcController):
+        config = controller.config
         source = builder.AddSystem(
             ReferenceSource(reference, horizon_steps=config.horizon, step=config.h)
         )
@@ -152,10 +165,7 @@ def _add_controller(
         )
         statistics_port = controller.GetOutputPort("solver_statistics")
         names = tuple(STAT_NAMES)
-    elif isinstance(spec, PidSpec):
-        from drake_arm.controllers.pid import FAULT_NAMES, PidController
-
-        controller = builder.AddSystem(PidController(config))
+    else:
         source = builder.AddSystem(ReferenceSource(reference))
         builder.Connect(
             source.get_output_port_desired_state(), controller.GetInputPort("desired_state")
@@ -168,11 +178,33 @@ def _add_controller(
         builder.Connect(controller.GetOutputPort("fault"), mux.get_input_port(1))
         statistics_port = mux.get_output_port(0)
         names = (*saturated, *FAULT_NAMES)
-    else:  # Scenario.__post_init__ rules this out
-        raise TypeError(f"unknown controller spec {type(spec).__name__}")
     controller.set_name(f"{spec.kind}_controller")
     source.set_name("reference")
     return controller, source, statistics_port, names
+
+
+def _check_given_controller(controller, scenario: Scenario) -> None:
+    """A controller handed to BuildClosedLoop must be the scenario's kind, rate and size."""
+    from drake_arm.controllers.nmpc import NmpcController
+    from drake_arm.controllers.pid import PidController
+
+    kind = {NmpcController: "nmpc", PidController: "pid"}.get(type(controller))
+    if kind is None:
+        raise TypeError(
+            f"controller must be an NmpcController or a PidController, got "
+            f"{type(controller).__name__}"
+        )
+    config = controller.config
+    if kind != scenario.controller.kind or config.dt != scenario.dt:
+        raise ValueError(
+            f"controller is a {kind} at dt = {config.dt!r} s; the scenario's controller is a "
+            f"{scenario.controller.kind} at dt = {scenario.dt!r} s (its loggers sample at dt)"
+        )
+    if config.num_joints != scenario.num_joints:
+        raise ValueError(
+            f"controller has {config.num_joints} joints; the model ({scenario.model_label}) "
+            f"has {scenario.num_joints}"
+        )
 
 
 def BuildClosedLoop(
@@ -182,8 +214,14 @@ def BuildClosedLoop(
     meshcat: Meshcat | None = None,
     reference: JointReference | None = None,
     controller_model: ArmModel | None = None,
+    controller: LeafSystem | None = None,
 ) -> ClosedLoop:
     """Add the scenario's arm, controller, reference and loggers to ``builder``.
+
+    ``controller`` replaces the controller the scenario describes by one built
+    by hand (an ``NmpcController`` or ``PidController`` of the scenario's kind,
+    dt and number of joints; e.g. with a backend of your own): the builder adds
+    and wires it like the scenario's.
 
     ``reference`` replaces the scenario's sinusoids by any
     :class:`~drake_arm.references.JointReference` (e.g. a
@@ -210,7 +248,7 @@ def BuildClosedLoop(
         )
     plant, scene_graph, state_port, torque_port = _add_plant(builder, scenario)
     controller, source, statistics_port, names = _add_controller(
-        builder, scenario, reference, controller_model
+        builder, scenario, reference, controller_model, controller
     )
     faults = _add_faults(builder, scenario, state_port, controller.GetOutputPort("control"))
     builder.Connect(faults["measured_state_port"], controller.GetInputPort("estimated_state"))
@@ -454,6 +492,7 @@ def SimulateClosedLoop(
     reference: JointReference | None = None,
     meshcat: Meshcat | None = None,
     controller_model: ArmModel | None = None,
+    controller: LeafSystem | None = None,
 ) -> RunResult:
     """Build the scenario's closed loop, simulate it for its duration, return the logs.
 
@@ -469,6 +508,7 @@ def SimulateClosedLoop(
         meshcat=meshcat,
         reference=reference,
         controller_model=controller_model,
+        controller=controller,
     )
     diagram = builder.Build()
     diagram.set_name(f"closed_loop_{scenario.name}")

@@ -163,3 +163,26 @@ def test_nmpc_tracks_better_than_pid_on_the_default_scenario(dt):
     for run in runs:
         assert max(run["torque_abs_max"]) <= 20.0 + 1e-9, run["name"]
         assert run["torque_violations"] == 0
+
+
+def test_a_controller_built_by_hand_closes_the_same_loop():
+    """BuildClosedLoop(controller=...) wires a hand-built controller like the scenario's
+    own: the same config and model give the same logs, bit for bit."""
+    from drake_arm import NmpcController, PidController
+
+    scenario = Scenario(name="nmpc", controller=NmpcSpec(dt=0.1), duration=1.0)
+    own = SimulateClosedLoop(scenario)
+    controller = NmpcController(scenario.controller_config(), scenario.controller_model())
+    given = SimulateClosedLoop(scenario, controller=controller)
+    np.testing.assert_array_equal(given.x, own.x)
+    np.testing.assert_array_equal(given.u, own.u)
+    with pytest.raises(ValueError, match="controller is a pid at dt = 0.01 s; the scenario's"):
+        BuildClosedLoop(
+            scenario=scenario,
+            builder=DiagramBuilder(),
+            controller=PidController(PD.to_config(scenario.limits)),
+        )
+    with pytest.raises(TypeError, match="NmpcController or a PidController, got Adder"):
+        from pydrake.systems.primitives import Adder
+
+        BuildClosedLoop(scenario=scenario, builder=DiagramBuilder(), controller=Adder(2, 2))
