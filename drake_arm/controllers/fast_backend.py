@@ -32,8 +32,10 @@ What makes it fast, each measured on the default OCP (N = 5, dt = h = 0.1 s,
   compiler (about 1 s per backend at -O1 and N = 5, cached per process),
   which halves the solve time at N = 5. The build time grows quickly with N
   (7 s at N = 20, 90 s at N = 100) while the gain shrinks (the QP dominates:
-  none at N = 50), so ``jit="auto"`` compiles only for N <= 10, and only
-  when a compiler works (else CasADi's virtual machine, with a warning).
+  none at N = 50), and with the arm's size (at N = 10: 19 s for 2.7x at 3
+  DOF, 47 s for 1.4x on the 7-DOF iiwa), so ``jit="auto"`` compiles only for
+  N <= 10 and at most 2 joints, and only when a compiler works (else CasADi's
+  virtual machine, with a warning).
 
 Two modes. ``"converged"`` iterates SQP to the config's tolerance (about 2.6
 Gauss-Newton iterations per sample from the shifted warm start; the closed
@@ -99,6 +101,10 @@ class SqpOptions:
     jit: str = "auto"  # compile the NLP's functions to C: "auto", "on" or "off"
     jit_flags: tuple[str, ...] = ("-O1",)  # C compiler flags; -O1: 1 s to build, as fast as -O2
     jit_max_horizon: int = 10  # "auto" compiles only for N <= this (build time grows ~N²)
+    # ... and only for arms of at most this many joints. Measured at N = 10 (gcc -O1,
+    # benchmarks/arm_nmpc.py): 3 DOF builds in 19 s for 2.7x faster solves, the 7-DOF iiwa
+    # in 47 s for 1.4x; the paper's 2-DOF arm at N = 5 in about 1 s for 2x.
+    jit_max_joints: int = 2
     fallback: bool = True  # a failed fast solve is redone by IPOPT in the same call
     bound_tolerance: float = 1e-6  # N·m, rad, rad/s: allowed bound violation of a fast plan
     rti_defect_limit: float = 0.05  # rad, rad/s: largest dynamics defect an RTI plan may have
@@ -118,15 +124,12 @@ class SqpOptions:
             raise ValueError(
                 f"SqpOptions.fallback = {self.fallback!r} is not allowed: give True or False"
             )
-        if (
-            isinstance(self.jit_max_horizon, bool)
-            or not isinstance(self.jit_max_horizon, int)
-            or self.jit_max_horizon < 0
-        ):
-            raise ValueError(
-                f"SqpOptions.jit_max_horizon = {self.jit_max_horizon!r} is not allowed: "
-                "it must be an integer >= 0"
-            )
+        for name in ("jit_max_horizon", "jit_max_joints"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(
+                    f"SqpOptions.{name} = {value!r} is not allowed: it must be an integer >= 0"
+                )
         for name in ("bound_tolerance", "rti_defect_limit"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
@@ -236,7 +239,10 @@ class SqpBackend(CasadiBackend):
         rest = None if linearize_about is None else tuple(np.ravel(linearize_about).tolist())
         # Only the options that shape the solver; fallback and the checks do not.
         jit = options.jit
-        if jit == "auto" and config.horizon > options.jit_max_horizon:
+        if jit == "auto" and (
+            config.horizon > options.jit_max_horizon
+            or config.num_joints > options.jit_max_joints
+        ):
             jit = "off"
         self._jit_choice = jit
         solver_choice = (options.mode, options.hessian, options.qpsol, jit)
