@@ -9,6 +9,7 @@ from a source checkout and after a (non-editable) wheel install alike.
 
 from __future__ import annotations
 
+import errno
 import importlib.resources
 from pathlib import Path
 
@@ -72,7 +73,5 @@ def ResolveModelPath(url_or_path: str | Path, *, relative_to: str | Path | None 
         if not path.is_absolute() and relative_to is not None:
             path = Path(relative_to) / path
     if not path.is_file():
-        error = FileNotFoundError(f"model file not found: {path} (from {text!r})")
-        error.filename = str(path)
-        raise error
+        raise FileNotFoundError(errno.ENOENT, f"model file not found (from {text!r})", str(path))
     return path
