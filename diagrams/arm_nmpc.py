@@ -4,8 +4,8 @@ MultibodyPlant + SceneGraph (RobotModel.AddToBuilder) <- NmpcController <- Refer
 loggers for state, reference and torque, MeshcatVisualizer recording into a self-contained
 replay.html; tracking_errors.png and logs.npz next to it, a summary on stdout. Any fixed-base,
 fully actuated arm (--model FILE.urdf; joint limits from the URDF). The default 3-DOF arm runs
-5 s in about 5 s with --backend casadi; "fast" JIT-compiles its solver first (about 20 s in
-all for this arm, over a minute for the 7-DOF iiwa), "drake" is SNOPT (slowest per step).
+5 s in about 5 s with --backend casadi; "fast" is the SQP (2-5x faster per step; it compiles
+its solver only for arms of at most 2 joints), "drake" is SNOPT (slowest per step).
 """
 
 import argparse

@@ -8,9 +8,9 @@ metrics.json and table.md (drake_arm.metrics), the comparison plots (drake_arm.p
 replay.html (the two arms side by side beside the translucent reference, one offline
 Meshcat page) and the diagram picture; prints per-joint errors, torques and solve times.
 
-Time (2-core machine, default 10 s): about 80 s, most of it the fast backend's JIT
-compilation of its solver (then ~6 ms per solve); --no-jit skips that, 15 s in all (~11 ms
-per solve); --backend casadi (IPOPT, ~30 ms per solve) needs no compiler either.
+Time (2-core machine, default 10 s): about 15 s in all (~8-11 ms per solve); --jit compiles
+the fast backend's solver to C first (about 50 s at 7 DOF, then ~6 ms per solve);
+--backend casadi is IPOPT (~30-45 ms per solve).
 """
 
 import argparse
@@ -153,7 +153,9 @@ def trace(result: RunResult) -> Trace:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--backend", choices=BACKENDS, default=NMPC.backend, help="NMPC solver")
-    parser.add_argument("--no-jit", action="store_true", help="fast backend: no C compilation")
+    parser.add_argument(
+        "--jit", action="store_true", help="fast backend: compile its solver to C (~50 s)"
+    )
     parser.add_argument("--duration", type=float, default=10.0, help="simulated s (default 10)")
     parser.add_argument("--out", type=Path, default=Path("out/iiwa_nmpc_vs_pid"))
     args = parser.parse_args(argv)
@@ -178,7 +180,7 @@ def main(argv=None) -> int:
     results = []
     for scenario in scenarios:
         print(f"running {scenario.name} ({args.duration:g} s) ...", file=sys.stderr)
-        results.append(simulate(scenario, jit="off" if args.no_jit else "auto"))
+        results.append(simulate(scenario, jit="on" if args.jit else "auto"))
 
     args.out.mkdir(parents=True, exist_ok=True)
     records = [metrics.metrics_from_run(result) for result in results]
@@ -206,7 +208,7 @@ def main(argv=None) -> int:
         )
     timing = nmpc["solve_time"]
     print(
-        f"NMPC ({args.backend}{', no JIT' if args.no_jit else ''}) solve time: mean "
+        f"NMPC ({args.backend}{', JIT' if args.jit else ''}) solve time: mean "
         f"{1e3 * timing['mean']:.2f} ms, p99 {1e3 * timing['p99']:.2f} ms; "
         f"{nmpc['solver_failures']} failed solves"
     )

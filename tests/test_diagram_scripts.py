@@ -203,7 +203,7 @@ def test_iiwa_nmpc_vs_pid_matches_the_scenario_files(tmp_path, capsys):
 
     out, duration = tmp_path / "iiwa", 1.0
     # The scenario's fast SQP backend without its C compilation (a minute at 7 DOF).
-    status = script.main(["--no-jit", "--duration", str(duration), "--out", str(out)])
+    status = script.main(["--duration", str(duration), "--out", str(out)])
     assert status == 0
     printed = capsys.readouterr().out
     for name in (
