@@ -135,19 +135,7 @@ def simulate(scenario: Scenario, jit: str) -> RunResult:
 
 
 def trace(result: RunResult) -> Trace:
-    nmpc = result.controller == "nmpc"
-    return Trace(
-        name=result.name,
-        controller=result.controller,
-        dt=result.dt,
-        t=result.t,
-        x=result.x,
-        x_ref=result.x_ref,
-        u=result.u,
-        torque_limit=result.scenario.torque_limit,
-        solve_time=result.stat("solve_time") if nmpc else None,
-        joint_names=result.scenario.joint_names,
-    )
+    return Trace.FromRun(result, name=result.name)
 
 
 def main(argv=None) -> int:

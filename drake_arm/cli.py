@@ -97,21 +97,7 @@ def _run_all(scenarios: Sequence[Scenario], *, progress: bool):
 def _trace(result):
     from drake_arm.plotting import Trace
 
-    scenario = result.scenario
-    spec = scenario.controller
-    return Trace(
-        name=f"{spec.kind.upper()} dt={spec.dt:g}",
-        controller=spec.kind,
-        dt=spec.dt,
-        t=result.t,
-        x=result.x,
-        x_ref=result.x_ref,
-        u=result.u,
-        torque_limit=scenario.torque_limit,
-        solve_time=result.stat("solve_time") if spec.kind == "nmpc" else None,
-        control_period=spec.dt,
-        joint_names=scenario.joint_names,
-    )
+    return Trace.FromRun(result)
 
 
 def _end_effector(scenario) -> dict:

@@ -171,6 +171,25 @@ class Trace:
         """(T, n) desired joint positions."""
         return self.x_ref[:, : self.num_joints]
 
+    @classmethod
+    def FromRun(cls, result, name: str | None = None) -> Trace:
+        """The trace of a :class:`~drake_arm.diagram.RunResult` (default name: "NMPC dt=…")."""
+        scenario = result.scenario
+        spec = scenario.controller
+        return cls(
+            name=f"{spec.kind.upper()} dt={spec.dt:g}" if name is None else name,
+            controller=spec.kind,
+            dt=spec.dt,
+            t=result.t,
+            x=result.x,
+            x_ref=result.x_ref,
+            u=result.u,
+            torque_limit=scenario.torque_limit,
+            solve_time=result.stat("solve_time") if spec.kind == "nmpc" else None,
+            control_period=spec.dt,
+            joint_names=scenario.joint_names,
+        )
+
     @property
     def error(self) -> np.ndarray:
         """(T, n) tracking error q − q_ref."""

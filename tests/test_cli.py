@@ -102,11 +102,28 @@ def test_run_writes_logs_too(tmp_path):
         (["compare", "--backend", "acados"], ["acados"]),
         (["fly"], ["fly"]),
         ([], ["command"]),
+        (["run", "--scenario", "FLOATING"], ["floating.urdf", "floating", "weld"]),
+        (["run", "--scenario", "NO_ARM"], ["model file not found", "none.urdf"]),
+        (["run", "--scenario", "WRONG_Q"], ["NmpcSpec.Q", "3 joints", "give 6"]),
     ],
 )
 def test_bad_input_is_one_clean_line(argv, words, tmp_path, capsys):
     bad = tmp_path / "bad.yaml"
     bad.write_text("colour: red\n")
+    # An arm whose base is not welded to the world, a missing model, a Q of the wrong size.
+    (tmp_path / "floating.urdf").write_text(
+        '<robot name="f"><link name="a"><inertial><mass value="1"/><inertia ixx="1" ixy="0" '
+        'ixz="0" iyy="1" iyz="0" izz="1"/></inertial></link></robot>'
+    )
+    files = {
+        "FLOATING": "model: floating.urdf\n",
+        "NO_ARM": "model: none.urdf\n",
+        "WRONG_Q": "model: package://drake_arm/three_link_arm.urdf\ncontroller: {R: 0.001}\n"
+        "reference: {offset: [0, 0.4, 0.6], amplitude: 0.1, frequency: 1.0, phase: 0.0}\n",
+    }
+    for name, text in files.items():
+        (tmp_path / f"{name}.yaml").write_text(text)
+    argv = [str(tmp_path / f"{a}.yaml") if a in files else a for a in argv]
     argv = [str(bad) if a == "BAD" else a for a in argv]
     assert main([*argv, "--out", str(tmp_path / "o")] if argv else argv) == 2
     err = capsys.readouterr().err.strip()

@@ -240,8 +240,7 @@ class SqpBackend(CasadiBackend):
         # Only the options that shape the solver; fallback and the checks do not.
         jit = options.jit
         if jit == "auto" and (
-            config.horizon > options.jit_max_horizon
-            or config.num_joints > options.jit_max_joints
+            config.horizon > options.jit_max_horizon or config.num_joints > options.jit_max_joints
         ):
             jit = "off"
         self._jit_choice = jit
