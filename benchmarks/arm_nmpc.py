@@ -198,8 +198,10 @@ def closed_loop(arm: Arm, name: str, backend, build_time: float, duration: float
     return Run(
         name=name,
         build_time=build_time,
-        solve=rows[:, STAT_INDEX["solve_time"]],
-        step=rows[:, STAT_INDEX["step_time"]],
+        # Wall-clock times are the controller's TimingRecord (not in the Context); row i is
+        # update i, so the rows from 1 on drop the cold first sample as above.
+        solve=controller.timing_record.array()[1:, 1],
+        step=controller.timing_record.array()[1:, 2],
         iterations=rows[:, STAT_INDEX["iterations"]],
         q=q,
         fallbacks=int(last[STAT_INDEX["backend_fallbacks"]]),

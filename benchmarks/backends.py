@@ -67,8 +67,9 @@ def closed_loop_times(backend, config: NmpcConfig, duration: float):
     simulator = Simulator(diagram)
     simulator.AdvanceTo(duration)
     stats = logger.FindLog(simulator.get_context()).data().T[1:]  # row k: update (k-1)·dt
+    timing = controller.timing_record.array()[: len(stats)]  # t, solve_time, step_time
     return (
-        stats[:, STAT_INDEX["solve_time"]],
+        timing[:, 1],
         stats[:, STAT_INDEX["iterations"]],
         int(stats[-1, STAT_INDEX["failures"]]),
     )

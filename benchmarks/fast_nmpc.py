@@ -428,18 +428,19 @@ def diagram_overhead(config: NmpcConfig, duration: float) -> None:
         wall = time.perf_counter() - start
         context = simulator.get_context()
         torque_log = torque_logger.FindLog(context)
-        stats = None if stats_logger is None else stats_logger.FindLog(context).data().T[1:]
-        return wall, torque_log, backend, stats
+        # The update times are kept out of the Context: the controller's TimingRecord.
+        timing = None if stats_logger is None else controller.timing_record.array()
+        return wall, torque_log, backend, timing
 
     steps = round(duration / config.dt)
-    wall, torque_log, backend, stats = simulate(None)
+    wall, torque_log, backend, timing = simulate(None)
     # The same plant driven by the same zero-order-hold torques without the controller:
     # what integrating the plant and logging cost by themselves.
     times, torques = torque_log.sample_times(), torque_log.data()
     replay = TrajectorySource(PiecewisePolynomial.ZeroOrderHold(times[1:], torques[:, 1:]))
     baseline_wall, *_ = simulate(replay)
     solve = float(np.sum(backend.times))
-    update = float(np.sum(stats[:, STAT_INDEX["step_time"]]))
+    update = float(np.sum(timing[:, 2]))  # t, solve_time, step_time
     per = 1e3 / steps
     print(
         f"\nNmpcController in a diagram, MultibodyPlant arm (continuous), fast backend,"

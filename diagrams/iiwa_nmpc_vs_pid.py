@@ -26,7 +26,7 @@ from pydrake.systems.primitives import LogVectorOutput
 
 from drake_arm import metrics
 from drake_arm.controllers.fast_backend import SqpBackend, SqpOptions
-from drake_arm.controllers.nmpc import STAT_NAMES, NmpcController
+from drake_arm.controllers.nmpc import STAT_NAMES, TIMING_NAMES, NmpcController
 from drake_arm.controllers.ocp import BACKENDS
 from drake_arm.controllers.pid import PidController
 from drake_arm.diagram import RunResult, pid_stat_names
@@ -131,6 +131,12 @@ def simulate(scenario: Scenario, jit: str) -> RunResult:
         final_time=float(context.get_time()),
         stopped_reason=None,
         diagram=diagram,
+        # The NMPC's wall-clock times are kept out of the Context, in its TimingRecord.
+        **(
+            dict(timing=controller.timing_record.array()[:count, 1:], timing_names=TIMING_NAMES)
+            if scenario.controller.kind == "nmpc"
+            else {}
+        ),
     )
 
 

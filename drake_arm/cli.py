@@ -205,6 +205,9 @@ def run_scenario(scenario: Scenario, out_dir=DEFAULT_OUT, *, progress: bool = Tr
     result.save_csv(out_dir / "logs.csv")
     save_scenario(scenario, out_dir / "scenario.yaml")
     files += [out_dir / "logs.npz", out_dir / "logs.csv", out_dir / "scenario.yaml"]
+    if result.timing_names:  # the NMPC's wall-clock times, apart from the deterministic logs
+        result.save_timing_csv(out_dir / "timing.csv")
+        files.append(out_dir / "timing.csv")
     return records, files
 
 

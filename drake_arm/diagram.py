@@ -339,7 +339,7 @@ class RunResult:
     x: np.ndarray  # (K, 2n), rad and rad/s
     x_ref: np.ndarray  # (K, 2n), rad and rad/s
     u: np.ndarray  # (K, n), N·m
-    stats: np.ndarray  # (K, len(stat_names))
+    stats: np.ndarray  # (K, len(stat_names)), deterministic
     stat_names: tuple[str, ...]
     wall_time: float  # s, Simulator.Initialize + AdvanceTo
     final_time: float  # s, the simulated time reached
@@ -349,6 +349,10 @@ class RunResult:
     # |θ̇_i| <= velocity_limit), to the integrator's step; None if it never was.
     left_bounds_time: float | None = None
     left_bounds: str | None = None  # which bound, e.g. "|θ1| = 3.2 rad > 3.142 rad"
+    # s, the NMPC's wall-clock times per sample (K, len(timing_names)): solve_time, step_time
+    # (nmpc.TIMING_NAMES); machine-dependent, so kept apart from the deterministic logs.
+    timing: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
+    timing_names: tuple[str, ...] = ()
 
     @property
     def name(self) -> str:
@@ -368,10 +372,19 @@ class RunResult:
         return self.stopped_reason is None
 
     def stat(self, name: str) -> np.ndarray:
-        """One column of ``stats`` by its name (e.g. ``"solve_time"``)."""
-        if name not in self.stat_names:
-            raise KeyError(f"no statistic {name!r}; have {', '.join(self.stat_names)}")
-        return self.stats[:, self.stat_names.index(name)]
+        """One column of ``stats`` or of ``timing`` by its name (e.g. ``"solve_time"``)."""
+        if name in self.stat_names:
+            return self.stats[:, self.stat_names.index(name)]
+        if name in self.timing_names:
+            return self.timing[:, self.timing_names.index(name)]
+        have = ", ".join((*self.stat_names, *self.timing_names))
+        raise KeyError(f"no statistic {name!r}; have {have}")
+
+    def save_timing_csv(self, path) -> None:
+        """Write the wall-clock times per sample (t, solve_time, step_time) as CSV."""
+        columns = ["t", *self.timing_names]
+        table = np.column_stack([self.t, self.timing])
+        np.savetxt(path, table, delimiter=",", header=",".join(columns), comments="", fmt="%.10g")
 
     def save_npz(self, path) -> None:
         """Write the time series (t, x, x_ref, u, stats, stat_names) to a .npz file."""
@@ -529,6 +542,9 @@ def SimulateClosedLoop(
     simulator.set_monitor(_make_monitor(closed_loop, diagram, outcome, progress, scenario.duration))
     if meshcat is not None:
         meshcat.StartRecording()
+    record = getattr(closed_loop.controller, "timing_record", None)
+    if record is not None:
+        record.clear()  # this run's updates only
     start = time.perf_counter()
     try:
         simulator.Initialize()
@@ -545,7 +561,16 @@ def SimulateClosedLoop(
     if progress is not None:
         progress(context.get_time(), scenario.duration)
     logs = _aligned(closed_loop, context)
+    timing, timing_names = np.zeros((len(logs["t"]), 0)), ()
+    if record is not None:
+        from drake_arm.controllers.nmpc import TIMING_NAMES
+
+        # One update per sample from t_0 = 0 on, as row k of the logs: the first K.
+        rows = record.array()[: len(logs["t"])]
+        timing, timing_names = rows[:, 1:], TIMING_NAMES
     return RunResult(
+        timing=timing,
+        timing_names=timing_names,
         scenario=scenario,
         stat_names=closed_loop.statistics_names,
         wall_time=wall_time,

@@ -263,11 +263,20 @@ def assert_safe(torque, limit=20.0):
     assert np.all(np.isfinite(torque)) and np.all(np.abs(torque) <= limit), torque
 
 
-def test_statistics_layout_keeps_the_old_indices():
-    old = ("solve_time", "iterations", "status", "cost", "success", "fallback", "failures")
-    assert STAT_NAMES[: len(old)] == old
-    assert STAT_NAMES[7:9] == ("samples", "step_time")
+def test_statistics_are_deterministic_and_timings_are_a_record_apart():
+    """The statistics vector holds no wall-clock time (so Contexts and logs of two runs are
+    identical); the update times are the controller's TimingRecord, one row per update."""
+    assert "solve_time" not in STAT_NAMES and "step_time" not in STAT_NAMES
     assert STATUSES.index("NonFinite_Measurement") == 27
+    alone = ControllerAlone(NmpcConfig())
+    record = alone.controller.timing_record
+    config = alone.config
+    for k in range(3):
+        alone.step(k, np.zeros(4), preview_at(Sinusoid(), k * config.dt, config))
+    times = record.array()
+    assert times.shape == (3, 3)
+    np.testing.assert_allclose(times[:, 0], [0.0, 0.1, 0.2])  # t of each update
+    assert np.all(times[:, 1] > 0) and np.all(times[:, 2] >= times[:, 1])  # step ⊇ solve
 
 
 def test_nmpc_counts_consecutive_failures_and_resets_after_a_success():

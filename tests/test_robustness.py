@@ -50,11 +50,6 @@ def scenario(controller=PID, **changes):
     return dataclasses.replace(base, **changes)
 
 
-def deterministic_columns(result):
-    keep = [i for i, name in enumerate(result.stat_names) if name not in TIMING]
-    return result.stats[:, keep]
-
-
 def test_every_fault_is_wired_into_the_loop():
     builder = DiagramBuilder()
     loop = BuildClosedLoop(scenario=scenario(faults=ALL_FAULTS, seed=4), builder=builder)
@@ -104,15 +99,22 @@ def test_a_torque_pulse_changes_the_run_exactly_from_its_start():
 
 
 @pytest.mark.parametrize("controller", [PID, NMPC], ids=["pid", "nmpc"])
-def test_same_scenario_twice_gives_identical_logs(controller):
+def test_same_scenario_twice_gives_identical_logs(controller, tmp_path):
     first = SimulateClosedLoop(scenario(controller, faults=ALL_FAULTS, seed=3))
     second = SimulateClosedLoop(scenario(controller, faults=ALL_FAULTS, seed=3))
     for name in ("t", "x", "x_ref", "u"):
         assert np.array_equal(getattr(first, name), getattr(second, name)), name
-    # equal_nan: the cost of a failed sample is NaN in both runs.
-    assert np.array_equal(
-        deterministic_columns(first), deterministic_columns(second), equal_nan=True
-    )
+    # Every statistic (the wall-clock times are kept apart, in result.timing); equal_nan:
+    # the cost of a failed sample is NaN in both runs.
+    assert not set(TIMING) & set(first.stat_names)
+    assert np.array_equal(first.stats, second.stats, equal_nan=True)
+    # ... so the written logs are the same bytes.
+    for result, folder in ((first, tmp_path / "a"), (second, tmp_path / "b")):
+        folder.mkdir()
+        result.save_csv(folder / "logs.csv")
+    assert (tmp_path / "a" / "logs.csv").read_bytes() == (tmp_path / "b" / "logs.csv").read_bytes()
+    if controller is NMPC:
+        assert first.timing.shape == (len(first.t), 2) and np.all(first.timing[:, 1] > 0)
     other_seed = SimulateClosedLoop(scenario(controller, faults=ALL_FAULTS, seed=5))
     assert not np.array_equal(first.u, other_seed.u)  # the seed is used
 

@@ -20,9 +20,9 @@ from drake_arm.controllers.ocp import (
     make_checked_problem,
 )
 
-# Layout of the ``solver_statistics`` output, one entry per name.
+# Layout of the ``solver_statistics`` output, one entry per name. Deterministic: the same
+# inputs give the same values; the wall-clock times are in TimingRecord, not here.
 STAT_NAMES = (
-    "solve_time",  # s, the solver's wall time at the last sample (0 if it did not run)
     "iterations",  # solver iterations at the last sample
     "status",  # index of the solver's status string in STATUSES, -1 if unknown
     "cost",  # optimal cost at the last sample (NaN if the solver failed)
@@ -30,8 +30,7 @@ STAT_NAMES = (
     "fallback",  # 1.0 if the last torque came from the fallback, else 0.0
     "failures",  # failed samples so far
     "samples",  # updates so far (one per control sample, solved or not)
-    "step_time",  # s, wall time of the whole last update (problem set-up, solve, bookkeeping)
-    # Faults (appended: the indices above are stable).
+    # Faults.
     "consecutive_failures",  # failed samples in a row, up to and including the last one
     "measurement_fault",  # 1.0 if the last estimated_state was non-finite (no solve)
     "reference_fault",  # 1.0 if the last reference preview was non-finite (no solve)
@@ -42,6 +41,41 @@ STAT_NAMES = (
     "backend_fallbacks",  # samples so far whose plan came from the backend's fallback solver
 )
 STAT_INDEX = {name: i for i, name in enumerate(STAT_NAMES)}
+
+# The columns of TimingRecord.array() after the time: wall-clock seconds, machine-dependent.
+TIMING_NAMES = (
+    "solve_time",  # s, the solver's wall time at the sample (0 if it did not run)
+    "step_time",  # s, wall time of the whole update (problem set-up, solve, bookkeeping)
+)
+
+
+class TimingRecord:
+    """The wall-clock times of an NmpcController's updates, one row per update.
+
+    Kept out of the Context on purpose: the Context holds what the controller
+    needs for its next step, so two runs of the same diagram give identical
+    Contexts and logs; how long a solve took is a measurement of the machine.
+    Rows are (t, solve_time, step_time) in s, in the order the updates ran;
+    :func:`~drake_arm.diagram.SimulateClosedLoop` clears the record before each
+    run (clear it yourself between runs of a hand-built diagram).
+    """
+
+    def __init__(self):
+        self._rows: list[tuple[float, float, float]] = []
+
+    def append(self, t: float, solve_time: float, step_time: float) -> None:
+        self._rows.append((float(t), float(solve_time), float(step_time)))
+
+    def clear(self) -> None:
+        self._rows.clear()
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def array(self) -> np.ndarray:
+        """(K, 3): t, solve_time, step_time (s)."""
+        return np.array(self._rows, dtype=float).reshape(-1, 3)
+
 
 # Status strings with a stable code for the statistics vector. IPOPT's (through
 # CasADi) first, then Drake's SolutionResult names, then this module's own.
@@ -196,6 +230,7 @@ class NmpcController(LeafSystem):
             "solver_statistics", self._stats_index
         )
         self.DeclarePeriodicUnrestrictedUpdateEvent(config.dt, 0.0, self._update)
+        self._timing = TimingRecord()
 
     @property
     def config(self) -> NmpcConfig:
@@ -209,6 +244,11 @@ class NmpcController(LeafSystem):
     def model(self) -> ArmModel:
         """The prediction model."""
         return self._model
+
+    @property
+    def timing_record(self) -> TimingRecord:
+        """The wall-clock times of the updates (not in the Context; see TimingRecord)."""
+        return self._timing
 
     def get_input_port_estimated_state(self):
         return self._estimated_state
@@ -303,7 +343,6 @@ class NmpcController(LeafSystem):
             new_memory = _Memory(plan=memory.plan, age=memory.age + 1, last_solution=solution)
         torque = np.clip(np.nan_to_num(np.asarray(torque, dtype=float), nan=0.0), -limit, limit)
 
-        stats[STAT_INDEX["solve_time"]] = solution.solve_time if solution is not None else 0.0
         stats[STAT_INDEX["iterations"]] = solution.iterations if solution is not None else 0
         stats[STAT_INDEX["status"]] = status_code(status)
         stats[STAT_INDEX["cost"]] = solution.cost if success else math.nan
@@ -329,5 +368,6 @@ class NmpcController(LeafSystem):
         stats[STAT_INDEX["backend_fallbacks"]] += float(solution is not None and solution.fallback)
         state.get_mutable_discrete_state(self._torque_index).SetFromVector(torque)
         state.get_mutable_abstract_state(self._memory_index).set_value(new_memory)
-        stats[STAT_INDEX["step_time"]] = time.perf_counter() - start
         state.get_mutable_discrete_state(self._stats_index).SetFromVector(stats)
+        solve_time = solution.solve_time if solution is not None else 0.0
+        self._timing.append(context.get_time(), solve_time, time.perf_counter() - start)
