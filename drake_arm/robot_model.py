@@ -70,10 +70,33 @@ class Payload:
         object.__setattr__(self, "position", position)
 
 
-def _package_map_setup(parser: Parser) -> None:
+def _package_name(package_xml: Path) -> str | None:
+    import xml.etree.ElementTree as ElementTree
+
+    try:
+        name = ElementTree.parse(package_xml).getroot().findtext("name")
+    except (OSError, ElementTree.ParseError):
+        return None
+    return name.strip() if name else None
+
+
+def _package_map_setup(parser: Parser, model_path: Path | None) -> None:
+    """Packages for ``package://`` URIs (meshes, included files): drake_arm's own, every
+    ``package.xml`` in the model file's folder and the folders above it (where a ROS
+    package keeps it: ``my_arm/package.xml`` with ``my_arm/urdf/my_arm.urdf``), and
+    ROS_PACKAGE_PATH."""
     from drake_arm.resources import AddDrakeArmPackage
 
-    AddDrakeArmPackage(parser.package_map())
+    package_map = parser.package_map()
+    AddDrakeArmPackage(package_map)
+    if model_path is not None:
+        for folder in Path(model_path).resolve().parents:
+            package_xml = folder / "package.xml"
+            if package_xml.is_file():
+                name = _package_name(package_xml)
+                if name and not package_map.Contains(name):
+                    package_map.AddPackageXml(str(package_xml))
+    package_map.PopulateFromRosPackagePath()
 
 
 class RobotModel:
@@ -126,7 +149,7 @@ class RobotModel:
     def _parse_into(self, plant: MultibodyPlant, model_name: str | None = None):
         """Parse the file into ``plant`` (not finalized) with payloads; the model instance."""
         parser = Parser(plant, model_name) if model_name else Parser(plant)
-        _package_map_setup(parser)
+        _package_map_setup(parser, self._path)
         try:
             if self._text is None:
                 instances = parser.AddModels(str(self._path))

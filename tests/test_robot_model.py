@@ -203,3 +203,44 @@ def test_pendulum_hangs_down_at_zero():
     model = pendulum.arm_model()
     assert abs(model.gravity_torque([0.0])[0]) < 1e-12
     assert model.gravity_torque([0.3])[0] > 0  # holding it displaced takes a positive torque
+
+
+def _ros_package(root, name="my_arm"):
+    """A ROS-style package: root/my_arm/{package.xml, urdf/arm.urdf, meshes/link.obj}, the
+    paper's arm with one link drawn by a package:// mesh."""
+    package = root / name
+    (package / "urdf").mkdir(parents=True)
+    (package / "meshes").mkdir()
+    (package / "package.xml").write_text(
+        f'<?xml version="1.0"?><package format="2"><name>{name}</name><version>0.0.1'
+        "</version><description>t</description><maintainer email='a@b.c'>a</maintainer>"
+        "<license>BSD</license></package>"
+    )
+    (package / "meshes" / "link.obj").write_text(
+        "v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nv 0 0 0.1\nf 1 2 3\nf 1 2 4\nf 1 3 4\nf 2 3 4\n"
+    )
+    cylinder = '<geometry><cylinder length="1.0" radius="0.03"/></geometry>'
+    text = (MODELS_DIR / "two_link_arm.urdf").read_text()
+    assert cylinder in text
+    mesh = f'<geometry><mesh filename="package://{name}/meshes/link.obj"/></geometry>'
+    (package / "urdf" / "arm.urdf").write_text(text.replace(cylinder, mesh, 1))
+    return package / "urdf" / "arm.urdf"
+
+
+def test_package_meshes_resolve_from_the_models_own_ros_package(tmp_path):
+    """A URDF inside a ROS package (package.xml above it) finds its package:// meshes once a
+    SceneGraph is attached, with no package map given by the user."""
+    path = _ros_package(tmp_path)
+    robot = RobotModel(path)
+    builder = DiagramBuilder()
+    plant, scene_graph, _ = robot.AddToBuilder(builder)
+    inspector = scene_graph.model_inspector()
+    reference = LoadRobotModel(PAPER_ARM_URL)
+    reference_builder = DiagramBuilder()
+    _, reference_graph, _ = reference.AddToBuilder(reference_builder)
+    # The same geometries as the paper's arm (one cylinder became the mesh).
+    assert inspector.num_geometries() == reference_graph.model_inspector().num_geometries()
+    # Without the package.xml the URI cannot resolve: a clear error naming it.
+    (path.parents[1] / "package.xml").unlink()
+    with pytest.raises(ModelError, match="package://my_arm/meshes/link.obj|my_arm"):
+        RobotModel(path).AddToBuilder(DiagramBuilder())
