@@ -60,7 +60,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pydrake.systems.analysis import (  # noqa: E402
     ApplySimulatorConfig,
     Simulator,
-    SimulatorConfig,
 )
 from pydrake.systems.framework import DiagramBuilder  # noqa: E402
 from pydrake.systems.primitives import LogVectorOutput  # noqa: E402
@@ -158,16 +157,7 @@ def closed_loop(arm: Arm, name: str, backend, build_time: float, duration: float
     state_log = LogVectorOutput(plant.get_state_output_port(instance), builder, config.dt)
     diagram = builder.Build()
     simulator = Simulator(diagram)
-    spec = scenario.simulator
-    ApplySimulatorConfig(
-        SimulatorConfig(
-            integration_scheme=spec.integration_scheme,
-            max_step_size=spec.max_step_size,
-            accuracy=spec.accuracy,
-            use_error_control=True,
-        ),
-        simulator,
-    )
+    ApplySimulatorConfig(scenario.simulator.to_config(), simulator)
     context = simulator.get_mutable_context()
     plant.SetPositionsAndVelocities(
         plant.GetMyMutableContextFromRoot(context), np.asarray(scenario.x0, dtype=float)

@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from pydrake.systems.analysis import ApplySimulatorConfig, Simulator, SimulatorConfig
+from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import LogVectorOutput
 
@@ -98,15 +98,7 @@ def simulate(scenario: Scenario, jit: str) -> RunResult:
     loggers = [LogVectorOutput(port, builder, config.dt) for port in ports]
     diagram = builder.Build()
     simulator = Simulator(diagram)
-    spec = scenario.simulator
-    ApplySimulatorConfig(
-        SimulatorConfig(
-            integration_scheme=spec.integration_scheme,
-            max_step_size=spec.max_step_size,
-            accuracy=spec.accuracy,
-        ),
-        simulator,
-    )
+    ApplySimulatorConfig(scenario.simulator.to_config(), simulator)
     context = simulator.get_mutable_context()
     plant.SetPositionsAndVelocities(plant.GetMyMutableContextFromRoot(context), scenario.x0)
     start = time.perf_counter()

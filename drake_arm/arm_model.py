@@ -56,6 +56,24 @@ def _per_joint(owner: str, name: str, value, n: int, *, allow_inf: bool, positiv
     return tuple(float(e) for e in entries)
 
 
+def checked_limits(owner: str, n: int, names: tuple[str, str, str, str], values) -> tuple:
+    """(lower, upper, velocity, effort), each a tuple of n floats, checked: position bounds
+    may be ±inf and lower < upper; velocity and effort finite and > 0. ``names`` are the
+    four fields' names in ``owner`` for the messages."""
+    rules = ((True, False), (True, False), (False, True), (False, True))  # (inf ok, > 0)
+    lower, upper, velocity, effort = (
+        _per_joint(owner, name, value, n, allow_inf=allow_inf, positive=positive)
+        for name, value, (allow_inf, positive) in zip(names, values, rules, strict=True)
+    )
+    for i, (low, high) in enumerate(zip(lower, upper, strict=True)):
+        if not low < high:
+            raise ValueError(
+                f"{owner}.{names[1]} = {upper!r} is not allowed: entry {i} ({high!r}) must be "
+                f"> {names[0]}[{i}] = {low!r}"
+            )
+    return lower, upper, velocity, effort
+
+
 @dataclasses.dataclass(frozen=True)
 class JointLimits:
     """Per-joint bounds: position [lower, upper] (rad or m), |v| (rad/s or m/s), |τ| (N·m or N).
@@ -70,25 +88,15 @@ class JointLimits:
     effort: tuple[float, ...]
 
     def __post_init__(self):
-        n = len(np.atleast_1d(self.effort))
-        for name, allow_inf, positive in (
-            ("position_lower", True, False),
-            ("position_upper", True, False),
-            ("velocity", False, True),
-            ("effort", False, True),
-        ):
-            value = _per_joint(
-                "JointLimits", name, getattr(self, name), n, allow_inf=allow_inf, positive=positive
-            )
+        names = ("position_lower", "position_upper", "velocity", "effort")
+        values = checked_limits(
+            "JointLimits",
+            len(np.atleast_1d(self.effort)),
+            names,
+            [getattr(self, name) for name in names],
+        )
+        for name, value in zip(names, values, strict=True):
             object.__setattr__(self, name, value)
-        for i, (lower, upper) in enumerate(
-            zip(self.position_lower, self.position_upper, strict=True)
-        ):
-            if not lower < upper:
-                raise ValueError(
-                    f"JointLimits.position_upper = {self.position_upper!r} is not allowed: entry "
-                    f"{i} ({upper!r}) must be > position_lower[{i}] = {lower!r}"
-                )
 
     @property
     def num_joints(self) -> int:

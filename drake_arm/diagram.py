@@ -29,7 +29,6 @@ from pydrake.multibody.plant import MultibodyPlant
 from pydrake.systems.analysis import (
     ApplySimulatorConfig,
     Simulator,
-    SimulatorConfig,
     SimulatorStatus,
 )
 from pydrake.systems.framework import (
@@ -526,16 +525,7 @@ def SimulateClosedLoop(
     diagram = builder.Build()
     diagram.set_name(f"closed_loop_{scenario.name}")
     simulator = Simulator(diagram)
-    spec = scenario.simulator
-    ApplySimulatorConfig(
-        SimulatorConfig(
-            integration_scheme=spec.integration_scheme,
-            max_step_size=spec.max_step_size,
-            accuracy=spec.accuracy,
-            use_error_control=True,
-        ),
-        simulator,
-    )
+    ApplySimulatorConfig(scenario.simulator.to_config(), simulator)
     context = simulator.get_mutable_context()
     closed_loop.SetInitialState(context, scenario.x0)
     outcome: dict = {"reason": None, "left_bounds": None, "left_bounds_time": None}

@@ -468,6 +468,18 @@ class SimulatorSpec:
         _check_finite("SimulatorSpec", "max_step_size", self.max_step_size, minimum=0, strict=True)
         _check_finite("SimulatorSpec", "accuracy", self.accuracy, minimum=0, strict=True)
 
+    def to_config(self):
+        """Drake's ``SimulatorConfig`` of this spec (error-controlled), for
+        ``ApplySimulatorConfig``."""
+        from pydrake.systems.analysis import SimulatorConfig
+
+        return SimulatorConfig(
+            integration_scheme=self.integration_scheme,
+            max_step_size=self.max_step_size,
+            accuracy=self.accuracy,
+            use_error_control=True,
+        )
+
 
 @dataclasses.dataclass
 class TorquePulseSpec:

@@ -30,7 +30,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from drake_arm.arm_model import ArmModel, EquationsArmModel, _per_joint
+from drake_arm.arm_model import ArmModel, EquationsArmModel, _per_joint, checked_limits
 from drake_arm.params import check_positive_finite
 from drake_arm.references import preview_width
 
@@ -164,24 +164,10 @@ class NmpcConfig:
         object.__setattr__(self, "Q", _diagonal("Q", self.Q, 2 * n, strictly_positive=False))
         _check_choice("terminal_cost", self.terminal_cost, TERMINAL_COSTS)
         _check_choice("torque_reference", self.torque_reference, TORQUE_REFERENCES)
-        for name, allow_inf, positive in (
-            ("position_lower", True, False),
-            ("position_upper", True, False),
-            ("velocity_limit", False, True),
-            ("torque_limit", False, True),
-        ):
-            value = _per_joint(
-                "NmpcConfig", name, getattr(self, name), n, allow_inf=allow_inf, positive=positive
-            )
+        names = ("position_lower", "position_upper", "velocity_limit", "torque_limit")
+        values = checked_limits("NmpcConfig", n, names, [getattr(self, name) for name in names])
+        for name, value in zip(names, values, strict=True):
             object.__setattr__(self, name, value)
-        for i, (lower, upper) in enumerate(
-            zip(self.position_lower, self.position_upper, strict=True)
-        ):
-            if not lower < upper:
-                raise ValueError(
-                    f"NmpcConfig.position_upper = {self.position_upper!r} is not allowed: entry "
-                    f"{i} ({upper!r}) must be > position_lower[{i}] = {lower!r}"
-                )
         if self.terminal_pose is not None:
             pose = _per_joint(
                 "NmpcConfig",
