@@ -2,7 +2,9 @@
 
 The program is built once per backend, with the same transcription as
 :mod:`drake_arm.controllers.casadi_backend` (direct multiple shooting,
-decision variables X (N + 1) × 2n and U N × n):
+decision variables X (N + 1) × 2n and U N × n; the terminal weight and the
+defects' CasADi Function come from the shared
+:class:`~drake_arm.controllers.transcription.Transcription`):
 
 - cost (eq. (18)): one ``QuadraticCost`` per node, (x_k − x_ref,k)ᵀ Q
   (x_k − x_ref,k) for k < N, with Q_N at k = N, and (u_k − u_ref,k)ᵀ R
@@ -17,8 +19,9 @@ decision variables X (N + 1) × 2n and U N × n):
   the arm model's ``rk4_step``, in one of three forms (``gradients``):
 
   ``"casadi"`` (default): one Python constraint on all of X and U. Value and
-  exact Jacobian come from a CasADi ``Function`` of the N defects (the SX
-  graph of the shared dynamics, with common subexpressions), evaluated on
+  exact Jacobian come from a CasADi ``Function`` of the N defects
+  (``Transcription.defect_function()``: the NLP's own SX graph of the shared
+  dynamics, with common subexpressions), evaluated on
   floats through a ``FunctionBuffer``; the AutoDiffXd answer is
   ``InitializeAutoDiff(g, J @ ExtractGradient(w))``. One Python call per
   solver evaluation, about 80 µs of the about 200 µs an evaluation costs.
@@ -100,14 +103,8 @@ from pydrake.solvers import (
 )
 
 from drake_arm.arm_model import ArmModel
-from drake_arm.controllers.ocp import (
-    NmpcConfig,
-    OcpBackend,
-    OcpProblem,
-    OcpSolution,
-    prediction_defect,
-    terminal_weight,
-)
+from drake_arm.controllers.ocp import NmpcConfig, OcpBackend, OcpProblem, OcpSolution
+from drake_arm.controllers.transcription import Transcription, transcription_for
 
 SOLVERS = ("snopt", "ipopt")
 GRADIENTS = ("casadi", "autodiff", "symbolic")
@@ -172,6 +169,9 @@ class DrakeBackend(OcpBackend):
     or ``"symbolic"`` (RK4 slopes as decision variables, symbolic constraints);
     ``"autodiff"`` and ``"symbolic"`` need a model whose dynamics run on Drake's
     scalars (``model.supports_drake_scalars``: the paper's equations).
+    ``transcription``: a shared
+    :class:`~drake_arm.controllers.transcription.Transcription` of (config,
+    model) without ``linearize_about`` (default: a new one).
     """
 
     def __init__(
@@ -181,7 +181,10 @@ class DrakeBackend(OcpBackend):
         *,
         solver: str = "snopt",
         gradients: str = "casadi",
+        transcription: Transcription | None = None,
     ):
+        if transcription is not None and model is None:
+            model = transcription.model
         super().__init__(config, model)
         if solver not in SOLVERS:
             raise ValueError(f"DrakeBackend solver = {solver!r}: choose one of {SOLVERS}")
@@ -202,9 +205,13 @@ class DrakeBackend(OcpBackend):
                 f"prediction_substeps = {config.prediction_substeps}: use gradients = 'casadi'"
             )
         self._solver_name, self._gradients = solver, gradients
+        if transcription is not None and transcription.linearize_about is not None:
+            raise ValueError("DrakeBackend takes a transcription without linearize_about")
+        # The shared NLP: its terminal weight and, for "casadi", its defects' Function.
+        self._transcription = transcription_for(config, self._model, transcription=transcription)
         N = config.horizon
         NX, NU = config.nx, config.nu
-        self._Q_N = terminal_weight(config, self._model)
+        self._Q_N = self._transcription.terminal_weight
 
         prog = MathematicalProgram()
         self._X = prog.NewContinuousVariables(N + 1, NX, "x")
@@ -233,7 +240,7 @@ class DrakeBackend(OcpBackend):
         if gradients == "casadi":
             # One constraint for all N defects: one Python call per solver evaluation
             # (N calls of a per-interval constraint measured slower, see docstring).
-            function, sparsity = self._defect_function()
+            function, sparsity = self._transcription.defect_function()
             self._callback = _DefectCallback(function)
             binding = prog.AddConstraint(
                 self._callback,
@@ -282,31 +289,18 @@ class DrakeBackend(OcpBackend):
         self._options = options
 
     @property
+    def transcription(self) -> Transcription:
+        """The shared NLP transcription (terminal weight, defects' Function)."""
+        return self._transcription
+
+    def model_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The prediction model x_{k+1} = F(x_k, u_k) in floats (the transcription's)."""
+        return self._transcription.model_step(x, u)
+
+    @property
     def program(self) -> MathematicalProgram:
         """The MathematicalProgram (built once; solve() only updates its data)."""
         return self._prog
-
-    def _defect_function(self) -> tuple[ca.Function, list[tuple[int, int]]]:
-        """CasADi w ↦ (g, ∂g/∂w) for the defects g_k = x_{k+1} − RK4(x_k, u_k, h).
-
-        w = [vec(X); vec(U)] node by node (Drake's row-major X (N + 1, 4) and
-        CasADi's column-major 4 × (N + 1) give the same order). Also returns
-        the Jacobian's structural non-zeros (row, column) for SNOPT.
-        """
-        N = self._config.horizon
-        X = ca.SX.sym("X", self._config.nx, N + 1)
-        U = ca.SX.sym("U", self._config.nu, N)
-        g = ca.vertcat(
-            *[
-                prediction_defect(self._config, self._model, X[:, k], U[:, k], X[:, k + 1])
-                for k in range(N)
-            ]
-        )
-        w = ca.vertcat(ca.vec(X), ca.vec(U))
-        jacobian = ca.jacobian(g, w)
-        rows, columns = jacobian.sparsity().get_triplet()
-        function = ca.Function("rk4_defects", [w], [g, ca.densify(jacobian)])
-        return function, list(zip(rows, columns, strict=True))
 
     def _add_symbolic_defects(self, prog: MathematicalProgram) -> np.ndarray:
         """RK4 with the slopes k1..k4 of every interval as variables K (N, 4, 4)."""

@@ -1,0 +1,309 @@
+"""The NMPC's OCP transcribed once by direct multiple shooting, shared by the backends.
+
+A :class:`Transcription` is built once per (config, model, ``linearize_about``)
+and holds the parametric NLP in CasADi SX, with everything a solver backend
+needs around it:
+
+- decision variables w = [vec(X); vec(U)] (X is 2n × (N + 1), U is n × N,
+  stored node by node: w = [x_0; ...; x_N; u_0; ...; u_{N-1}]);
+- parameters p = [x̂; vec(X_ref); vec(U_ref)];
+- cost Σ_{k<N} |x_k − x_ref,k|²_Q + |u_k − u_ref,k|²_R + |x_N − x_ref,N|²_{Q_N} (eq. (18));
+- constraints g = [x_0 − x̂; d_0; ...; d_{N-1}] = 0 with the defects
+  d_k = x_{k+1} − F(x_k, u_k) (eq. (20), :func:`~drake_arm.controllers.ocp.prediction_defect`,
+  or the linearised model's);
+- bounds on w: x_0 free (pinned by x_0 = x̂, so a measurement outside the
+  state bounds stays feasible), x_1..x_N and U bounded.
+
+The backends use it through its public attributes only:
+:class:`~drake_arm.controllers.casadi_backend.CasadiBackend` (IPOPT on
+``nlp``), :class:`~drake_arm.controllers.fast_backend.SqpBackend` and
+``FatropBackend`` (``oracle``, the bounds, ``step_function``; their IPOPT
+fallback is a CasadiBackend on the same Transcription) and
+:class:`~drake_arm.controllers.drake_backend.DrakeBackend` (``defect_function``,
+``terminal_weight``). The model's graph is built once here; every Function
+below is taken from the same SX expressions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import casadi as ca
+import numpy as np
+
+from drake_arm.arm_model import ArmModel, EquationsArmModel
+from drake_arm.controllers.ocp import (
+    NmpcConfig,
+    OcpProblem,
+    OcpSolution,
+    check_model,
+    linearize_rk4,
+    prediction_defect,
+    prediction_function,
+    rest_point,
+    shift_solution,
+    terminal_weight,
+)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Multipliers:
+    """An NLP solver's multipliers in CasADi's layout: ``lam_x`` (like w) and ``lam_g`` (like g).
+
+    The warm-start payload of the CasADi backends (``OcpSolution.warm_start_data``);
+    read-only arrays, shared by value.
+    """
+
+    lam_x: np.ndarray
+    lam_g: np.ndarray
+
+    def __post_init__(self):
+        for array in (self.lam_x, self.lam_g):
+            array.setflags(write=False)  # shared by value, never modified
+
+
+class Transcription:
+    """The multiple-shooting NLP of one (config, model, linearize_about); see the module docstring.
+
+    ``linearize_about`` (a rest configuration q*, rad) is for analysis and
+    tests: it replaces the prediction model by its linearisation about the
+    rest state [q*, 0] with holding torque G(q*), and takes the LQR terminal
+    weight there, so that the unconstrained OCP is exactly a finite-horizon
+    LQR problem.
+
+    Attributes (all read-only by convention):
+
+    ``config``, ``model``
+        The :class:`NmpcConfig` and the prediction model (default: the paper's equations).
+    ``linearize_about``
+        q* as a tuple (``tuple(np.ravel(q).tolist())``), or None.
+    ``linearization``
+        (A, B, x*, u*) of the linear model, or None.
+    ``terminal_weight``
+        Q_N (2n × 2n) of the cost.
+    ``nlp``
+        The NLP for ``ca.nlpsol``: {"x": w, "p": p, "f": cost, "g": g} (SX).
+    ``oracle``
+        The same NLP as a Function "nlp" (x, p) -> (f, g), exactly the oracle
+        ``nlpsol`` builds from ``nlp`` (for solvers built from a Function).
+    ``num_x``, ``num_u``, ``num_w``, ``num_p``, ``num_g``
+        Sizes: the state block of w (2n(N + 1)), the input block (nN), w, p
+        and g (2n(N + 1): x_0 = x̂, then one block per defect).
+    ``lower``, ``upper``
+        Bounds on w as read-only numpy vectors (±inf on x_0), and as DM in
+        ``lower_dm``, ``upper_dm`` (converting a numpy array per call costs
+        ~16 µs).
+    ``g_zero``
+        The DM zero vector of g's size: lbg = ubg (every constraint is an equality).
+    ``step_function``
+        x⁺ = F(x, u) of the NLP's model as a CasADi Function "model_step"
+        (RK4, the implicit midpoint rule, or the linearisation).
+    """
+
+    def __init__(
+        self,
+        config: NmpcConfig,
+        model: ArmModel | None = None,
+        *,
+        linearize_about=None,
+    ):
+        if not isinstance(config, NmpcConfig):
+            raise TypeError(f"config must be an NmpcConfig, got {type(config).__name__}")
+        model = EquationsArmModel() if model is None else model
+        check_model(config, model)
+        self.config = config
+        self.model = model
+        N = config.horizon
+        NX, NU = config.nx, config.nu
+        if linearize_about is None:
+            self.linearize_about = None
+            self.linearization = None
+            self.terminal_weight = terminal_weight(config, model)
+        else:
+            self.linearize_about = tuple(np.ravel(linearize_about).tolist())
+            x_rest, u_rest = rest_point(linearize_about, model)
+            A, B = linearize_rk4(config, model, x_rest, u_rest)
+            self.linearization = (A, B, x_rest, u_rest)
+            self.terminal_weight = terminal_weight(config, model, q_rest=linearize_about)
+
+        X = ca.SX.sym("X", NX, N + 1)
+        U = ca.SX.sym("U", NU, N)
+        x_hat = ca.SX.sym("x_hat", NX)
+        X_ref = ca.SX.sym("X_ref", NX, N + 1)
+        U_ref = ca.SX.sym("U_ref", NU, N)
+        Q, R, Q_N = (ca.DM(W) for W in (np.diag(config.Q), np.diag(config.R), self.terminal_weight))
+
+        cost = 0
+        constraints = [X[:, 0] - x_hat]
+        for k in range(N):
+            dx, du = X[:, k] - X_ref[:, k], U[:, k] - U_ref[:, k]
+            cost += ca.dot(dx, Q @ dx) + ca.dot(du, R @ du)  # eq. (18)
+            constraints.append(self._defect(X[:, k], U[:, k], X[:, k + 1]))  # eq. (20)
+        dx_N = X[:, N] - X_ref[:, N]
+        cost += ca.dot(dx_N, Q_N @ dx_N)
+
+        # The model as a CasADi Function (fast from Python), for the warm start's last node.
+        self.step_function = self._transition_function()
+
+        w = ca.vertcat(ca.vec(X), ca.vec(U))
+        p = ca.vertcat(x_hat, ca.vec(X_ref), ca.vec(U_ref))
+        g = ca.vertcat(*constraints)
+        self.nlp = {"x": w, "p": p, "f": cost, "g": g}
+        self.oracle = ca.Function("nlp", [w, p], [cost, g], ["x", "p"], ["f", "g"])
+        self._defects = ca.vertcat(*constraints[1:])
+        self._defect_function = None
+
+        self.num_x = NX * (N + 1)
+        self.num_u = NU * N
+        self.num_w = self.num_x + self.num_u
+        self.num_p = p.size1()
+        self.num_g = g.size1()
+
+        # Bounds: x_0 is free (pinned by the constraint x_0 = x̂), x_1..x_N and U bounded.
+        x_min, x_max = config.state_bounds()
+        u_min, u_max = config.torque_bounds()
+        self.lower_dm = ca.DM(
+            np.concatenate([np.full(NX, -np.inf), np.tile(x_min, N), np.tile(u_min, N)])
+        )
+        self.upper_dm = ca.DM(
+            np.concatenate([np.full(NX, np.inf), np.tile(x_max, N), np.tile(u_max, N)])
+        )
+        self.lower = np.asarray(self.lower_dm, dtype=float).ravel()
+        self.upper = np.asarray(self.upper_dm, dtype=float).ravel()
+        for array in (self.lower, self.upper):
+            array.setflags(write=False)
+        self.g_zero = ca.DM.zeros(self.num_g)
+
+    # --- The model ------------------------------------------------------------------------
+
+    def _defect(self, x, u, x_next):
+        """The interval's dynamics constraint (ocp.prediction_defect, or the linear model's)."""
+        if self.linearization is None:
+            return prediction_defect(self.config, self.model, x, u, x_next)
+        return x_next - self._linear_step(x, u)
+
+    def _linear_step(self, x, u):
+        A, B, x_rest, u_rest = self.linearization
+        return x_rest + ca.DM(A) @ (x - x_rest) + ca.DM(B) @ (u - u_rest)
+
+    def _transition_function(self) -> ca.Function:
+        """x⁺ = F(x, u) of the NLP's model as a CasADi Function (x, u) -> x⁺."""
+        if self.linearization is None:
+            return prediction_function(self.config, self.model)
+        x, u = ca.SX.sym("x", self.config.nx), ca.SX.sym("u", self.config.nu)
+        return ca.Function("model_step", [x, u], [self._linear_step(x, u)])
+
+    def defect_function(self) -> tuple[ca.Function, list[tuple[int, int]]]:
+        """CasADi w ↦ (d, ∂d/∂w) for the N defects d = g[2n:], and ∂d/∂w's non-zeros.
+
+        The Function "rk4_defects" has one input, w = [vec(X); vec(U)] node by
+        node (a row-major numpy X (N + 1, 2n) ravels to the same order), and
+        two outputs: the defects (2nN) and their Jacobian as a dense
+        2nN × num_w matrix (CasADi writes it column-major). The list holds the
+        Jacobian's structural non-zeros (row, column), e.g. for SNOPT. Built
+        on first call from the NLP's own defect expressions, then cached.
+        """
+        if self._defect_function is None:
+            w, g = self.nlp["x"], self._defects
+            jacobian = ca.jacobian(g, w)
+            rows, columns = jacobian.sparsity().get_triplet()
+            function = ca.Function("rk4_defects", [w], [g, ca.densify(jacobian)])
+            self._defect_function = (function, list(zip(rows, columns, strict=True)))
+        return self._defect_function
+
+    # --- Packing --------------------------------------------------------------------------
+
+    def parameters(self, problem: OcpProblem, out: np.ndarray | None = None) -> np.ndarray:
+        """p = [x̂; vec(X_ref); vec(U_ref)] of ``problem`` (written into ``out`` if given)."""
+        if out is None:
+            return np.concatenate([problem.x0, problem.x_ref.ravel(), problem.u_ref.ravel()])
+        NX, size = self.config.nx, problem.x_ref.size
+        out[:NX] = problem.x0
+        out[NX : NX + size] = problem.x_ref.ravel()
+        out[NX + size :] = problem.u_ref.ravel()
+        return out
+
+    def pack(self, X, U) -> np.ndarray:
+        """w = [vec(X); vec(U)] from X (N + 1, 2n) and U (N, n)."""
+        return np.concatenate([np.asarray(X).ravel(), np.asarray(U).ravel()])
+
+    def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(X (N + 1, 2n), U (N, n)) from w (views into w)."""
+        N = self.config.horizon
+        return (
+            w[: self.num_x].reshape(N + 1, self.config.nx),
+            w[self.num_x :].reshape(N, self.config.nu),
+        )
+
+    # --- Multipliers ----------------------------------------------------------------------
+
+    def shift_multipliers(self, multipliers: Multipliers) -> Multipliers:
+        """The multipliers advanced by one node, as the next sample's warm start.
+
+        lam_x: node-wise like w (x_0's entries 0: it has no bounds); lam_g:
+        block j is the costate of node j (x_0 = x̂ for j = 0, else defect
+        j − 1). Each block moves one node forward, the last one repeated.
+        """
+        N, NX, NU = self.config.horizon, self.config.nx, self.config.nu
+        lam_X = _shift_rows(multipliers.lam_x[: self.num_x].reshape(N + 1, NX))
+        lam_X[0] = 0.0  # x_0 has no bounds
+        lam_U = _shift_rows(multipliers.lam_x[self.num_x :].reshape(N, NU))
+        lam_g = _shift_rows(multipliers.lam_g.reshape(N + 1, NX))
+        lam_x = np.concatenate([lam_X.ravel(), lam_U.ravel()])
+        return Multipliers(lam_x, lam_g.ravel())
+
+    def shift_warm_start(
+        self, solution: OcpSolution, x0: np.ndarray | None = None, *, step=None
+    ) -> OcpSolution:
+        """``solution`` shifted by one node: the primal plan (its last node by ``step``,
+        default ``step_function``; see :func:`~drake_arm.controllers.ocp.shift_solution`)
+        and, if ``warm_start_data`` holds :class:`Multipliers`, those too."""
+        if step is None:
+            step = self.model_step
+        shifted = shift_solution(solution, x0=x0, step=step)
+        data = solution.warm_start_data
+        if not isinstance(data, Multipliers):
+            return shifted
+        return dataclasses.replace(shifted, warm_start_data=self.shift_multipliers(data))
+
+    def model_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """x_{k+1} = F(x_k, u_k) of the NLP's model, in floats (a plain Function call)."""
+        return np.asarray(self.step_function(x, u)).ravel()
+
+    def matches(self, config: NmpcConfig, model: ArmModel | None, linearize_about) -> bool:
+        """True if this transcription is the one of (config, model, linearize_about);
+        None for ``model`` or ``linearize_about`` means "this transcription's"."""
+        if config != self.config:
+            return False
+        if model is not None and model is not self.model and model.key != self.model.key:
+            return False
+        if linearize_about is None:
+            return True
+        return self.linearize_about == tuple(np.ravel(linearize_about).tolist())
+
+
+def transcription_for(
+    config: NmpcConfig,
+    model: ArmModel | None = None,
+    *,
+    linearize_about=None,
+    transcription: Transcription | None = None,
+) -> Transcription:
+    """``transcription`` if given (checked against the other arguments), else a new one."""
+    if transcription is None:
+        return Transcription(config, model, linearize_about=linearize_about)
+    if not isinstance(transcription, Transcription):
+        raise TypeError(
+            f"transcription must be a Transcription, got {type(transcription).__name__}"
+        )
+    if not transcription.matches(config, model, linearize_about):
+        raise ValueError(
+            "the transcription was built for another config, model or linearize_about "
+            f"(linearize_about = {transcription.linearize_about})"
+        )
+    return transcription
+
+
+def _shift_rows(rows: np.ndarray) -> np.ndarray:
+    """[r_1, ..., r_last, r_last]: node-wise values advanced by one node."""
+    return np.vstack([rows[1:], rows[-1:]])
