@@ -1,10 +1,12 @@
 """A fast NMPC backend: CasADi's SQP method on the same NLP as the IPOPT backend.
 
-The NLP is the multiple-shooting transcription of
-:mod:`drake_arm.controllers.casadi_backend` (same variables w = [vec(X); vec(U)],
-parameters, constraints and bounds): :class:`SqpBackend` is a
-:class:`~drake_arm.controllers.casadi_backend.CasadiBackend` that takes that
-NLP (``nlpsol.oracle()``) and solves it with ``nlpsol("sqpmethod")`` first.
+The NLP is the shared multiple-shooting
+:class:`~drake_arm.controllers.transcription.Transcription` (same variables
+w = [vec(X); vec(U)], parameters, constraints and bounds as
+:mod:`drake_arm.controllers.casadi_backend`): :class:`SqpBackend` solves its
+``oracle`` with ``nlpsol("sqpmethod")`` first, and holds a
+:class:`~drake_arm.controllers.casadi_backend.CasadiBackend` on the same
+Transcription as its IPOPT fallback.
 
 What makes it fast, each measured on the default OCP (N = 5, dt = h = 0.1 s,
 2-core machine; ``benchmarks/fast_nmpc.py`` prints the numbers):
@@ -72,8 +74,15 @@ import casadi as ca
 import numpy as np
 
 from drake_arm.arm_model import ArmModel
-from drake_arm.controllers.casadi_backend import CasadiBackend, _Multipliers
-from drake_arm.controllers.ocp import NmpcConfig, OcpProblem, OcpSolution, shift_solution
+from drake_arm.controllers.casadi_backend import CasadiBackend
+from drake_arm.controllers.ocp import (
+    NmpcConfig,
+    OcpBackend,
+    OcpProblem,
+    OcpSolution,
+    shift_solution,
+)
+from drake_arm.controllers.transcription import Multipliers, Transcription, transcription_for
 
 MODES = ("converged", "rti")
 HESSIANS = ("gauss-newton", "exact")
@@ -159,7 +168,7 @@ class SqpSolution(OcpSolution):
         # NmpcController keeps solutions in an abstract state, which Drake copies
         # (deepcopy) twice per update; sharing saves ~0.1 ms per control step.
         arrays = [self.u0, self.U, self.X]
-        if isinstance(self.warm_start_data, _Multipliers):
+        if isinstance(self.warm_start_data, Multipliers):
             arrays += [self.warm_start_data.lam_x, self.warm_start_data.lam_g]
         for array in arrays:
             if isinstance(array, np.ndarray):
@@ -202,13 +211,17 @@ def _c_compiler() -> str | None:
     return None
 
 
-class SqpBackend(CasadiBackend):
+class SqpBackend(OcpBackend):
     """The OCP solved by CasADi's ``sqpmethod`` with IPOPT as the safety net.
 
-    Same NLP, bounds, warm start (primal plan and multipliers, shifted) and
+    Same NLP (a :class:`~drake_arm.controllers.transcription.Transcription`,
+    built here or given as ``transcription``, see :class:`CasadiBackend`),
+    bounds, warm start (primal plan and multipliers, shifted) and
     ``linearize_about`` as :class:`CasadiBackend`; see the module docstring
     for the method, the checks and the fallback. ``jit_enabled`` tells
-    whether the solver runs compiled code.
+    whether the solver runs compiled code; ``ipopt`` is the
+    :class:`CasadiBackend` on the same Transcription that solves the
+    rejected samples (and RTI's first one).
     """
 
     def __init__(
@@ -218,9 +231,14 @@ class SqpBackend(CasadiBackend):
         *,
         options: SqpOptions = SqpOptions(),
         linearize_about=None,
+        transcription: Transcription | None = None,
     ):
-        super().__init__(config, model, linearize_about=linearize_about)
-        NX, NU = config.nx, config.nu
+        transcription = transcription_for(
+            config, model, linearize_about=linearize_about, transcription=transcription
+        )
+        super().__init__(config, transcription.model)
+        self._transcription = transcription
+        self._Q_N = transcription.terminal_weight
         if not isinstance(options, SqpOptions):
             raise TypeError(f"options must be an SqpOptions, got {type(options).__name__}")
         if options.mode == "rti" and not config.warm_start:
@@ -229,14 +247,19 @@ class SqpBackend(CasadiBackend):
                 "iteration refines the previous sample's plan"
             )
         self._options = options
-        # The NLP's bounds on w as numpy vectors (the parent may keep them as DM).
-        self._lower = np.asarray(ca.DM(self._lbw), dtype=float).ravel()
-        self._upper = np.asarray(ca.DM(self._ubw), dtype=float).ravel()
+        # IPOPT on the same NLP, built now when a run can need it (the fallback, and
+        # RTI's cold first sample): building it inside a control step would stall
+        # that step (about 40 ms at N = 5, 1 s at N = 100). Else built on first use.
+        self._ipopt = None
+        if options.fallback or options.mode == "rti":
+            self._ipopt = self._ipopt_backend()
+        # The NLP's bounds on w as numpy vectors.
+        self._lower, self._upper = transcription.lower, transcription.upper
         # w_min <= w <= w_max is every bound at once (x_0 free); NaN fails it too.
         self._w_min = self._lower - options.bound_tolerance
         self._w_max = self._upper + options.bound_tolerance
         self._active_tolerance = 1e-6  # how close to a bound a warm start counts as on it
-        rest = None if linearize_about is None else tuple(np.ravel(linearize_about).tolist())
+        rest = transcription.linearize_about
         # Only the options that shape the solver; fallback and the checks do not.
         jit = options.jit
         if jit == "auto" and (
@@ -272,20 +295,34 @@ class SqpBackend(CasadiBackend):
 
         # The RK4 model for shifting warm starts, as a buffered CasADi Function:
         # ~3 µs a call against ~30 µs for the numpy evaluation of dynamics.py.
-        self._rk4 = self._transition_function()
-        self._rk4_io = np.zeros(NX), np.zeros(NU), np.zeros(NX)
-        self._rk4_buffer, self._rk4_evaluate = self._rk4.buffer()
-        for i, array in enumerate(self._rk4_io[:2]):
-            self._rk4_buffer.set_arg(i, memoryview(array))
-        self._rk4_buffer.set_res(0, memoryview(self._rk4_io[2]))
+        self._step = _BufferedStep(transcription.step_function, config.nx, config.nu)
+
+    def _ipopt_backend(self) -> CasadiBackend:
+        if self._ipopt is None:
+            transcription = self._transcription
+            self._ipopt = CasadiBackend(
+                transcription.config, transcription.model, transcription=transcription
+            )
+        return self._ipopt
 
     def model_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """x_{k+1} = RK4(x_k, u_k, h) (or the linear model), from the compiled expression."""
-        x_in, u_in, x_next = self._rk4_io
-        x_in[:] = x
-        u_in[:] = u
-        self._rk4_evaluate()
-        return x_next.copy()
+        return self._step(x, u)
+
+    def shift(self, solution: OcpSolution, x0: np.ndarray | None = None) -> OcpSolution:
+        """Shift the primal plan and the multipliers (SQP's or IPOPT's) by one node."""
+        return self._transcription.shift_warm_start(solution, x0, step=self.model_step)
+
+    @property
+    def transcription(self) -> Transcription:
+        """The NLP this backend solves (shared with its IPOPT fallback)."""
+        return self._transcription
+
+    @property
+    def ipopt(self) -> CasadiBackend:
+        """The IPOPT backend on the same Transcription (the fallback; built on first use
+        when ``options`` never needs it)."""
+        return self._ipopt_backend()
 
     @property
     def options(self) -> SqpOptions:
@@ -343,7 +380,7 @@ class SqpBackend(CasadiBackend):
 
     def _gauss_newton_hessian(self) -> ca.Function:
         """hess_lag(w, p, σ, λ) = σ·∇²f, the constant Hessian of the least-squares cost."""
-        oracle = self._cold_solver.oracle()
+        oracle = self._transcription.oracle
         w = ca.SX.sym("w", oracle.size1_in(0))
         p = ca.SX.sym("p", oracle.size1_in(1))
         lam_f = ca.SX.sym("lam_f")
@@ -361,7 +398,7 @@ class SqpBackend(CasadiBackend):
         )
 
     def _build_solver(self) -> tuple[ca.Function, bool]:
-        oracle = self._cold_solver.oracle()
+        oracle = self._transcription.oracle
         solver_options = self._solver_options()
         compiler = _c_compiler()
         jit = self._jit_choice
@@ -409,21 +446,20 @@ class SqpBackend(CasadiBackend):
         if cold and options.mode == "rti":
             # No plan to refine (the first sample of a run): converge once with IPOPT.
             return _as_sqp_solution(
-                super().solve(problem, None), fallback=False, fast_status="RTI_Cold_Start"
+                self._ipopt_backend().solve(problem, None),
+                fallback=False,
+                fast_status="RTI_Cold_Start",
             )
         X_guess, U_guess = self.initial_guess(problem, warm_start)
         data = None if cold else warm_start.warm_start_data
-        multipliers = data if isinstance(data, _Multipliers) else None
+        multipliers = data if isinstance(data, Multipliers) else None
 
         inputs, outputs = self._inputs, self._outputs
-        num_x = self._num_x
+        transcription = self._transcription
+        num_x = transcription.num_x
         inputs["x0"][:num_x] = X_guess.ravel()
         inputs["x0"][num_x:] = U_guess.ravel()
-        p = inputs["p"]
-        NX = self._config.nx
-        p[:NX] = problem.x0
-        p[NX : NX + problem.x_ref.size] = problem.x_ref.ravel()
-        p[NX + problem.x_ref.size :] = problem.u_ref.ravel()
+        transcription.parameters(problem, out=inputs["p"])
         if multipliers is None:
             inputs["lam_x0"][:] = 0.0
             inputs["lam_g0"][:] = 0.0
@@ -452,8 +488,7 @@ class SqpBackend(CasadiBackend):
             iterations = int(stats["iter_count"])
 
         w = outputs["x"].copy()
-        X = w[:num_x].reshape(N + 1, self._config.nx)
-        U = w[num_x:].reshape(N, self._config.nu)
+        X, U = transcription.unpack(w)
         status = self._reject_reason(stats, w)
         accepted = status is None
         if accepted:
@@ -472,7 +507,7 @@ class SqpBackend(CasadiBackend):
                 iterations=iterations,
                 solve_time=fast_time,
                 warm_start_data=(
-                    _Multipliers(outputs["lam_x"].copy(), outputs["lam_g"].copy())
+                    Multipliers(outputs["lam_x"].copy(), outputs["lam_g"].copy())
                     if accepted
                     else None
                 ),
@@ -481,7 +516,7 @@ class SqpBackend(CasadiBackend):
                 fast_solve_time=fast_time,
             )
         # The same problem from the same warm start (the previous good plan), by IPOPT.
-        reference = super().solve(problem, warm_start)
+        reference = self._ipopt_backend().solve(problem, warm_start)
         return _as_sqp_solution(
             reference,
             fallback=True,
@@ -509,6 +544,25 @@ class SqpBackend(CasadiBackend):
         return None
 
 
+class _BufferedStep:
+    """x⁺ = F(x, u) through a ``FunctionBuffer`` bound to preallocated arrays."""
+
+    def __init__(self, function: ca.Function, nx: int, nu: int):
+        self._function = function  # keeps the Function alive for the buffer
+        self._io = np.zeros(nx), np.zeros(nu), np.zeros(nx)
+        self._buffer, self._evaluate = function.buffer()
+        for i, array in enumerate(self._io[:2]):
+            self._buffer.set_arg(i, memoryview(array))
+        self._buffer.set_res(0, memoryview(self._io[2]))
+
+    def __call__(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        x_in, u_in, x_next = self._io
+        x_in[:] = x
+        u_in[:] = u
+        self._evaluate()
+        return x_next.copy()
+
+
 def _as_sqp_solution(solution: OcpSolution, **fields) -> SqpSolution:
     """``solution`` (e.g. IPOPT's) as an :class:`SqpSolution` with ``fields`` set."""
     values = {f.name: getattr(solution, f.name) for f in dataclasses.fields(OcpSolution)}
@@ -516,18 +570,32 @@ def _as_sqp_solution(solution: OcpSolution, **fields) -> SqpSolution:
     return SqpSolution(**values)
 
 
-class FatropBackend(CasadiBackend):
+class FatropBackend(OcpBackend):
     """The same NLP solved by fatrop, CasADi's structure-exploiting interior-point solver.
 
     For measurement (``benchmarks/fast_nmpc.py``): fatrop needs the variables
-    stage by stage (x_0, u_0, x_1, ..., x_N), so the shared NLP is composed
-    with that permutation. Primal warm start only (fatrop through CasADi
-    takes no multiplier warm start), no fallback: a failed solve is reported
-    with ``success=False`` and a clipped u_0, as :class:`CasadiBackend` does.
+    stage by stage (x_0, u_0, x_1, ..., x_N), so the shared
+    :class:`~drake_arm.controllers.transcription.Transcription` (built here or
+    given as ``transcription``) is composed with that permutation. Primal warm
+    start only (fatrop through CasADi takes no multiplier warm start), no
+    fallback: a failed solve is reported with ``success=False`` and a clipped
+    u_0, as :class:`CasadiBackend` does.
     """
 
-    def __init__(self, config: NmpcConfig, model: ArmModel | None = None, *, linearize_about=None):
-        super().__init__(config, model, linearize_about=linearize_about)
+    def __init__(
+        self,
+        config: NmpcConfig,
+        model: ArmModel | None = None,
+        *,
+        linearize_about=None,
+        transcription: Transcription | None = None,
+    ):
+        transcription = transcription_for(
+            config, model, linearize_about=linearize_about, transcription=transcription
+        )
+        super().__init__(config, transcription.model)
+        self._transcription = transcription
+        self._Q_N = transcription.terminal_weight
         NX, NU = config.nx, config.nu
         N = config.horizon
         # order[i] = index in w of the i-th stage-wise variable z_i.
@@ -535,10 +603,10 @@ class FatropBackend(CasadiBackend):
         for k in range(N + 1):
             order += range(NX * k, NX * (k + 1))
             if k < N:
-                start = self._num_x + NU * k
+                start = transcription.num_x + NU * k
                 order += range(start, start + NU)
         self._order = np.array(order)
-        oracle = self._cold_solver.oracle()
+        oracle = transcription.oracle
         z = ca.SX.sym("z", oracle.size1_in(0))
         p = ca.SX.sym("p", oracle.size1_in(1))
         w = ca.SX.zeros(oracle.size1_in(0))
@@ -559,8 +627,8 @@ class FatropBackend(CasadiBackend):
                 "fatrop": {"print_level": 0, "tol": config.tolerance, "max_iter": config.max_iter},
             },
         )
-        lower = np.asarray(ca.DM(self._lbw), dtype=float).ravel()[self._order]
-        upper = np.asarray(ca.DM(self._ubw), dtype=float).ravel()[self._order]
+        lower = transcription.lower[self._order]
+        upper = transcription.upper[self._order]
         solver = self._solver
         self._inputs = {n: np.zeros(solver.size1_in(i)) for i, n in enumerate(solver.name_in())}
         self._outputs = {n: np.zeros(solver.size1_out(i)) for i, n in enumerate(solver.name_out())}
@@ -578,20 +646,18 @@ class FatropBackend(CasadiBackend):
             raise ValueError(
                 f"problem has horizon {problem.horizon}; this backend was built for {N}"
             )
+        transcription = self._transcription
         X_guess, U_guess = self.initial_guess(problem, warm_start)
-        w_guess = np.concatenate([X_guess.ravel(), U_guess.ravel()])
+        w_guess = transcription.pack(X_guess, U_guess)
         self._inputs["x0"][:] = w_guess[self._order]
-        self._inputs["p"][:] = np.concatenate(
-            [problem.x0, problem.x_ref.ravel(), problem.u_ref.ravel()]
-        )
+        self._inputs["p"][:] = transcription.parameters(problem)
         start = time.perf_counter()
         self._evaluate()
         solve_time = time.perf_counter() - start
         stats = self._buffer.stats()
         w = np.empty_like(w_guess)
         w[self._order] = self._outputs["x"]
-        X = w[: self._num_x].reshape(N + 1, self._config.nx)
-        U = w[self._num_x :].reshape(N, self._config.nu)
+        X, U = transcription.unpack(w)
         success = bool(stats["success"]) and bool(np.all(np.isfinite(w)))
         limit = np.array(self._config.torque_limit)
         return OcpSolution(
@@ -605,6 +671,15 @@ class FatropBackend(CasadiBackend):
             iterations=int(stats.get("iter_count", -1)),
             solve_time=solve_time,
         )
+
+    @property
+    def transcription(self) -> Transcription:
+        """The NLP this backend solves (in the stage-wise order of its variables)."""
+        return self._transcription
+
+    def model_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The NLP's own model x_{k+1} = F(x_k, u_k) in floats (RK4, or its linearisation)."""
+        return self._transcription.model_step(x, u)
 
     def shift(self, solution: OcpSolution, x0: np.ndarray | None = None) -> OcpSolution:
         """The primal plan shifted (fatrop takes no multipliers)."""
