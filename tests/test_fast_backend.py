@@ -1,7 +1,7 @@
 """Tests of the fast SQP backend (drake_arm/controllers/fast_backend.py).
 
 Oracles: the IPOPT backend on the same NLP (same optimum, same closed loop),
-discrete LQR theory (inherited linear-model variant), the KKT point as a
+discrete LQR theory (the shared linear-model variant), the KKT point as a
 fixed point of an SQP step (RTI), the bounds, and the RK4 defects.
 """
 
@@ -138,7 +138,7 @@ def test_fatrop_finds_the_ipopt_optimum(rng):
 
 
 def test_unconstrained_linear_ocp_reproduces_lqr(rng):
-    # The inherited linear-model variant: u_0 = u* − K (x_0 − x*) exactly (see test_nmpc).
+    # The shared linear-model variant: u_0 = u* − K (x_0 − x*) exactly (see test_nmpc).
     config, q_rest = NmpcConfig(**UNCONSTRAINED), (0.4, -0.7)
     backend = SqpBackend(config, linearize_about=q_rest)
     model = EquationsArmModel()
