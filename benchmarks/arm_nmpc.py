@@ -87,12 +87,16 @@ def _drake_backend(config, model):
 # name -> factory(config, model); the first is the reference of the agreement column.
 BACKENDS = {
     "ipopt (casadi)": lambda c, m: CasadiBackend(c, m),
+    "ipopt gauss-newton": lambda c, m: CasadiBackend(
+        dataclasses.replace(c, ipopt_hessian="gauss-newton"), m
+    ),
     "sqp jit": lambda c, m: SqpBackend(c, m, options=SqpOptions(jit="on")),
     "sqp no-jit": lambda c, m: SqpBackend(c, m, options=SqpOptions(jit="off")),
     "sqp rti jit": lambda c, m: SqpBackend(c, m, options=SqpOptions(mode="rti", jit="on")),
     "snopt (drake)": _drake_backend,
 }
-SHORT = {"ipopt": "ipopt (casadi)", "sqp": "sqp jit", "nojit": "sqp no-jit"}
+SHORT = {"ipopt": "ipopt (casadi)", "ipoptgn": "ipopt gauss-newton", "sqp": "sqp jit"}
+SHORT["nojit"] = "sqp no-jit"
 SHORT.update({"rti": "sqp rti jit", "snopt": "snopt (drake)"})
 REFERENCE = "ipopt (casadi)"
 

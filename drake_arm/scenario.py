@@ -186,6 +186,9 @@ class NmpcSpec:
     # "rk4" (the paper's eq. (20)) or "implicit_midpoint" (A-stable: for stiff joint damping,
     # e.g. the iiwa's, where RK4 would need more than MAX_AUTO_SUBSTEPS substeps).
     prediction_method: str = "rk4"
+    # IPOPT's Hessian (backend casadi, and the fast backend's fallback): "exact" or
+    # "gauss-newton" (the cost's constant Hessian: the same optimum, ~4x cheaper at 7 DOF).
+    ipopt_hessian: str = "exact"
     Q: list[float] = dataclasses.field(default_factory=lambda: [55.0, 55.0, 0.1, 0.1])  # diag
     R: list[float] = dataclasses.field(default_factory=lambda: [1e-3, 1e-3])  # diag, 1/(N·m)²
     terminal_cost: str = "lqr"  # "lqr" (DARE of the linearisation) or "stage" (Q_N = Q)
@@ -228,6 +231,7 @@ class NmpcSpec:
         _check_choice(
             owner, "prediction_method", self.prediction_method, ("rk4", "implicit_midpoint")
         )
+        _check_choice(owner, "ipopt_hessian", self.ipopt_hessian, ("exact", "gauss-newton"))
         if self.prediction_substeps is not None and (
             isinstance(self.prediction_substeps, bool)
             or not isinstance(self.prediction_substeps, int)
@@ -313,6 +317,7 @@ class NmpcSpec:
                 else self.prediction_substeps
             ),
             prediction_method=self.prediction_method,
+            ipopt_hessian=self.ipopt_hessian,
             Q=tuple(self.Q),
             R=tuple(R),
             terminal_cost=self.terminal_cost,

@@ -84,7 +84,12 @@ def test_backends_agree_on_random_problems(n, rng):
     reach the same optimum, within every bound."""
     config, model, pose = _config(n, max_iter=1000)  # SNOPT: ~150 major iterations cold
     ipopt = CasadiBackend(config, model)
-    others = [SqpBackend(config, model, options=SqpOptions(jit="off")), DrakeBackend(config, model)]
+    others = [
+        SqpBackend(config, model, options=SqpOptions(jit="off")),
+        DrakeBackend(config, model),
+        # IPOPT on the cost's constant (Gauss-Newton) Hessian: the same KKT point.
+        CasadiBackend(dataclasses.replace(config, ipopt_hessian="gauss-newton"), model),
+    ]
     u_min, u_max = config.torque_bounds()
     for problem in _random_problems(config, model, pose, rng, 3):
         expected = ipopt.solve(problem)

@@ -86,6 +86,10 @@ class CasadiBackend(OcpBackend):
             # IPOPT >= 3.14 stops with Maximum_WallTime_Exceeded (the controller's fallback).
             ipopt["max_wall_time"] = config.solve_time_cap
         common = {"print_time": False, "record_time": True}
+        if config.ipopt_hessian == "gauss-newton":
+            # The cost's constant Hessian only: the same KKT point, much cheaper iterations
+            # at 7 DOF (benchmarks/arm_nmpc.py), slower convergence far from the optimum.
+            common["hess_lag"] = transcription.gauss_newton_hessian(upper_triangle=True)
         nlp = transcription.nlp
         self._cold_solver = ca.nlpsol("nmpc_cold", "ipopt", nlp, {**common, "ipopt": ipopt})
         self._warm_solver = ca.nlpsol(

@@ -375,27 +375,8 @@ class SqpBackend(OcpBackend):
         # OCP, and "eigen-clip" crashes CasADi 3.8's status report. An indefinite
         # QP that qrqp cannot solve is caught by the checks and the fallback.
         if options.hessian == "gauss-newton":
-            solver_options["hess_lag"] = self._gauss_newton_hessian()
+            solver_options["hess_lag"] = self._transcription.gauss_newton_hessian()
         return solver_options
-
-    def _gauss_newton_hessian(self) -> ca.Function:
-        """hess_lag(w, p, σ, λ) = σ·∇²f, the constant Hessian of the least-squares cost."""
-        oracle = self._transcription.oracle
-        w = ca.SX.sym("w", oracle.size1_in(0))
-        p = ca.SX.sym("p", oracle.size1_in(1))
-        lam_f = ca.SX.sym("lam_f")
-        lam_g = ca.SX.sym("lam_g", oracle.size1_out(1))
-        cost, _ = oracle(w, p)
-        hessian = ca.hessian(cost, w)[0]
-        assert not ca.depends_on(hessian, ca.vertcat(w, p)), "cost is not a fixed quadratic"
-        H = ca.DM(ca.evalf(hessian))
-        return ca.Function(
-            "hess_gauss_newton",
-            [w, p, lam_f, lam_g],
-            [lam_f * H],
-            ["x", "p", "lam_f", "lam_g"],
-            ["hess_gamma_x_x"],
-        )
 
     def _build_solver(self) -> tuple[ca.Function, bool]:
         oracle = self._transcription.oracle

@@ -40,6 +40,7 @@ TERMINAL_COSTS = ("lqr", "stage")
 # x⁺ = x + h·f((x + x⁺)/2, u) (A-stable, 2nd order, one dynamics evaluation per interval:
 # for stiff joint damping, where RK4 would need many substeps).
 PREDICTION_METHODS = ("rk4", "implicit_midpoint")
+IPOPT_HESSIANS = ("exact", "gauss-newton")
 TORQUE_REFERENCES = ("feedforward", "zero")
 BACKENDS = ("casadi", "drake", "fast")
 
@@ -119,6 +120,9 @@ class NmpcConfig:
     # damping (see ArmModel.damping_rate and prediction_substeps_for).
     prediction_substeps: int = 1
     prediction_method: str = "rk4"  # "rk4" or "implicit_midpoint" (PREDICTION_METHODS)
+    # The IPOPT backend's Hessian of the Lagrangian: "exact" (CasADi's second derivatives)
+    # or "gauss-newton" (the cost's constant Hessian; the same optimum, cheaper at 7 DOF).
+    ipopt_hessian: str = "exact"
     Q: tuple[float, ...] = (55.0, 55.0, 0.1, 0.1)  # diag (2n), 1/rad², s²/rad²
     R: tuple[float, ...] = (1e-3, 1e-3)  # diag (n), 1/(N·m)²
     terminal_cost: str = "lqr"  # "lqr": Q_N = DARE at rest at terminal_pose; "stage": Q_N = Q
@@ -143,6 +147,7 @@ class NmpcConfig:
         _check_int("horizon", self.horizon, 1)
         _check_int("prediction_substeps", self.prediction_substeps, 1)
         _check_choice("prediction_method", self.prediction_method, PREDICTION_METHODS)
+        _check_choice("ipopt_hessian", self.ipopt_hessian, IPOPT_HESSIANS)
         if self.prediction_method != "rk4" and self.prediction_substeps != 1:
             raise ValueError(
                 f"NmpcConfig.prediction_substeps = {self.prediction_substeps!r} is not allowed "

@@ -193,6 +193,32 @@ class Transcription:
         x, u = ca.SX.sym("x", self.config.nx), ca.SX.sym("u", self.config.nu)
         return ca.Function("model_step", [x, u], [self._linear_step(x, u)])
 
+    def gauss_newton_hessian(self, *, upper_triangle: bool = False) -> ca.Function:
+        """hess_lag(w, p, σ, λ) = σ·∇²f: the Hessian of the Lagrangian without the
+        constraints' curvature, constant since the cost is a fixed quadratic in w.
+
+        Both CasADi solvers take it as ``hess_lag``: sqpmethod the full matrix, IPOPT its
+        upper triangle (``upper_triangle=True``). The fixed point is the NLP's own KKT point.
+        """
+        oracle = self.oracle
+        w = ca.SX.sym("w", oracle.size1_in(0))
+        p = ca.SX.sym("p", oracle.size1_in(1))
+        lam_f = ca.SX.sym("lam_f")
+        lam_g = ca.SX.sym("lam_g", oracle.size1_out(1))
+        cost, _ = oracle(w, p)
+        hessian = ca.hessian(cost, w)[0]
+        assert not ca.depends_on(hessian, ca.vertcat(w, p)), "cost is not a fixed quadratic"
+        H = ca.DM(ca.evalf(hessian))
+        if upper_triangle:
+            H = ca.triu(H)
+        return ca.Function(
+            "hess_gauss_newton",
+            [w, p, lam_f, lam_g],
+            [lam_f * H],
+            ["x", "p", "lam_f", "lam_g"],
+            ["hess_gamma_x_x"],
+        )
+
     def defect_function(self) -> tuple[ca.Function, list[tuple[int, int]]]:
         """CasADi w ↦ (d, ∂d/∂w) for the N defects d = g[2n:], and ∂d/∂w's non-zeros.
 
