@@ -995,6 +995,16 @@ def _load(*, data=None, filename=None, folder: Path | None = None) -> Scenario:
     return scenario
 
 
+def _describe(error: Exception) -> str:
+    """One line for a loading error; YAML syntax errors (PyYAML's, through Drake's loader)
+    say so."""
+    if type(error).__module__.split(".")[0] == "yaml":
+        mark = getattr(error, "problem_mark", None)
+        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark else ""
+        return f"not valid YAML{where}: {_first_line(error)}"
+    return _first_line(error)
+
+
 def _first_line(error: Exception) -> str:
     text = str(error).strip()
     return text.splitlines()[0] if text else type(error).__name__
@@ -1015,7 +1025,7 @@ def load_scenario(filename) -> Scenario:
     except ImportError:
         raise
     except Exception as e:  # yaml errors, RuntimeError/ValueError/TypeError of the loader
-        raise ScenarioError(f"{path}: {_first_line(e)}") from None
+        raise ScenarioError(f"{path}: {_describe(e)}") from None
 
 
 def loads_scenario(data: str) -> Scenario:
@@ -1025,7 +1035,7 @@ def loads_scenario(data: str) -> Scenario:
     except ImportError:
         raise
     except Exception as e:
-        raise ScenarioError(f"scenario: {_first_line(e)}") from None
+        raise ScenarioError(f"scenario: {_describe(e)}") from None
 
 
 def save_scenario(scenario: Scenario, filename=None) -> str | None:

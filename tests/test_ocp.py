@@ -218,19 +218,6 @@ def test_presets_are_the_paper_tables():
         ocp.nmpc_preset("table3")
 
 
-def test_config_loads_from_yaml_with_drakes_typed_loader():
-    config = ocp.load_nmpc_config(
-        data="nmpc:\n  horizon: 7\n  dt: 0.01\n  Q: [1, 2, 3, 4]\n  terminal_cost: stage\n",
-        child_name="nmpc",
-    )
-    assert config == NmpcConfig(horizon=7, dt=0.01, Q=(1, 2, 3, 4), terminal_cost="stage")
-    assert ocp.load_nmpc_config(data="{}") == NmpcConfig()
-    with pytest.raises(ValueError, match="horizn"):
-        ocp.load_nmpc_config(data="horizn: 3")
-    with pytest.raises(ValueError, match="NmpcConfig.Q = "):
-        ocp.load_nmpc_config(data="Q: [1, 2, 3]")
-
-
 class _EchoBackend(ocp.OcpBackend):
     """A minimal backend: returns the reference as its plan."""
 

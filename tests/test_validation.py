@@ -12,7 +12,7 @@ from pydrake.systems.framework import DiagramBuilder
 
 from drake_arm.controllers import ocp
 from drake_arm.controllers.nmpc import NmpcController
-from drake_arm.controllers.ocp import NmpcConfig, load_nmpc_config
+from drake_arm.controllers.ocp import NmpcConfig
 from drake_arm.controllers.pid import PidConfig, pid_preset
 from drake_arm.faults import MeasurementNoise, SensorDropout, TorquePulse
 from drake_arm.params import ArmParams
@@ -30,10 +30,6 @@ def pid(**changes):
 
 def nmpc(**changes):
     return lambda: NmpcConfig(**changes)
-
-
-def nmpc_yaml(data):
-    return lambda: load_nmpc_config(data=data)
 
 
 def scenario_yaml(data):
@@ -212,52 +208,46 @@ CASES = {
         ValueError,
         ["NMPC preset", "'table3'", "'table1'"],
     ),
-    # --- NmpcConfig from YAML -----------------------------------------------------------
+    # --- The controller's settings from YAML (a scenario's controller section) --------
     "yaml unknown key": (
-        nmpc_yaml("horizon: 5\nhorizn: 3\n"),
-        ValueError,
-        ["['horizn']", "unknown", "allowed fields", "'horizon'"],
+        scenario_yaml("controller: {horizon: 5, horizn: 3}\n"),
+        ScenarioError,
+        ["'controller.horizn'", "unknown", "allowed keys", "horizon"],
     ),
     "yaml int field given a word": (
-        nmpc_yaml("horizon: five\n"),
-        ValueError,
-        ["NmpcConfig.horizon", "'five'", "expected int"],
+        scenario_yaml("controller: {horizon: five}\n"),
+        ScenarioError,
+        ["controller.horizon", "'five'", "expected an integer"],
     ),
     "yaml int field given a float": (
-        nmpc_yaml("horizon: 2.5\n"),
-        ValueError,
-        ["NmpcConfig.horizon", "2.5", "expected int"],
+        scenario_yaml("controller: {horizon: 2.5}\n"),
+        ScenarioError,
+        ["controller.horizon", "2.5", "expected an integer"],
     ),
-    "yaml list field given a scalar": (
-        nmpc_yaml("Q: 3\n"),
-        ValueError,
-        ["NmpcConfig.Q", "3", "expected list[float]"],
+    "yaml list field given a word": (
+        scenario_yaml("controller: {Q: fast}\n"),
+        ScenarioError,
+        ["controller.Q", "'fast'", "expected a list"],
     ),
     "yaml bool field given an int": (
-        nmpc_yaml("warm_start: 3\n"),
-        ValueError,
-        ["NmpcConfig.warm_start", "3", "expected bool"],
+        scenario_yaml("controller: {warm_start: 3}\n"),
+        ScenarioError,
+        ["controller.warm_start", "3", "true or false"],
     ),
     "yaml value out of range": (
-        nmpc_yaml("dt: -1\n"),
-        ValueError,
-        ["NmpcConfig.dt", "-1.0", POSITIVE],
+        scenario_yaml("controller: {dt: -1}\n"),
+        ScenarioError,
+        ["NmpcSpec.dt", "-1.0", "> 0"],
     ),
     "yaml not a mapping": (
-        nmpc_yaml("[1, 2]\n"),
-        ValueError,
-        ["NmpcConfig", "[1, 2]", "mapping"],
+        scenario_yaml("[1, 2]\n"),
+        ScenarioError,
+        ["[1, 2]", "mapping"],
     ),
-    "yaml does not parse": (nmpc_yaml("Q: [1,\n"), ValueError, ["NmpcConfig", "not valid YAML"]),
-    "yaml missing child": (
-        lambda: load_nmpc_config(data="horizon: 3\n", child_name="nmpc"),
-        ValueError,
-        ["NmpcConfig", "'nmpc'", "no top-level key"],
-    ),
-    "yaml missing file": (
-        lambda: load_nmpc_config(filename="/nonexistent/nmpc.yaml"),
-        FileNotFoundError,
-        ["NmpcConfig", "'/nonexistent/nmpc.yaml'", "does not exist"],
+    "yaml does not parse": (
+        scenario_yaml("controller: {Q: [1,\n"),
+        ScenarioError,
+        ["not valid YAML"],
     ),
     # --- Scenario from YAML -------------------------------------------------------------
     "scenario unknown key": (

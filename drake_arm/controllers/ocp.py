@@ -25,7 +25,6 @@ import abc
 import dataclasses
 import importlib
 import math
-import typing
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -276,49 +275,6 @@ def nmpc_preset(name: str, **overrides) -> NmpcConfig:
     if name not in _PRESETS:
         raise ValueError(f"unknown NMPC preset {name!r}: choose one of {NMPC_PRESETS}")
     return NmpcConfig(**{**_PRESETS[name], **overrides})
-
-
-def load_nmpc_config(*, filename=None, data: str | None = None, child_name=None) -> NmpcConfig:
-    """An :class:`NmpcConfig` from YAML, with Drake's typed loader.
-
-    ``yaml_load_typed`` assigns fields one by one, which a frozen dataclass
-    forbids, so the YAML is read into a mutable mirror of NmpcConfig (tuples as
-    lists) and validated by NmpcConfig's own ``__post_init__``. Unknown keys,
-    wrongly typed values and bad YAML are ValueErrors naming the field (see
-    :func:`drake_arm.config_io.yaml_load_checked`); a missing file is a
-    FileNotFoundError.
-    """
-    from drake_arm.config_io import yaml_load_checked
-
-    mirror = yaml_load_checked(
-        _mutable_config_schema(),
-        owner="NmpcConfig",
-        filename=filename,
-        data=data,
-        child_name=child_name,
-    )
-    values = {
-        k: tuple(v) if isinstance(v, list) else v for k, v in dataclasses.asdict(mirror).items()
-    }
-    return NmpcConfig(**values)
-
-
-def _mutable_config_schema():
-    fields = []
-    hints = typing.get_type_hints(NmpcConfig)
-    for field in dataclasses.fields(NmpcConfig):
-        kind = hints[field.name]
-        optional = type(None) in typing.get_args(kind)
-        is_tuple = typing.get_origin(kind) is tuple or any(
-            typing.get_origin(a) is tuple for a in typing.get_args(kind)
-        )
-        schema = (list[float] | None if optional else list[float]) if is_tuple else kind
-        if is_tuple and field.default is not None:
-            default = dataclasses.field(default_factory=lambda d=field.default: list(d))
-        else:
-            default = dataclasses.field(default=field.default)
-        fields.append((field.name, schema, default))
-    return dataclasses.make_dataclass("NmpcConfigYaml", fields)
 
 
 def _frozen_array(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
