@@ -2,15 +2,15 @@
 and an unfollowable reference; writes a markdown table and plots of the tracking error.
 
 Writes fault_study.md, fault_study.json and fault_study_errors.png into --out
-and prints the table. The cases are described in drake_arm/fault_study.py.
+and prints the table. The cases are described in drake_arm/studies/fault_study.py.
 """
 
 import argparse
 import sys
 from pathlib import Path
 
-from drake_arm.fault_study import FAULT_CASES, fault_table_markdown, run_fault_study
 from drake_arm.scenario import PLANTS
+from drake_arm.studies.fault_study import FAULT_CASES, fault_table_markdown, run_fault_study
 
 
 def main(argv=None) -> int:

@@ -11,8 +11,10 @@ The public API, by job:
   fills the limits from a model), :class:`PidController` with :class:`PidConfig`;
 - references: :class:`Sinusoid`, :class:`TrajectoryReference`, :class:`ReferenceSource`;
 - closed loops from scenarios: :class:`Scenario` (:func:`load_scenario`,
-  :func:`save_scenario`, :func:`paper_scenarios`), :func:`BuildClosedLoop`,
-  :func:`SimulateClosedLoop`, :class:`RunResult`.
+  :func:`save_scenario`), :func:`BuildClosedLoop`, :func:`SimulateClosedLoop`,
+  :class:`RunResult`.
+
+Studies built on this API live in :mod:`drake_arm.studies` (the paper's, its fault study).
 """
 
 from drake_arm.arm_model import ArmModel, EquationsArmModel, JointLimits
@@ -37,7 +39,6 @@ from drake_arm.scenario import (
     Scenario,
     SinusoidSpec,
     load_scenario,
-    paper_scenarios,
     save_scenario,
 )
 
@@ -75,7 +76,6 @@ __all__ = [
     "TwoLinkArm_",
     "load_scenario",
     "nmpc_config_for",
-    "paper_scenarios",
     "save_scenario",
 ]
 __version__ = "0.1.0"

@@ -20,27 +20,16 @@ from pathlib import Path
 
 from drake_arm import metrics
 from drake_arm.controllers.ocp import BACKENDS
-from drake_arm.scenario import (
+from drake_arm.scenario import PLANTS, Scenario, ScenarioError, load_scenario, save_scenario
+from drake_arm.studies.paper_2020 import (
     PAPER_DT_VALUES,
     PAPER_DURATION,
-    PLANTS,
-    Scenario,
-    ScenarioError,
-    load_scenario,
+    READING_NOTE,
     paper_scenarios,
-    save_scenario,
+    paper_table2_markdown,
 )
 
 DEFAULT_OUT = Path("out")
-READING_NOTE = """\
-Reading of the paper used here: both controllers are sampled at dt (the
-controller updates every dt and holds its torque); the NMPC predicts with
-Table 1's step T = 0.1 s over N = 5 nodes at both dt. Each run takes the
-parameters Table 2 prints for it: NMPC Q = diag(500, 55, 0.1, 0.1),
-R = diag(1e-3, 1e-4) (read per joint) at both dt; PID Kp, Ki, Kd = 400, 100, 20
-at dt = 0.01 s and 30, 15, 1.2 at dt = 0.1 s. Errors are |θ − θ_ref| at the control
-samples, in rad; solve times are the NMPC solver's wall time per sample, in s.
-"""
 
 
 class CliError(Exception):
@@ -146,7 +135,7 @@ def write_outputs(out_dir: Path, results, *, title: str) -> tuple[list[dict], li
     text = f"# {title}\n\n{table}\n"
     if all(result.scenario.is_paper_arm for result in results):
         # The paper's own numbers beside ours only where the arm is the paper's.
-        text += f"{READING_NOTE}\n## The paper's Table 2\n\n" + metrics.paper_table2_markdown()
+        text += f"{READING_NOTE}\n## The paper's Table 2\n\n" + paper_table2_markdown()
     else:
         names = ", ".join(results[0].scenario.joint_names)
         text += f"Errors are |θ − θ_ref| in rad per joint ({names}); solve times in s.\n"

@@ -26,22 +26,6 @@ import numpy as np
 TORQUE_TOLERANCE = 1e-6  # N·m; a torque within this of the limit is not a violation
 METRICS_VERSION = 1
 
-# The paper's Table 2 (rad; s), for the side-by-side in table.md.
-PAPER_TABLE2 = {
-    0.01: {
-        "nmpc": {"mean": (0.0035, 0.0014), "max": (0.0058, 0.0019), "rms": (0.0038, 0.0015),
-                 "solve_time": {"mean": 0.053, "max": 0.261}},
-        "pid": {"mean": (0.0099, 0.0033), "max": (0.1347, 0.0510), "rms": (0.0170, 0.0050),
-                "solve_time": {"mean": 3.61e-6, "max": 0.001595}},
-    },
-    0.1: {
-        "nmpc": {"mean": (0.0055, 0.0013), "max": (0.0076, 0.0022), "rms": (0.0055, 0.0015),
-                 "solve_time": {"mean": 0.056, "max": 0.246}},
-        "pid": {"mean": (0.0125, 0.0036), "max": (0.1374, 0.0493), "rms": (0.0177, 0.0056),
-                "solve_time": {"mean": 1.08e-5, "max": 0.001315}},
-    },
-}  # fmt: skip
-
 
 def tracking_errors(x: np.ndarray, x_ref: np.ndarray) -> dict[str, list[float]]:
     """Per-joint mean, max and RMS of |θ − θ_ref| (rad) over the rows of x, x_ref (K, 2n)."""
@@ -284,23 +268,6 @@ def table2_markdown(runs: Sequence[dict]) -> str:
             label = "improvement (%)" if comparable else "improvement (%): n/a, a run stopped"
             lines.append("| " + " | ".join([f"{dt:g}", label, *cells, "–", "–"]) + " |")
     return "\n".join(lines) + "\n"
-
-
-def paper_table2_markdown() -> str:
-    """The paper's Table 2 in the same layout, for comparison."""
-    runs = []
-    for dt, group in PAPER_TABLE2.items():
-        for controller, row in group.items():
-            runs.append(
-                {
-                    "name": f"paper {controller}",
-                    "controller": controller,
-                    "dt": dt,
-                    "error": {k: list(row[k]) for k in ("mean", "max", "rms")},
-                    "solve_time": row["solve_time"],
-                }
-            )
-    return table2_markdown(runs)
 
 
 def print_table(runs: Sequence[dict]) -> str:

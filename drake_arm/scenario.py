@@ -29,16 +29,12 @@ Each spec here is a plain, mutable mirror that converts to the controller's
 frozen config with ``to_config()``, which also runs that config's own checks.
 This module therefore must not use ``from __future__ import annotations``.
 
-The paper's runs (:func:`paper_scenarios`): NMPC and PID at each sampling
-period dt in {0.01, 0.1} s, 50 s each. Our reading of the paper: both
-controllers are *sampled* at dt (the controller updates and the torque is held
-for dt); the NMPC *predicts* with the paper's Table 1 step T = 0.1 s over
-N = 5 nodes (a 0.5 s look-ahead) at both dt. Each run takes the parameters
-Table 2 prints under it: for the NMPC Q = diag(500, 55, 0.1, 0.1) and
-R = diag(1e-3, 1e-4) at both dt (the "Q = 500, R = 0.001 | Q = 55,
-R = 0.0001" rows read per joint; Sect. 4.3.1: no change between rates), for
-the PID 400/100/20 at 0.01 s and 30/15/1.2 at 0.1 s. The default scenario's
-NMPC keeps Table 1's Q = diag(55, 55, 0.1, 0.1), R = diag(1e-3, 1e-3).
+Why the specs are not the controllers' configs: a spec is what the user wrote,
+relative to the model (limits left out are the URDF's, one number stands for
+every joint), and ``to_config(limits)`` resolves it against the model's parse
+into the controller's complete, frozen config. The default scenario's NMPC keeps
+the paper's Table 1 Q = diag(55, 55, 0.1, 0.1), R = diag(1e-3, 1e-3); the
+paper's own runs are :func:`drake_arm.studies.paper_2020.paper_scenarios`.
 """
 
 import dataclasses
@@ -56,9 +52,6 @@ from drake_arm.params import ArmParams
 from drake_arm.references import Sinusoid
 
 PLANTS = ("multibody", "lagrange", "paper")  # "paper": Lagrangian arm with eq. (11) as printed
-PAPER_PREDICTION_STEP = 0.1  # s, Table 1's sampling time T, the NMPC's RK4 step h
-PAPER_DT_VALUES = (0.01, 0.1)  # s, the two sampling periods of Table 2
-PAPER_DURATION = 50.0  # s, Table 1's simulation time
 # Beyond this many automatic RK4 substeps per prediction step, loading asks for a choice.
 MAX_AUTO_SUBSTEPS = 8
 
@@ -1051,50 +1044,3 @@ def save_scenario(scenario: Scenario, filename=None) -> str | None:
 def default_scenario(**changes) -> Scenario:
     """The default scenario (NMPC, multibody arm, default sinusoids, 10 s), with ``changes``."""
     return dataclasses.replace(Scenario(), **changes)
-
-
-def _preset_for(dt: float, presets) -> str:
-    """Table 2's preset for ``dt`` if the paper has one, else Table 1's."""
-    name = f"table2_dt{dt:g}"
-    return name if name in presets else "table1"
-
-
-def paper_scenarios(
-    dt_values=PAPER_DT_VALUES,
-    duration: float = PAPER_DURATION,
-    *,
-    backend: str = "casadi",
-    prediction_step: float | None = PAPER_PREDICTION_STEP,
-    plant: str = "multibody",
-) -> list[Scenario]:
-    """The paper's runs: for each dt, NMPC then PID, on the default scenario.
-
-    Both controllers are sampled at dt and take the parameters Table 2 prints
-    for their dt (presets ``table2_dt0.01`` and ``table2_dt0.1`` of
-    ``nmpc_preset`` and ``pid_preset``; Table 1's for any other dt). The NMPC
-    predicts with the step ``prediction_step`` (Table 1's T = 0.1 s; None
-    means h = dt) over Table 1's N = 5 nodes.
-    """
-    from drake_arm.controllers.ocp import NMPC_PRESETS
-    from drake_arm.controllers.pid import PID_PRESETS
-
-    runs = []
-    for dt in dt_values:
-        dt = float(dt)
-        nmpc = dataclasses.replace(
-            NmpcSpec.from_preset(_preset_for(dt, NMPC_PRESETS)),
-            dt=dt,
-            prediction_step=prediction_step,
-            backend=backend,
-        )
-        pid = dataclasses.replace(PidSpec.from_preset(_preset_for(dt, PID_PRESETS)), dt=dt)
-        for spec in (nmpc, pid):
-            runs.append(
-                Scenario(
-                    name=f"{spec.kind}_dt{dt:g}",
-                    plant=plant,
-                    controller=spec,
-                    duration=float(duration),
-                )
-            )
-    return runs

@@ -24,7 +24,8 @@ from drake_arm.metrics import metrics_from_run
 from drake_arm.references import Sinusoid
 from drake_arm.resources import IIWA14_URL, THREE_LINK_ARM_URL
 from drake_arm.robot_model import LoadRobotModel
-from drake_arm.scenario import Scenario, load_scenario, paper_scenarios
+from drake_arm.scenario import Scenario, load_scenario
+from drake_arm.studies.paper_2020 import paper_scenarios
 from tests.conftest import UNCONSTRAINED, preview_at
 
 SCENARIOS = __import__("pathlib").Path(__file__).resolve().parents[1] / "scenarios"

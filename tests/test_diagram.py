@@ -148,7 +148,7 @@ def test_nmpc_tracks_better_than_pid_on_the_default_scenario(dt):
     # the NMPC with Table 1's weights (the default) and with Table 2's (the
     # paper's runs) against the PID of Table 2 for that dt.
     from drake_arm.metrics import metrics_from_run
-    from drake_arm.scenario import paper_scenarios
+    from drake_arm.studies.paper_2020 import paper_scenarios
 
     nmpc_paper, pid = paper_scenarios((dt,), duration=10.0)
     nmpc_default = Scenario(

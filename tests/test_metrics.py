@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from drake_arm import metrics
+from drake_arm.studies import paper_2020
 
 
 def _hand_logs():
@@ -79,7 +80,7 @@ def test_compute_metrics_has_the_documented_keys(tmp_path):
 def test_improvement_reproduces_the_papers_table2_row():
     # The paper's "Improvement (%)" row at dt = 0.01 s follows from its own
     # NMPC and PID rows: an independent check of the formula 100·(PID − NMPC)/PID.
-    paper = metrics.PAPER_TABLE2[0.01]
+    paper = paper_2020.PAPER_TABLE2[0.01]
     got = [
         metrics.improvement(paper["nmpc"][stat][joint], paper["pid"][stat][joint])
         for joint in (0, 1)
@@ -89,7 +90,7 @@ def test_improvement_reproduces_the_papers_table2_row():
 
 
 def test_table_has_a_row_per_run_and_improvement_rows():
-    table = metrics.paper_table2_markdown()
+    table = paper_2020.paper_table2_markdown()
     lines = table.strip().splitlines()
     assert len(lines) == 2 + 2 * 3  # header, rule, (NMPC, PID, improvement) per dt
     assert "| 0.01 | improvement (%) | 64.65 | 95.69 | 77.65 | 57.58 | 96.27 | 70.00" in table

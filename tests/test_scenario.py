@@ -17,9 +17,9 @@ from drake_arm.scenario import (
     SinusoidSpec,
     load_scenario,
     loads_scenario,
-    paper_scenarios,
     save_scenario,
 )
+from drake_arm.studies.paper_2020 import paper_scenarios
 
 SCENARIOS_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 

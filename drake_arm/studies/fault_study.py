@@ -1,7 +1,7 @@
 """The fault study: NMPC and PID under each fault, as a table and error plots.
 
 Each case (:data:`FAULT_CASES`) changes the paper's runs at one dt
-(:func:`~drake_arm.scenario.paper_scenarios`: NMPC and PID with Table 2's
+(:func:`~drake_arm.studies.paper_2020.paper_scenarios`: NMPC and PID with Table 2's
 settings) by one fault, for a run of ``duration`` seconds:
 
 - ``none``: no fault, the baseline;
@@ -49,8 +49,8 @@ from drake_arm.scenario import (
     SinusoidSpec,
     TorquePulseSpec,
     default_reference,
-    paper_scenarios,
 )
+from drake_arm.studies.paper_2020 import paper_scenarios
 
 NOISE_STD = (0.005, 0.005, 0.05, 0.05)  # rad, rad, rad/s, rad/s
 NOISE_SEED = 1
@@ -240,7 +240,7 @@ def run_fault_study(
     table = fault_table_markdown(rows)
     header = (
         f"# Fault study: NMPC and PID at dt = {dt:g} s, {duration:g} s per run, "
-        f"{plant} plant\n\nSee drake_arm/fault_study.py for the cases. Errors are "
+        f"{plant} plant\n\nSee drake_arm/studies/fault_study.py for the cases. Errors are "
         "|θ − θ_ref| at the control samples. 'left bounds at' is the first time the "
         "state was outside the controller's bounds (|θ| <= π rad, |θ̇| <= 10 rad/s).\n\n"
     )
