@@ -17,15 +17,11 @@ terminal weight are made before, once per arm, and timed apart as "model"):
   sqp rti jit      SqpBackend in RTI mode (one SQP step per sample), JIT
   snopt (drake)    DrakeBackend: SNOPT on a MathematicalProgram, gradients="casadi"
 
-Each then runs the same closed loop: a continuous MultibodyPlant of the arm
-(``robot.AddToBuilder``; the scenario's integrator settings), a
-``ReferenceSource`` of the scenario's sinusoids and an ``NmpcController`` with
-the prebuilt backend, in a ``Simulator`` from the scenario's initial state, for
-``--duration`` s of simulated time. (``SimulateClosedLoop`` builds its backend
-from ``config.backend`` itself, so it can neither take the SQP options nor
-time the build apart; this loop is the same diagram without faults.) The
-controller's ``solver_statistics`` are logged every dt; per control sample it
-prints, in wall-clock ms,
+Each then runs the scenario's own closed loop (``SimulateClosedLoop`` with
+``controller=`` an ``NmpcController`` on the prebuilt backend, so the build is
+timed apart): the arm's continuous MultibodyPlant, the scenario's integrator
+settings, reference and initial state, for ``--duration`` s of simulated time.
+Per control sample it prints, in wall-clock ms (``RunResult.timing``),
 
   solve  the backend's ``solve_time`` (IPOPT's t_wall_total, the SQP call, or
          Drake's Solve; with an IPOPT fallback the fast attempt plus IPOPT);
@@ -57,18 +53,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pydrake.systems.analysis import (  # noqa: E402
-    ApplySimulatorConfig,
-    Simulator,
-)
-from pydrake.systems.framework import DiagramBuilder  # noqa: E402
-from pydrake.systems.primitives import LogVectorOutput  # noqa: E402
 
 from drake_arm.controllers import ocp  # noqa: E402
 from drake_arm.controllers.casadi_backend import CasadiBackend  # noqa: E402
 from drake_arm.controllers.fast_backend import SqpBackend, SqpOptions  # noqa: E402
 from drake_arm.controllers.nmpc import STAT_INDEX, STATUSES, NmpcController  # noqa: E402
-from drake_arm.references import ReferenceSource  # noqa: E402
+from drake_arm.diagram import SimulateClosedLoop  # noqa: E402
 from drake_arm.scenario import load_scenario  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -144,64 +134,32 @@ def prepare_arm(dof: int) -> Arm:
 
 
 def closed_loop(arm: Arm, name: str, backend, build_time: float, duration: float) -> Run:
-    """The NMPC with ``backend`` on the arm's MultibodyPlant for ``duration`` s."""
-    scenario, config = arm.scenario, arm.config
-    builder = DiagramBuilder()
-    plant, _, instance = scenario.plant_robot.AddToBuilder(builder)
-    controller = builder.AddSystem(NmpcController(config, arm.model, backend=backend))
-    source = builder.AddSystem(
-        ReferenceSource(scenario.joint_reference(), horizon_steps=config.horizon, step=config.h)
-    )
-    builder.Connect(
-        plant.get_state_output_port(instance), controller.GetInputPort("estimated_state")
-    )
-    builder.Connect(source.get_output_port_preview(), controller.GetInputPort("reference_preview"))
-    builder.Connect(controller.GetOutputPort("control"), plant.get_actuation_input_port(instance))
-    stats_log = LogVectorOutput(controller.GetOutputPort("solver_statistics"), builder, config.dt)
-    state_log = LogVectorOutput(plant.get_state_output_port(instance), builder, config.dt)
-    diagram = builder.Build()
-    simulator = Simulator(diagram)
-    ApplySimulatorConfig(scenario.simulator.to_config(), simulator)
-    context = simulator.get_mutable_context()
-    plant.SetPositionsAndVelocities(
-        plant.GetMyMutableContextFromRoot(context), np.asarray(scenario.x0, dtype=float)
-    )
-    error = None
-    start = time.perf_counter()
-    try:
-        simulator.Initialize()
-        simulator.AdvanceTo(duration)
-    except Exception as exc:  # report it, keep what was logged
-        error = f"failed at t = {context.get_time():.3g} s: {str(exc).strip().splitlines()[0]}"
-    wall = time.perf_counter() - start
-    stats = stats_log.FindLog(context).data().T
-    # One row per control sample: the logger may publish a sample's statistics more
-    # than once (or before its update), so keep the first row of each sample count.
-    samples = stats[:, STAT_INDEX["samples"]]
-    _, first = np.unique(samples, return_index=True)
-    rows = stats[first]
-    failed = rows[(rows[:, STAT_INDEX["samples"]] >= 1) & (rows[:, STAT_INDEX["success"]] == 0)]
+    """The NMPC with ``backend`` on the arm's MultibodyPlant for ``duration`` s: the
+    scenario's closed loop (SimulateClosedLoop) with a controller built on this backend."""
+    scenario, config = dataclasses.replace(arm.scenario, duration=duration), arm.config
+    controller = NmpcController(config, arm.model, backend=backend)
+    result = SimulateClosedLoop(scenario, controller=controller)
+    # Row k of the logs is sample k: drop the cold first sample (k = 0).
+    solved = result.stats[1:]
+    failed = solved[solved[:, STAT_INDEX["success"]] == 0]
     failed_statuses: dict[str, int] = {}
     for code in failed[:, STAT_INDEX["status"]].astype(int):
         status = STATUSES[code] if 0 <= code < len(STATUSES) else f"status {code}"
         failed_statuses[status] = failed_statuses.get(status, 0) + 1
-    rows = rows[rows[:, STAT_INDEX["samples"]] >= 2]  # drop the cold first sample
     n = config.num_joints
-    q = state_log.FindLog(context).data().T[:, :n]
-    last = stats[-1]
+    last = result.stats[-1] if len(result.stats) else np.zeros(len(STAT_INDEX))
     return Run(
         name=name,
         build_time=build_time,
-        # Wall-clock times are the controller's TimingRecord (not in the Context); row i is
-        # update i, so the rows from 1 on drop the cold first sample as above.
-        solve=controller.timing_record.array()[1:, 1],
-        step=controller.timing_record.array()[1:, 2],
-        iterations=rows[:, STAT_INDEX["iterations"]],
-        q=q,
+        # Wall-clock times (RunResult.timing, kept out of the Context), same rows.
+        solve=result.stat("solve_time")[1:],
+        step=result.stat("step_time")[1:],
+        iterations=solved[:, STAT_INDEX["iterations"]],
+        q=result.x[:, :n],
         fallbacks=int(last[STAT_INDEX["backend_fallbacks"]]),
         failures=int(last[STAT_INDEX["failures"]]),
-        wall_per_second=wall / max(context.get_time(), 1e-12),
-        error=error,
+        wall_per_second=result.wall_time / max(result.final_time, 1e-12),
+        error=result.stopped_reason,
         failed_statuses=failed_statuses,
     )
 
