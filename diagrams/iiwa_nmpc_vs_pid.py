@@ -1,9 +1,9 @@
-"""The 7-DOF KUKA iiwa14: NMPC against PID on one sinusoid per joint, each loop wired by hand.
+"""The 7-DOF KUKA iiwa14: NMPC against PID on one sinusoid per joint, with their replay.
 
 The settings are those of scenarios/iiwa14.yaml (NMPC: N = 10, dt = h = 0.05 s, implicit
 midpoint prediction, fast SQP backend) and scenarios/iiwa14_pid.yaml (PID at dt = 2 ms),
-written here as Scenario objects; each closed loop is built with DiagramBuilder (so that the
-fast backend's SqpOptions can be chosen, which the Scenario API cannot). Writes into --out:
+written here as Scenario objects and run by SimulateClosedLoop, the NMPC with a controller
+built here on the fast backend (so that its SqpOptions can be chosen). Writes into --out:
 metrics.json and table.md (drake_arm.metrics), the comparison plots (drake_arm.plotting),
 replay.html (the two arms side by side beside the translucent reference, one offline
 Meshcat page) and the diagram picture; prints per-joint errors, torques and solve times.
@@ -17,21 +17,14 @@ import argparse
 import dataclasses
 import math
 import sys
-import time
 from pathlib import Path
-
-from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
-from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import LogVectorOutput
 
 from drake_arm import metrics
 from drake_arm.controllers.fast_backend import SqpBackend, SqpOptions
-from drake_arm.controllers.nmpc import STAT_NAMES, TIMING_NAMES, NmpcController
+from drake_arm.controllers.nmpc import NmpcController
 from drake_arm.controllers.ocp import BACKENDS
-from drake_arm.controllers.pid import PidController
-from drake_arm.diagram import RunResult, pid_stat_names
+from drake_arm.diagram import RunResult, SimulateClosedLoop
 from drake_arm.plotting import Trace, write_comparison_plots
-from drake_arm.references import ReferenceSource
 from drake_arm.replay import WriteDiagramPicture, WriteTraceReplayHtml
 from drake_arm.scenario import NmpcSpec, PidSpec, Scenario, SinusoidSpec
 
@@ -60,76 +53,15 @@ PID = PidSpec(
 
 
 def simulate(scenario: Scenario, jit: str) -> RunResult:
-    """Build the scenario's closed loop by hand, run it, return its logs aligned per sample."""
-    config, n = scenario.controller_config(), scenario.num_joints
-    builder = DiagramBuilder()
-    plant, _, arm = scenario.plant_robot.AddToBuilder(builder)
-    reference = scenario.joint_reference()
-    if scenario.controller.kind == "nmpc":
-        model = scenario.controller_model()
-        backend = (
-            SqpBackend(config, model, options=SqpOptions(jit=jit))
-            if config.backend == "fast"
-            else None  # the NmpcController builds config.backend itself
+    """The scenario's closed loop; the NMPC on the fast backend built with ``jit`` (the
+    Scenario API builds it with the default options), wired by BuildClosedLoop."""
+    if scenario.controller.kind == "nmpc" and scenario.controller.backend == "fast":
+        config, model = scenario.controller_config(), scenario.controller_model()
+        backend = SqpBackend(config, model, options=SqpOptions(jit=jit))
+        return SimulateClosedLoop(
+            scenario, controller=NmpcController(config, model, backend=backend)
         )
-        controller = builder.AddSystem(NmpcController(config, model, backend=backend))
-        source = builder.AddSystem(
-            ReferenceSource(reference, horizon_steps=config.horizon, step=config.h)
-        )
-        builder.Connect(
-            source.get_output_port_preview(), controller.get_input_port_reference_preview()
-        )
-        statistics, names = controller.get_output_port_solver_statistics(), STAT_NAMES
-    else:
-        controller = builder.AddSystem(PidController(config))
-        source = builder.AddSystem(ReferenceSource(reference))
-        builder.Connect(
-            source.get_output_port_desired_state(), controller.get_input_port_desired_state()
-        )
-        statistics, names = controller.get_output_port_saturated(), pid_stat_names(n)
-    builder.Connect(plant.get_state_output_port(arm), controller.get_input_port_estimated_state())
-    builder.Connect(controller.get_output_port_control(), plant.get_actuation_input_port(arm))
-    ports = (
-        plant.get_state_output_port(arm),
-        source.get_output_port_desired_state(),
-        controller.get_output_port_control(),
-        statistics,
-    )
-    loggers = [LogVectorOutput(port, builder, config.dt) for port in ports]
-    diagram = builder.Build()
-    simulator = Simulator(diagram)
-    ApplySimulatorConfig(scenario.simulator.to_config(), simulator)
-    context = simulator.get_mutable_context()
-    plant.SetPositionsAndVelocities(plant.GetMyMutableContextFromRoot(context), scenario.x0)
-    start = time.perf_counter()
-    simulator.AdvanceTo(scenario.duration)
-    wall_time = time.perf_counter() - start
-    logs = [logger.FindLog(context) for logger in loggers]
-    # A logger publishes before the controller's update at the same time: the torque (and
-    # statistics) logged at t_k+1 are those computed at t_k. Shift them back by one sample.
-    count = logs[0].num_samples() - 1
-    x, x_ref, u, stats = (
-        log.data().T[shift : shift + count] for log, shift in zip(logs, (0, 0, 1, 1), strict=True)
-    )
-    return RunResult(
-        scenario=scenario,
-        t=logs[0].sample_times()[:count],
-        x=x,
-        x_ref=x_ref,
-        u=u,
-        stats=stats,
-        stat_names=tuple(names),
-        wall_time=wall_time,
-        final_time=float(context.get_time()),
-        stopped_reason=None,
-        diagram=diagram,
-        # The NMPC's wall-clock times are kept out of the Context, in its TimingRecord.
-        **(
-            dict(timing=controller.timing_record.array()[:count, 1:], timing_names=TIMING_NAMES)
-            if scenario.controller.kind == "nmpc"
-            else {}
-        ),
-    )
+    return SimulateClosedLoop(scenario)
 
 
 def trace(result: RunResult) -> Trace:
