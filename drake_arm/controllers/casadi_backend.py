@@ -23,8 +23,8 @@ import casadi as ca
 import numpy as np
 
 from drake_arm.arm_model import ArmModel
-from drake_arm.controllers.ocp import NmpcConfig, OcpBackend, OcpProblem, OcpSolution
-from drake_arm.controllers.transcription import Multipliers, Transcription, transcription_for
+from drake_arm.controllers.ocp import NmpcConfig, OcpProblem, OcpSolution
+from drake_arm.controllers.transcription import Multipliers, TranscribedBackend, Transcription
 
 # IPOPT options for every solve: silent, exact Hessian (IPOPT's default when
 # CasADi provides it, stated for the reader).
@@ -53,7 +53,7 @@ _WARM_START_OPTIONS = {
 }
 
 
-class CasadiBackend(OcpBackend):
+class CasadiBackend(TranscribedBackend):
     """The shared multiple-shooting NLP solved by IPOPT; see the module docstring.
 
     The NLP is a :class:`~drake_arm.controllers.transcription.Transcription`
@@ -74,13 +74,10 @@ class CasadiBackend(OcpBackend):
         linearize_about=None,
         transcription: Transcription | None = None,
     ):
-        transcription = transcription_for(
+        super().__init__(
             config, model, linearize_about=linearize_about, transcription=transcription
         )
-        super().__init__(config, transcription.model)
-        self._transcription = transcription
-        self._Q_N = transcription.terminal_weight
-
+        transcription = self._transcription
         ipopt = {**_IPOPT_OPTIONS, "tol": config.tolerance, "max_iter": config.max_iter}
         if config.solve_time_cap is not None:
             # IPOPT >= 3.14 stops with Maximum_WallTime_Exceeded (the controller's fallback).
@@ -95,15 +92,6 @@ class CasadiBackend(OcpBackend):
         self._warm_solver = ca.nlpsol(
             "nmpc_warm", "ipopt", nlp, {**common, "ipopt": {**ipopt, **_WARM_START_OPTIONS}}
         )
-
-    @property
-    def transcription(self) -> Transcription:
-        """The NLP this backend solves (shared with backends built on it)."""
-        return self._transcription
-
-    def model_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """The NLP's own model x_{k+1} = F(x_k, u_k) in floats (RK4, or its linearisation)."""
-        return self._transcription.model_step(x, u)
 
     def solve(self, problem: OcpProblem, warm_start: OcpSolution | None = None) -> OcpSolution:
         N = self._config.horizon

@@ -77,12 +77,11 @@ from drake_arm.arm_model import ArmModel
 from drake_arm.controllers.casadi_backend import CasadiBackend
 from drake_arm.controllers.ocp import (
     NmpcConfig,
-    OcpBackend,
     OcpProblem,
     OcpSolution,
     shift_solution,
 )
-from drake_arm.controllers.transcription import Multipliers, Transcription, transcription_for
+from drake_arm.controllers.transcription import Multipliers, TranscribedBackend, Transcription
 
 MODES = ("converged", "rti")
 HESSIANS = ("gauss-newton", "exact")
@@ -211,7 +210,7 @@ def _c_compiler() -> str | None:
     return None
 
 
-class SqpBackend(OcpBackend):
+class SqpBackend(TranscribedBackend):
     """The OCP solved by CasADi's ``sqpmethod`` with IPOPT as the safety net.
 
     Same NLP (a :class:`~drake_arm.controllers.transcription.Transcription`,
@@ -233,12 +232,10 @@ class SqpBackend(OcpBackend):
         linearize_about=None,
         transcription: Transcription | None = None,
     ):
-        transcription = transcription_for(
+        super().__init__(
             config, model, linearize_about=linearize_about, transcription=transcription
         )
-        super().__init__(config, transcription.model)
-        self._transcription = transcription
-        self._Q_N = transcription.terminal_weight
+        transcription = self._transcription
         if not isinstance(options, SqpOptions):
             raise TypeError(f"options must be an SqpOptions, got {type(options).__name__}")
         if options.mode == "rti" and not config.warm_start:
@@ -312,11 +309,6 @@ class SqpBackend(OcpBackend):
     def shift(self, solution: OcpSolution, x0: np.ndarray | None = None) -> OcpSolution:
         """Shift the primal plan and the multipliers (SQP's or IPOPT's) by one node."""
         return self._transcription.shift_warm_start(solution, x0, step=self.model_step)
-
-    @property
-    def transcription(self) -> Transcription:
-        """The NLP this backend solves (shared with its IPOPT fallback)."""
-        return self._transcription
 
     @property
     def ipopt(self) -> CasadiBackend:
@@ -551,7 +543,7 @@ def _as_sqp_solution(solution: OcpSolution, **fields) -> SqpSolution:
     return SqpSolution(**values)
 
 
-class FatropBackend(OcpBackend):
+class FatropBackend(TranscribedBackend):
     """The same NLP solved by fatrop, CasADi's structure-exploiting interior-point solver.
 
     For measurement (``benchmarks/fast_nmpc.py``): fatrop needs the variables
@@ -571,12 +563,10 @@ class FatropBackend(OcpBackend):
         linearize_about=None,
         transcription: Transcription | None = None,
     ):
-        transcription = transcription_for(
+        super().__init__(
             config, model, linearize_about=linearize_about, transcription=transcription
         )
-        super().__init__(config, transcription.model)
-        self._transcription = transcription
-        self._Q_N = transcription.terminal_weight
+        transcription = self._transcription
         NX, NU = config.nx, config.nu
         N = config.horizon
         # order[i] = index in w of the i-th stage-wise variable z_i.
@@ -652,15 +642,6 @@ class FatropBackend(OcpBackend):
             iterations=int(stats.get("iter_count", -1)),
             solve_time=solve_time,
         )
-
-    @property
-    def transcription(self) -> Transcription:
-        """The NLP this backend solves (in the stage-wise order of its variables)."""
-        return self._transcription
-
-    def model_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """The NLP's own model x_{k+1} = F(x_k, u_k) in floats (RK4, or its linearisation)."""
-        return self._transcription.model_step(x, u)
 
     def shift(self, solution: OcpSolution, x0: np.ndarray | None = None) -> OcpSolution:
         """The primal plan shifted (fatrop takes no multipliers)."""

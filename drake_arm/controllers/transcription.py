@@ -34,6 +34,7 @@ import numpy as np
 from drake_arm.arm_model import ArmModel, EquationsArmModel
 from drake_arm.controllers.ocp import (
     NmpcConfig,
+    OcpBackend,
     OcpProblem,
     OcpSolution,
     check_model,
@@ -328,6 +329,36 @@ def transcription_for(
             f"(linearize_about = {transcription.linearize_about})"
         )
     return transcription
+
+
+class TranscribedBackend(OcpBackend):
+    """An :class:`~drake_arm.controllers.ocp.OcpBackend` that solves a :class:`Transcription`:
+    built here from (config, model, ``linearize_about``), or given as ``transcription``
+    (then the other arguments must match it) to share one NLP between backends."""
+
+    def __init__(
+        self,
+        config: NmpcConfig,
+        model: ArmModel | None = None,
+        *,
+        linearize_about=None,
+        transcription: Transcription | None = None,
+    ):
+        transcription = transcription_for(
+            config, model, linearize_about=linearize_about, transcription=transcription
+        )
+        super().__init__(config, transcription.model)
+        self._transcription = transcription
+        self._Q_N = transcription.terminal_weight
+
+    @property
+    def transcription(self) -> Transcription:
+        """The NLP this backend solves (shareable with other backends)."""
+        return self._transcription
+
+    def model_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The NLP's own model x_{k+1} = F(x_k, u_k) in floats (RK4, or its linearisation)."""
+        return self._transcription.model_step(x, u)
 
 
 def _shift_rows(rows: np.ndarray) -> np.ndarray:
