@@ -10,7 +10,9 @@ import math
 import pytest
 from pydrake.systems.framework import DiagramBuilder
 
+from drake_arm.arm_model import EquationsArmModel
 from drake_arm.controllers import ocp
+from drake_arm.controllers.casadi_backend import CasadiBackend
 from drake_arm.controllers.nmpc import NmpcController
 from drake_arm.controllers.ocp import NmpcConfig
 from drake_arm.controllers.pid import PidConfig, pid_preset
@@ -355,6 +357,15 @@ CASES = {
         lambda: AddMultibodyArm(DiagramBuilder(), time_step=-0.001),
         ValueError,
         ["time_step", "-0.001", ">= 0"],
+    ),
+    "controller model not the backend's": (
+        lambda: NmpcController(
+            NmpcConfig(horizon=3),
+            EquationsArmModel(ArmParams(M2=2.0)),
+            backend=CasadiBackend(NmpcConfig(horizon=3)),
+        ),
+        ValueError,
+        ["model and backend.model differ"],
     ),
     "controller params wrong type": (
         lambda: NmpcController(NmpcConfig(), model={"M1": 1.0}),

@@ -207,6 +207,12 @@ class NmpcController(LeafSystem):
             raise TypeError(f"config must be an NmpcConfig, got {type(config).__name__}")
         if model is None:
             model = EquationsArmModel() if backend is None else backend.model
+        elif backend is not None and backend.model.key != model.key:
+            # The feed-forward torque (model) and the prediction (backend.model) must agree.
+            raise ValueError(
+                "model and backend.model differ: give the backend built for this model, or "
+                "leave model out (it is then the backend's)"
+            )
         check_model(config, model)
         self._config = config
         self._model = model
