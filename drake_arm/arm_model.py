@@ -29,7 +29,7 @@ from drake_arm import dynamics
 from drake_arm.params import ArmParams
 
 
-def _per_joint(owner: str, name: str, value, n: int, *, allow_inf: bool, positive: bool):
+def per_joint(owner: str, name: str, value, n: int, *, allow_inf: bool, positive: bool):
     """``value`` as a tuple of n floats: a scalar broadcasts, a sequence must have n entries."""
     try:
         entries = (
@@ -62,7 +62,7 @@ def checked_limits(owner: str, n: int, names: tuple[str, str, str, str], values)
     four fields' names in ``owner`` for the messages."""
     rules = ((True, False), (True, False), (False, True), (False, True))  # (inf ok, > 0)
     lower, upper, velocity, effort = (
-        _per_joint(owner, name, value, n, allow_inf=allow_inf, positive=positive)
+        per_joint(owner, name, value, n, allow_inf=allow_inf, positive=positive)
         for name, value, (allow_inf, positive) in zip(names, values, rules, strict=True)
     )
     for i, (low, high) in enumerate(zip(lower, upper, strict=True)):

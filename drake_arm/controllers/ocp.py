@@ -29,7 +29,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from drake_arm.arm_model import ArmModel, EquationsArmModel, _per_joint, checked_limits
+from drake_arm.arm_model import ArmModel, EquationsArmModel, checked_limits, per_joint
 from drake_arm.params import check_positive_finite
 from drake_arm.references import preview_width
 
@@ -173,7 +173,7 @@ class NmpcConfig:
         for name, value in zip(names, values, strict=True):
             object.__setattr__(self, name, value)
         if self.terminal_pose is not None:
-            pose = _per_joint(
+            pose = per_joint(
                 "NmpcConfig",
                 "terminal_pose",
                 self.terminal_pose,
