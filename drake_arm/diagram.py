@@ -54,9 +54,6 @@ def pid_stat_names(num_joints: int) -> tuple[str, ...]:
     return tuple(f"saturated_{i + 1}" for i in range(num_joints))
 
 
-PID_STAT_NAMES = pid_stat_names(2)  # the paper's arm
-
-
 @dataclasses.dataclass
 class ClosedLoop:
     """Handles to one closed loop added to a builder by :func:`BuildClosedLoop`."""
@@ -576,7 +573,7 @@ def SimulateClosedLoop(
 __all__ = [
     "BuildClosedLoop",
     "ClosedLoop",
-    "PID_STAT_NAMES",
+    "pid_stat_names",
     "RunResult",
     "SimulateClosedLoop",
 ]

@@ -724,7 +724,7 @@ class Scenario:
         """The controller's own config (NmpcConfig or PidConfig), sized and bounded by the
         model (limits the scenario leaves out are the model's)."""
         robot = self.robot
-        limits = _model_limits(robot)
+        limits = robot.limits  # a ModelError (a ValueError) names a missing limit
         if isinstance(self.controller, NmpcSpec):
             from drake_arm.controllers.ocp import prediction_substeps_for
 
@@ -843,11 +843,6 @@ def _robot_model(model: str | None, params: ArmParams, payloads: tuple):
             gravity=params.g,
         )
     return robot
-
-
-def _model_limits(robot) -> JointLimits:
-    """The model's limits, with a ModelError (a ValueError) naming a missing one."""
-    return robot.limits
 
 
 def _revalidate(value):
