@@ -635,3 +635,21 @@ def test_three_joint_pid_through_all_three_faults_on_double_integrators():
     np.testing.assert_array_equal(
         applied[~during & (times > 0.41)], control[~during & (times > 0.41)]
     )
+
+
+def test_a_finite_reference_whose_torque_overflows_is_reported_not_raised():
+    """A finite preview whose feed-forward torque overflows (M·v̇_ref with v̇_ref = ±1e308:
+    +inf and −inf, whose sum is NaN) is reported as an unusable reference; the NMPC keeps
+    a finite torque within the limit (its previous plan's) instead of raising inside the
+    simulation."""
+    config = NmpcConfig()
+    alone = ControllerAlone(config)
+    torque, stats = alone.step(0, np.zeros(4), preview_at(Sinusoid(), 0.0, config))
+    assert stats["reference_fault"] == 0.0 and stats["success"] == 1.0
+    # Per node [q_ref (2), v_ref (2), v̇_ref (2)]: finite, inside the state bounds.
+    huge = np.tile([0.1, 0.1, 0.0, 0.0, 1e308, -1e308], config.horizon + 1)
+    assert np.all(np.isfinite(huge))
+    torque, stats = alone.step(1, np.zeros(4), huge)
+    assert stats["reference_fault"] == 1.0 and stats["success"] == 0.0
+    assert stats["fallback"] == 1.0 and stats["torque_reference_excess"] == np.inf
+    assert_safe(torque)

@@ -615,7 +615,7 @@ def reference_from_preview(
 class ReferenceReport:
     """What :func:`check_reference` found in a reference preview."""
 
-    finite: bool  # every entry of the preview is finite
+    finite: bool  # the preview (and, for the feed-forward, its torque) is finite: usable
     clipped: bool  # some q_ref or v_ref was outside the state bounds and was clipped
     torque_excess: float  # N·m, max over nodes and joints of |u_ff,i| − torque_limit_i, >= 0
 
@@ -631,8 +631,13 @@ def _checked_nodes(nodes: np.ndarray, config: NmpcConfig, model: ArmModel):
     nx = config.nx
     checked = nodes.copy()
     checked[:, :nx] = np.clip(nodes[:, :nx], x_min, x_max)
-    feedforward = _feedforward(checked, config, model)
-    excess = float(np.max(np.abs(feedforward) - np.array(config.torque_limit)))
+    with np.errstate(invalid="ignore", over="ignore"):
+        feedforward = _feedforward(checked, config, model)
+        # A finite reference can still need an infinite torque (overflow; +inf − inf is
+        # NaN): no torque follows it.
+        excess = float(np.max(np.abs(feedforward) - np.array(config.torque_limit)))
+    if not math.isfinite(excess):
+        excess = math.inf
     report = ReferenceReport(
         finite=True, clipped=bool(np.any(checked != nodes)), torque_excess=max(excess, 0.0)
     )
@@ -673,13 +678,18 @@ def make_checked_problem(
     """:func:`check_reference` and :func:`make_problem` of its clipped preview in one pass.
 
     What the NMPC calls every sample: the reference's inverse dynamics is
-    evaluated once. The problem is None when the preview is not finite.
+    evaluated once. The problem is None (and the report not ``finite``) when
+    the preview is not finite, or its feed-forward torque is not (overflow).
     """
     model = EquationsArmModel() if model is None else model
     nodes = _preview_nodes(preview, config)
     if not np.all(np.isfinite(nodes)):
         return None, _NON_FINITE
     checked, report, feedforward = _checked_nodes(nodes, config, model)
+    if config.torque_reference == "feedforward" and not np.all(np.isfinite(feedforward)):
+        # No finite torque reference: a reference the controller cannot use, reported
+        # (as a non-finite one) rather than raised inside the simulation.
+        return None, dataclasses.replace(report, finite=False)
     x_ref, u_ref = _x_u_ref(checked, feedforward, config)
     return OcpProblem(x0=x0, x_ref=x_ref, u_ref=u_ref), report
 
