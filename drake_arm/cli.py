@@ -20,6 +20,7 @@ from pathlib import Path
 
 from drake_arm import metrics
 from drake_arm.controllers.ocp import BACKENDS
+from drake_arm.outputs import OutputFolder, check_out_dir, write_text_atomic
 from drake_arm.scenario import PLANTS, Scenario, ScenarioError, load_scenario, save_scenario
 from drake_arm.studies.paper_2020 import (
     PAPER_DT_VALUES,
@@ -144,7 +145,7 @@ def write_outputs(out_dir: Path, results, *, title: str) -> tuple[list[dict], li
         text += "\n## Runs that stopped early\n\n"
         text += "".join(f"- {r['name']}: {r['stopped_reason']}\n" for r in stopped)
         text += "\nThe figures in this folder leave them out; stopped_runs/ has every run.\n"
-    (out_dir / "table.md").write_text(text, encoding="utf-8")
+    write_text_atomic(out_dir / "table.md", text)
     files.append(out_dir / "table.md")
     # A run that fell swings through radians and would hide the others' errors
     # of milliradians: the main figures show the completed runs, and the
@@ -175,29 +176,43 @@ def run_comparison(
     plant: str = "multibody",
     progress: bool = True,
 ) -> tuple[list[dict], list[Path]]:
-    """The paper's comparison: NMPC and PID at each dt; writes every output into out_dir."""
+    """The paper's comparison: NMPC and PID at each dt; writes every output into out_dir
+    (checked before anything runs; marked incomplete until every file is written)."""
+    out_dir = _checked_out(out_dir)
     scenarios = paper_scenarios(dt_values, duration, backend=backend, plant=plant)
     start = time.perf_counter()
     results = _run_all(scenarios, progress=progress)
-    records, files = write_outputs(Path(out_dir), results, title="NMPC vs PID (paper's Table 2)")
+    with OutputFolder(out_dir):
+        records, files = write_outputs(out_dir, results, title="NMPC vs PID (paper's Table 2)")
     if progress:
         sys.stderr.write(f"compare: total wall time {time.perf_counter() - start:.1f} s\n")
     return records, files
 
 
-def run_scenario(scenario: Scenario, out_dir=DEFAULT_OUT, *, progress: bool = True):
-    """One closed loop: the outputs of :func:`write_outputs` plus logs.npz, logs.csv, the YAML."""
-    out_dir = Path(out_dir)
+def run_scenario(scenario: Scenario, out_dir=DEFAULT_OUT, *, progress: bool = True, inputs=()):
+    """One closed loop: the outputs of :func:`write_outputs` plus logs.npz, logs.csv, the YAML
+    (``out_dir`` checked before anything runs; marked incomplete until every file is
+    written). ``inputs``: files the run must not overwrite (the scenario file)."""
+    out_dir = _checked_out(out_dir, inputs)
     (result,) = _run_all([scenario], progress=progress)
-    records, files = write_outputs(out_dir, [result], title=f"Scenario {scenario.name}")
-    result.save_npz(out_dir / "logs.npz")
-    result.save_csv(out_dir / "logs.csv")
-    save_scenario(scenario, out_dir / "scenario.yaml")
-    files += [out_dir / "logs.npz", out_dir / "logs.csv", out_dir / "scenario.yaml"]
-    if result.timing_names:  # the NMPC's wall-clock times, apart from the deterministic logs
-        result.save_timing_csv(out_dir / "timing.csv")
-        files.append(out_dir / "timing.csv")
+    with OutputFolder(out_dir):
+        records, files = write_outputs(out_dir, [result], title=f"Scenario {scenario.name}")
+        result.save_npz(out_dir / "logs.npz")
+        result.save_csv(out_dir / "logs.csv")
+        save_scenario(scenario, out_dir / "scenario.yaml")
+        files += [out_dir / "logs.npz", out_dir / "logs.csv", out_dir / "scenario.yaml"]
+        if result.timing_names:  # the NMPC's wall-clock times, apart from the deterministic logs
+            result.save_timing_csv(out_dir / "timing.csv")
+            files.append(out_dir / "timing.csv")
     return records, files
+
+
+def _checked_out(out_dir, inputs=()) -> Path:
+    """``out_dir`` checked and created before anything runs; a CliError (exit 2) names it."""
+    try:
+        return check_out_dir(out_dir, inputs=inputs)
+    except ValueError as error:
+        raise CliError(str(error)) from None
 
 
 def _positive_float(text: str) -> float:
@@ -208,6 +223,12 @@ def _positive_float(text: str) -> float:
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"{text!r} must be a finite number > 0")
     return value
+
+
+def _out_dir(text: str) -> Path:
+    if not text.strip():  # Path("") would be the working folder
+        raise argparse.ArgumentTypeError("'' is not allowed: give a folder")
+    return Path(text)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -232,7 +253,7 @@ def _parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     compare.add_argument("--backend", choices=BACKENDS, default="casadi")
     compare.add_argument("--plant", choices=PLANTS, default="multibody")
-    compare.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder")
+    compare.add_argument("--out", type=_out_dir, default=DEFAULT_OUT, help="output folder")
     compare.add_argument(
         "--quiet", action="store_true", help="no progress or table on the terminal"
     )
@@ -241,7 +262,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--scenario", type=Path, required=True, help="scenario YAML file")
     run.add_argument("--duration", type=_positive_float, help="override the scenario's duration, s")
-    run.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder")
+    run.add_argument("--out", type=_out_dir, default=DEFAULT_OUT, help="output folder")
     run.add_argument("--quiet", action="store_true", help="no progress or table on the terminal")
     return parser
 
@@ -268,7 +289,7 @@ def _main(argv) -> int:
                 scenario = dataclasses.replace(scenario, duration=args.duration)
             except ValueError as e:
                 raise CliError(str(e)) from None
-        records, files = run_scenario(scenario, args.out, progress=progress)
+        records, files = run_scenario(scenario, args.out, progress=progress, inputs=[args.scenario])
     if progress:
         print(metrics.print_table(records))
         stopped = [r for r in records if not r["completed"]]

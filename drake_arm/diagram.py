@@ -380,19 +380,22 @@ class RunResult:
         """Write the wall-clock times per sample (t, solve_time, step_time) as CSV."""
         columns = ["t", *self.timing_names]
         table = np.column_stack([self.t, self.timing])
-        np.savetxt(path, table, delimiter=",", header=",".join(columns), comments="", fmt="%.10g")
+        _save_table(path, table, columns)
 
     def save_npz(self, path) -> None:
         """Write the time series (t, x, x_ref, u, stats, stat_names) to a .npz file."""
-        np.savez(
-            path,
-            t=self.t,
-            x=self.x,
-            x_ref=self.x_ref,
-            u=self.u,
-            stats=self.stats,
-            stat_names=np.array(self.stat_names),
-        )
+        from drake_arm.outputs import atomic_path
+
+        with atomic_path(path) as temporary, open(temporary, "wb") as file:
+            np.savez(
+                file,
+                t=self.t,
+                x=self.x,
+                x_ref=self.x_ref,
+                u=self.u,
+                stats=self.stats,
+                stat_names=np.array(self.stat_names),
+            )
 
     def save_csv(self, path) -> None:
         """Write the time series as CSV, one row per sample, with a header line."""
@@ -406,7 +409,17 @@ class RunResult:
             + list(self.stat_names)
         )
         table = np.column_stack([self.t, self.x, self.x_ref, self.u, self.stats])
-        np.savetxt(path, table, delimiter=",", header=",".join(columns), comments="", fmt="%.10g")
+        _save_table(path, table, columns)
+
+
+def _save_table(path, table: np.ndarray, columns) -> None:
+    """A CSV with a header line, written atomically."""
+    from drake_arm.outputs import atomic_path
+
+    with atomic_path(path) as temporary:
+        np.savetxt(
+            temporary, table, delimiter=",", header=",".join(columns), comments="", fmt="%.10g"
+        )
 
 
 def _aligned(closed_loop: ClosedLoop, context) -> dict[str, np.ndarray]:

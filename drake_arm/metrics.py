@@ -191,8 +191,9 @@ def write_metrics_json(path, runs: Sequence[dict], **extra) -> Path:
     """Write ``{"runs": [...], **extra}`` as JSON (NaN written as null)."""
     path = Path(path)
     document = {"version": METRICS_VERSION, **extra, "runs": list(runs)}
-    path.write_text(json.dumps(_nan_to_none(document), indent=2) + "\n", encoding="utf-8")
-    return path
+    from drake_arm.outputs import write_text_atomic
+
+    return write_text_atomic(path, json.dumps(_nan_to_none(document), indent=2) + "\n")
 
 
 def _nan_to_none(value):

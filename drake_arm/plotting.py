@@ -428,7 +428,10 @@ def _joint_rows(n: int):
 def _save(figure: Figure, path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, format="png", dpi=_DPI)
+    from drake_arm.outputs import atomic_path
+
+    with atomic_path(path) as temporary:  # never a truncated PNG under its own name
+        figure.savefig(temporary, format="png", dpi=_DPI)
     return path
 
 

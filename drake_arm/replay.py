@@ -48,6 +48,7 @@ from pydrake.math import RigidTransform
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.systems.framework import DiagramBuilder
 
+from drake_arm.outputs import atomic_path, write_text_atomic
 from drake_arm.params import check_positive_finite
 from drake_arm.plotting import Trace, arm_reach, moving_bodies, trace_colors
 from drake_arm.robot_model import LoadRobotModel, RobotModel
@@ -474,8 +475,7 @@ def WriteReplayHtml(
             entries.append(("reference (translucent)", reference_color))
         page = _insert_before_body_end(page, _legend_html(entries, float(t[-1] - t[0]), overlap))
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(page, encoding="utf-8")
-    return path
+    return write_text_atomic(path, page)
 
 
 def _insert_before_body_end(page: str, fragment: str) -> str:
@@ -555,18 +555,21 @@ def WriteDiagramPicture(diagram, path, *, max_depth: int | None = None) -> Path:
     if dot is not None:
         if path.suffix not in (".svg", ".png"):
             path = path.with_suffix(".svg")
-        result = subprocess.run(
-            [dot, f"-T{path.suffix[1:]}", "-o", str(path)],
-            input=text.encode(),
-            capture_output=True,
-            timeout=60,
-            check=False,
-        )
-        if result.returncode == 0 and path.exists():
+        try:
+            with atomic_path(path) as temporary:
+                result = subprocess.run(
+                    [dot, f"-T{path.suffix[1:]}", "-o", str(temporary)],
+                    input=text.encode(),
+                    capture_output=True,
+                    timeout=60,
+                    check=False,
+                )
+                if result.returncode != 0 or not temporary.exists():
+                    raise OSError(f"dot failed ({result.returncode})")  # the .dot text, below
             return path
-    dot_path = path.with_suffix(".dot")
-    dot_path.write_text(text, encoding="utf-8")
-    return dot_path
+        except OSError:
+            pass
+    return write_text_atomic(path.with_suffix(".dot"), text)
 
 
 __all__ = [

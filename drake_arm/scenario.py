@@ -1032,7 +1032,9 @@ def save_scenario(scenario: Scenario, filename=None) -> str | None:
 
     if filename is None:
         return yaml_dump_typed(scenario, schema=Scenario)
-    yaml_dump_typed(scenario, schema=Scenario, filename=str(filename))
+    from drake_arm.outputs import write_text_atomic
+
+    write_text_atomic(filename, yaml_dump_typed(scenario, schema=Scenario))
     return None
 
 

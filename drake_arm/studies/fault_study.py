@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from drake_arm import metrics
+from drake_arm.outputs import atomic_path, write_text_atomic
 from drake_arm.scenario import (
     ArmSpec,
     FaultSpec,
@@ -253,9 +254,10 @@ def run_fault_study(
         out_dir / "fault_study.json",
         out_dir / "fault_study_errors.png",
     ]
-    files[0].write_text(header + table + footer, encoding="utf-8")
+    write_text_atomic(files[0], header + table + footer)
     metrics.write_metrics_json(files[1], [record for _, record in rows], dt=dt, duration=duration)
     figure = fault_error_figure(results)
     FigureCanvasAgg(figure)
-    figure.savefig(files[2], dpi=110)
+    with atomic_path(files[2]) as temporary:
+        figure.savefig(temporary, format="png", dpi=110)
     return [record for _, record in rows], files
