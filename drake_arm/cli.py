@@ -72,15 +72,23 @@ class ProgressBar:
 
 
 def _run_all(scenarios: Sequence[Scenario], *, progress: bool):
+    """Every scenario's run. Ctrl-C stops the current run at its next integration step
+    (never inside a solver) and raises KeyboardInterrupt: no outputs are written."""
     from drake_arm.diagram import SimulateClosedLoop
+    from drake_arm.interrupts import CatchInterrupt
 
     results = []
-    for index, scenario in enumerate(scenarios, start=1):
-        bar = ProgressBar(f"[{index}/{len(scenarios)}] {scenario.name}") if progress else None
-        result = SimulateClosedLoop(scenario, progress=bar)
-        if bar is not None:
-            bar.close(f"stopped early: {result.stopped_reason}" if result.stopped_reason else "")
-        results.append(result)
+    with CatchInterrupt() as stop:
+        for index, scenario in enumerate(scenarios, start=1):
+            label = f"[{index}/{len(scenarios)}] {scenario.name}"
+            bar = ProgressBar(label) if progress else None
+            result = SimulateClosedLoop(scenario, progress=bar, stop=stop)
+            if stop.requested:
+                raise KeyboardInterrupt
+            if bar is not None:
+                reason = result.stopped_reason
+                bar.close(f"stopped early: {reason}" if reason else "")
+            results.append(result)
     return results
 
 

@@ -463,7 +463,7 @@ def _bounds_exit(x, limits) -> str | None:
     return None
 
 
-def _make_monitor(closed_loop: ClosedLoop, diagram, outcome: dict, progress, duration):
+def _make_monitor(closed_loop: ClosedLoop, diagram, outcome: dict, progress, duration, stop):
     scenario = closed_loop.scenario
     abort_angle = scenario.abort_angle
     limits = scenario.limits
@@ -473,7 +473,7 @@ def _make_monitor(closed_loop: ClosedLoop, diagram, outcome: dict, progress, dur
     next_report = [0.0]
     t_now = [0.0]
 
-    def stop(reason: str):
+    def stop_run(reason: str):
         if outcome["left_bounds"] is not None and outcome["left_bounds_time"] < t_now[0]:
             reason += (
                 f"; the state left its bounds first at t = {outcome['left_bounds_time']:.4g} s "
@@ -484,9 +484,12 @@ def _make_monitor(closed_loop: ClosedLoop, diagram, outcome: dict, progress, dur
 
     def monitor(root_context):
         t = t_now[0] = root_context.get_time()
+        if stop is not None and stop.requested:
+            outcome["interrupted"] = True
+            return stop_run(f"interrupted at t = {t:.4g} s")
         x = port.Eval(plant.GetMyContextFromRoot(root_context))
         if not np.all(np.isfinite(x)):
-            return stop(f"the state is not finite at t = {t:.4g} s: {x}")
+            return stop_run(f"the state is not finite at t = {t:.4g} s: {x}")
         if outcome["left_bounds"] is None:
             # The first integration step that ends outside the controller's bounds
             # (steps are at most SimulatorSpec.max_step_size long).
@@ -495,7 +498,7 @@ def _make_monitor(closed_loop: ClosedLoop, diagram, outcome: dict, progress, dur
                 outcome["left_bounds"], outcome["left_bounds_time"] = exit, t
         worst = float(np.max(np.abs(x[:n])))
         if worst > abort_angle:
-            return stop(
+            return stop_run(
                 f"|θ| = {worst:.4g} rad exceeds the abort angle {abort_angle:.4g} rad "
                 f"at t = {t:.4g} s"
             )
@@ -515,6 +518,7 @@ def SimulateClosedLoop(
     meshcat: Meshcat | None = None,
     controller_model: ArmModel | None = None,
     controller: LeafSystem | None = None,
+    stop=None,
 ) -> RunResult:
     """Build the scenario's closed loop, simulate it for its duration, return the logs.
 
@@ -522,6 +526,9 @@ def SimulateClosedLoop(
     stops early, cleanly, when the state is not finite, |θ_i| exceeds
     ``scenario.abort_angle``, or the simulation raises; the result then holds
     what was logged and ``stopped_reason`` says why.
+    ``stop`` (a :class:`~drake_arm.interrupts.StopRequest`) ends the run at the
+    next integration step once it is requested (Ctrl-C under ``CatchInterrupt``),
+    with ``stopped_reason`` "interrupted at t = ...".
     """
     builder = DiagramBuilder()
     closed_loop = BuildClosedLoop(
@@ -539,7 +546,9 @@ def SimulateClosedLoop(
     context = simulator.get_mutable_context()
     closed_loop.SetInitialState(context, scenario.x0)
     outcome: dict = {"reason": None, "left_bounds": None, "left_bounds_time": None}
-    simulator.set_monitor(_make_monitor(closed_loop, diagram, outcome, progress, scenario.duration))
+    simulator.set_monitor(
+        _make_monitor(closed_loop, diagram, outcome, progress, scenario.duration, stop)
+    )
     if meshcat is not None:
         meshcat.StartRecording()
     record = getattr(closed_loop.controller, "timing_record", None)

@@ -1,0 +1,52 @@
+"""Ctrl-C: a real SIGINT sent to a real `drake-arm compare` at several moments (most of a
+run's time is inside IPOPT's solves) stops it within a second or two, with exit status 130,
+one line on stderr, and no output folder that claims a finished run (issue 15, class 1)."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from drake_arm.interrupts import CatchInterrupt
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("after", [2.5, 4.0, 6.0])
+def test_ctrl_c_stops_compare_cleanly(tmp_path, after):
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    process = subprocess.Popen(
+        [sys.executable, "-m", "drake_arm.cli", "compare", "--out", str(out), "--quiet"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env=env,
+        cwd=tmp_path,
+    )
+    time.sleep(after)
+    assert process.poll() is None, "the 50 s study ended before the interrupt"
+    sent = time.monotonic()
+    process.send_signal(signal.SIGINT)
+    _, err = process.communicate(timeout=30)
+    stopped_after = time.monotonic() - sent
+    assert process.returncode == 130, err.decode()
+    lines = [line for line in err.decode().splitlines() if not line.startswith("INFO:drake")]
+    assert lines == ["drake-arm: interrupted"], lines
+    assert stopped_after < 2.0, stopped_after  # at the next integration step
+    assert not (out / "metrics.json").exists()  # nothing claims a finished run
+
+
+def test_the_handler_is_restored_and_a_second_ctrl_c_raises():
+    before = signal.getsignal(signal.SIGINT)
+    with CatchInterrupt() as stop:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.01)
+        assert stop.requested
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.01)
+    assert signal.getsignal(signal.SIGINT) is before
