@@ -32,6 +32,10 @@ from drake_arm.params import ArmParams
 def per_joint(owner: str, name: str, value, n: int, *, allow_inf: bool, positive: bool):
     """``value`` as a tuple of n floats: a scalar broadcasts, a sequence must have n entries."""
     try:
+        if isinstance(value, bool | str | bytes | dict) or (
+            np.ndim(value) == 1 and any(isinstance(v, bool | np.bool_) for v in value)
+        ):
+            raise TypeError  # True is not 1 N·m, nor '20' twenty
         entries = (
             np.broadcast_to(np.asarray(value, dtype=float), (n,))
             if np.ndim(value) == 0

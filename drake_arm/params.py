@@ -7,9 +7,10 @@ import math
 
 
 def check_positive_finite(owner: str, name: str, value: float) -> None:
-    """Raise a ValueError naming ``owner.name`` unless ``value`` is finite and > 0."""
+    """Raise a ValueError naming ``owner.name`` unless ``value`` is finite and > 0 (a bool
+    is not a number here: ``dt=True`` is a mistake, not 1 s)."""
     try:
-        ok = math.isfinite(value) and value > 0
+        ok = not isinstance(value, bool) and math.isfinite(value) and value > 0
     except TypeError:
         ok = False
     if not ok:

@@ -277,3 +277,9 @@ def test_checked_problem_equals_check_then_make(rng, torque_reference):
         None,
         ocp.check_reference(nan_preview, config)[1],
     )
+
+
+def test_numpy_integers_are_integers():
+    config = NmpcConfig(horizon=np.int64(7), max_iter=np.int32(50))
+    assert config.horizon == 7 and type(config.horizon) is int
+    assert config.max_iter == 50 and type(config.max_iter) is int

@@ -358,6 +358,23 @@ CASES = {
         ValueError,
         ["time_step", "-0.001", ">= 0"],
     ),
+    # Python-API types (issue 15, class 7): a bool is not a number, a string not a list.
+    "nmpc dt given a bool": (nmpc(dt=True), ValueError, ["NmpcConfig.dt", "True", POSITIVE]),
+    "nmpc torque limit given a bool": (
+        nmpc(torque_limit=True),
+        ValueError,
+        ["NmpcConfig.torque_limit", "True", "finite number > 0"],
+    ),
+    "nmpc Q given a string": (
+        nmpc(Q="1234"),
+        ValueError,
+        ["NmpcConfig.Q", "'1234'", "not a sequence of numbers"],
+    ),
+    "nmpc Q given a dict": (
+        nmpc(Q={1: 1, 2: 2, 3: 3, 4: 4}),
+        ValueError,
+        ["NmpcConfig.Q", "not a sequence of numbers"],
+    ),
     "controller model not the backend's": (
         lambda: NmpcController(
             NmpcConfig(horizon=3),

@@ -25,6 +25,7 @@ import abc
 import dataclasses
 import importlib
 import math
+import numbers
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -59,7 +60,8 @@ def _check_choice(name: str, value, choices: Sequence[str]) -> None:
 
 
 def _check_int(name: str, value, minimum: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+    # numbers.Integral: numpy's integers too (np.int64(5) is an integer >= 1).
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
         raise ValueError(
             f"NmpcConfig.{name} = {value!r} is not allowed: it must be an integer >= {minimum}"
         )
@@ -70,6 +72,8 @@ def _diagonal(name: str, value, size: int, strictly_positive: bool) -> tuple[flo
     bound = "> 0" if strictly_positive else ">= 0"
     definite = "positive definite" if strictly_positive else "positive semi-definite"
     try:
+        if isinstance(value, str | bytes | dict) or any(isinstance(v, bool) for v in value):
+            raise TypeError  # '1234' is not (1, 2, 3, 4), nor a dict its keys
         entries = tuple(float(v) for v in value)
         reason = f"it has {len(entries)} entries"
     except (TypeError, ValueError):
@@ -144,6 +148,7 @@ class NmpcConfig:
 
     def __post_init__(self):
         _check_int("horizon", self.horizon, 1)
+        object.__setattr__(self, "horizon", int(self.horizon))
         _check_int("prediction_substeps", self.prediction_substeps, 1)
         _check_choice("prediction_method", self.prediction_method, PREDICTION_METHODS)
         _check_choice("ipopt_hessian", self.ipopt_hessian, IPOPT_HESSIANS)
@@ -184,6 +189,7 @@ class NmpcConfig:
             object.__setattr__(self, "terminal_pose", pose)
         _check_choice("backend", self.backend, BACKENDS)
         _check_int("max_iter", self.max_iter, 1)
+        object.__setattr__(self, "max_iter", int(self.max_iter))
         check_positive_finite("NmpcConfig", "tolerance", self.tolerance)
         if not isinstance(self.warm_start, bool):
             raise ValueError(
