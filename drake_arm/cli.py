@@ -282,6 +282,8 @@ def _main(argv) -> int:
         return int(e.code or 0)
     progress = not args.quiet
     if args.command == "compare":
+        if len(set(args.dt)) != len(args.dt):
+            raise CliError(f"--dt {' '.join(f'{dt:g}' for dt in args.dt)}: give each dt once")
         records, files = run_comparison(
             args.out,
             dt_values=args.dt,

@@ -640,8 +640,15 @@ class Scenario:
                 f"with model = {self.model!r} use 'lagrange'"
             )
         _check_finite(owner, "duration", self.duration, minimum=0.0, strict=True)
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
-            raise ValueError(f"{owner}.seed = {self.seed!r} is not allowed: an integer")
+        if self.duration < self.controller.dt:
+            # Not one control sample would be logged: an empty run, not a completed one.
+            raise ValueError(
+                f"{owner}.duration = {self.duration!r} is not allowed: it must be at least the "
+                f"controller's dt = {self.controller.dt!r} s (one control sample)"
+            )
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            # numpy's generators take seeds >= 0 (the noise is drawn from (seed, k)).
+            raise ValueError(f"{owner}.seed = {self.seed!r} is not allowed: an integer >= 0")
         _check_finite(owner, "abort_angle", self.abort_angle, minimum=0.0, strict=True)
         # Everything sized by the model: parse it (once per file, cached) and resolve.
         robot = self.robot  # a ModelError names the file and the joint

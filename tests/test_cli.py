@@ -100,6 +100,7 @@ def test_run_writes_logs_too(tmp_path):
         (["run", "--scenario", "BAD"], ["unknown key", "colour"]),
         (["compare", "--dt", "-0.1"], ["--dt", "-0.1"]),
         (["compare", "--backend", "acados"], ["acados"]),
+        (["compare", "--dt", "0.1", "0.1"], ["--dt 0.1 0.1", "once"]),
         (["fly"], ["fly"]),
         ([], ["command"]),
         (["run", "--scenario", "FLOATING"], ["floating.urdf", "floating", "weld"]),

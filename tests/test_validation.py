@@ -358,6 +358,17 @@ CASES = {
         ValueError,
         ["time_step", "-0.001", ">= 0"],
     ),
+    # Runs that would be empty or fail later (issue 15, class 5).
+    "scenario shorter than one sample": (
+        scenario_yaml("duration: 0.05\ncontroller: {dt: 0.1}\n"),
+        ScenarioError,
+        ["Scenario.duration", "0.05", "at least the controller's dt = 0.1"],
+    ),
+    "scenario negative seed": (
+        scenario_yaml("seed: -1\n"),
+        ScenarioError,
+        ["Scenario.seed", "-1", ">= 0"],
+    ),
     # Python-API types (issue 15, class 7): a bool is not a number, a string not a list.
     "nmpc dt given a bool": (nmpc(dt=True), ValueError, ["NmpcConfig.dt", "True", POSITIVE]),
     "nmpc torque limit given a bool": (
