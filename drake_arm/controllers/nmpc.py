@@ -10,12 +10,12 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem
 
-from drake_arm.arm_model import ArmModel, EquationsArmModel
+from drake_arm.arm_model import ArmModel
 from drake_arm.controllers.ocp import (
     NmpcConfig,
     OcpBackend,
     OcpSolution,
-    check_model,
+    checked_model,
     make_backend,
     make_checked_problem,
 )
@@ -203,17 +203,15 @@ class NmpcController(LeafSystem):
         backend: OcpBackend | None = None,
     ):
         super().__init__()
-        if not isinstance(config, NmpcConfig):
-            raise TypeError(f"config must be an NmpcConfig, got {type(config).__name__}")
-        if model is None:
-            model = EquationsArmModel() if backend is None else backend.model
-        elif backend is not None and backend.model.key != model.key:
+        if model is None and backend is not None:
+            model = backend.model
+        model = checked_model(config, model)  # None: the paper's equations
+        if backend is not None and backend.model.key != model.key:
             # The feed-forward torque (model) and the prediction (backend.model) must agree.
             raise ValueError(
                 "model and backend.model differ: give the backend built for this model, or "
                 "leave model out (it is then the backend's)"
             )
-        check_model(config, model)
         self._config = config
         self._model = model
         self._backend = make_backend(config, model) if backend is None else backend

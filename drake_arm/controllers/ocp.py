@@ -377,12 +377,8 @@ class OcpBackend(abc.ABC):
     """
 
     def __init__(self, config: NmpcConfig, model: ArmModel | None = None):
-        if not isinstance(config, NmpcConfig):
-            raise TypeError(f"config must be an NmpcConfig, got {type(config).__name__}")
-        model = EquationsArmModel() if model is None else model
-        check_model(config, model)
         self._config = config
-        self._model = model
+        self._model = checked_model(config, model)
         self._Q_N = None  # computed on first use; a subclass may set its own
 
     @property
@@ -480,6 +476,16 @@ def prediction_substeps_for(model: ArmModel, h: float, q=None) -> int:
     q = np.zeros(model.num_joints) if q is None else q
     rate = model.damping_rate(q)
     return max(1, math.ceil(h * rate / SUBSTEP_RATE_LIMIT - 1e-12))
+
+
+def checked_model(config: NmpcConfig, model: ArmModel | None) -> ArmModel:
+    """``model`` (None: the paper's equations) after checking it and ``config``: a TypeError
+    unless they are an ArmModel and an NmpcConfig, a ValueError unless their sizes agree."""
+    if not isinstance(config, NmpcConfig):
+        raise TypeError(f"config must be an NmpcConfig, got {type(config).__name__}")
+    model = EquationsArmModel() if model is None else model
+    check_model(config, model)
+    return model
 
 
 def check_model(config: NmpcConfig, model: ArmModel) -> None:

@@ -31,13 +31,13 @@ import dataclasses
 import casadi as ca
 import numpy as np
 
-from drake_arm.arm_model import ArmModel, EquationsArmModel
+from drake_arm.arm_model import ArmModel
 from drake_arm.controllers.ocp import (
     NmpcConfig,
     OcpBackend,
     OcpProblem,
     OcpSolution,
-    check_model,
+    checked_model,
     linearize_rk4,
     prediction_defect,
     prediction_function,
@@ -108,10 +108,7 @@ class Transcription:
         *,
         linearize_about=None,
     ):
-        if not isinstance(config, NmpcConfig):
-            raise TypeError(f"config must be an NmpcConfig, got {type(config).__name__}")
-        model = EquationsArmModel() if model is None else model
-        check_model(config, model)
+        model = checked_model(config, model)
         self.config = config
         self.model = model
         N = config.horizon
