@@ -279,12 +279,12 @@ class NmpcSpec:
         limits: JointLimits,
         *,
         terminal_pose=None,
-        prediction_substeps: int = 1,
         model: str = "the model",
     ):
         """The controller's ``NmpcConfig`` for an arm with the model's ``limits`` (imports
-        the NMPC lazily). ``terminal_pose`` and ``prediction_substeps`` are the defaults of
-        the fields of those names."""
+        the NMPC lazily). ``terminal_pose`` is the default of the field of that name; RK4
+        substeps left out are 1 here (``Scenario.controller_config`` chooses them from the
+        model's damping)."""
         from drake_arm.controllers.ocp import NmpcConfig
 
         n = limits.num_joints
@@ -304,11 +304,7 @@ class NmpcSpec:
             horizon=self.horizon,
             dt=self.dt,
             prediction_step=self.prediction_step,
-            prediction_substeps=(
-                prediction_substeps
-                if self.prediction_substeps is None
-                else self.prediction_substeps
-            ),
+            prediction_substeps=1 if self.prediction_substeps is None else self.prediction_substeps,
             prediction_method=self.prediction_method,
             ipopt_hessian=self.ipopt_hessian,
             Q=tuple(self.Q),
@@ -736,37 +732,26 @@ class Scenario:
             from drake_arm.controllers.ocp import prediction_substeps_for
 
             spec = self.controller
-            # The LQR terminal weight's rest pose: the reference's centre.
-            pose = tuple(self.joint_reference().offset)
-            if spec.terminal_pose is not None:
-                pose = tuple(
-                    _per_joint(
-                        "NmpcSpec",
-                        "terminal_pose",
-                        spec.terminal_pose,
-                        robot.num_joints,
-                        model=self.model_label,
-                    )
-                )
-            substeps = 1
-            auto = spec.prediction_substeps is None and spec.prediction_method == "rk4"
-            if auto and spec.coriolis != "paper":
-                substeps = prediction_substeps_for(robot.arm_model(), spec.h, pose)
-                if substeps > MAX_AUTO_SUBSTEPS:
-                    rate = robot.arm_model().damping_rate(pose)
-                    raise ValueError(
-                        f"NmpcSpec.prediction_step = {spec.h!r} s is too long for RK4 on "
-                        f"{self.model_label}: its joint damping decays at {rate:.4g}/s, so RK4 "
-                        f"needs {substeps} substeps per step (more than {MAX_AUTO_SUBSTEPS}); "
-                        "use prediction_method: implicit_midpoint, a shorter prediction_step, "
-                        "or set prediction_substeps"
-                    )
-            return spec.to_config(
-                limits,
-                terminal_pose=pose,
-                prediction_substeps=substeps,
-                model=self.model_label,
+            # The LQR terminal weight's rest pose, unless the spec gives one: the reference's
+            # centre. to_config resolves the spec's own; the substeps then use the same pose.
+            config = spec.to_config(
+                limits, terminal_pose=tuple(self.joint_reference().offset), model=self.model_label
             )
+            auto = spec.prediction_substeps is None and spec.prediction_method == "rk4"
+            if not auto or spec.coriolis == "paper":
+                return config
+            pose = config.terminal_pose
+            substeps = prediction_substeps_for(robot.arm_model(), spec.h, pose)
+            if substeps > MAX_AUTO_SUBSTEPS:
+                rate = robot.arm_model().damping_rate(pose)
+                raise ValueError(
+                    f"NmpcSpec.prediction_step = {spec.h!r} s is too long for RK4 on "
+                    f"{self.model_label}: its joint damping decays at {rate:.4g}/s, so RK4 "
+                    f"needs {substeps} substeps per step (more than {MAX_AUTO_SUBSTEPS}); "
+                    "use prediction_method: implicit_midpoint, a shorter prediction_step, "
+                    "or set prediction_substeps"
+                )
+            return dataclasses.replace(config, prediction_substeps=substeps)
         return self.controller.to_config(limits, model=self.model_label)
 
     @property
