@@ -1,0 +1,187 @@
+"""The extended Kalman filter: against the discrete Riccati equation on a linear model,
+and on the paper's arm against the true state."""
+
+import math
+
+import numpy as np
+import pytest
+from pydrake.math import DiscreteAlgebraicRiccatiEquation
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import ConstantVectorSource
+
+from drake_arm.arm_model import ArmModel, JointLimits
+from drake_arm.estimators import (
+    ESTIMATOR_STAT_NAMES,
+    EkfConfig,
+    ExtendedKalmanFilter,
+    _Filter,
+    _Posterior,
+)
+
+
+class LinearModel(ArmModel):
+    """q̈ = −k q − c q̇ + u/m per joint (two decoupled joints): ẋ = A x + B u."""
+
+    def __init__(self, k=(4.0, 9.0), c=(0.5, 0.2), m=(2.0, 0.5)):
+        self.k, self.c, self.m = (np.array(v) for v in (k, c, m))
+
+    @property
+    def joint_names(self):
+        return ("a", "b")
+
+    @property
+    def limits(self):
+        return JointLimits((-3.0, -3.0), (3.0, 3.0), (10.0, 10.0), (20.0, 20.0))
+
+    @property
+    def key(self):
+        return ("linear", tuple(self.k), tuple(self.c), tuple(self.m))
+
+    def matrices(self):
+        n = 2
+        A = np.zeros((2 * n, 2 * n))
+        A[:n, n:] = np.eye(n)
+        A[n:, :n] = -np.diag(self.k)
+        A[n:, n:] = -np.diag(self.c)
+        B = np.vstack([np.zeros((n, n)), np.diag(1 / self.m)])
+        return A, B
+
+    def forward_dynamics(self, x, u):
+        import casadi as ca
+
+        A, B = self.matrices()
+        return ca.mtimes(ca.DM(A), x) + ca.mtimes(ca.DM(B), u)
+
+    def inverse_dynamics(self, q, v, vdot):
+        return self.m * (vdot + self.c * v + self.k * q)
+
+
+def rk4_matrices(A, B, h):
+    """RK4 of ẋ = A x + B u with u held, as x⁺ = Φ x + Γ u (a hand expansion)."""
+    hA = h * A
+    terms = [np.eye(len(A)), hA, hA @ hA / 2, hA @ hA @ hA / 6, hA @ hA @ hA @ hA / 24]
+    phi = sum(terms)
+    gamma = sum(term / (i + 1) for i, term in enumerate(terms[:4])) @ (h * B)
+    return phi, gamma
+
+
+@pytest.mark.parametrize("measurement", ["position", "state"])
+@pytest.mark.parametrize("disturbance", [False, True])
+def test_ekf_on_linear_model_is_the_steady_state_kalman_filter(measurement, disturbance):
+    model = LinearModel()
+    h = 0.05
+    config = EkfConfig(period=h, measurement=measurement, disturbance=disturbance)
+    filt = _Filter(config, model)
+    A, B = model.matrices()
+    phi, gamma = rk4_matrices(A, B, h)
+    if disturbance:  # z = [x; d], x⁺ = Φ x + Γ (u + d), d⁺ = d
+        phi = np.block([[phi, gamma], [np.zeros((2, 4)), np.eye(2)]])
+    C = filt.H
+    # The prior covariance of the steady-state filter solves the dual DARE.
+    P_ss = DiscreteAlgebraicRiccatiEquation(phi.T, C.T, filt.W, filt.V)
+    K_ss = P_ss @ C.T @ np.linalg.inv(C @ P_ss @ C.T + filt.V)
+
+    rng = np.random.default_rng(0)
+    z, P = filt.initial(rng.normal(size=C.shape[0]))
+    for _ in range(3000):
+        z, P = filt.predict(z, P, rng.normal(size=2))
+        prior = P
+        z, P, _ = filt.correct(z, P, rng.normal(size=C.shape[0]))
+    gain = prior @ C.T @ np.linalg.inv(C @ prior @ C.T + filt.V)
+    np.testing.assert_allclose(prior, P_ss, rtol=1e-8, atol=1e-8 * np.abs(P_ss).max())
+    np.testing.assert_allclose(gain, K_ss, rtol=1e-8, atol=1e-8)
+
+    # The mean follows the same linear recursion as the textbook filter.
+    z_ref, P_ref = filt.initial(np.ones(C.shape[0]))
+    z, P = z_ref.copy(), P_ref.copy()
+    for k in range(20):
+        u, y = np.array([math.sin(k), 1.0]), np.full(C.shape[0], 0.1 * k)
+        z, P = filt.predict(z, P, u)
+        z, P, _ = filt.correct(z, P, y)
+        z_ref = phi @ z_ref + (np.vstack([gamma, np.zeros((2, 2))]) if disturbance else gamma) @ u
+        P_ref = phi @ P_ref @ phi.T + filt.W
+        K = P_ref @ C.T @ np.linalg.inv(C @ P_ref @ C.T + filt.V)
+        z_ref = z_ref + K @ (y - C @ z_ref)
+        P_ref = (np.eye(len(z)) - K @ C) @ P_ref
+    np.testing.assert_allclose(z, z_ref, rtol=1e-10, atol=1e-12)
+
+
+def _statistics(ekf, context) -> dict:
+    values = ekf.get_output_port_estimator_statistics().Eval(context)
+    return dict(zip(ESTIMATOR_STAT_NAMES, values, strict=True))
+
+
+def _run_filter(model, config, y_value, u_value, samples):
+    builder = DiagramBuilder()
+    ekf = builder.AddSystem(ExtendedKalmanFilter(config, model))
+    y = builder.AddSystem(ConstantVectorSource(np.asarray(y_value, dtype=float)))
+    u = builder.AddSystem(ConstantVectorSource(np.asarray(u_value, dtype=float)))
+    builder.Connect(y.get_output_port(), ekf.get_input_port_measurement())
+    builder.Connect(u.get_output_port(), ekf.get_input_port_control())
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    simulator.AdvanceTo(samples * config.period)
+    context = ekf.GetMyContextFromRoot(simulator.get_context())
+    return ekf, context
+
+
+def test_constant_disturbance_is_estimated_on_the_linear_model():
+    """A joint held still at q = 0.1 against its spring with u = 0 needs d = k·m·q: the
+    filter's disturbance estimate converges there."""
+    model = LinearModel()
+    config = EkfConfig(period=0.02, measurement="position", disturbance=True)
+    q = np.array([0.1, -0.05])
+    ekf, context = _run_filter(model, config, q, [0.0, 0.0], 2000)
+    d = ekf.get_output_port_disturbance().Eval(context)
+    np.testing.assert_allclose(d, model.m * model.k * q, rtol=1e-6)
+    x = ekf.get_output_port_estimated_state().Eval(context)
+    np.testing.assert_allclose(x, [*q, 0, 0], atol=1e-7)
+    stats = _statistics(ekf, context)
+    assert stats["initialized"] == 1 and stats["resets"] == 0 and stats["skipped_corrections"] == 0
+
+
+def test_nan_measurement_skips_the_correction_and_divergence_resets():
+    model = LinearModel()
+    config = EkfConfig(period=0.05, measurement="position")
+    ekf, context = _run_filter(model, config, [math.nan, 0.0], [0.0, 0.0], 10)
+    stats = _statistics(ekf, context)
+    assert stats["initialized"] == 0 and stats["skipped_corrections"] == 11
+    assert np.all(np.isnan(ekf.get_output_port_estimated_state().Eval(context)))
+
+    # An unstable model without corrections (NaN measurements from t = 0.05 s on, after
+    # a first good one) blows the covariance up: a reset, counted, and NaN out.
+    unstable = LinearModel(k=(-400.0, -400.0), c=(0.0, 0.0))
+    config = EkfConfig(period=0.05, measurement="position", max_variance=1e4)
+    builder = DiagramBuilder()
+    ekf = builder.AddSystem(ExtendedKalmanFilter(config, unstable))
+    nan = builder.AddSystem(ConstantVectorSource([math.nan, math.nan]))
+    u = builder.AddSystem(ConstantVectorSource([0.0, 0.0]))
+    builder.Connect(nan.get_output_port(), ekf.get_input_port_measurement())
+    builder.Connect(u.get_output_port(), ekf.get_input_port_control())
+    simulator = Simulator(builder.Build())
+    context = ekf.GetMyContextFromRoot(simulator.get_mutable_context())
+    filt = _Filter(config, unstable)
+    z, P = filt.initial(np.zeros(2))
+    context.get_mutable_abstract_state(0).set_value(_Posterior(time=0.0, z=z, P=P))
+    simulator.Initialize()
+    variances = []
+    for k in range(1, 12):
+        simulator.AdvanceTo(k * 0.05)
+        variances.append(ekf.get_output_port_variance().Eval(context).max())
+    stats = _statistics(ekf, context)
+    assert stats["resets"] == 1 and stats["initialized"] == 0
+    finite = [v for v in variances if np.isfinite(v)]
+    assert finite == sorted(finite) and finite[-1] <= 1e4 and len(finite) < len(variances)
+    assert np.all(np.isnan(ekf.get_output_port_estimated_state().Eval(context)))
+
+
+def test_bad_config_names_the_field():
+    with pytest.raises(ValueError, match=r"EkfConfig.measurement = 'velocity'"):
+        EkfConfig(period=0.01, measurement="velocity")
+    with pytest.raises(ValueError, match=r"EkfConfig.period = -1"):
+        EkfConfig(period=-1)
+    with pytest.raises(ValueError, match=r"EkfConfig.position_std\[1\] = -0.1"):
+        EkfConfig(period=0.01, position_std=(1e-3, -0.1)).stds(2)
+    with pytest.raises(ValueError, match=r"EkfConfig.velocity_std = \(1, 2, 3\).*give 2 numbers"):
+        EkfConfig(period=0.01, velocity_std=(1, 2, 3)).stds(2)
