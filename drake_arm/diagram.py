@@ -39,7 +39,12 @@ from pydrake.systems.framework import (
     LeafSystem,
     OutputPort,
 )
-from pydrake.systems.primitives import LogVectorOutput, Multiplexer, VectorLogSink
+from pydrake.systems.primitives import (
+    Demultiplexer,
+    LogVectorOutput,
+    Multiplexer,
+    VectorLogSink,
+)
 from pydrake.systems.rendering import MultibodyPositionToGeometryPose
 
 from drake_arm.arm_model import ArmModel
@@ -74,7 +79,12 @@ class ClosedLoop:
     torque_disturbance: TorqueDisturbance | None = None  # controller → plant torque
     measurement_noise: MeasurementNoise | None = None  # plant state → controller
     sensor_dropout: SensorDropout | None = None  # after the noise, → controller
-    measured_state_port: OutputPort | None = None  # what the controller reads
+    measured_state_port: OutputPort | None = None  # what the sensors give (after faults)
+    # The scenario's estimator (between the sensors and the controller) and its loggers.
+    estimator: LeafSystem | None = None  # ExtendedKalmanFilter
+    estimate_logger: VectorLogSink | None = None  # x̂ (2n) at every sample
+    disturbance_logger: VectorLogSink | None = None  # d̂ (n) at every sample
+    variance_logger: VectorLogSink | None = None  # diag P (2n or 3n) at every sample
 
     @property
     def controller_kind(self) -> str:
@@ -247,7 +257,11 @@ def BuildClosedLoop(
         builder, scenario, reference, controller_model, controller
     )
     faults = _add_faults(builder, scenario, state_port, controller.GetOutputPort("control"))
-    builder.Connect(faults["measured_state_port"], controller.GetInputPort("estimated_state"))
+    estimated = faults["measured_state_port"]
+    estimator = _add_estimator(builder, scenario, estimated, controller.GetOutputPort("control"))
+    if estimator is not None:
+        estimated = estimator.get_output_port_estimated_state()
+    builder.Connect(estimated, controller.GetInputPort("estimated_state"))
     builder.Connect(faults.pop("applied_torque_port"), torque_port)
 
     if meshcat is not None:
@@ -275,8 +289,36 @@ def BuildClosedLoop(
         torque_logger=log(controller.GetOutputPort("control"), "torque_logger"),
         statistics_logger=log(statistics_port, "statistics_logger"),
         statistics_names=names,
+        estimator=estimator,
+        estimate_logger=None if estimator is None else log(estimated, "estimate_logger"),
+        disturbance_logger=None
+        if estimator is None
+        else log(estimator.get_output_port_disturbance(), "disturbance_logger"),
+        variance_logger=None
+        if estimator is None
+        else log(estimator.get_output_port_variance(), "variance_logger"),
         **faults,
     )
+
+
+def _add_estimator(builder: DiagramBuilder, scenario: Scenario, measured_port, control_port):
+    """The scenario's ExtendedKalmanFilter on the sensors' port (None without one)."""
+    config = scenario.estimator_config()
+    if config is None:
+        return None
+    from drake_arm.estimators import ExtendedKalmanFilter
+
+    estimator = builder.AddSystem(ExtendedKalmanFilter(config, scenario.controller_model()))
+    estimator.set_name("estimator")
+    if config.measurement == "position":  # encoders: q of the measured [q; v]
+        n = scenario.num_joints
+        split = builder.AddSystem(Demultiplexer([n, n]))
+        split.set_name("encoders")
+        builder.Connect(measured_port, split.get_input_port(0))
+        measured_port = split.get_output_port(0)
+    builder.Connect(measured_port, estimator.get_input_port_measurement())
+    builder.Connect(control_port, estimator.get_input_port_control())
+    return estimator
 
 
 def _add_faults(builder: DiagramBuilder, scenario: Scenario, state_port, control_port) -> dict:
@@ -349,6 +391,15 @@ class RunResult:
     # (nmpc.TIMING_NAMES); machine-dependent, so kept apart from the deterministic logs.
     timing: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
     timing_names: tuple[str, ...] = ()
+    # The estimator's logs (K rows; 0 columns without an estimator): x̂ (2n), the
+    # disturbance d̂ (n, N·m) and the diagonal of its covariance P (2n or 3n).
+    x_hat: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
+    d_hat: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
+    variance: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
+
+    @property
+    def has_estimator(self) -> bool:
+        return self.x_hat.size > 0
 
     @property
     def name(self) -> str:
@@ -383,9 +434,15 @@ class RunResult:
         _save_table(path, table, columns)
 
     def save_npz(self, path) -> None:
-        """Write the time series (t, x, x_ref, u, stats, stat_names) to a .npz file."""
+        """Write the time series (t, x, x_ref, u, stats, stat_names; with an estimator
+        also x_hat, d_hat, variance) to a .npz file."""
         from drake_arm.outputs import atomic_path
 
+        estimates = (
+            dict(x_hat=self.x_hat, d_hat=self.d_hat, variance=self.variance)
+            if self.has_estimator
+            else {}
+        )
         with atomic_path(path) as temporary, open(temporary, "wb") as file:
             np.savez(
                 file,
@@ -395,6 +452,7 @@ class RunResult:
                 u=self.u,
                 stats=self.stats,
                 stat_names=np.array(self.stat_names),
+                **estimates,
             )
 
     def save_csv(self, path) -> None:
@@ -408,8 +466,13 @@ class RunResult:
             + [f"tau{i}" for i in joints]
             + list(self.stat_names)
         )
-        table = np.column_stack([self.t, self.x, self.x_ref, self.u, self.stats])
-        _save_table(path, table, columns)
+        blocks = [self.t, self.x, self.x_ref, self.u, self.stats]
+        if self.has_estimator:
+            n = self.u.shape[1]
+            columns += [f"{name}_hat" for name in state] + [f"d{i}_hat" for i in joints]
+            columns += [f"var_{entry}" for entry in range(self.variance.shape[1])]
+            blocks += [self.x_hat, self.d_hat.reshape(-1, n), self.variance]
+        _save_table(path, np.column_stack(blocks), columns)
 
 
 def _save_table(path, table: np.ndarray, columns) -> None:
@@ -433,13 +496,20 @@ def _aligned(closed_loop: ClosedLoop, context) -> dict[str, np.ndarray]:
         return np.array(data[start : start + count], dtype=float)
 
     t = np.array(state.sample_times()[:count], dtype=float)
-    return dict(
+    logs = dict(
         t=t,
         x=rows(closed_loop.state_logger, 0),
         x_ref=rows(closed_loop.reference_logger, 0),
         u=rows(closed_loop.torque_logger, 1),
         stats=rows(closed_loop.statistics_logger, 1),
     )
+    if closed_loop.estimator is not None:  # the posterior of t_k, logged after its update
+        logs.update(
+            x_hat=rows(closed_loop.estimate_logger, 0),
+            d_hat=rows(closed_loop.disturbance_logger, 0),
+            variance=rows(closed_loop.variance_logger, 0),
+        )
+    return logs
 
 
 def _bounds_exit(x, limits) -> str | None:

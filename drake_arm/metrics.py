@@ -155,6 +155,26 @@ def fault_summary(stats: np.ndarray, stat_names: Sequence[str], **extra) -> dict
     return summary
 
 
+def estimation_summary(x: np.ndarray, x_hat: np.ndarray, d_hat: np.ndarray) -> dict:
+    """The estimator's error |x̂ − x| per state entry (2n: rad, then rad/s; mean, max, RMS
+    over the samples where it gave an estimate) and its last disturbance estimate (N·m
+    per joint)."""
+    valid = np.all(np.isfinite(x_hat), axis=1)
+    error = np.abs(np.asarray(x_hat)[valid] - np.asarray(x)[valid])
+    if len(error):
+        summary = {
+            "mean": error.mean(axis=0).tolist(),
+            "max": error.max(axis=0).tolist(),
+            "rms": np.sqrt(np.mean(error**2, axis=0)).tolist(),
+        }
+    else:
+        summary = {key: [math.nan] * x.shape[1] for key in ("mean", "max", "rms")}
+    summary["samples_without_estimate"] = int(np.count_nonzero(~valid))
+    last = d_hat[valid][-1] if valid.any() else np.full(d_hat.shape[1], math.nan)
+    summary["final_disturbance"] = [float(v) for v in last]
+    return summary
+
+
 def metrics_from_run(result) -> dict:
     """:func:`compute_metrics` of a :class:`~drake_arm.diagram.RunResult`."""
     spec = result.scenario.controller
@@ -163,7 +183,7 @@ def metrics_from_run(result) -> dict:
         # Solve times and failures are over the samples where the solver ran: a NaN
         # measurement or reference skips the solve (counted under "faults" instead).
         solved = (result.stat("measurement_fault") < 0.5) & (result.stat("reference_fault") < 0.5)
-    return compute_metrics(
+    metrics = compute_metrics(
         name=result.name,
         controller=spec.kind,
         backend=spec.backend if is_nmpc else None,
@@ -185,6 +205,9 @@ def metrics_from_run(result) -> dict:
             left_bounds=getattr(result, "left_bounds", None),
         ),
     )
+    if getattr(result, "has_estimator", False):
+        metrics["estimation_error"] = estimation_summary(result.x, result.x_hat, result.d_hat)
+    return metrics
 
 
 def write_metrics_json(path, runs: Sequence[dict], **extra) -> Path:

@@ -563,6 +563,69 @@ class FaultSpec:
 
 
 @dataclasses.dataclass
+class EstimatorSpec:
+    """A state estimator between the sensors and the controller (an extended Kalman filter,
+    :mod:`drake_arm.estimators`); left out, the controller reads the measured state itself.
+
+    ``measurement``: ``state`` (the measured [q; v], after the faults' noise and dropouts)
+    or ``position`` (encoders: q only; the filter estimates v). ``disturbance``: also
+    estimate an input-disturbance torque per joint (offset-free MPC). The standard
+    deviations (one per joint, or one number for every joint) are EkfConfig's; left out,
+    its documented defaults.
+    """
+
+    measurement: str = "state"  # "state" or "position"
+    disturbance: bool = False
+    position_std: list[float] | None = None  # rad: encoder noise (default 5e-4)
+    velocity_std: list[float] | None = None  # rad/s: velocity noise, "state" only (5e-3)
+    position_process_std: list[float] | None = None  # rad per sample (1e-5)
+    velocity_process_std: list[float] | None = None  # rad/s per sample (1e-3)
+    disturbance_process_std: list[float] | None = None  # N·m per sample (0.05)
+
+    _STD_FIELDS = (
+        "position_std",
+        "velocity_std",
+        "position_process_std",
+        "velocity_process_std",
+        "disturbance_process_std",
+    )
+
+    def __post_init__(self):
+        from drake_arm.estimators import MEASUREMENTS
+
+        owner = "EstimatorSpec"
+        _listify(self, self._STD_FIELDS)
+        _check_choice(owner, "measurement", self.measurement, MEASUREMENTS)
+        if not isinstance(self.disturbance, bool):
+            raise ValueError(
+                f"{owner}.disturbance = {self.disturbance!r} is not allowed: true or false"
+            )
+        for name in self._STD_FIELDS:
+            value = getattr(self, name)
+            if value is not None:
+                positive = name in ("position_std", "velocity_std")
+                _check_vector(owner, name, value, None, minimum=0.0, strict=positive)
+
+    def to_config(self, n: int, *, period: float, method: str, substeps: int, model: str):
+        """The EkfConfig for n joints sampled every ``period`` s, predicting as the NMPC."""
+        from drake_arm.estimators import EkfConfig
+
+        given = {
+            name: tuple(_per_joint("EstimatorSpec", name, getattr(self, name), n, model=model))
+            for name in self._STD_FIELDS
+            if getattr(self, name) is not None
+        }
+        return EkfConfig(
+            period=period,
+            measurement=self.measurement,
+            disturbance=self.disturbance,
+            prediction_method=method,
+            prediction_substeps=substeps,
+            **given,
+        )
+
+
+@dataclasses.dataclass
 class Scenario:
     """One closed-loop run: arm, plant model, controller, reference, start, length."""
 
@@ -589,6 +652,9 @@ class Scenario:
     abort_angle: float = 2.0 * math.pi  # rad
     simulator: SimulatorSpec = dataclasses.field(default_factory=SimulatorSpec)
     faults: FaultSpec = dataclasses.field(default_factory=FaultSpec)  # none by default
+    # A state estimator between the sensors and the controller; None: the controller reads
+    # the measured state (after the faults' noise and dropouts) itself.
+    estimator: EstimatorSpec | None = None
 
     def __post_init__(self):
         owner = "Scenario"
@@ -621,6 +687,11 @@ class Scenario:
             )
         if not isinstance(self.faults, FaultSpec):
             raise ValueError(f"{owner}.faults = {self.faults!r} is not allowed: a FaultSpec")
+        if self.estimator is not None and not isinstance(self.estimator, EstimatorSpec):
+            raise ValueError(
+                f"{owner}.estimator = {self.estimator!r} is not allowed: a mapping "
+                "{measurement, disturbance, ...}"
+            )
         if self.faults.plant_arm is not None and not self.is_paper_arm:
             raise ValueError(
                 f"{owner}.faults.plant_arm is the paper's arm's parameters; with model = "
@@ -671,6 +742,8 @@ class Scenario:
                     f"from {x_min[i]:.4g} {unit} to {x_max[i]:.4g} {unit}"
                 )
         _per_joint("FaultSpec", "noise_std", self.faults.noise_std, 2 * n, model=where)
+        if self.estimator is not None:
+            self.estimator_config()  # the per-joint sizes and EkfConfig's own checks
         for pulse in self.faults.torque_pulses:
             pulse.to_pulse(n, model=where)
         # The reference must stay inside the position bounds of the controller (the NMPC's
@@ -753,6 +826,33 @@ class Scenario:
                 )
             return dataclasses.replace(config, prediction_substeps=substeps)
         return self.controller.to_config(limits, model=self.model_label)
+
+    def estimator_config(self):
+        """The :class:`~drake_arm.estimators.EkfConfig` of ``estimator`` (None without one):
+        sampled with the controller, predicting with the NMPC's discretisation (for a PID,
+        RK4 with the model's automatic substeps)."""
+        if self.estimator is None:
+            return None
+        config = self.controller_config()
+        if isinstance(self.controller, NmpcSpec):
+            method, substeps = config.prediction_method, config.prediction_substeps
+            if method == "rk4" and self.controller.h != self.dt:
+                # The filter predicts over dt, the NMPC over h: the same substep length.
+                substeps = max(1, math.ceil(substeps * self.dt / self.controller.h - 1e-9))
+        else:
+            from drake_arm.controllers.ocp import prediction_substeps_for
+
+            method = "rk4"
+            substeps = prediction_substeps_for(self.controller_model(), self.dt)
+            if substeps > MAX_AUTO_SUBSTEPS:
+                method, substeps = "implicit_midpoint", 1
+        return self.estimator.to_config(
+            self.num_joints,
+            period=self.dt,
+            method=method,
+            substeps=substeps,
+            model=self.model_label,
+        )
 
     @property
     def limits(self) -> JointLimits:
@@ -936,6 +1036,11 @@ _BROADCAST_FIELDS = {
     "phase",
     "torque",
     "noise_std",
+    "position_std",
+    "velocity_std",
+    "position_process_std",
+    "velocity_process_std",
+    "disturbance_process_std",
 }
 
 

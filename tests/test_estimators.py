@@ -185,3 +185,84 @@ def test_bad_config_names_the_field():
         EkfConfig(period=0.01, position_std=(1e-3, -0.1)).stds(2)
     with pytest.raises(ValueError, match=r"EkfConfig.velocity_std = \(1, 2, 3\).*give 2 numbers"):
         EkfConfig(period=0.01, velocity_std=(1, 2, 3)).stds(2)
+
+
+# -- In the closed loop ------------------------------------------------------------------
+
+
+def _paper_nmpc(duration, **changes):
+    import dataclasses
+
+    from drake_arm.studies.paper_2020 import paper_scenarios
+
+    (base,) = [s for s in paper_scenarios() if s.controller.kind == "nmpc" and s.dt == 0.01]
+    return dataclasses.replace(base, duration=duration, **changes)
+
+
+def test_position_only_encoders_track_within_twice_the_exact_state_nmpc():
+    """Encoders with 0.5 mrad noise and an EKF for the velocities (the paper's NMPC at
+    dt = 0.01 s): tracking within 2x of the NMPC that reads the exact state, and the
+    estimate within a few noise levels of the plant's true state."""
+    from drake_arm.diagram import SimulateClosedLoop
+    from drake_arm.metrics import metrics_from_run
+    from drake_arm.scenario import EstimatorSpec, FaultSpec
+
+    exact = metrics_from_run(SimulateClosedLoop(_paper_nmpc(3.0)))
+    noisy = _paper_nmpc(
+        3.0,
+        estimator=EstimatorSpec(measurement="position"),
+        faults=FaultSpec(noise_std=[5e-4, 5e-4, 0.0, 0.0]),
+    )
+    result = SimulateClosedLoop(noisy)
+    metrics = metrics_from_run(result)
+    assert result.completed and result.x_hat.shape == result.x.shape
+    assert np.all(np.array(metrics["error"]["rms"]) <= 2 * np.array(exact["error"]["rms"]))
+    # The estimate against the plant's state (the truth), not against the measurement.
+    rms = np.sqrt(np.mean((result.x_hat - result.x) ** 2, axis=0))
+    np.testing.assert_allclose(metrics["estimation_error"]["rms"], rms, rtol=1e-12)
+    assert np.all(rms[:2] < 5e-4) and np.all(rms[2:] < 1e-2)
+    assert metrics["estimation_error"]["samples_without_estimate"] == 0
+
+
+def test_exact_measurements_give_the_true_state_and_the_pid_reads_the_estimate():
+    """With the model exact and no noise the filter's estimate is the plant's state to
+    1e-6 (its prediction is the plant's dynamics), for the PID's loop too."""
+    import dataclasses
+
+    from drake_arm.diagram import SimulateClosedLoop
+    from drake_arm.scenario import EstimatorSpec
+    from drake_arm.studies.paper_2020 import paper_scenarios
+
+    (pid,) = [s for s in paper_scenarios() if s.controller.kind == "pid" and s.dt == 0.01]
+    for scenario in (
+        _paper_nmpc(1.0, estimator=EstimatorSpec(measurement="position")),
+        dataclasses.replace(pid, duration=1.0, estimator=EstimatorSpec(measurement="position")),
+    ):
+        result = SimulateClosedLoop(scenario)
+        assert result.completed
+        np.testing.assert_allclose(result.x_hat, result.x, atol=1e-6)
+        assert np.all(result.d_hat == 0.0)  # no disturbance model: zeros
+
+
+def test_estimator_in_yaml_and_its_bad_values(tmp_path):
+    from drake_arm.scenario import ScenarioError, loads_scenario
+
+    scenario = loads_scenario(
+        "estimator: {measurement: position, disturbance: true, position_std: 0.001}\n"
+    )
+    config = scenario.estimator_config()
+    assert config.measurement == "position" and config.disturbance
+    assert config.position_std == (0.001, 0.001) and config.period == scenario.dt
+    assert loads_scenario("name: x\n").estimator is None
+    for text, match in [
+        ("estimator: {measurement: velocity}", r"EstimatorSpec.measurement = 'velocity'"),
+        ("estimator: {position_std: -0.1}", r"EstimatorSpec.position_std\[0\] = -0.1"),
+        ("estimator: {position_std: 0.0}", r"EstimatorSpec.position_std\[0\] = 0.0"),
+        (
+            "estimator: {velocity_process_std: [1, 2, 3]}",
+            r"EstimatorSpec.velocity_process_std = \[1.0, 2.0, 3.0\].*2 joints",
+        ),
+        ("estimator: {disturbance: maybe}", r"estimator.disturbance"),
+    ]:
+        with pytest.raises(ScenarioError, match=match):
+            loads_scenario(text)
