@@ -261,6 +261,10 @@ def BuildClosedLoop(
     estimator = _add_estimator(builder, scenario, estimated, controller.GetOutputPort("control"))
     if estimator is not None:
         estimated = estimator.get_output_port_estimated_state()
+        if getattr(controller.config, "disturbance_input", False):  # offset-free NMPC
+            builder.Connect(
+                estimator.get_output_port_disturbance(), controller.GetInputPort("disturbance")
+            )
     builder.Connect(estimated, controller.GetInputPort("estimated_state"))
     builder.Connect(faults.pop("applied_torque_port"), torque_port)
 

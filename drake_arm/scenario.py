@@ -798,7 +798,15 @@ class Scenario:
 
     def controller_config(self):
         """The controller's own config (NmpcConfig or PidConfig), sized and bounded by the
-        model (limits the scenario leaves out are the model's)."""
+        model (limits the scenario leaves out are the model's). An NMPC with an estimator
+        of the disturbance takes it as an input (``disturbance_input``: offset-free)."""
+        config = self._spec_config()
+        if self.estimator is not None and self.estimator.disturbance:
+            if isinstance(self.controller, NmpcSpec):
+                config = dataclasses.replace(config, disturbance_input=True)
+        return config
+
+    def _spec_config(self):
         robot = self.robot
         limits = robot.limits  # a ModelError (a ValueError) names a missing limit
         if isinstance(self.controller, NmpcSpec):

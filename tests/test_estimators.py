@@ -266,3 +266,87 @@ def test_estimator_in_yaml_and_its_bad_values(tmp_path):
     ]:
         with pytest.raises(ScenarioError, match=match):
             loads_scenario(text)
+
+
+# -- Offset-free NMPC --------------------------------------------------------------------
+
+
+def test_offset_free_nmpc_removes_a_constant_torque_disturbance():
+    """A constant torque [1.5, −0.8] N·m on the paper's arm held at a pose: the NMPC with
+    the estimator's disturbance (state or encoders) settles on the pose to 1e-6 rad and
+    estimates the torque to 1e-6 N·m; the nominal NMPC keeps an offset of centiradians."""
+    from drake_arm.diagram import SimulateClosedLoop
+    from drake_arm.scenario import (
+        EstimatorSpec,
+        FaultSpec,
+        NmpcSpec,
+        SinusoidSpec,
+        TorquePulseSpec,
+        default_scenario,
+    )
+
+    push = np.array([1.5, -0.8])
+    faults = FaultSpec(torque_pulses=[TorquePulseSpec(start=0.0, duration=100.0, torque=list(push))])
+
+    def final_error(estimator):
+        scenario = default_scenario(
+            duration=8.0,
+            reference=SinusoidSpec(offset=[0.2, -0.1], amplitude=[0.0, 0.0]),
+            controller=NmpcSpec(dt=0.05),
+            faults=faults,
+            estimator=estimator,
+        )
+        result = SimulateClosedLoop(scenario)
+        assert result.completed
+        return np.abs(result.x[-20:, :2] - result.x_ref[-20:, :2]).max(), result
+
+    nominal, _ = final_error(None)
+    assert nominal > 1e-2
+    for measurement in ("state", "position"):
+        error, result = final_error(EstimatorSpec(measurement=measurement, disturbance=True))
+        assert error < 1e-6
+        np.testing.assert_allclose(result.d_hat[-1], push, atol=1e-6)
+        assert result.scenario.controller_config().disturbance_input
+
+
+def test_disturbance_parameter_zero_is_the_nominal_ocp_and_d_shifts_the_torque():
+    """The OCP with disturbance_input and d = 0 has the nominal OCP's solution (IPOPT, to
+    1e-9); with d the plan's torque is the nominal plan's minus d when no bound is active
+    (the linear-in-u dynamics see u + d: the same states)."""
+    import dataclasses
+
+    from drake_arm.controllers.casadi_backend import CasadiBackend
+    from drake_arm.controllers.ocp import NmpcConfig, make_checked_problem
+    from drake_arm.references import Sinusoid
+    from tests.conftest import preview_at
+
+    config = NmpcConfig(horizon=5, dt=0.05)
+    offset_free = dataclasses.replace(config, disturbance_input=True)
+    preview = preview_at(Sinusoid(), 0.3, config)
+    x0 = np.array([0.01, -0.02, 0.0, 0.1]) + np.concatenate(Sinusoid().evaluate(0.3)[:2])
+    nominal_problem, _ = make_checked_problem(x0, preview, config)
+    nominal = CasadiBackend(config).solve(nominal_problem)
+    backend = CasadiBackend(offset_free)
+    zero_problem, _ = make_checked_problem(x0, preview, offset_free, disturbance=[0.0, 0.0])
+    zero = backend.solve(zero_problem)
+    np.testing.assert_allclose(zero.U, nominal.U, atol=1e-9)
+    d = np.array([0.7, -0.3])
+    pushed_problem, _ = make_checked_problem(x0, preview, offset_free, disturbance=d)
+    np.testing.assert_allclose(pushed_problem.u_ref, nominal_problem.u_ref - d, atol=1e-12)
+    pushed = backend.solve(pushed_problem)
+    np.testing.assert_allclose(pushed.X, nominal.X, atol=1e-7)
+    np.testing.assert_allclose(pushed.U, nominal.U - d, atol=1e-7)
+
+
+def test_offset_free_is_refused_where_it_cannot_work():
+    import dataclasses
+
+    from drake_arm.controllers.drake_backend import DrakeBackend
+    from drake_arm.controllers.ocp import NmpcConfig, OcpProblem
+
+    with pytest.raises(ValueError, match="disturbance_input = True is not allowed with backend"):
+        DrakeBackend(dataclasses.replace(NmpcConfig(), disturbance_input=True))
+    with pytest.raises(ValueError, match="NmpcConfig.disturbance_input = 1"):
+        NmpcConfig(disturbance_input=1)
+    with pytest.raises(ValueError, match="disturbance has non-finite entries"):
+        OcpProblem(np.zeros(4), np.zeros((6, 4)), np.zeros((5, 2)), disturbance=[np.nan, 0])

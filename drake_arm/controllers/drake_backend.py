@@ -186,6 +186,12 @@ class DrakeBackend(OcpBackend):
         if transcription is not None and model is None:
             model = transcription.model
         super().__init__(config, model)
+        if config.disturbance_input:
+            # Its defects are built from the decision variables alone (no parameters).
+            raise ValueError(
+                "NmpcConfig.disturbance_input = True is not allowed with backend 'drake': use "
+                "backend 'casadi' or 'fast'"
+            )
         if solver not in SOLVERS:
             raise ValueError(f"DrakeBackend solver = {solver!r}: choose one of {SOLVERS}")
         if gradients not in GRADIENTS:

@@ -223,6 +223,12 @@ class NmpcController(LeafSystem):
         self._reference_preview = self.DeclareVectorInputPort(
             "reference_preview", config.preview_size
         )
+        # The input disturbance d (n, N·m) of config.disturbance_input, e.g. an estimator's.
+        self._disturbance = (
+            self.DeclareVectorInputPort("disturbance", config.nu)
+            if config.disturbance_input
+            else None
+        )
         self._torque_index = self.DeclareDiscreteState(config.nu)
         initial_stats = np.zeros(len(STAT_NAMES))
         initial_stats[STAT_INDEX["cost"]] = math.nan
@@ -259,6 +265,12 @@ class NmpcController(LeafSystem):
 
     def get_input_port_reference_preview(self):
         return self._reference_preview
+
+    def get_input_port_disturbance(self):
+        """The ``disturbance`` input port (n, N·m), with ``config.disturbance_input`` only."""
+        if self._disturbance is None:
+            raise RuntimeError("this NmpcController has no disturbance input (disturbance_input)")
+        return self._disturbance
 
     def get_output_port_control(self):
         return self._control
@@ -314,6 +326,11 @@ class NmpcController(LeafSystem):
         preview = self._reference_preview.Eval(context)
 
         measurement_ok = bool(np.all(np.isfinite(x_hat)))
+        disturbance = None
+        if self._disturbance is not None:
+            disturbance = np.array(self._disturbance.Eval(context), dtype=float)
+            # An estimator without an estimate (NaN: reset) gives NaN x̂ as well.
+            measurement_ok = measurement_ok and bool(np.all(np.isfinite(disturbance)))
         # The reference is checked (and reported) whatever the measurement; a NaN
         # measurement only stands in for x0 here, the problem is then not solved.
         problem, reference = make_checked_problem(
@@ -321,6 +338,7 @@ class NmpcController(LeafSystem):
             preview,
             self._config,
             self._model,
+            disturbance if measurement_ok else None,
         )
         solution, status = None, None
         if not measurement_ok:

@@ -145,9 +145,18 @@ class NmpcConfig:
     # failure (fallback torque, flagged). IPOPT stops itself (max_wall_time); other
     # backends are judged after the fact. A binding cap makes runs depend on the machine.
     max_solve_time: float | None = None
+    # The prediction takes an input-disturbance torque d (n, N·m; OcpProblem.disturbance,
+    # e.g. an estimator's): x⁺ = F(x, u + d), and u_ref = τ_ID − d, so that a constant d
+    # leaves no steady-state error (offset-free MPC). d is an NLP parameter: no rebuild.
+    disturbance_input: bool = False
 
     def __post_init__(self):
         _check_int("horizon", self.horizon, 1)
+        if not isinstance(self.disturbance_input, bool):
+            raise ValueError(
+                f"NmpcConfig.disturbance_input = {self.disturbance_input!r} is not allowed: "
+                "True or False"
+            )
         object.__setattr__(self, "horizon", int(self.horizon))
         _check_int("prediction_substeps", self.prediction_substeps, 1)
         _check_choice("prediction_method", self.prediction_method, PREDICTION_METHODS)
@@ -302,6 +311,8 @@ class OcpProblem:
     x0: np.ndarray
     x_ref: np.ndarray
     u_ref: np.ndarray
+    # N·m (n): the input disturbance of NmpcConfig.disturbance_input (None: zero).
+    disturbance: np.ndarray | None = None
 
     def __post_init__(self):
         x_ref = np.asarray(self.x_ref, dtype=float)
@@ -311,9 +322,13 @@ class OcpProblem:
         object.__setattr__(self, "x0", _frozen_array("x0", self.x0, (nx,)))
         object.__setattr__(self, "x_ref", _frozen_array("x_ref", x_ref, (horizon + 1, nx)))
         object.__setattr__(self, "u_ref", _frozen_array("u_ref", self.u_ref, (horizon, nx // 2)))
-        for name in ("x0", "x_ref", "u_ref"):
-            if not np.all(np.isfinite(getattr(self, name))):
-                raise ValueError(f"{name} has non-finite entries: {getattr(self, name)}")
+        if self.disturbance is not None:
+            d = _frozen_array("disturbance", self.disturbance, (nx // 2,))
+            object.__setattr__(self, "disturbance", d)
+        for name in ("x0", "x_ref", "u_ref", "disturbance"):
+            value = getattr(self, name)
+            if value is not None and not np.all(np.isfinite(value)):
+                raise ValueError(f"{name} has non-finite entries: {value}")
 
     @property
     def horizon(self) -> int:
@@ -600,11 +615,13 @@ def _feedforward(nodes: np.ndarray, config: NmpcConfig, model: ArmModel) -> np.n
     return model.inverse_dynamics(q_ref, v_ref, vdot_ref)
 
 
-def _x_u_ref(nodes: np.ndarray, feedforward: np.ndarray, config: NmpcConfig):
+def _x_u_ref(nodes: np.ndarray, feedforward: np.ndarray, config: NmpcConfig, disturbance=None):
     x_ref = np.ascontiguousarray(nodes[:, : config.nx])
     if config.torque_reference == "zero":
         return x_ref, np.zeros((config.horizon, config.nu))
     limit = np.array(config.torque_limit)
+    if disturbance is not None:  # the actuator's share: u + d = τ_ID
+        feedforward = feedforward - disturbance
     return x_ref, np.clip(feedforward, -limit, limit)
 
 
@@ -685,13 +702,15 @@ def make_problem(x0, preview, config: NmpcConfig, model: ArmModel | None = None)
 
 
 def make_checked_problem(
-    x0, preview, config: NmpcConfig, model: ArmModel | None = None
+    x0, preview, config: NmpcConfig, model: ArmModel | None = None, disturbance=None
 ) -> tuple[OcpProblem | None, ReferenceReport]:
     """:func:`check_reference` and :func:`make_problem` of its clipped preview in one pass.
 
     What the NMPC calls every sample: the reference's inverse dynamics is
     evaluated once. The problem is None (and the report not ``finite``) when
     the preview is not finite, or its feed-forward torque is not (overflow).
+    ``disturbance`` (n, N·m; with ``config.disturbance_input``) goes into the problem
+    and is taken off the torque reference.
     """
     model = EquationsArmModel() if model is None else model
     nodes = _preview_nodes(preview, config)
@@ -702,6 +721,10 @@ def make_checked_problem(
         # No finite torque reference: a reference the controller cannot use, reported
         # (as a non-finite one) rather than raised inside the simulation.
         return None, dataclasses.replace(report, finite=False)
+    if config.disturbance_input:
+        d = np.zeros(config.nu) if disturbance is None else np.asarray(disturbance, dtype=float)
+        x_ref, u_ref = _x_u_ref(checked, feedforward, config, d)
+        return OcpProblem(x0=x0, x_ref=x_ref, u_ref=u_ref, disturbance=d), report
     x_ref, u_ref = _x_u_ref(checked, feedforward, config)
     return OcpProblem(x0=x0, x_ref=x_ref, u_ref=u_ref), report
 

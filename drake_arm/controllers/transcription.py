@@ -6,7 +6,8 @@ needs around it:
 
 - decision variables w = [vec(X); vec(U)] (X is 2n × (N + 1), U is n × N,
   stored node by node: w = [x_0; ...; x_N; u_0; ...; u_{N-1}]);
-- parameters p = [x̂; vec(X_ref); vec(U_ref)];
+- parameters p = [x̂; vec(X_ref); vec(U_ref)] (and the input disturbance d with
+  ``config.disturbance_input``: the defects then take u + d);
 - cost Σ_{k<N} |x_k − x_ref,k|²_Q + |u_k − u_ref,k|²_R + |x_N − x_ref,N|²_{Q_N} (eq. (18));
 - constraints g = [x_0 − x̂; d_0; ...; d_{N-1}] = 0 with the defects
   d_k = x_{k+1} − F(x_k, u_k) (eq. (20), :func:`~drake_arm.controllers.ocp.prediction_defect`,
@@ -129,6 +130,8 @@ class Transcription:
         x_hat = ca.SX.sym("x_hat", NX)
         X_ref = ca.SX.sym("X_ref", NX, N + 1)
         U_ref = ca.SX.sym("U_ref", NU, N)
+        # The input disturbance (config.disturbance_input): x⁺ = F(x, u + d).
+        d = ca.SX.sym("d", NU) if config.disturbance_input else None
         Q, R, Q_N = (ca.DM(W) for W in (np.diag(config.Q), np.diag(config.R), self.terminal_weight))
 
         cost = 0
@@ -136,7 +139,8 @@ class Transcription:
         for k in range(N):
             dx, du = X[:, k] - X_ref[:, k], U[:, k] - U_ref[:, k]
             cost += ca.dot(dx, Q @ dx) + ca.dot(du, R @ du)  # eq. (18)
-            constraints.append(self._defect(X[:, k], U[:, k], X[:, k + 1]))  # eq. (20)
+            torque = U[:, k] if d is None else U[:, k] + d
+            constraints.append(self._defect(X[:, k], torque, X[:, k + 1]))  # eq. (20)
         dx_N = X[:, N] - X_ref[:, N]
         cost += ca.dot(dx_N, Q_N @ dx_N)
 
@@ -145,6 +149,8 @@ class Transcription:
 
         w = ca.vertcat(ca.vec(X), ca.vec(U))
         p = ca.vertcat(x_hat, ca.vec(X_ref), ca.vec(U_ref))
+        if d is not None:
+            p = ca.vertcat(p, d)
         g = ca.vertcat(*constraints)
         self.nlp = {"x": w, "p": p, "f": cost, "g": g}
         self.oracle = ca.Function("nlp", [w, p], [cost, g], ["x", "p"], ["f", "g"])
@@ -238,13 +244,18 @@ class Transcription:
     # --- Packing --------------------------------------------------------------------------
 
     def parameters(self, problem: OcpProblem, out: np.ndarray | None = None) -> np.ndarray:
-        """p = [x̂; vec(X_ref); vec(U_ref)] of ``problem`` (written into ``out`` if given)."""
+        """p = [x̂; vec(X_ref); vec(U_ref)] of ``problem``, with ``config.disturbance_input``
+        also its disturbance d (zero if None); written into ``out`` if given."""
+        blocks = [problem.x0, problem.x_ref.ravel(), problem.u_ref.ravel()]
+        if self.config.disturbance_input:
+            d = problem.disturbance
+            blocks.append(np.zeros(self.config.nu) if d is None else d)
         if out is None:
-            return np.concatenate([problem.x0, problem.x_ref.ravel(), problem.u_ref.ravel()])
-        NX, size = self.config.nx, problem.x_ref.size
-        out[:NX] = problem.x0
-        out[NX : NX + size] = problem.x_ref.ravel()
-        out[NX + size :] = problem.u_ref.ravel()
+            return np.concatenate(blocks)
+        start = 0
+        for block in blocks:
+            out[start : start + block.size] = block
+            start += block.size
         return out
 
     def pack(self, X, U) -> np.ndarray:
