@@ -286,7 +286,8 @@ def test_offset_free_nmpc_removes_a_constant_torque_disturbance():
     )
 
     push = np.array([1.5, -0.8])
-    faults = FaultSpec(torque_pulses=[TorquePulseSpec(start=0.0, duration=100.0, torque=list(push))])
+    pulse = TorquePulseSpec(start=0.0, duration=100.0, torque=list(push))
+    faults = FaultSpec(torque_pulses=[pulse])
 
     def final_error(estimator):
         scenario = default_scenario(

@@ -1,0 +1,213 @@
+"""The estimation study: the NMPC with an extended Kalman filter (and its disturbance
+estimate: offset-free MPC) against the NMPC that reads the state, and the PID, per fault.
+
+Each case changes the paper's runs at one dt (Table 2's settings,
+:func:`~drake_arm.studies.paper_2020.paper_scenarios`) by one fault; each is run with:
+
+- ``NMPC``: the measured state, as the paper (and `drake-arm compare`);
+- ``NMPC + EKF``: encoders only (``estimator: {measurement: position}``), the
+  velocities from the filter;
+- ``offset-free NMPC``: encoders and the filter's input-disturbance torque in the
+  NMPC's prediction (``estimator: {measurement: position, disturbance: true}``);
+- ``PID``: the paper's PID on the measured state.
+
+Cases: ``encoders`` (0.5 mrad encoder noise, no mismatch), ``mass +50 %`` (the
+plant's M2 is 1.5 kg, the model's 1 kg) and ``torque pulses`` (+10 N·m at the
+shoulder at 0.3·T and −10 N·m at the elbow at 0.6·T, 0.2 s each).
+
+:func:`run_estimation_study` writes ``estimation_study.md`` (the table),
+``estimation_study.json`` (the metrics records) and ``estimation_study.png``
+(estimate against truth with ±2σ bands and the disturbance estimate, for the
+offset-free NMPC under the heavier forearm).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from drake_arm import metrics
+from drake_arm.outputs import atomic_path, write_text_atomic
+from drake_arm.scenario import ArmSpec, EstimatorSpec, FaultSpec, TorquePulseSpec
+from drake_arm.studies.paper_2020 import paper_scenarios
+
+ENCODER_STD = 5e-4  # rad
+
+
+def _encoders(duration: float) -> FaultSpec:
+    return FaultSpec(noise_std=[ENCODER_STD, ENCODER_STD, 0.0, 0.0])
+
+
+def _mass(duration: float) -> FaultSpec:
+    return FaultSpec(plant_arm=ArmSpec(M2=1.5))
+
+
+def _pulses(duration: float) -> FaultSpec:
+    return FaultSpec(
+        torque_pulses=[
+            TorquePulseSpec(start=0.3 * duration, duration=0.2, torque=[10.0, 0.0]),
+            TorquePulseSpec(start=0.6 * duration, duration=0.2, torque=[0.0, -10.0]),
+        ]
+    )
+
+
+ESTIMATION_CASES: dict[str, Callable[[float], FaultSpec]] = {
+    "encoders": _encoders,
+    "mass +50 %": _mass,
+    "torque pulses": _pulses,
+}
+CONTROLLERS = {
+    "NMPC": None,
+    "NMPC + EKF": EstimatorSpec(measurement="position"),
+    "offset-free NMPC": EstimatorSpec(measurement="position", disturbance=True),
+    "PID": None,
+}
+
+
+def estimation_study_scenarios(dt: float = 0.01, duration: float = 10.0, cases=None):
+    """(case, controller label, scenario) for each case and controller."""
+    cases = list(ESTIMATION_CASES) if cases is None else list(cases)
+    unknown = [case for case in cases if case not in ESTIMATION_CASES]
+    if unknown:
+        raise ValueError(f"unknown case(s) {unknown}: choose from {list(ESTIMATION_CASES)}")
+    nmpc, pid = paper_scenarios([dt], duration)
+    runs = []
+    for case in cases:
+        faults = ESTIMATION_CASES[case](duration)
+        for label, estimator in CONTROLLERS.items():
+            base = pid if label == "PID" else nmpc
+            slug = f"{label}_{case}".replace(" ", "_").replace("%", "pct").replace("+", "")
+            scenario = dataclasses.replace(
+                base, name=slug.lower(), faults=faults, estimator=estimator
+            )
+            runs.append((case, label, scenario))
+    return runs
+
+
+def _cell(value, digits=4) -> str:
+    return "–" if value is None else f"{value:.{digits}g}"
+
+
+def estimation_table_markdown(rows) -> str:
+    """One row per (case, controller): RMS and max error per joint, estimation RMS,
+    the final disturbance estimate and whether the run completed."""
+    lines = [
+        "| case | controller | RMS θ1 (mrad) | RMS θ2 (mrad) | max θ1 (mrad) | max θ2 (mrad) "
+        "| estimate RMS θ / θ̇ (mrad, mrad/s) | d̂ at the end (N·m) | completed |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for case, label, record in rows:
+        rms = [1e3 * v for v in record["error"]["rms"]]
+        peak = [1e3 * v for v in record["error"]["max"]]
+        estimate = record.get("estimation_error")
+        if estimate is None:
+            est_cell, d_cell = "–", "–"
+        else:
+            n = len(rms)
+            e = [1e3 * v for v in estimate["rms"]]
+            est_cell = f"{max(e[:n]):.3g} / {max(e[n:]):.3g}"
+            d_cell = ", ".join(f"{v:.3g}" for v in estimate["final_disturbance"])
+        lines.append(
+            f"| {case} | {label} | {_cell(rms[0])} | {_cell(rms[1])} | {_cell(peak[0])} "
+            f"| {_cell(peak[1])} | {est_cell} | {d_cell} | "
+            f"{'yes' if record['completed'] else 'no'} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def estimate_figure(result):
+    """Estimate against truth per state entry with ±2σ bands, and the disturbance estimate."""
+    from matplotlib.figure import Figure
+
+    n = result.u.shape[1]
+    figure = Figure(figsize=(11, 2.2 * (n + 1)), layout="constrained")
+    axes = figure.subplots(n + 1, 2, squeeze=False)
+    sigma = np.sqrt(np.maximum(result.variance, 0.0))
+    names = [f"θ{i + 1} (rad)" for i in range(n)] + [f"θ̇{i + 1} (rad/s)" for i in range(n)]
+    for entry in range(2 * n):
+        ax = axes[entry % n][entry // n]
+        truth, estimate = result.x[:, entry], result.x_hat[:, entry]
+        ax.plot(result.t, truth, color="black", lw=1.0, label="truth")
+        ax.plot(result.t, estimate, color="tab:blue", lw=0.8, ls="--", label="estimate")
+        band = 2 * sigma[:, entry]
+        ax.fill_between(result.t, estimate - band, estimate + band, color="tab:blue", alpha=0.2)
+        ax.set_ylabel(names[entry])
+        if entry == 0:
+            ax.legend(fontsize=8)
+    ax = axes[n][0]
+    for i in range(n):
+        ax.plot(result.t, result.d_hat[:, i], label=f"d̂{i + 1}")
+        if result.variance.shape[1] == 3 * n:
+            band = 2 * sigma[:, 2 * n + i]
+            ax.fill_between(
+                result.t, result.d_hat[:, i] - band, result.d_hat[:, i] + band, alpha=0.2
+            )
+    ax.set_ylabel("disturbance (N·m)")
+    ax.legend(fontsize=8)
+    ax = axes[n][1]
+    ax.semilogy(result.t, np.abs(result.x_hat[:, :n] - result.x[:, :n]) + 1e-12)
+    ax.set_ylabel("|θ̂ − θ| (rad)")
+    for ax in axes[-1]:
+        ax.set_xlabel("t (s)")
+    figure.suptitle(f"{result.name}: estimate vs truth (±2σ)")
+    return figure
+
+
+def run_estimation_study(
+    out_dir,
+    *,
+    dt: float = 0.01,
+    duration: float = 10.0,
+    cases=None,
+    progress: Callable[[str], None] | None = None,
+) -> tuple[list[dict], list[Path]]:
+    """Run every case with every controller; write the table, the records and the plot."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from drake_arm.diagram import SimulateClosedLoop
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows, shown = [], None
+    for case, label, scenario in estimation_study_scenarios(dt, duration, cases):
+        result = SimulateClosedLoop(scenario)
+        record = metrics.metrics_from_run(result)
+        record.update(case=case, controller_label=label)
+        rows.append((case, label, record))
+        if result.has_estimator and (shown is None or case == "mass +50 %"):
+            if shown is None or label == "offset-free NMPC":
+                shown = result
+        if progress is not None:
+            progress(f"{scenario.name}: {result.stopped_reason or 'completed'}")
+    header = (
+        f"# Estimation study: the paper's arm at dt = {dt:g} s, {duration:g} s per run\n\n"
+        "See drake_arm/studies/estimation_study.py for the cases and controllers. Errors "
+        "are |θ − θ_ref| at the control samples; the estimate's error is against the "
+        "plant's true state.\n\n"
+    )
+    files = [
+        out_dir / "estimation_study.md",
+        out_dir / "estimation_study.json",
+        out_dir / "estimation_study.png",
+    ]
+    write_text_atomic(files[0], header + estimation_table_markdown(rows))
+    metrics.write_metrics_json(files[1], [r for _, _, r in rows], dt=dt, duration=duration)
+    if shown is not None:
+        figure = estimate_figure(shown)
+        FigureCanvasAgg(figure)
+        with atomic_path(files[2]) as temporary:
+            figure.savefig(temporary, format="png", dpi=100)
+    else:
+        files.pop()
+    return [r for _, _, r in rows], files
+
+
+__all__ = [
+    "ESTIMATION_CASES",
+    "estimation_study_scenarios",
+    "estimation_table_markdown",
+    "run_estimation_study",
+]
