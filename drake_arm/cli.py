@@ -239,6 +239,12 @@ def _out_dir(text: str) -> Path:
     return Path(text)
 
 
+def _scenario_file(text: str) -> Path:
+    if not text.strip():  # Path("") would be the working folder
+        raise argparse.ArgumentTypeError("'' is not allowed: give a scenario YAML file")
+    return Path(text)
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse that raises instead of exiting, so main() can return the status."""
 
@@ -268,7 +274,7 @@ def _parser() -> argparse.ArgumentParser:
     run = commands.add_parser(
         "run", help="one closed loop from a YAML scenario", description=__doc__
     )
-    run.add_argument("--scenario", type=Path, required=True, help="scenario YAML file")
+    run.add_argument("--scenario", type=_scenario_file, required=True, help="scenario YAML file")
     run.add_argument("--duration", type=_positive_float, help="override the scenario's duration, s")
     run.add_argument("--out", type=_out_dir, default=DEFAULT_OUT, help="output folder")
     run.add_argument("--quiet", action="store_true", help="no progress or table on the terminal")

@@ -50,6 +50,15 @@ from drake_arm.arm_model import JointLimits
 from drake_arm.controllers.ocp import BACKENDS
 from drake_arm.params import ArmParams
 from drake_arm.references import Sinusoid
+from drake_arm.yaml_input import (
+    TaggedMapping,
+    describe_yaml_error,
+    one_line,
+    parse_yaml,
+    read_yaml_file,
+    short_repr,
+    short_text,
+)
 
 PLANTS = ("multibody", "lagrange", "paper")  # "paper": Lagrangian arm with eq. (11) as printed
 # Beyond this many automatic RK4 substeps per prediction step, loading asks for a choice.
@@ -96,6 +105,32 @@ def _check_vector(
         raise ValueError(f"{owner}.{name} = {value!r} is not allowed: give a list of {count}{what}")
     for i, entry in enumerate(value):
         _check_finite(owner, f"{name}[{i}]", entry, minimum=minimum, strict=strict)
+
+
+MAX_NAME_LENGTH = 100  # characters of Scenario.name
+
+
+def _check_name(owner: str, name) -> None:
+    """A run's name goes into table.md, plots, metrics.json and the terminal: 1 to
+    MAX_NAME_LENGTH printable characters (Python's str.isprintable: no control characters,
+    escapes, line breaks or tabs), not only spaces, and no "|" (a table.md column)."""
+    rule = (
+        f"a name is 1 to {MAX_NAME_LENGTH} printable characters (letters, digits, spaces, "
+        "punctuation; no control characters or '|')"
+    )
+    if not isinstance(name, str) or not name.strip():
+        raise ValueError(f"{owner}.name = {short_repr(name)} is not allowed: {rule}")
+    if len(name) > MAX_NAME_LENGTH:
+        raise ValueError(
+            f"{owner}.name = {short_repr(name)} is not allowed: it has {len(name)} characters; "
+            + rule
+        )
+    bad = next((i for i, c in enumerate(name) if not c.isprintable() or c == "|"), None)
+    if bad is not None:
+        raise ValueError(
+            f"{owner}.name = {short_repr(name)} is not allowed: its character {bad + 1} is "
+            f"{name[bad]!r} (U+{ord(name[bad]):04X}); {rule}"
+        )
 
 
 def _listify(spec, names) -> None:
@@ -592,8 +627,7 @@ class Scenario:
 
     def __post_init__(self):
         owner = "Scenario"
-        if not isinstance(self.name, str) or not self.name:
-            raise ValueError(f"{owner}.name = {self.name!r} is not allowed: a non-empty string")
+        _check_name(owner, self.name)
         if self.model is not None and (not isinstance(self.model, str) or not self.model):
             raise ValueError(
                 f"{owner}.model = {self.model!r} is not allowed: a URDF/SDF path or a "
@@ -865,8 +899,10 @@ def _is_number(value, schema) -> bool:
     return isinstance(value, int | float)
 
 
-def _check_yaml_node(node, schema, path: str) -> None:
-    """Check raw YAML data against a schema type, naming the field of a mismatch.
+def _check_yaml_node(node, schema, path: str):
+    """Check raw YAML data against a schema type, naming the field of a mismatch; return the
+    data as ``yaml_load_typed`` reads it (a variant's tag as its ``_tag`` key, a tag that
+    names a field's own type dropped).
 
     yaml_load_typed checks these too, but its messages do not say where in
     the file the problem is (e.g. "'int' object is not iterable").
@@ -875,48 +911,55 @@ def _check_yaml_node(node, schema, path: str) -> None:
     if schema in (float, int):
         if not _is_number(node, schema):
             wanted = "an integer" if schema is int else "a number"
-            raise ValueError(f"{path} = {node!r} is not allowed: expected {wanted}")
+            raise ValueError(f"{path} = {short_repr(node)} is not allowed: expected {wanted}")
     elif schema is bool:
         if not isinstance(node, bool) and node not in ("true", "false"):
-            raise ValueError(f"{path} = {node!r} is not allowed: expected true or false")
+            raise ValueError(f"{path} = {short_repr(node)} is not allowed: expected true or false")
     elif schema is str:
         if not isinstance(node, str):
-            raise ValueError(f"{path} = {node!r} is not allowed: expected a string")
+            raise ValueError(f"{path} = {short_repr(node)} is not allowed: expected a string")
     elif origin is list:
         if not isinstance(node, list):
-            raise ValueError(f"{path} = {node!r} is not allowed: expected a list")
-        for i, item in enumerate(node):
-            _check_yaml_node(item, args[0], f"{path}[{i}]")
+            raise ValueError(f"{path} = {short_repr(node)} is not allowed: expected a list")
+        return [_check_yaml_node(item, args[0], f"{path}[{i}]") for i, item in enumerate(node)]
     elif origin in (typing.Union, types.UnionType):
         options = [a for a in args if a is not type(None)]
         if node is None and len(options) < len(args):
-            return
+            return None
         if len(options) == 1:
-            _check_yaml_node(node, options[0], path)
-            return
+            return _check_yaml_node(node, options[0], path)
         if not isinstance(node, dict):
-            raise ValueError(f"{path} = {node!r} is not allowed: expected a mapping")
+            raise ValueError(f"{path} = {short_repr(node)} is not allowed: expected a mapping")
+        # The tag, not a key: a key written `_tag` is an unknown key like any other.
         tags = {f"!{option.__name__}": option for option in options}
-        tag = node.get("_tag", f"!{options[0].__name__}")
+        tag = node.tag if isinstance(node, TaggedMapping) else f"!{options[0].__name__}"
         if tag not in tags:
             raise ValueError(
-                f"{path}: the tag {tag} is not allowed: choose one of {', '.join(tags)}"
+                f"{path}: the tag {short_text(tag)} is not allowed: choose one of "
+                f"{', '.join(tags)} (no tag: {next(iter(tags))})"
             )
-        _check_yaml_node({k: v for k, v in node.items() if k != "_tag"}, tags[tag], path)
+        return {"_tag": tag} | _check_yaml_node(dict(node), tags[tag], path)
     elif dataclasses.is_dataclass(schema):
+        where = path or "the document"
         if not isinstance(node, dict):
+            raise ValueError(f"{where} = {short_repr(node)} is not allowed: expected a mapping")
+        if isinstance(node, TaggedMapping) and node.tag != f"!{schema.__name__}":
             raise ValueError(
-                f"{path or 'the document'} = {node!r} is not allowed: expected a mapping"
+                f"{where}: the tag {short_text(node.tag)} is not allowed: {where} takes no tag "
+                f"(its type is {schema.__name__})"
             )
         fields = {f.name: f.type for f in dataclasses.fields(schema)}
+        checked = {}
         for key, value in node.items():
-            where = f"{path}.{key}" if path else str(key)
+            key_path = f"{path}.{key}" if path else str(key)
             if key not in fields:
                 raise ValueError(
-                    f"unknown key {where!r} in {schema.__name__}: allowed keys are "
+                    f"unknown key {short_repr(key_path)} in {schema.__name__}: allowed keys are "
                     + ", ".join(fields)
                 )
-            _check_yaml_node(value, fields[key], where)
+            checked[key] = _check_yaml_node(value, fields[key], key_path)
+        return checked
+    return node
 
 
 # Fields that take one number for every joint as well as a list: a scalar in the YAML
@@ -942,7 +985,7 @@ _BROADCAST_FIELDS = {
 def _scalars_to_lists(node):
     """The raw YAML with a number in a broadcast field turned into a one-entry list."""
     if isinstance(node, dict):
-        return {
+        items = {
             key: [value]
             if key in _BROADCAST_FIELDS
             and isinstance(value, int | float)
@@ -950,23 +993,24 @@ def _scalars_to_lists(node):
             else _scalars_to_lists(value)
             for key, value in node.items()
         }
+        return TaggedMapping(node.tag, items) if isinstance(node, TaggedMapping) else items
     if isinstance(node, list):
         return [_scalars_to_lists(item) for item in node]
     return node
 
 
-def _load(*, data=None, filename=None, folder: Path | None = None) -> Scenario:
-    from pydrake.common.yaml import yaml_dump, yaml_load, yaml_load_typed
+def _load(text: str, *, folder: Path) -> Scenario:
+    from pydrake.common.yaml import yaml_dump, yaml_load_typed
 
-    raw = yaml_load(data=data, filename=filename)
+    raw = parse_yaml(text)  # the limits of drake_arm.yaml_input, then what yaml_load reads
     if isinstance(raw, dict):
         raw = _scalars_to_lists(raw)
         model = raw.get("model")
-        if isinstance(model, str) and model and "://" not in model and folder is not None:
+        if isinstance(model, str) and model and "://" not in model:
             # A model path is relative to the scenario file's folder.
             raw["model"] = str((folder / model).resolve())
-    _check_yaml_node(raw, Scenario, "")
-    scenario = _revalidate(yaml_load_typed(schema=Scenario, data=yaml_dump(raw)))
+    checked = _check_yaml_node(raw, Scenario, "")
+    scenario = _revalidate(yaml_load_typed(schema=Scenario, data=yaml_dump(checked)))
     config = scenario.controller_config()  # the controller's own checks
     if scenario.controller.kind == "nmpc" and config.terminal_cost == "lqr":
         from drake_arm.controllers.ocp import terminal_weight
@@ -975,47 +1019,47 @@ def _load(*, data=None, filename=None, folder: Path | None = None) -> Scenario:
     return scenario
 
 
-def _describe(error: Exception) -> str:
-    """One line for a loading error; YAML syntax errors (PyYAML's, through Drake's loader)
-    say so."""
-    if type(error).__module__.split(".")[0] == "yaml":
-        mark = getattr(error, "problem_mark", None)
-        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark else ""
-        return f"not valid YAML{where}: {_first_line(error)}"
-    return _first_line(error)
+def _describe(error: Exception, text: str | None = None) -> str:
+    """One line (of bounded length) for a loading error: YAML syntax errors (PyYAML's) say
+    where (line, column) and what."""
+    import yaml
 
-
-def _first_line(error: Exception) -> str:
-    text = str(error).strip()
-    return text.splitlines()[0] if text else type(error).__name__
+    if isinstance(error, yaml.YAMLError):
+        return describe_yaml_error(error, text)
+    return one_line(str(error)) or type(error).__name__
 
 
 def load_scenario(filename) -> Scenario:
     """Load and check a :class:`Scenario` YAML file.
 
-    Unknown keys, wrong types, impossible values and a missing file raise a
-    :class:`ScenarioError` naming the file and the field; the controller's
-    own config is built once, so its checks run here too.
+    Unknown keys, wrong types, impossible values and a file that is missing or cannot be
+    read (a directory, not a regular file, unreadable, larger than
+    ``yaml_input.MAX_YAML_BYTES``) raise a :class:`ScenarioError` naming the file and the
+    field; the controller's own config is built once, so its checks run here too.
     """
     path = Path(filename)
-    if not path.is_file():
-        raise ScenarioError(f"scenario file {str(path)!r} does not exist")
     try:
-        return _load(filename=str(path), folder=path.resolve().parent)
+        text = read_yaml_file(path)
+    except ValueError as e:
+        raise ScenarioError(str(e)) from None
+    try:
+        return _load(text, folder=path.resolve().parent)
     except ImportError:
         raise
     except Exception as e:  # yaml errors, RuntimeError/ValueError/TypeError of the loader
-        raise ScenarioError(f"{path}: {_describe(e)}") from None
+        raise ScenarioError(f"{path}: {_describe(e, text)}") from None
 
 
 def loads_scenario(data: str) -> Scenario:
     """Load a :class:`Scenario` from a YAML string (as :func:`load_scenario`)."""
+    if not isinstance(data, str):
+        raise ScenarioError(f"scenario: {short_repr(data)} is not allowed: give YAML text (a str)")
     try:
-        return _load(data=data, folder=Path.cwd())
+        return _load(data, folder=Path.cwd())
     except ImportError:
         raise
     except Exception as e:
-        raise ScenarioError(f"scenario: {_describe(e)}") from None
+        raise ScenarioError(f"scenario: {_describe(e, data)}") from None
 
 
 def save_scenario(scenario: Scenario, filename=None) -> str | None:
