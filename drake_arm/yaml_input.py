@@ -30,6 +30,7 @@ MAX_YAML_BYTES = 256 * 1024  # a scenario is a few KB; PyYAML reads ~0.2 MB/s
 MAX_YAML_DEPTH = 32  # nested mappings and lists; a scenario nests 4 levels
 MAX_YAML_ALIASES = 100  # alias uses (*name) in one document
 MAX_YAML_VALUES = 10_000  # scalars, lists and mappings, aliases expanded (a scenario: ~100)
+MAX_INT_CHARACTERS = 100  # of an integer (YAML 1.1's 1:2:3 integers take quadratic time)
 MAX_QUOTE = 80  # characters of a value quoted in a message
 
 _STANDARD_TAG = "tag:yaml.org,2002:"
@@ -174,6 +175,19 @@ class _CheckedLoader(yaml.SafeLoader):
         seen[token] = key.start_mark.line + 1
 
 
+    def construct_yaml_int(self, node):
+        text = node.value.replace("_", "")
+        if len(text) > MAX_INT_CHARACTERS:
+            raise ValueError(
+                f"the integer at {_at(node.start_mark)} has {len(text):,} characters: a "
+                f"scenario's integers have at most {MAX_INT_CHARACTERS}"
+            )
+        return super().construct_yaml_int(node)
+
+
+_CheckedLoader.add_constructor(_STANDARD_TAG + "int", _CheckedLoader.construct_yaml_int)
+
+
 def _construct_tagged(loader, tag, node):
     return TaggedMapping(display_tag(tag), loader.construct_mapping(node))
 
@@ -263,7 +277,9 @@ def describe_yaml_error(error: yaml.YAMLError, text: str | None = None) -> str:
         line = f"not valid YAML at {_at(mark)}" if mark else "not valid YAML"
         problem = error.problem or error.context or "cannot be read"
         line += f": {problem}"
-        if error.context and error.problem:
+        if error.problem and error.problem.startswith("but ") and error.context:
+            line = line[: -len(problem)] + f"{error.context}, {problem}"  # PyYAML's composer
+        elif error.context and error.problem:
             context_at = f" at {_at(error.context_mark)}" if error.context_mark else ""
             line += f" ({error.context}{context_at})"
         return one_line(line)

@@ -136,6 +136,16 @@ def test_a_file_larger_than_the_limit_is_refused_before_parsing(tmp_path):
     assert load_scenario(big).name == "at_the_limit"
 
 
+def test_an_integer_longer_than_the_limit_is_refused_before_it_is_computed():
+    # YAML 1.1 reads 1:2:3 as base 60: PyYAML's loop over 100,000 parts takes minutes.
+    parts = ":".join(["1"] * 100_000)
+    assert _error(f"duration: 1\nseed: {parts}\n") == (
+        "scenario: the integer at line 2, column 7 has 199,999 characters: a scenario's "
+        "integers have at most 100"
+    )
+    assert loads_scenario("seed: 1:00\nduration: 1\n").seed == 60  # as PyYAML reads it
+
+
 # --- nesting -------------------------------------------------------------------------
 
 
@@ -172,6 +182,11 @@ def test_deep_nesting_is_refused_at_the_depth_limit():
         ),
         ("name: *nowhere\n", "not valid YAML at line 1, column 7: found undefined alias"),
         ("name: a\x01\n", "not valid YAML at line 1, column 8: character #x0001"),
+        (
+            "name: a\n---\nname: b\n",
+            "not valid YAML at line 2, column 1: expected a single document in the stream, but "
+            "found another document",
+        ),
     ],
 )
 def test_a_syntax_error_says_what_and_where(text, expected):
