@@ -54,15 +54,20 @@ def short_repr(value) -> str:
 
 
 def short_text(text: str) -> str:
-    """``text`` cut to about :data:`MAX_QUOTE` characters (for messages)."""
+    """``text`` cut to about :data:`MAX_QUOTE` characters, control characters escaped (for
+    messages: one line, nothing the terminal would act on)."""
+    text = text if text.isprintable() else repr(text)[1:-1]
     return text if len(text) <= MAX_QUOTE else text[: MAX_QUOTE - 3] + "..."
 
 
 def one_line(text: str, limit: int = 400) -> str:
-    """``text`` as one line of at most about ``limit`` characters: its first line, and the
-    middle cut out of a longer one (the end says what is allowed, so it is kept)."""
+    """``text`` as one printable line of at most about ``limit`` characters: its first line,
+    control characters escaped, and the middle cut out of a longer one (the end says what
+    is allowed, so it is kept)."""
     lines = str(text).strip().splitlines()
     line = lines[0] if lines else ""
+    if not line.isprintable():
+        line = "".join(c if c.isprintable() else repr(c)[1:-1] for c in line)
     if len(line) > limit:
         line = line[: limit // 2] + " ... " + line[-(limit // 2) :]
     return line
@@ -102,6 +107,7 @@ class _CheckedLoader(yaml.SafeLoader):
 
     def _where(self) -> str:
         text = "".join(self._path).lstrip(".") or "the document"
+        text = text if text.isprintable() else repr(text)[1:-1]
         return text if len(text) <= MAX_QUOTE else "..." + text[-MAX_QUOTE:]
 
     def _count(self, size: int, mark) -> None:
@@ -169,11 +175,10 @@ class _CheckedLoader(yaml.SafeLoader):
             where = self._where()
             self._path.pop()
             raise ValueError(
-                f"duplicate key {where!r} at line {key.start_mark.line + 1} (first at line "
+                f"duplicate key '{where}' at line {key.start_mark.line + 1} (first at line "
                 f"{seen[token]}): give each key once"
             )
         seen[token] = key.start_mark.line + 1
-
 
     def construct_yaml_int(self, node):
         text = node.value.replace("_", "")

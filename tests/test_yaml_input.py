@@ -331,6 +331,20 @@ def test_errors_quote_at_most_a_short_part_of_a_value():
     assert "Scenario.initial_state" in _error(f"initial_state: [{many}]\n")
 
 
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ('? "a\\nb"\n: 1\n? "a\\nb"\n: 2\n', "duplicate key 'a\\nb' at line 3 (first at line 1)"),
+        ("controller: !foo%0Abar {}\n", "controller: the tag !foo\\nbar is not allowed"),
+        ("controller: {a\\e: !x%1B 3}\n", "controller.a\\e: the tag !x\\x1b on a value at"),
+        ('model: "\\e[31mred.urdf"\n', "model file not found: "),  # the net: any message
+    ],
+)
+def test_no_error_line_carries_a_control_character(text, expected):
+    message = _error(text)
+    assert message.isprintable() and message.startswith(f"scenario: {expected}"), message
+
+
 def test_the_cli_reports_an_alias_bomb_in_one_line(tmp_path):
     bomb = tmp_path / "lol.yaml"
     bomb.write_text(_laughs(9))
