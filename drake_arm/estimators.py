@@ -91,7 +91,7 @@ class EkfConfig:
     # Process noise per period: what the model misses between samples.
     position_process_std: float | tuple = 1e-5  # rad
     velocity_process_std: float | tuple = 1e-3  # rad/s
-    disturbance_process_std: float | tuple = 0.05  # N·m (random-walk step per period)
+    disturbance_process_std: float | tuple = 2.0  # N·m (random-walk step per period)
     # The initial uncertainty (the mean starts at the first measurement, v = 0, d = 0).
     initial_velocity_std: float | tuple = 0.1  # rad/s, when v is not measured
     initial_disturbance_std: float | tuple = 2.0  # N·m

@@ -615,7 +615,7 @@ class EstimatorSpec:
     velocity_std: list[float] | None = None  # rad/s: velocity noise, "state" only (5e-3)
     position_process_std: list[float] | None = None  # rad per sample (1e-5)
     velocity_process_std: list[float] | None = None  # rad/s per sample (1e-3)
-    disturbance_process_std: list[float] | None = None  # N·m per sample (0.05)
+    disturbance_process_std: list[float] | None = None  # N·m per sample (2.0)
 
     _STD_FIELDS = (
         "position_std",
