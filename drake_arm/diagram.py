@@ -85,6 +85,7 @@ class ClosedLoop:
     estimate_logger: VectorLogSink | None = None  # x̂ (2n) at every sample
     disturbance_logger: VectorLogSink | None = None  # d̂ (n) at every sample
     variance_logger: VectorLogSink | None = None  # diag P (2n or 3n) at every sample
+    mass_logger: VectorLogSink | None = None  # m̂ (1, kg) at every sample
 
     @property
     def controller_kind(self) -> str:
@@ -301,6 +302,9 @@ def BuildClosedLoop(
         variance_logger=None
         if estimator is None
         else log(estimator.get_output_port_variance(), "variance_logger"),
+        mass_logger=None
+        if estimator is None
+        else log(estimator.get_output_port_payload_mass(), "mass_logger"),
         **faults,
     )
 
@@ -312,7 +316,10 @@ def _add_estimator(builder: DiagramBuilder, scenario: Scenario, measured_port, c
         return None
     from drake_arm.estimators import ExtendedKalmanFilter
 
-    estimator = builder.AddSystem(ExtendedKalmanFilter(config, scenario.controller_model()))
+    payload_model = scenario.estimator.payload_model(scenario.robot)
+    estimator = builder.AddSystem(
+        ExtendedKalmanFilter(config, scenario.controller_model(), payload_model)
+    )
     estimator.set_name("estimator")
     if config.measurement == "position":  # encoders: q of the measured [q; v]
         n = scenario.num_joints
@@ -400,6 +407,7 @@ class RunResult:
     x_hat: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
     d_hat: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
     variance: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
+    mass_hat: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))  # kg (K,)
 
     @property
     def has_estimator(self) -> bool:
@@ -443,7 +451,7 @@ class RunResult:
         from drake_arm.outputs import atomic_path
 
         estimates = (
-            dict(x_hat=self.x_hat, d_hat=self.d_hat, variance=self.variance)
+            dict(x_hat=self.x_hat, d_hat=self.d_hat, variance=self.variance, mass_hat=self.mass_hat)
             if self.has_estimator
             else {}
         )
@@ -475,7 +483,8 @@ class RunResult:
             n = self.u.shape[1]
             columns += [f"{name}_hat" for name in state] + [f"d{i}_hat" for i in joints]
             columns += [f"var_{entry}" for entry in range(self.variance.shape[1])]
-            blocks += [self.x_hat, self.d_hat.reshape(-1, n), self.variance]
+            columns.append("payload_mass_hat")
+            blocks += [self.x_hat, self.d_hat.reshape(-1, n), self.variance, self.mass_hat]
         _save_table(path, np.column_stack(blocks), columns)
 
 
@@ -512,6 +521,7 @@ def _aligned(closed_loop: ClosedLoop, context) -> dict[str, np.ndarray]:
             x_hat=rows(closed_loop.estimate_logger, 0),
             d_hat=rows(closed_loop.disturbance_logger, 0),
             variance=rows(closed_loop.variance_logger, 0),
+            mass_hat=rows(closed_loop.mass_logger, 0)[:, 0],
         )
     return logs
 
@@ -584,6 +594,22 @@ def _make_monitor(closed_loop: ClosedLoop, diagram, outcome: dict, progress, dur
     return monitor
 
 
+def _payload_steps(closed_loop: ClosedLoop, root_context) -> list:
+    """The scenario's payload steps: each payload body's mass set to 0 in the plant's
+    context now, and (time, a function that gives it its mass) to call at its time."""
+    steps = closed_loop.scenario.payload_step_bodies()
+    if not steps:
+        return []
+    plant = closed_loop.plant
+    plant_context = plant.GetMyMutableContextFromRoot(root_context)
+    result = []
+    for step_time, name, mass in steps:
+        body = plant.GetBodyByName(name)
+        body.SetMass(plant_context, 0.0)
+        result.append((step_time, lambda body=body, mass=mass: body.SetMass(plant_context, mass)))
+    return result
+
+
 def SimulateClosedLoop(
     scenario: Scenario,
     *,
@@ -629,11 +655,16 @@ def SimulateClosedLoop(
     if record is not None:
         record.clear()  # this run's updates only
     start = time.perf_counter()
+    steps = _payload_steps(closed_loop, context)  # [(time, set its mass)] by time
     try:
         simulator.Initialize()
-        status = simulator.AdvanceTo(scenario.duration)
-        if status.reason() != SimulatorStatus.ReturnReason.kReachedBoundaryTime:
-            outcome["reason"] = outcome["reason"] or status.FormatMessage()
+        for step_time, pick_up in [*steps, (scenario.duration, None)]:
+            status = simulator.AdvanceTo(min(step_time, scenario.duration))
+            if status.reason() != SimulatorStatus.ReturnReason.kReachedBoundaryTime:
+                outcome["reason"] = outcome["reason"] or status.FormatMessage()
+                break
+            if pick_up is not None and step_time < scenario.duration:
+                pick_up()
     except Exception as e:  # a controller or the integrator gave up: keep what was logged
         message = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         outcome["reason"] = f"the simulation failed at t = {context.get_time():.4g} s: {message}"

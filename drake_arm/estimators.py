@@ -95,6 +95,11 @@ class EkfConfig:
     # The initial uncertainty (the mean starts at the first measurement, v = 0, d = 0).
     initial_velocity_std: float | tuple = 0.1  # rad/s, when v is not measured
     initial_disturbance_std: float | tuple = 2.0  # N·m
+    # Adaptive: also estimate the mass of a payload (kg) at a point of a body, as a random
+    # walk from 0 kg (the filter is then given the arm with 1 kg there: payload_model).
+    payload_mass: bool = False
+    mass_process_std: float = 0.01  # kg per period
+    initial_mass_std: float = 1.0  # kg
     max_variance: float = 1e8  # a variance beyond this is divergence: reset
     prediction_method: str = "rk4"  # "rk4" or "implicit_midpoint", as NmpcConfig
     prediction_substeps: int = 1  # RK4 substeps per period
@@ -111,6 +116,10 @@ class EkfConfig:
         if not isinstance(self.disturbance, bool):
             raise ValueError(f"{owner}.disturbance = {self.disturbance!r}: true or false")
         _positive(owner, "max_variance", self.max_variance, allow_zero=False)
+        if not isinstance(self.payload_mass, bool):
+            raise ValueError(f"{owner}.payload_mass = {self.payload_mass!r}: true or false")
+        _positive(owner, "mass_process_std", self.mass_process_std, allow_zero=True)
+        _positive(owner, "initial_mass_std", self.initial_mass_std, allow_zero=False)
         substeps = self.prediction_substeps
         if isinstance(substeps, bool) or not isinstance(substeps, int | np.integer) or not (
             1 <= substeps <= 1000
@@ -138,17 +147,68 @@ class EkfConfig:
         }
 
 
+class MassParametrizedModel:
+    """The arm with a payload of symbolic mass m at a fixed point: M(q) and the bias
+    torques h(q, v) (Coriolis, gravity, damping) are linear in m, so from the arm
+    without it (``model``) and with 1 kg there (``payload_model``)
+
+        M(q; m) = M₀ + m (M₁ − M₀),   h(q, v; m) = h₀ + m (h₁ − h₀),
+        v̇ = M(q; m)⁻¹ (u − h(q, v; m)),
+
+    each of M and h from the models' own forward dynamics (v̇(u) = M⁻¹(u − h): the
+    columns of M⁻¹ are v̇(e_i) − v̇(0), h = −M v̇(0)). ``mass`` is set to a CasADi
+    symbol before use."""
+
+    def __init__(self, model: ArmModel, payload_model: ArmModel | None):
+        if payload_model is None or payload_model.num_joints != model.num_joints:
+            raise ValueError(
+                "EkfConfig.payload_mass needs payload_model: the same arm with 1 kg at the "
+                "payload's point"
+            )
+        self._models = (model, payload_model)
+        self.mass = None
+
+    @staticmethod
+    def _mass_and_bias(model: ArmModel, q, v):
+        import casadi as ca
+
+        n = q.shape[0]
+        x = ca.vertcat(q, v)
+        accel = lambda u: model.forward_dynamics(x, u)[n:]  # noqa: E731
+        a0 = accel(ca.DM.zeros(n))
+        inverse_mass = ca.horzcat(*[accel(ca.DM(np.eye(n)[:, i])) - a0 for i in range(n)])
+        M = ca.inv(inverse_mass)
+        return M, -M @ a0
+
+    def forward_dynamics(self, x, u):
+        import casadi as ca
+
+        n = self._models[0].num_joints
+        q, v = x[:n], x[n:]
+        M0, h0 = self._mass_and_bias(self._models[0], q, v)
+        M1, h1 = self._mass_and_bias(self._models[1], q, v)
+        M = M0 + self.mass * (M1 - M0)
+        h = h0 + self.mass * (h1 - h0)
+        return ca.vertcat(v, ca.solve(M, u - h))
+
+    def rk4_step(self, x, u, h: float, substeps: int = 1):
+        return ArmModel.rk4_step(self, x, u, h, substeps)
+
+
 class _Filter:
     """The filter's numbers for one (config, model): sizes, H, W, V, P0 and the compiled
     prediction z⁺ = F(z, u) with its Jacobian."""
 
-    def __init__(self, config: EkfConfig, model: ArmModel):
+    def __init__(self, config: EkfConfig, model: ArmModel, payload_model: ArmModel | None = None):
         import casadi as ca
 
         n = model.num_joints
         self.n = n
         self.nd = n if config.disturbance else 0
-        self.nz = 2 * n + self.nd
+        self.nm = 1 if config.payload_mass else 0
+        self.nz = 2 * n + self.nd + self.nm
+        if config.payload_mass:
+            model = MassParametrizedModel(model, payload_model)
         stds = config.stds(n)
         measured = n if config.measurement == "position" else 2 * n
         self.H = np.eye(measured, self.nz)
@@ -159,22 +219,29 @@ class _Filter:
         process = [stds["position_process_std"], stds["velocity_process_std"]]
         if self.nd:
             process.append(stds["disturbance_process_std"])
+        if self.nm:
+            process.append([config.mass_process_std])
         self.W = np.diag(np.concatenate(process) ** 2)
         initial = [stds["position_std"]]
         initial.append(stds["velocity_std"] if measured == 2 * n else stds["initial_velocity_std"])
         if self.nd:
             initial.append(stds["initial_disturbance_std"])
+        if self.nm:
+            initial.append([config.initial_mass_std])
         self.P0 = np.diag(np.concatenate(initial) ** 2)
         self.max_variance = config.max_variance
 
         z = ca.SX.sym("z", self.nz)
         u = ca.SX.sym("u", n)
         x = z[: 2 * n]
-        torque = u + z[2 * n :] if self.nd else u
+        torque = u + z[2 * n : 2 * n + n] if self.nd else u
+        if self.nm:
+            mass = z[self.nz - 1]
+            model.mass = mass  # f(x, u) of the arm with this payload mass (symbolic)
         T = config.period
         if config.prediction_method == "rk4":
             x_next = model.rk4_step(x, torque, T, config.prediction_substeps)
-            z_next = ca.vertcat(x_next, z[2 * n :]) if self.nd else x_next
+            z_next = ca.vertcat(x_next, z[2 * n :])
             self._predict = ca.Function(
                 "ekf_predict", [z, u], [z_next, ca.jacobian(z_next, z)], ["z", "u"], ["zn", "A"]
             )
@@ -187,7 +254,7 @@ class _Filter:
             solver = ca.rootfinder("ekf_midpoint", "newton", g, {"abstol": 1e-12})
             zm, um = ca.MX.sym("z", self.nz), ca.MX.sym("u", n)
             x_next = solver(zm[: 2 * n], ca.vertcat(zm, um))
-            z_next = ca.vertcat(x_next, zm[2 * n :]) if self.nd else x_next
+            z_next = ca.vertcat(x_next, zm[2 * n :])
             self._predict = ca.Function(
                 "ekf_predict", [zm, um], [z_next, ca.jacobian(z_next, zm)], ["z", "u"], ["zn", "A"]
             )
@@ -247,18 +314,20 @@ class ExtendedKalmanFilter(LeafSystem):
         output_ports:
         - estimated_state
         - disturbance
+        - payload_mass
         - variance
         - estimator_statistics
 
     ``measurement`` is [q; v] (2n) or q (n) as :attr:`EkfConfig.measurement`
     says; ``control`` the controller's torque command (n), held over each
     period. ``estimated_state`` is x̂ (2n), ``disturbance`` d̂ (n; zeros
-    without a disturbance model), ``variance`` the diagonal of P (2n, or 3n
-    with the disturbance), ``estimator_statistics`` the entries of
+    without a disturbance model), ``payload_mass`` m̂ (1, kg; 0 unless
+    ``payload_mass``), ``variance`` the diagonal of P (2n, + n with the
+    disturbance, + 1 with the payload mass), ``estimator_statistics`` the entries of
     :data:`ESTIMATOR_STAT_NAMES`.
     """
 
-    def __init__(self, config: EkfConfig, model: ArmModel):
+    def __init__(self, config: EkfConfig, model: ArmModel, payload_model: ArmModel | None = None):
         super().__init__()
         if not isinstance(config, EkfConfig):
             raise TypeError(f"config must be an EkfConfig, got {type(config).__name__}")
@@ -266,7 +335,7 @@ class ExtendedKalmanFilter(LeafSystem):
             raise TypeError(f"model must be an ArmModel, got {type(model).__name__}")
         self._config = config
         self._model = model
-        self._filter = _Filter(config, model)
+        self._filter = _Filter(config, model, payload_model)
         n = model.num_joints
         measured = self._filter.H.shape[0]
         self._measurement = self.DeclareVectorInputPort("measurement", measured)
@@ -287,6 +356,9 @@ class ExtendedKalmanFilter(LeafSystem):
         )
         self._disturbance = self.DeclareVectorOutputPort(
             "disturbance", n, self._calc_disturbance, posterior_ticket
+        )
+        self._payload_mass = self.DeclareVectorOutputPort(
+            "payload_mass", 1, self._calc_payload_mass, posterior_ticket
         )
         self._variance = self.DeclareVectorOutputPort(
             "variance", self._filter.nz, self._calc_variance, posterior_ticket
@@ -318,6 +390,10 @@ class ExtendedKalmanFilter(LeafSystem):
 
     def get_output_port_disturbance(self):
         return self._disturbance
+
+    def get_output_port_payload_mass(self):
+        """The ``payload_mass`` output port (1, kg): the estimate, 0 without payload_mass."""
+        return self._payload_mass
 
     def get_output_port_variance(self):
         return self._variance
@@ -378,7 +454,14 @@ class ExtendedKalmanFilter(LeafSystem):
         if post.z is None:
             output.SetFromVector(np.full(n, math.nan))
         else:
-            output.SetFromVector(post.z[2 * n :] if nd else np.zeros(n))
+            output.SetFromVector(post.z[2 * n : 2 * n + nd] if nd else np.zeros(n))
+
+    def _calc_payload_mass(self, context, output):
+        post = self._current(context)
+        if post.z is None:
+            output.SetFromVector([math.nan])
+        else:
+            output.SetFromVector([post.z[-1] if self._filter.nm else 0.0])
 
     def _calc_variance(self, context, output):
         post = self._current(context)

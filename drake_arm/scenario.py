@@ -202,6 +202,24 @@ class PayloadSpec:
 
 
 @dataclasses.dataclass
+class PayloadStepSpec:
+    """A point mass the plant picks up at ``time`` (s): from then on it carries ``mass`` (kg)
+    at ``position`` (m, in the body's frame) on ``body``; the controller is not told."""
+
+    time: float = 0.0  # s, >= 0
+    body: str = ""
+    mass: float = 0.0  # kg, > 0
+    position: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])  # m
+
+    def to_payload(self):
+        spec = PayloadSpec(body=self.body, mass=self.mass, position=self.position)
+        try:
+            return spec.to_payload()
+        except ValueError as error:
+            raise ValueError(str(error).replace("PayloadSpec.", "PayloadStepSpec.")) from None
+
+
+@dataclasses.dataclass
 class NmpcSpec:
     """Settings of the NMPC (mirrors ``controllers.ocp.NmpcConfig``; defaults: Table 1)."""
 
@@ -560,6 +578,8 @@ class FaultSpec:
     noise_std: list[float] = dataclasses.field(default_factory=lambda: [0.0])
     noise_period: float | None = None  # s; None: the controller's dt
     sensor_dropouts: list[list[float]] = dataclasses.field(default_factory=list)  # [start, s]
+    # Payloads the plant picks up during the run (a step in mass at their time).
+    payload_steps: list[PayloadStepSpec] = dataclasses.field(default_factory=list)
 
     def __post_init__(self):
         owner = "FaultSpec"
@@ -572,6 +592,14 @@ class FaultSpec:
                     f"{owner}.torque_pulses[{i}] = {pulse!r} is not allowed: "
                     "a mapping {start, duration, torque}"
                 )
+        for i, step in enumerate(self.payload_steps):
+            if not isinstance(step, PayloadStepSpec):
+                raise ValueError(
+                    f"{owner}.payload_steps[{i}] = {step!r} is not allowed: a mapping "
+                    "{time, body, mass, position}"
+                )
+            _check_finite(owner, f"payload_steps[{i}].time", step.time, minimum=0.0)
+            step.to_payload()
         for i, payload in enumerate(self.plant_payloads):
             if not isinstance(payload, PayloadSpec):
                 raise ValueError(
@@ -594,6 +622,7 @@ class FaultSpec:
             or self.torque_pulses
             or any(self.noise_std)
             or self.sensor_dropouts
+            or self.payload_steps
         )
 
 
@@ -616,6 +645,10 @@ class EstimatorSpec:
     position_process_std: list[float] | None = None  # rad per sample (1e-5)
     velocity_process_std: list[float] | None = None  # rad/s per sample (1e-3)
     disturbance_process_std: list[float] | None = None  # N·m per sample (2.0)
+    # Adaptive: estimate the mass (kg, from 0) of a payload at payload_position (m) on
+    # payload_body (e.g. a load picked up during the run); None: no mass estimate.
+    payload_body: str | None = None
+    payload_position: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])
 
     _STD_FIELDS = (
         "position_std",
@@ -640,6 +673,28 @@ class EstimatorSpec:
             if value is not None:
                 positive = name in ("position_std", "velocity_std")
                 _check_vector(owner, name, value, None, minimum=0.0, strict=positive)
+        if self.payload_body is not None and (
+            not isinstance(self.payload_body, str) or not self.payload_body
+        ):
+            raise ValueError(
+                f"{owner}.payload_body = {self.payload_body!r} is not allowed: a body's name"
+            )
+        _check_vector(owner, "payload_position", self.payload_position, 3)
+
+    def payload_model(self, robot):
+        """The controller's arm with 1 kg at the payload's point (None without
+        payload_body): the filter's model of the payload's effect."""
+        if self.payload_body is None:
+            return None
+        from drake_arm.robot_model import Payload
+
+        unit = Payload(body=self.payload_body, mass=1.0, position=tuple(self.payload_position))
+        try:
+            return robot.with_payloads((*robot.payloads, unit)).arm_model()
+        except ValueError as error:  # ModelError: the body is not the model's
+            where = f"payloads[{len(robot.payloads)}].body"
+            text = str(error).split(": ", 1)[-1].replace(where, "")
+            raise ValueError(f"EstimatorSpec.payload_body{text}") from None
 
     def to_config(self, n: int, *, period: float, method: str, substeps: int, model: str):
         """The EkfConfig for n joints sampled every ``period`` s, predicting as the NMPC."""
@@ -654,6 +709,7 @@ class EstimatorSpec:
             period=period,
             measurement=self.measurement,
             disturbance=self.disturbance,
+            payload_mass=self.payload_body is not None,
             prediction_method=method,
             prediction_substeps=substeps,
             **given,
@@ -711,7 +767,9 @@ class Scenario:
                     f"{owner}.payloads[{i}] = {payload!r} is not allowed: a mapping "
                     "{body, mass, position}"
                 )
-        if self.plant != "multibody" and (self.payloads or self.faults.plant_payloads):
+        if self.plant != "multibody" and (
+            self.payloads or self.faults.plant_payloads or self.faults.payload_steps
+        ):
             raise ValueError(
                 f"{owner}.plant = {self.plant!r} takes no payloads: use plant = multibody"
             )
@@ -776,8 +834,11 @@ class Scenario:
                     f"from {x_min[i]:.4g} {unit} to {x_max[i]:.4g} {unit}"
                 )
         _per_joint("FaultSpec", "noise_std", self.faults.noise_std, 2 * n, model=where)
+        if self.faults.plant_payloads or self.faults.payload_steps:
+            self._check_plant_payloads()
         if self.estimator is not None:
             self.estimator_config()  # the per-joint sizes and EkfConfig's own checks
+            self.estimator.payload_model(robot)  # the payload's body exists
         for pulse in self.faults.torque_pulses:
             pulse.to_pulse(n, model=where)
         # The reference must stay inside the position bounds of the controller (the NMPC's
@@ -810,8 +871,39 @@ class Scenario:
     def plant_robot(self):
         """The simulated arm's RobotModel: ``robot`` with ``faults.plant_arm`` (the paper's
         arm) and ``faults.plant_payloads`` applied."""
-        payloads = tuple(p.to_payload() for p in (*self.payloads, *self.faults.plant_payloads))
+        payloads = (*self.payloads, *self.faults.plant_payloads, *self.faults.payload_steps)
+        payloads = tuple(p.to_payload() for p in payloads)
         return _robot_model(self.model, self.plant_params, payloads)
+
+    def _check_plant_payloads(self) -> None:
+        """The plant's own payloads are on bodies of the model (named by their field)."""
+        import re
+
+        try:
+            _ = self.plant_robot  # parsed with its payloads (cached)
+        except ValueError as error:  # a ModelError naming the combined payloads[i]
+            match = re.search(r"payloads\[(\d+)\]\.body", str(error))
+            if match is None:
+                raise
+            i = int(match.group(1)) - len(self.payloads)
+            plant = len(self.faults.plant_payloads)
+            field = (
+                f"FaultSpec.plant_payloads[{i}].body"
+                if i < plant
+                else f"FaultSpec.payload_steps[{i - plant}].body"
+            )
+            text = str(error)[match.end() :]
+            raise ValueError(f"{field}{text}") from None
+
+    def payload_step_bodies(self) -> list[tuple[float, str, float]]:
+        """(time, plant body name, mass) of each ``faults.payload_steps``, by time: the
+        plant_robot's payload bodies that carry no mass before their time."""
+        first = len(self.payloads) + len(self.faults.plant_payloads)
+        steps = [
+            (step.time, f"payload_{first + i}_on_{step.body}", float(step.mass))
+            for i, step in enumerate(self.faults.payload_steps)
+        ]
+        return sorted(steps)
 
     @property
     def num_joints(self) -> int:

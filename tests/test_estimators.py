@@ -351,3 +351,101 @@ def test_offset_free_is_refused_where_it_cannot_work():
         NmpcConfig(disturbance_input=1)
     with pytest.raises(ValueError, match="disturbance has non-finite entries"):
         OcpProblem(np.zeros(4), np.zeros((6, 4)), np.zeros((5, 2)), disturbance=[np.nan, 0])
+
+
+# -- Adaptive: the payload's mass ---------------------------------------------------------
+
+
+def test_mass_parametrized_model_is_the_arm_carrying_that_mass():
+    """M(q; m), h(q, v; m) interpolated from 0 and 1 kg give the forward dynamics of Drake's
+    parse of the arm carrying m (here 0.37 kg), at random states and torques, to 1e-10."""
+    import casadi as ca
+
+    from drake_arm.estimators import MassParametrizedModel
+    from drake_arm.resources import THREE_LINK_ARM_URL
+    from drake_arm.robot_model import LoadRobotModel, Payload
+
+    robot = LoadRobotModel(THREE_LINK_ARM_URL)
+    body = "forearm"
+    point = (0.05, -0.02, 0.3)
+    unit = robot.with_payloads([Payload(body, 1.0, point)]).arm_model()
+    carried = robot.with_payloads([Payload(body, 0.37, point)]).arm_model()
+    model = MassParametrizedModel(robot.arm_model(), unit)
+    n = robot.num_joints
+    x, u, m = ca.SX.sym("x", 2 * n), ca.SX.sym("u", n), ca.SX.sym("m")
+    model.mass = m
+    f = ca.Function("f", [x, u, m], [model.forward_dynamics(x, u)])
+    g = ca.Function("g", [x, u], [carried.forward_dynamics(x, u)])
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        xs, us = rng.uniform(-2, 2, 2 * n), rng.uniform(-10, 10, n)
+        np.testing.assert_allclose(np.array(f(xs, us, 0.37)), np.array(g(xs, us)), atol=1e-10)
+
+
+def test_adaptive_estimate_finds_a_payload_picked_up_during_the_run():
+    """The plant picks up 0.3 kg at the forearm's tip at t = 1 s (its states equal the run
+    without it until then, and differ after); the filter's mass estimate, from encoders,
+    is within 10 % of 0.3 kg within 0.5 s and stays there."""
+    from drake_arm.diagram import SimulateClosedLoop
+    from drake_arm.scenario import EstimatorSpec, FaultSpec, PayloadStepSpec
+
+    tip = [0.0, 0.0, 1.0]
+    step = PayloadStepSpec(time=1.0, body="link2", mass=0.3, position=tip)
+    estimator = EstimatorSpec(measurement="position", payload_body="link2", payload_position=tip)
+    result = SimulateClosedLoop(
+        _paper_nmpc(2.5, faults=FaultSpec(payload_steps=[step]), estimator=estimator)
+    )
+    without = SimulateClosedLoop(_paper_nmpc(2.5, estimator=estimator))
+    assert result.completed
+    before, after = result.t <= 1.0, result.t >= 1.2
+    np.testing.assert_array_equal(result.x[before], without.x[before])
+    assert np.abs(result.x[after] - without.x[after]).max() > 1e-3
+    np.testing.assert_allclose(result.mass_hat[before], 0.0, atol=1e-5)  # 10 mg
+    np.testing.assert_allclose(without.mass_hat, 0.0, atol=1e-5)
+    settled = result.t >= 1.5
+    assert np.all(np.abs(result.mass_hat[settled] - 0.3) <= 0.03)
+
+
+def test_payload_estimator_and_steps_name_their_bad_fields():
+    from drake_arm.scenario import (
+        EstimatorSpec,
+        FaultSpec,
+        PayloadStepSpec,
+        ScenarioError,
+        default_scenario,
+        loads_scenario,
+    )
+
+    with pytest.raises(ValueError, match=r"EstimatorSpec.payload_body = 'link9' is not a body"):
+        default_scenario(estimator=EstimatorSpec(payload_body="link9"))
+    bad = FaultSpec(payload_steps=[PayloadStepSpec(time=1.0, body="link7", mass=0.3)])
+    with pytest.raises(ValueError, match=r"FaultSpec.payload_steps\[0\].body = 'link7'"):
+        default_scenario(faults=bad)
+    with pytest.raises(ScenarioError, match=r"PayloadStepSpec.mass = -0.3"):
+        loads_scenario("faults: {payload_steps: [{time: 1, body: link2, mass: -0.3}]}")
+    with pytest.raises(ScenarioError, match=r"payload_steps\[0\].time = -1"):
+        loads_scenario("faults: {payload_steps: [{time: -1, body: link2, mass: 0.3}]}")
+    with pytest.raises(ScenarioError, match=r"EstimatorSpec.payload_position = \[1.0\]"):
+        loads_scenario("estimator: {payload_body: link2, payload_position: [1.0]}")
+
+
+def test_estimation_study_writes_its_table_plots_and_the_adaptive_convergence(tmp_path):
+    import json
+
+    from drake_arm.studies.estimation_study import PAYLOAD_MASS, run_estimation_study
+
+    records, files = run_estimation_study(tmp_path, duration=3.0, cases=["payload picked up"])
+    assert [f.name for f in files] == [
+        "estimation_study.md",
+        "estimation_study.json",
+        "estimation_study.png",
+        "estimation_study_mass.png",
+    ]
+    assert all(f.stat().st_size > 0 for f in files)
+    (adaptive,) = [r for r in records if "payload_convergence_time" in r]
+    assert adaptive["payload_convergence_time"] is not None
+    assert adaptive["payload_convergence_time"] <= 2.0  # the issue's target
+    assert abs(adaptive["payload_mass_final"] - PAYLOAD_MASS) <= 0.1 * PAYLOAD_MASS
+    saved = json.loads(files[1].read_text())
+    assert [r["name"] for r in saved["runs"]] == [r["name"] for r in records]
+    assert "within 10 %" in files[0].read_text()

@@ -6,19 +6,22 @@ Each case changes the paper's runs at one dt (Table 2's settings,
 
 - ``NMPC``: the measured state, as the paper (and `drake-arm compare`);
 - ``NMPC + EKF``: encoders only (``estimator: {measurement: position}``), the
-  velocities from the filter;
+  velocities from the filter (in ``payload picked up``, adaptive: the filter also
+  estimates the payload's mass, ``payload_body: link2``);
 - ``offset-free NMPC``: encoders and the filter's input-disturbance torque in the
   NMPC's prediction (``estimator: {measurement: position, disturbance: true}``);
 - ``PID``: the paper's PID on the measured state.
 
 Cases: ``encoders`` (0.5 mrad encoder noise, no mismatch), ``mass +50 %`` (the
 plant's M2 is 1.5 kg, the model's 1 kg) and ``torque pulses`` (+10 N·m at the
-shoulder at 0.3·T and −10 N·m at the elbow at 0.6·T, 0.2 s each).
+shoulder at 0.3·T and −10 N·m at the elbow at 0.6·T, 0.2 s each) and ``payload
+picked up`` (0.3 kg at the forearm's tip from T/2 on).
 
 :func:`run_estimation_study` writes ``estimation_study.md`` (the table),
 ``estimation_study.json`` (the metrics records) and ``estimation_study.png``
 (estimate against truth with ±2σ bands and the disturbance estimate, for the
-offset-free NMPC under the heavier forearm).
+offset-free NMPC under the heavier forearm) and ``estimation_study_mass.png``
+(the adaptive mass estimate against the plant's step).
 """
 
 from __future__ import annotations
@@ -31,7 +34,13 @@ import numpy as np
 
 from drake_arm import metrics
 from drake_arm.outputs import atomic_path, write_text_atomic
-from drake_arm.scenario import ArmSpec, EstimatorSpec, FaultSpec, TorquePulseSpec
+from drake_arm.scenario import (
+    ArmSpec,
+    EstimatorSpec,
+    FaultSpec,
+    PayloadStepSpec,
+    TorquePulseSpec,
+)
 from drake_arm.studies.paper_2020 import paper_scenarios
 
 ENCODER_STD = 5e-4  # rad
@@ -54,10 +63,20 @@ def _pulses(duration: float) -> FaultSpec:
     )
 
 
+TIP = [0.0, 0.0, 1.0]  # m: the forearm's tip in link2's frame
+PAYLOAD_MASS = 0.3  # kg
+
+
+def _pick_up(duration: float) -> FaultSpec:
+    step = PayloadStepSpec(time=0.5 * duration, body="link2", mass=PAYLOAD_MASS, position=TIP)
+    return FaultSpec(payload_steps=[step])
+
+
 ESTIMATION_CASES: dict[str, Callable[[float], FaultSpec]] = {
     "encoders": _encoders,
     "mass +50 %": _mass,
     "torque pulses": _pulses,
+    "payload picked up": _pick_up,
 }
 CONTROLLERS = {
     "NMPC": None,
@@ -79,6 +98,11 @@ def estimation_study_scenarios(dt: float = 0.01, duration: float = 10.0, cases=N
         faults = ESTIMATION_CASES[case](duration)
         for label, estimator in CONTROLLERS.items():
             base = pid if label == "PID" else nmpc
+            if case == "payload picked up" and label == "NMPC + EKF":
+                # Adaptive: the filter also estimates the payload's mass at the tip.
+                estimator = dataclasses.replace(
+                    estimator, payload_body="link2", payload_position=list(TIP)
+                )
             slug = f"{label}_{case}".replace(" ", "_").replace("%", "pct").replace("+", "")
             scenario = dataclasses.replace(
                 base, name=slug.lower(), faults=faults, estimator=estimator
@@ -156,6 +180,37 @@ def estimate_figure(result):
     return figure
 
 
+def mass_figure(result, true_mass: float, step_time: float):
+    """The payload mass estimate against the plant's (a step at ``step_time``), ±2σ."""
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(8, 3.2), layout="constrained")
+    ax = figure.subplots()
+    sigma = np.sqrt(np.maximum(result.variance[:, -1], 0.0))
+    ax.plot(result.t, np.where(result.t >= step_time, true_mass, 0.0), color="black", label="plant")
+    ax.plot(result.t, result.mass_hat, color="tab:blue", ls="--", label="estimate")
+    ax.fill_between(
+        result.t, result.mass_hat - 2 * sigma, result.mass_hat + 2 * sigma, alpha=0.2
+    )
+    ax.axhspan(0.9 * true_mass, 1.1 * true_mass, color="tab:green", alpha=0.1, label="±10 %")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("payload mass (kg)")
+    ax.legend(fontsize=8)
+    ax.set_title(f"{result.name}: adaptive payload estimate")
+    return figure
+
+
+def convergence_time(result, true_mass: float, step_time: float, tolerance=0.1):
+    """s after the step until the estimate is within ``tolerance`` of the mass for good."""
+    outside = np.abs(result.mass_hat - true_mass) > tolerance * true_mass
+    after = result.t >= step_time
+    late = np.flatnonzero(outside & after)
+    if late.size and late[-1] == len(result.t) - 1:
+        return None  # not there at the end
+    last = result.t[late[-1] + 1] if late.size else step_time
+    return float(last - step_time)
+
+
 def run_estimation_study(
     out_dir,
     *,
@@ -171,11 +226,17 @@ def run_estimation_study(
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    rows, shown = [], None
+    rows, shown, adaptive = [], None, None
     for case, label, scenario in estimation_study_scenarios(dt, duration, cases):
         result = SimulateClosedLoop(scenario)
         record = metrics.metrics_from_run(result)
         record.update(case=case, controller_label=label)
+        if scenario.estimator is not None and scenario.estimator.payload_body is not None:
+            adaptive = result
+            record["payload_mass_final"] = float(result.mass_hat[-1])
+            record["payload_convergence_time"] = convergence_time(
+                result, PAYLOAD_MASS, 0.5 * duration
+            )
         rows.append((case, label, record))
         if result.has_estimator and (shown is None or case == "mass +50 %"):
             if shown is None or label == "offset-free NMPC":
@@ -193,7 +254,18 @@ def run_estimation_study(
         out_dir / "estimation_study.json",
         out_dir / "estimation_study.png",
     ]
-    write_text_atomic(files[0], header + estimation_table_markdown(rows))
+    footer = ""
+    for _, _, record in rows:
+        if "payload_convergence_time" in record:
+            took = record["payload_convergence_time"]
+            footer += (
+                f"\nAdaptive ({record['controller_label']}, {record['case']}): the payload's "
+                f"mass estimate ends at {record['payload_mass_final']:.4g} kg (plant "
+                f"{PAYLOAD_MASS:g} kg from t = {0.5 * duration:g} s), within 10 % "
+                + ("never" if took is None else f"{took:.3g} s after the step")
+                + ".\n"
+            )
+    write_text_atomic(files[0], header + estimation_table_markdown(rows) + footer)
     metrics.write_metrics_json(files[1], [r for _, _, r in rows], dt=dt, duration=duration)
     if shown is not None:
         figure = estimate_figure(shown)
@@ -202,6 +274,12 @@ def run_estimation_study(
             figure.savefig(temporary, format="png", dpi=100)
     else:
         files.pop()
+    if adaptive is not None:
+        figure = mass_figure(adaptive, PAYLOAD_MASS, 0.5 * duration)
+        FigureCanvasAgg(figure)
+        files.append(out_dir / "estimation_study_mass.png")
+        with atomic_path(files[-1]) as temporary:
+            figure.savefig(temporary, format="png", dpi=100)
     return [r for _, _, r in rows], files
 
 
