@@ -21,7 +21,14 @@ from pathlib import Path
 from drake_arm import metrics
 from drake_arm.controllers.ocp import BACKENDS
 from drake_arm.outputs import OutputFolder, check_out_dir, write_text_atomic
-from drake_arm.scenario import PLANTS, Scenario, ScenarioError, load_scenario, save_scenario
+from drake_arm.scenario import (
+    PLANTS,
+    Scenario,
+    ScenarioError,
+    check_scenario,
+    load_scenario,
+    save_scenario,
+)
 from drake_arm.studies.paper_2020 import (
     PAPER_DT_VALUES,
     PAPER_DURATION,
@@ -201,6 +208,7 @@ def run_scenario(scenario: Scenario, out_dir=DEFAULT_OUT, *, progress: bool = Tr
     """One closed loop: the outputs of :func:`write_outputs` plus logs.npz, logs.csv, the YAML
     (``out_dir`` checked before anything runs; marked incomplete until every file is
     written). ``inputs``: files the run must not overwrite (the scenario file)."""
+    check_scenario(scenario)  # again, before the folder: it may have changed since it was built
     out_dir = _checked_out(out_dir, inputs)
     (result,) = _run_all([scenario], progress=progress)
     with OutputFolder(out_dir):
@@ -313,11 +321,21 @@ def _main(argv) -> int:
                     f"({record['faults']['left_bounds']})"
                 )
         print(f"wrote {len(files)} files into {args.out}")
+    # Exit 3: a run could not progress and was stopped by the simulation's rules (its
+    # wall-clock budget or minimum step); its outputs are written, marked not completed.
+    if any(record.get("stopped_by") in UNFINISHED for record in records):
+        return 3
     return 0
 
 
+# RunResult.stopped_by of a run the simulation's rules stopped (exit status 3).
+UNFINISHED = ("wall_time", "min_step")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """The ``drake-arm`` command; returns the exit status (0 ok, 2 bad input, 1 failure)."""
+    """The ``drake-arm`` command; returns the exit status (0 ok, also when a run stopped
+    early by itself, e.g. past its abort angle; 2 bad input; 3 a run stopped by its
+    wall-clock budget or minimum step, outputs written; 1 failure; 130 interrupted)."""
     try:
         return _main(argv)
     except (CliError, ScenarioError) as e:

@@ -20,6 +20,8 @@ x(t_k), x_ref(t_k), and the u_k (with its solve's statistics) applied from t_k.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import math
 import time
 from collections.abc import Callable
 
@@ -46,7 +48,47 @@ from drake_arm.arm_model import ArmModel
 from drake_arm.faults import MeasurementNoise, SensorDropout, TorqueDisturbance
 from drake_arm.plant import TwoLinkArm
 from drake_arm.references import JointReference, ReferenceSource
-from drake_arm.scenario import NmpcSpec, PidSpec, Scenario
+from drake_arm.scenario import (
+    NmpcSpec,
+    PidSpec,
+    Scenario,
+    check_reference_abort_angle,
+    check_scenario,
+)
+
+# How a run that did not reach its duration stopped (RunResult.stopped_by): the arm's own
+# behaviour ("abort_angle", "not_finite"), the user ("interrupted"), or the simulation's
+# rules for a run that cannot progress ("wall_time", "min_step") and failures ("failed").
+STOP_CAUSES = ("abort_angle", "not_finite", "interrupted", "wall_time", "min_step", "failed")
+# Drake's message when error control wants a step below the integrator's minimum.
+_MIN_STEP_MESSAGE = "Error control wants to select step smaller than minimum allowed"
+
+
+class DrakeAssertionError(RuntimeError):
+    """A check inside Drake failed (pydrake raises those as SystemExit, which would end the
+    calling program): raised instead, with Drake's message."""
+
+
+def _no_system_exit(function):
+    """``function`` with Drake's failed asserts (SystemExit "Failure at ...") raised as a
+    :class:`DrakeAssertionError`; any other SystemExit (sys.exit) passes through."""
+
+    @functools.wraps(function)
+    def wrapper(*args, **kwargs):
+        try:
+            return function(*args, **kwargs)
+        except SystemExit as error:
+            if not _is_drake_assertion(error):
+                raise
+            raise DrakeAssertionError(
+                f"{function.__name__}: a check inside Drake failed: {error}"
+            ) from None
+
+    return wrapper
+
+
+def _is_drake_assertion(error: SystemExit) -> bool:
+    return isinstance(error.code, str) and error.code.startswith("Failure at ")
 
 
 def pid_stat_names(num_joints: int) -> tuple[str, ...]:
@@ -203,6 +245,7 @@ def _check_given_controller(controller, scenario: Scenario) -> None:
         )
 
 
+@_no_system_exit
 def BuildClosedLoop(
     *,
     scenario: Scenario,
@@ -230,6 +273,7 @@ def BuildClosedLoop(
     """
     if not isinstance(scenario, Scenario):
         raise TypeError(f"scenario must be a Scenario, got {type(scenario).__name__}")
+    check_scenario(scenario)  # again: it may have been changed since it was built
     limits = scenario.limits
     if reference is None:
         reference = scenario.joint_reference()
@@ -242,6 +286,7 @@ def BuildClosedLoop(
         reference.check_within(
             t_end=scenario.duration, lower=limits.position_lower, upper=limits.position_upper
         )
+        check_reference_abort_angle(reference, scenario.abort_angle, scenario.duration)
     plant, scene_graph, state_port, torque_port = _add_plant(builder, scenario)
     controller, source, statistics_port, names = _add_controller(
         builder, scenario, reference, controller_model, controller
@@ -349,6 +394,9 @@ class RunResult:
     # (nmpc.TIMING_NAMES); machine-dependent, so kept apart from the deterministic logs.
     timing: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
     timing_names: tuple[str, ...] = ()
+    # Why it stopped early, one of STOP_CAUSES ("wall_time", "min_step", ...); None if it
+    # reached its duration.
+    stopped_by: str | None = None
 
     @property
     def name(self) -> str:
@@ -473,7 +521,8 @@ def _make_monitor(closed_loop: ClosedLoop, diagram, outcome: dict, progress, dur
     next_report = [0.0]
     t_now = [0.0]
 
-    def stop_run(reason: str):
+    def stop_run(reason: str, cause: str):
+        outcome["stopped_by"] = cause
         if outcome["left_bounds"] is not None and outcome["left_bounds_time"] < t_now[0]:
             reason += (
                 f"; the state left its bounds first at t = {outcome['left_bounds_time']:.4g} s "
@@ -486,10 +535,16 @@ def _make_monitor(closed_loop: ClosedLoop, diagram, outcome: dict, progress, dur
         t = t_now[0] = root_context.get_time()
         if stop is not None and stop.requested:
             outcome["interrupted"] = True
-            return stop_run(f"interrupted at t = {t:.4g} s")
+            return stop_run(f"interrupted at t = {t:.4g} s", "interrupted")
+        if time.perf_counter() > outcome["deadline"]:
+            return stop_run(
+                f"the wall-clock budget of {outcome['budget']:.4g} s "
+                f"(SimulatorSpec.max_wall_time) was exceeded at t = {t:.4g} s",
+                "wall_time",
+            )
         x = port.Eval(plant.GetMyContextFromRoot(root_context))
         if not np.all(np.isfinite(x)):
-            return stop_run(f"the state is not finite at t = {t:.4g} s: {x}")
+            return stop_run(f"the state is not finite at t = {t:.4g} s: {x}", "not_finite")
         if outcome["left_bounds"] is None:
             # The first integration step that ends outside the controller's bounds
             # (steps are at most SimulatorSpec.max_step_size long).
@@ -500,7 +555,8 @@ def _make_monitor(closed_loop: ClosedLoop, diagram, outcome: dict, progress, dur
         if worst > abort_angle:
             return stop_run(
                 f"|θ| = {worst:.4g} rad exceeds the abort angle {abort_angle:.4g} rad "
-                f"at t = {t:.4g} s"
+                f"at t = {t:.4g} s",
+                "abort_angle",
             )
         if progress is not None and t >= next_report[0]:
             progress(t, duration)
@@ -510,6 +566,22 @@ def _make_monitor(closed_loop: ClosedLoop, diagram, outcome: dict, progress, dur
     return monitor
 
 
+def _record_failure(outcome: dict, error: BaseException, t: float, min_step: float) -> None:
+    """The stop reason of a simulation that raised: the minimum-step rule, or a failure."""
+    text = str(error).strip()
+    message = text.splitlines()[0] if text else type(error).__name__
+    if _MIN_STEP_MESSAGE in message:
+        outcome["stopped_by"] = "min_step"
+        outcome["reason"] = (
+            f"the integrator's step fell below SimulatorSpec.min_step_size = {min_step:g} s at "
+            f"t = {t:.4g} s (the dynamics blow up or are too stiff to integrate)"
+        )
+    else:
+        outcome["stopped_by"] = "failed"
+        outcome["reason"] = f"the simulation failed at t = {t:.4g} s: {message}"
+
+
+@_no_system_exit
 def SimulateClosedLoop(
     scenario: Scenario,
     *,
@@ -529,6 +601,16 @@ def SimulateClosedLoop(
     ``stop`` (a :class:`~drake_arm.interrupts.StopRequest`) ends the run at the
     next integration step once it is requested (Ctrl-C under ``CatchInterrupt``),
     with ``stopped_reason`` "interrupted at t = ...".
+
+    Two rules end a run that cannot progress (``scenario.simulator``): the
+    integrator's error control wanting a step below ``min_step_size``, and the
+    wall-clock budget ``max_wall_time`` (checked at every integrator step). Either
+    stops the run there with the reason ("the integrator's step fell below 1e-12 s
+    at t = 0.2 s ...", "the wall-clock budget of 1100 s ... was exceeded at t = ..."),
+    ``stopped_by`` "min_step" or "wall_time" (:data:`STOP_CAUSES`). The scenario
+    is checked again first (a field changed after it was built raises a
+    ScenarioError naming it), and a check failing inside Drake raises a
+    :class:`DrakeAssertionError`, never a SystemExit.
     """
     builder = DiagramBuilder()
     closed_loop = BuildClosedLoop(
@@ -542,10 +624,24 @@ def SimulateClosedLoop(
     diagram = builder.Build()
     diagram.set_name(f"closed_loop_{scenario.name}")
     simulator = Simulator(diagram)
-    ApplySimulatorConfig(scenario.simulator.to_config(), simulator)
+    spec = scenario.simulator
+    ApplySimulatorConfig(spec.to_config(), simulator)
+    integrator = simulator.get_mutable_integrator()
+    # Error control that wants a shorter step than this raises (caught below); a step cut
+    # short by an event (a sample time) is not counted.
+    integrator.set_requested_minimum_step_size(spec.min_step_size)
+    integrator.set_throw_on_minimum_step_size_violation(True)
     context = simulator.get_mutable_context()
     closed_loop.SetInitialState(context, scenario.x0)
-    outcome: dict = {"reason": None, "left_bounds": None, "left_bounds_time": None}
+    budget = spec.wall_time_budget(scenario.duration / scenario.dt)
+    outcome: dict = {
+        "reason": None,
+        "stopped_by": None,
+        "left_bounds": None,
+        "left_bounds_time": None,
+        "budget": budget,
+        "deadline": math.inf,
+    }
     simulator.set_monitor(
         _make_monitor(closed_loop, diagram, outcome, progress, scenario.duration, stop)
     )
@@ -555,14 +651,16 @@ def SimulateClosedLoop(
     if record is not None:
         record.clear()  # this run's updates only
     start = time.perf_counter()
+    outcome["deadline"] = start + budget
     try:
         simulator.Initialize()
         status = simulator.AdvanceTo(scenario.duration)
         if status.reason() != SimulatorStatus.ReturnReason.kReachedBoundaryTime:
             outcome["reason"] = outcome["reason"] or status.FormatMessage()
-    except Exception as e:  # a controller or the integrator gave up: keep what was logged
-        message = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        outcome["reason"] = f"the simulation failed at t = {context.get_time():.4g} s: {message}"
+    except (Exception, SystemExit) as e:  # a controller or the integrator gave up: keep the logs
+        if isinstance(e, SystemExit) and not _is_drake_assertion(e):
+            raise
+        _record_failure(outcome, e, context.get_time(), spec.min_step_size)
     wall_time = time.perf_counter() - start
     if meshcat is not None:
         meshcat.StopRecording()
@@ -585,6 +683,7 @@ def SimulateClosedLoop(
         wall_time=wall_time,
         final_time=float(context.get_time()),
         stopped_reason=outcome["reason"],
+        stopped_by=outcome["stopped_by"] or (None if outcome["reason"] is None else "failed"),
         diagram=diagram,
         left_bounds_time=outcome["left_bounds_time"],
         left_bounds=outcome["left_bounds"],
@@ -595,6 +694,8 @@ def SimulateClosedLoop(
 __all__ = [
     "BuildClosedLoop",
     "ClosedLoop",
+    "DrakeAssertionError",
+    "STOP_CAUSES",
     "pid_stat_names",
     "RunResult",
     "SimulateClosedLoop",

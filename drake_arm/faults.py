@@ -28,6 +28,8 @@ from collections.abc import Sequence
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
 
+from drake_arm.bounds import check_number, check_numbers
+
 # A one-shot timed event is a periodic event whose second firing lies beyond any
 # run (Drake has no one-shot timed event in pydrake): 1e9 s is 31 years.
 _ONE_SHOT_PERIOD = 1e9
@@ -98,15 +100,15 @@ class TorquePulse:
     torque: float | tuple[float, ...]  # N·m, added to [τ1, ..., τn] (one number: every joint)
 
     def __post_init__(self):
-        object.__setattr__(
-            self, "start", _check_time("TorquePulse", "start", self.start, positive=False)
-        )
-        object.__setattr__(
-            self, "duration", _check_time("TorquePulse", "duration", self.duration, positive=True)
-        )
-        object.__setattr__(
-            self, "torque", _finite_vector("TorquePulse", "torque", self.torque, None)
-        )
+        owner = "TorquePulse"
+        start = _check_time(owner, "start", self.start, positive=False)
+        object.__setattr__(self, "start", check_number(owner, "start", start, "event_time"))
+        duration = _check_time(owner, "duration", self.duration, positive=True)
+        duration = check_number(owner, "duration", duration, "event_duration")
+        object.__setattr__(self, "duration", duration)
+        torque = _finite_vector(owner, "torque", self.torque, None)
+        check_numbers(owner, "torque", torque if isinstance(torque, tuple) else (torque,), "torque")
+        object.__setattr__(self, "torque", torque)
 
     @property
     def end(self) -> float:
@@ -242,12 +244,16 @@ class MeasurementNoise(LeafSystem):
         owner = "MeasurementNoise"
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise ValueError(f"{owner}.seed = {seed!r} is not allowed: it must be an integer >= 0")
-        self._seed = int(seed)
-        self._period = _check_time(owner, "period", period, positive=True)
+        self._seed = check_number(owner, "seed", seed, "seed")
+        period = _check_time(owner, "period", period, positive=True)
+        self._period = check_number(owner, "period", period, "noise_period")
         if num_joints is not None:
             num_joints = _check_size(owner, "num_joints", num_joints)
         size = None if num_joints is None else 2 * num_joints
         checked = _finite_vector(owner, "std", std, size, non_negative=True)
+        check_numbers(
+            owner, "std", checked if isinstance(checked, tuple) else (checked,), "noise_std"
+        )
         if isinstance(checked, float):  # one number and no num_joints: the size is unknown
             raise ValueError(
                 f"{owner}.std = {std!r} is not allowed without num_joints: give one number per "
@@ -340,8 +346,12 @@ class SensorDropout(LeafSystem):
                     "give (start, duration) in s"
                 ) from None
             start = _check_time("SensorDropout", f"intervals[{index}].start", start, positive=False)
+            start = check_number("SensorDropout", f"intervals[{index}].start", start, "event_time")
             duration = _check_time(
                 "SensorDropout", f"intervals[{index}].duration", duration, positive=True
+            )
+            duration = check_number(
+                "SensorDropout", f"intervals[{index}].duration", duration, "event_duration"
             )
             checked.append((start, start + duration))
         self._intervals = tuple(checked)

@@ -91,6 +91,7 @@ def compute_metrics(
     success: np.ndarray | None = None,
     stopped_reason: str | None = None,
     faults: dict | None = None,
+    stopped_by: str | None = None,
 ) -> dict:
     """One run's entry of ``metrics.json`` (README, "metrics.json") from its sampled logs."""
     record = {
@@ -103,6 +104,7 @@ def compute_metrics(
         "joint_names": None if joint_names is None else list(joint_names),
         "completed": stopped_reason is None,
         "stopped_reason": stopped_reason,
+        "stopped_by": stopped_by,  # diagram.STOP_CAUSES, e.g. "wall_time"; None: completed
         "error": tracking_errors(x, x_ref),
     }
     record.update(torque_summary(u, torque_limit))
@@ -178,6 +180,7 @@ def metrics_from_run(result) -> dict:
         solve_time=result.stat("solve_time")[solved] if is_nmpc else None,
         success=result.stat("success")[solved] if is_nmpc else None,
         stopped_reason=result.stopped_reason,
+        stopped_by=getattr(result, "stopped_by", None),
         faults=fault_summary(
             result.stats,
             result.stat_names,

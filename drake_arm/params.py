@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import math
 
+from drake_arm.bounds import check_number
+
 
 def check_positive_finite(owner: str, name: str, value: float) -> None:
     """Raise a ValueError naming ``owner.name`` unless ``value`` is finite and > 0 (a bool
@@ -36,3 +38,8 @@ class ArmParams:
     def __post_init__(self):
         for field in dataclasses.fields(self):
             check_positive_finite("ArmParams", field.name, getattr(self, field.name))
+            check_number("ArmParams", field.name, getattr(self, field.name), _KEYS[field.name])
+
+
+# The bounds (bounds.LIMITS) of ArmParams' fields.
+_KEYS = dict(M1="mass", M2="mass", L1="length", L2="length", g="gravity")

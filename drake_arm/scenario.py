@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from drake_arm.arm_model import JointLimits
+from drake_arm.bounds import check_number, check_numbers, check_rk4_steps, check_samples
 from drake_arm.controllers.ocp import BACKENDS
 from drake_arm.params import ArmParams
 from drake_arm.references import Sinusoid
@@ -87,15 +88,26 @@ def _check_positive(owner: str, name: str, value, *, allow_inf=False) -> None:
 
 
 def _check_vector(
-    owner: str, name: str, value, size: int | None, *, minimum=-math.inf, strict=False, what=""
+    owner: str,
+    name: str,
+    value,
+    size: int | None,
+    *,
+    minimum=-math.inf,
+    strict=False,
+    what="",
+    key: str | None = None,
 ):
-    """Check a list of ``size`` finite numbers (each >= or > ``minimum``); ``size`` None:
-    any non-empty length (checked against the model later)."""
+    """Check a list of ``size`` finite numbers (each >= or > ``minimum``, and in
+    ``bounds.LIMITS[key]``); ``size`` None: any non-empty length (checked against the model
+    later)."""
     if not isinstance(value, list | tuple) or (len(value) != size if size else not value):
         count = f"{size} numbers" if size else "numbers"
         raise ValueError(f"{owner}.{name} = {value!r} is not allowed: give a list of {count}{what}")
     for i, entry in enumerate(value):
         _check_finite(owner, f"{name}[{i}]", entry, minimum=minimum, strict=strict)
+    if key is not None:
+        check_numbers(owner, name, value, key)
 
 
 def _listify(spec, names) -> None:
@@ -161,9 +173,12 @@ class PayloadSpec:
         from drake_arm.robot_model import Payload
 
         try:
-            return Payload(body=self.body, mass=self.mass, position=tuple(self.position))
+            payload = Payload(body=self.body, mass=self.mass, position=tuple(self.position))
         except (TypeError, ValueError) as error:
             raise ValueError(str(error).replace("Payload.", "PayloadSpec.")) from None
+        check_number("PayloadSpec", "mass", self.mass, "payload_mass")
+        check_numbers("PayloadSpec", "position", self.position, "position")
+        return payload
 
 
 @dataclasses.dataclass
@@ -206,49 +221,42 @@ class NmpcSpec:
     def __post_init__(self):
         owner = "NmpcSpec"
         _listify(self, ("Q", "R", "angle_limit", "velocity_limit", "torque_limit", "terminal_pose"))
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
-            raise ValueError(f"{owner}.horizon = {self.horizon!r} is not allowed: an integer >= 1")
-        _check_finite(owner, "dt", self.dt, minimum=0.0, strict=True)
+        check_number(owner, "horizon", self.horizon, "horizon")
+        check_number(owner, "dt", self.dt, "control_period")
         if self.prediction_step is not None:
-            _check_finite(owner, "prediction_step", self.prediction_step, minimum=0.0, strict=True)
-        _check_vector(owner, "Q", self.Q, None, minimum=0.0)
-        _check_vector(owner, "R", self.R, None, minimum=0.0, strict=True)
+            check_number(owner, "prediction_step", self.prediction_step, "prediction_step")
+        _check_vector(owner, "Q", self.Q, None, minimum=0.0, key="state_weight")
+        _check_vector(owner, "R", self.R, None, minimum=0.0, strict=True, key="torque_weight")
         _check_choice(owner, "terminal_cost", self.terminal_cost, ("lqr", "stage"))
         _check_choice(owner, "torque_reference", self.torque_reference, ("feedforward", "zero"))
         for name in ("angle_limit", "velocity_limit", "torque_limit"):
             value = getattr(self, name)
             if value is not None:
-                _check_vector(owner, name, value, None, minimum=0.0, strict=True)
+                _check_vector(owner, name, value, None, minimum=0.0, strict=True, key=name)
         if self.terminal_pose is not None:
-            _check_vector(owner, "terminal_pose", self.terminal_pose, None)
+            _check_vector(owner, "terminal_pose", self.terminal_pose, None, key="angle")
         _check_choice(
             owner, "prediction_method", self.prediction_method, ("rk4", "implicit_midpoint")
         )
         _check_choice(owner, "ipopt_hessian", self.ipopt_hessian, ("exact", "gauss-newton"))
-        if self.prediction_substeps is not None and (
-            isinstance(self.prediction_substeps, bool)
-            or not isinstance(self.prediction_substeps, int)
-            or not 1 <= self.prediction_substeps <= 1000
-        ):
-            raise ValueError(
-                f"{owner}.prediction_substeps = {self.prediction_substeps!r} is not allowed: an "
-                "integer from 1 to 1000, or null (chosen from the model's joint damping)"
-            )
+        if self.prediction_substeps is not None:
+            try:
+                check_number(
+                    owner, "prediction_substeps", self.prediction_substeps, "prediction_substeps"
+                )
+            except ValueError as error:
+                raise ValueError(
+                    f"{error}; or null (chosen from the model's joint damping)"
+                ) from None
         _check_choice(owner, "coriolis", self.coriolis, ("lagrange", "paper"))
         _check_choice(owner, "backend", self.backend, BACKENDS)
-        if (
-            isinstance(self.max_iter, bool)
-            or not isinstance(self.max_iter, int)
-            or self.max_iter < 1
-        ):
-            raise ValueError(
-                f"{owner}.max_iter = {self.max_iter!r} is not allowed: an integer >= 1"
-            )
-        _check_finite(owner, "tolerance", self.tolerance, minimum=0.0, strict=True)
+        check_number(owner, "max_iter", self.max_iter, "max_iter")
+        check_number(owner, "tolerance", self.tolerance, "tolerance")
         if not isinstance(self.warm_start, bool):
             raise ValueError(f"{owner}.warm_start = {self.warm_start!r}: give true or false")
         if self.max_solve_time is not None:
-            _check_positive(owner, "max_solve_time", self.max_solve_time, allow_inf=True)
+            check_number(owner, "max_solve_time", self.max_solve_time, "max_solve_time")
+        check_rk4_steps(owner, self.horizon, self.prediction_substeps or 1)
 
     @property
     def kind(self) -> str:
@@ -355,13 +363,13 @@ class PidSpec:
         owner = "PidSpec"
         _listify(self, ("kp", "ki", "kd", "torque_limit", "angle_limit", "velocity_limit"))
         for name in ("kp", "ki", "kd"):
-            _check_vector(owner, name, getattr(self, name), None, minimum=0.0)
-        _check_finite(owner, "dt", self.dt, minimum=0.0, strict=True)
+            _check_vector(owner, name, getattr(self, name), None, minimum=0.0, key="gain")
+        check_number(owner, "dt", self.dt, "control_period")
         _check_choice(owner, "anti_windup", self.anti_windup, ("none", "clamp"))
         for name in ("torque_limit", "angle_limit", "velocity_limit"):
             value = getattr(self, name)
             if value is not None:
-                _check_vector(owner, name, value, None, minimum=0.0, strict=True)
+                _check_vector(owner, name, value, None, minimum=0.0, strict=True, key=name)
 
     @property
     def kind(self) -> str:
@@ -405,6 +413,10 @@ class PidSpec:
         )
 
 
+# The bounds (bounds.LIMITS) of SinusoidSpec's fields: a_i and A_i are angles.
+_SINUSOID_KEYS = dict(offset="angle", amplitude="angle", frequency="frequency", phase="phase")
+
+
 @dataclasses.dataclass
 class SinusoidSpec:
     """Per-joint sinusoids θ_ref,i(t) = a_i + A_i·sin(ω_i·t + φ_i); see references.Sinusoid.
@@ -421,7 +433,8 @@ class SinusoidSpec:
     def __post_init__(self):
         _listify(self, [field.name for field in dataclasses.fields(self)])
         for field in dataclasses.fields(self):
-            _check_vector("SinusoidSpec", field.name, getattr(self, field.name), None)
+            key = _SINUSOID_KEYS[field.name]
+            _check_vector("SinusoidSpec", field.name, getattr(self, field.name), None, key=key)
 
     def to_reference(self, num_joints: int | None = None, *, model: str = "the model") -> Sinusoid:
         """The :class:`Sinusoid` reference of this spec, for ``num_joints`` joints (one entry
@@ -447,20 +460,43 @@ def default_reference() -> SinusoidSpec:
 
 @dataclasses.dataclass
 class SimulatorSpec:
-    """How the continuous plant is integrated (a subset of Drake's SimulatorConfig)."""
+    """How the continuous plant is integrated (a subset of Drake's SimulatorConfig), and the
+    two rules that end a run that cannot progress (``SimulateClosedLoop``)."""
 
     integration_scheme: str = "runge_kutta3"  # any of Drake's GetIntegrationSchemes()
     max_step_size: float = 0.01  # s
     accuracy: float = 1e-6  # relative, error-controlled; tracking errors are ~1e-3 rad
+    # s, the minimum step: when the error control wants a shorter one (dynamics that blow up
+    # or are too stiff), the run stops and says so. The shipped studies' smallest such step
+    # is 1.8e-4 s (the PID at dt = 0.1 s as the arm falls); a step cut short by a sample
+    # time is not counted.
+    min_step_size: float = 1e-12
+    # s, the run's wall-clock budget: once exceeded, the run stops at its next integrator
+    # step and says so. None: 600 s + 0.1 s per control sample (1100 s for the paper's 50 s
+    # at dt = 0.01 s, which take ~5 s, 60 s on a loaded 2-core machine); inf: no budget.
+    max_wall_time: float | None = None
 
     def __post_init__(self):
         from pydrake.systems.analysis import GetIntegrationSchemes
 
-        _check_choice(
-            "SimulatorSpec", "integration_scheme", self.integration_scheme, GetIntegrationSchemes()
-        )
-        _check_finite("SimulatorSpec", "max_step_size", self.max_step_size, minimum=0, strict=True)
-        _check_finite("SimulatorSpec", "accuracy", self.accuracy, minimum=0, strict=True)
+        owner = "SimulatorSpec"
+        _check_choice(owner, "integration_scheme", self.integration_scheme, GetIntegrationSchemes())
+        check_number(owner, "max_step_size", self.max_step_size, "max_step_size")
+        check_number(owner, "accuracy", self.accuracy, "accuracy")
+        check_number(owner, "min_step_size", self.min_step_size, "min_step_size")
+        if self.min_step_size > self.max_step_size:
+            raise ValueError(
+                f"{owner}.min_step_size = {self.min_step_size!r} s is not allowed: it must be at "
+                f"most max_step_size = {self.max_step_size!r} s"
+            )
+        if self.max_wall_time is not None:
+            check_number(owner, "max_wall_time", self.max_wall_time, "max_wall_time")
+
+    def wall_time_budget(self, samples: float) -> float:
+        """s, the wall-clock budget of a run of ``samples`` control samples (inf: none)."""
+        if self.max_wall_time is not None:
+            return self.max_wall_time
+        return 600.0 + 0.1 * samples
 
     def to_config(self):
         """Drake's ``SimulatorConfig`` of this spec (error-controlled), for
@@ -486,9 +522,9 @@ class TorquePulseSpec:
     def __post_init__(self):
         owner = "TorquePulseSpec"
         _listify(self, ("torque",))
-        _check_finite(owner, "start", self.start, minimum=0.0)
-        _check_finite(owner, "duration", self.duration, minimum=0.0, strict=True)
-        _check_vector(owner, "torque", self.torque, None)
+        check_number(owner, "start", self.start, "event_time")
+        check_number(owner, "duration", self.duration, "event_duration")
+        _check_vector(owner, "torque", self.torque, None, key="torque")
 
     def to_pulse(self, num_joints: int | None = None, *, model: str = "the model"):
         from drake_arm.faults import TorquePulse
@@ -543,12 +579,13 @@ class FaultSpec:
                     f"{owner}.plant_payloads[{i}] = {payload!r} is not allowed: a mapping "
                     "{body, mass, position}"
                 )
-        _check_vector(owner, "noise_std", self.noise_std, None, minimum=0.0)
+        _check_vector(owner, "noise_std", self.noise_std, None, minimum=0.0, key="noise_std")
         if self.noise_period is not None:
-            _check_positive(owner, "noise_period", self.noise_period)
+            check_number(owner, "noise_period", self.noise_period, "noise_period")
         for i, interval in enumerate(self.sensor_dropouts):
             _check_vector(owner, f"sensor_dropouts[{i}]", interval, 2, minimum=0.0)
-            _check_positive(owner, f"sensor_dropouts[{i}][1]", interval[1])
+            check_number(owner, f"sensor_dropouts[{i}][0]", interval[0], "event_time")
+            check_number(owner, f"sensor_dropouts[{i}][1]", interval[1], "event_duration")
 
     @property
     def active(self) -> bool:
@@ -635,17 +672,23 @@ class Scenario:
                 f"{owner}.controller.coriolis = 'paper' is the paper's arm's printed eq. (11); "
                 f"with model = {self.model!r} use 'lagrange'"
             )
-        _check_finite(owner, "duration", self.duration, minimum=0.0, strict=True)
+        check_number(owner, "duration", self.duration, "duration")
         if self.duration < self.controller.dt:
             # Not one control sample would be logged: an empty run, not a completed one.
             raise ValueError(
                 f"{owner}.duration = {self.duration!r} is not allowed: it must be at least the "
                 f"controller's dt = {self.controller.dt!r} s (one control sample)"
             )
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            # numpy's generators take seeds >= 0 (the noise is drawn from (seed, k)).
-            raise ValueError(f"{owner}.seed = {self.seed!r} is not allowed: an integer >= 0")
-        _check_finite(owner, "abort_angle", self.abort_angle, minimum=0.0, strict=True)
+        check_samples(owner, self.duration, self.controller.dt)
+        if self.faults.noise_period is not None and any(self.faults.noise_std):
+            check_samples(owner, self.duration, self.faults.noise_period, "noise draws")
+        # numpy's generators take seeds >= 0 (the noise is drawn from (seed, k)).
+        check_number(owner, "seed", self.seed, "seed")
+        check_number(owner, "abort_angle", self.abort_angle, "abort_angle")
+        for name, spec in (("arm", self.arm), ("simulator", self.simulator)):
+            wanted = ArmSpec if name == "arm" else SimulatorSpec
+            if not isinstance(spec, wanted):
+                raise ValueError(f"{owner}.{name} = {spec!r} is not allowed: a {wanted.__name__}")
         # Everything sized by the model: parse it (once per file, cached) and resolve.
         robot = self.robot  # a ModelError names the file and the joint
         n, where = robot.num_joints, self.model_label
@@ -670,6 +713,14 @@ class Scenario:
                     f"{i} ({float(x0[i]):.6g} {unit}) must be inside the controller's bounds, "
                     f"from {x_min[i]:.4g} {unit} to {x_max[i]:.4g} {unit}"
                 )
+            beyond = np.flatnonzero(np.abs(x0[:n]) > self.abort_angle)
+            if beyond.size:
+                i = int(beyond[0])
+                raise ValueError(
+                    f"{owner}.initial_state = {[float(v) for v in x0]!r} is not allowed with "
+                    f"{owner}.abort_angle = {self.abort_angle!r} rad: |entry {i}| = "
+                    f"{abs(float(x0[i])):.6g} rad is beyond it, so the run would stop at t = 0"
+                )
         _per_joint("FaultSpec", "noise_std", self.faults.noise_std, 2 * n, model=where)
         for pulse in self.faults.torque_pulses:
             pulse.to_pulse(n, model=where)
@@ -679,6 +730,7 @@ class Scenario:
             _check_reference_within(reference, limits, self.duration)
         except ValueError as e:
             raise ValueError(f"{owner}.reference: {e}") from None
+        check_reference_abort_angle(reference, self.abort_angle, self.duration)
 
     # -- the arm -------------------------------------------------------------------------
 
@@ -806,6 +858,19 @@ def _check_reference_within(reference, limits: JointLimits, duration: float) -> 
     reference.check_within(t_end=duration, lower=limits.position_lower, upper=limits.position_upper)
 
 
+def check_reference_abort_angle(reference, abort_angle: float, duration: float) -> None:
+    """A reference that reaches beyond ``abort_angle`` within ``duration`` is an error naming
+    both fields: the run would stop as soon as the arm followed it."""
+    try:
+        reference.check_within(abort_angle, t_end=duration)
+    except ValueError as e:
+        raise ValueError(
+            f"Scenario.reference is not allowed with Scenario.abort_angle = {abort_angle:.6g} "
+            f"rad (the run stops once any |θ_i| exceeds it): {e}; keep the reference within "
+            "abort_angle or raise abort_angle"
+        ) from None
+
+
 @functools.lru_cache(maxsize=64)
 def _paper_arm_text(params: ArmParams) -> str:
     from drake_arm.plant import urdf_with_params
@@ -849,6 +914,18 @@ def _revalidate(value):
     if isinstance(value, list):
         return [_revalidate(item) for item in value]
     return value
+
+
+def check_scenario(scenario: "Scenario") -> None:
+    """Check ``scenario`` again, as its constructors did (on a copy): a Scenario changed
+    after it was built (``s.controller.dt = -1``) raises a ScenarioError naming the field.
+    ``BuildClosedLoop`` and ``SimulateClosedLoop`` call it before building anything."""
+    if not isinstance(scenario, Scenario):
+        raise TypeError(f"scenario must be a Scenario, got {type(scenario).__name__}")
+    try:
+        _revalidate(scenario)
+    except (TypeError, ValueError) as error:
+        raise ScenarioError(f"scenario {scenario.name!r}: {_first_line(error)}") from None
 
 
 def _is_number(value, schema) -> bool:

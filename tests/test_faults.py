@@ -181,7 +181,8 @@ def test_pid_holds_the_last_torque_and_integrator_on_a_non_finite_input():
 
 
 def test_pid_holds_when_finite_but_absurd_inputs_overflow_its_law():
-    pid = PidController(PidConfig(kp=10, ki=5, kd=1, dt=0.01, velocity_limit=1e308))
+    # kd·ė = 10 · 2e308 overflows (the reference's 1e308 rad/s is clipped to the bound).
+    pid = PidController(PidConfig(kp=10, ki=5, kd=10, dt=0.01))
     context = pid.CreateDefaultContext()
     torque, _ = pid_sample(pid, context, [0.1, 0.0, 0.0, 0.0], np.zeros(4))
     with np.errstate(over="ignore", invalid="ignore"):

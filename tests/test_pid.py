@@ -132,7 +132,7 @@ def test_ports_and_declarations():
 
 def test_proportional_only_output_is_kp_times_error_per_joint(rng):
     kp = np.array([3.0, 70.0])
-    pid = PidController(PidConfig(kp=tuple(kp), ki=0, kd=0, dt=0.01, torque_limit=1e9))
+    pid = PidController(PidConfig(kp=tuple(kp), ki=0, kd=0, dt=0.01, torque_limit=1e6))
     context = pid.CreateDefaultContext()
     np.testing.assert_array_equal(pid.get_output_port_control().Eval(context), [0, 0])
     for x, x_ref in zip(random_states(rng, 20), random_states(rng, 20), strict=True):
@@ -144,7 +144,7 @@ def test_proportional_only_output_is_kp_times_error_per_joint(rng):
 
 def test_derivative_term_uses_the_velocity_error(rng):
     kd = (2.0, 5.0)
-    pid = PidController(PidConfig(kp=0, ki=0, kd=kd, dt=0.01, torque_limit=1e9))
+    pid = PidController(PidConfig(kp=0, ki=0, kd=kd, dt=0.01, torque_limit=1e6))
     context = pid.CreateDefaultContext()
     for x, x_ref in zip(random_states(rng, 10), random_states(rng, 10), strict=True):
         torque, _ = sample(pid, context, x, x_ref)
@@ -154,7 +154,7 @@ def test_derivative_term_uses_the_velocity_error(rng):
 
 def test_integral_grows_by_error_times_dt_per_sample(rng):
     ki, dt = np.array([2.0, 0.5]), 0.05
-    pid = PidController(PidConfig(kp=0, ki=tuple(ki), kd=0, dt=dt, torque_limit=1e9))
+    pid = PidController(PidConfig(kp=0, ki=tuple(ki), kd=0, dt=dt, torque_limit=1e6))
     context = pid.CreateDefaultContext()
     running_sum = np.zeros(2)  # Σ_{j<k} e_j
     for x, x_ref in zip(random_states(rng, 15), random_states(rng, 15), strict=True):

@@ -253,7 +253,7 @@ def test_a_run_whose_controller_raises_part_way_keeps_its_logs_and_says_where(
         ("faults: {payload: 1}\n", ["faults.payload", "allowed keys", "plant_arm"]),
         ("faults: {noise_std: [0.1, 0.1]}\n", ["noise_std", "[0.1, 0.1]", "4 numbers"]),
         ("faults: {noise_std: [0.1, 0.1, -1, 0]}\n", ["noise_std[2]", "-1", ">= 0"]),
-        ("faults: {torque_pulses: [{start: 1, duration: 0}]}\n", ["duration", "0", "> 0"]),
+        ("faults: {torque_pulses: [{start: 1, duration: 0}]}\n", ["duration", "0", "(0, 1e6] s"]),
         ("faults: {plant_arm: {M2: -1}}\n", ["ArmParams.M2", "-1", "> 0"]),
         ("faults: {sensor_dropouts: [[1.0]]}\n", ["sensor_dropouts[0]", "[1.0]", "2 numbers"]),
         ("initial_state: [0, 4, 0, 0]\n", ["initial_state", "[0.0, 4.0, 0.0, 0.0]", "3.142"]),
@@ -262,7 +262,7 @@ def test_a_run_whose_controller_raises_part_way_keeps_its_logs_and_says_where(
         ("controller: {Q: [0, 0, 0, 0]}\n", ["terminal_cost", "'lqr'", "'stage'"]),
         ("controller: !PidSpec {anti_windup: back}\n", ["anti_windup", "'back'", "clamp"]),
         ("plant: rigid\n", ["plant", "'rigid'", "multibody"]),
-        ("controller: {max_solve_time: -1}\n", ["max_solve_time", "-1", "> 0"]),
+        ("controller: {max_solve_time: -1}\n", ["max_solve_time", "-1", "(0, inf] s"]),
         ("seed: 1.5\n", ["seed", "1.5", "integer"]),
     ],
 )

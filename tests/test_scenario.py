@@ -83,7 +83,7 @@ def test_shipped_scenarios_load():
         ("controller: {horizon: 2.5}\n", ["controller.horizon", "integer"]),
         ("controller: !Lqr {}\n", ["!Lqr", "!NmpcSpec", "!PidSpec"]),
         ("plant: rigid\n", ["Scenario.plant", "'rigid'", "multibody"]),
-        ("duration: -1\n", ["Scenario.duration", "-1", "> 0"]),
+        ("duration: -1\n", ["Scenario.duration", "-1", "(0, 1e6] s"]),
         ("initial_state: [0, 0]\n", ["initial_state", "4"]),
         ("reference: {amplitude: [3.0, 0.3], offset: [0.5, 0]}\n", ["angle bounds", "3.5"]),
         ("controller: {backend: acados}\n", ["backend", "acados", "casadi"]),

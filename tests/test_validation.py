@@ -239,7 +239,7 @@ CASES = {
     "yaml value out of range": (
         scenario_yaml("controller: {dt: -1}\n"),
         ScenarioError,
-        ["NmpcSpec.dt", "-1.0", "> 0"],
+        ["NmpcSpec.dt", "-1.0", "[0.0001, 10] s"],
     ),
     "yaml not a mapping": (
         scenario_yaml("[1, 2]\n"),

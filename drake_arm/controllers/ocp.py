@@ -31,6 +31,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from drake_arm.arm_model import ArmModel, EquationsArmModel, checked_limits, per_joint
+from drake_arm.bounds import check_number, check_numbers, check_rk4_steps
 from drake_arm.params import check_positive_finite
 from drake_arm.references import preview_width
 
@@ -148,8 +149,16 @@ class NmpcConfig:
 
     def __post_init__(self):
         _check_int("horizon", self.horizon, 1)
-        object.__setattr__(self, "horizon", int(self.horizon))
+        object.__setattr__(
+            self, "horizon", check_number("NmpcConfig", "horizon", self.horizon, "horizon")
+        )
         _check_int("prediction_substeps", self.prediction_substeps, 1)
+        substeps = self.prediction_substeps
+        substeps = check_number(
+            "NmpcConfig", "prediction_substeps", substeps, "prediction_substeps"
+        )
+        object.__setattr__(self, "prediction_substeps", substeps)
+        check_rk4_steps("NmpcConfig", self.horizon, self.prediction_substeps)
         _check_choice("prediction_method", self.prediction_method, PREDICTION_METHODS)
         _check_choice("ipopt_hessian", self.ipopt_hessian, IPOPT_HESSIANS)
         if self.prediction_method != "rk4" and self.prediction_substeps != 1:
@@ -158,8 +167,10 @@ class NmpcConfig:
                 f"with prediction_method = {self.prediction_method!r}: substeps are RK4's; give 1"
             )
         check_positive_finite("NmpcConfig", "dt", self.dt)
+        check_number("NmpcConfig", "dt", self.dt, "control_period")
         if self.prediction_step is not None:
             check_positive_finite("NmpcConfig", "prediction_step", self.prediction_step)
+            check_number("NmpcConfig", "prediction_step", self.prediction_step, "prediction_step")
         try:
             n = len(self.R)
         except TypeError:
@@ -171,12 +182,17 @@ class NmpcConfig:
             )
         object.__setattr__(self, "R", _diagonal("R", self.R, n, strictly_positive=True))
         object.__setattr__(self, "Q", _diagonal("Q", self.Q, 2 * n, strictly_positive=False))
+        check_numbers("NmpcConfig", "R", self.R, "torque_weight")
+        check_numbers("NmpcConfig", "Q", self.Q, "state_weight")
         _check_choice("terminal_cost", self.terminal_cost, TERMINAL_COSTS)
         _check_choice("torque_reference", self.torque_reference, TORQUE_REFERENCES)
         names = ("position_lower", "position_upper", "velocity_limit", "torque_limit")
         values = checked_limits("NmpcConfig", n, names, [getattr(self, name) for name in names])
         for name, value in zip(names, values, strict=True):
             object.__setattr__(self, name, value)
+        keys = ("angle", "angle", "velocity_limit", "torque_limit")
+        for name, key in zip(names, keys, strict=True):
+            check_numbers("NmpcConfig", name, getattr(self, name), key, allow_inf=key == "angle")
         if self.terminal_pose is not None:
             pose = per_joint(
                 "NmpcConfig",
@@ -187,10 +203,14 @@ class NmpcConfig:
                 positive=False,
             )
             object.__setattr__(self, "terminal_pose", pose)
+            check_numbers("NmpcConfig", "terminal_pose", pose, "angle")
         _check_choice("backend", self.backend, BACKENDS)
         _check_int("max_iter", self.max_iter, 1)
-        object.__setattr__(self, "max_iter", int(self.max_iter))
+        object.__setattr__(
+            self, "max_iter", check_number("NmpcConfig", "max_iter", self.max_iter, "max_iter")
+        )
         check_positive_finite("NmpcConfig", "tolerance", self.tolerance)
+        check_number("NmpcConfig", "tolerance", self.tolerance, "tolerance")
         if not isinstance(self.warm_start, bool):
             raise ValueError(
                 f"NmpcConfig.warm_start = {self.warm_start!r} is not allowed: give True or False"
@@ -202,6 +222,7 @@ class NmpcConfig:
                     f"NmpcConfig.max_solve_time = {value!r} is not allowed: it must be a number "
                     "> 0 (s; inf for no cap) or None (no cap)"
                 )
+            check_number("NmpcConfig", "max_solve_time", value, "max_solve_time")
             object.__setattr__(self, "max_solve_time", float(value))
 
     @property

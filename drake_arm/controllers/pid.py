@@ -48,6 +48,8 @@ import numbers
 import numpy as np
 from pydrake.systems.framework import LeafSystem
 
+from drake_arm.bounds import check_number, check_numbers
+
 ANTI_WINDUP_MODES = ("clamp", "none")
 
 # Layout of the ``fault`` output, one entry per name (append new names at the end).
@@ -170,12 +172,14 @@ class PidConfig:
 
         for name in ("kp", "ki", "kd"):
             check(name, "finite and >= 0", non_negative)
+            check_numbers("PidConfig", name, getattr(self, name), "gain")
         check("torque_limit", "finite and > 0", positive)
+        check_numbers("PidConfig", "torque_limit", self.torque_limit, "torque_limit")
         if not (_is_real(self.dt) and math.isfinite(self.dt) and self.dt > 0):
             raise ValueError(
                 f"PidConfig.dt = {self.dt!r} is not allowed: it must be a finite number > 0 (s)"
             )
-        object.__setattr__(self, "dt", float(self.dt))
+        object.__setattr__(self, "dt", check_number("PidConfig", "dt", self.dt, "control_period"))
         if self.anti_windup not in ANTI_WINDUP_MODES:
             raise ValueError(
                 f"PidConfig.anti_windup = {self.anti_windup!r} is not allowed: "
@@ -189,6 +193,9 @@ class PidConfig:
             lambda entry, joint: math.isfinite(entry) and entry > lower[joint],
         )
         check("velocity_limit", "a finite number > 0 (rad/s)", positive)
+        check_numbers("PidConfig", "position_lower", self.position_lower, "angle")
+        check_numbers("PidConfig", "position_upper", self.position_upper, "angle")
+        check_numbers("PidConfig", "velocity_limit", self.velocity_limit, "velocity_limit")
 
     @property
     def num_joints(self) -> int:
