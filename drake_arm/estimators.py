@@ -105,8 +105,11 @@ class EkfConfig:
     prediction_substeps: int = 1  # RK4 substeps per period
 
     def __post_init__(self):
+        from drake_arm.bounds import check_number
+
         owner = "EkfConfig"
         _positive(owner, "period", self.period, allow_zero=False)
+        check_number(owner, "period", self.period, "control_period")
         for name, allowed in (("measurement", MEASUREMENTS), ("prediction_method", METHODS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(

@@ -635,6 +635,7 @@ class FaultSpec:
                     "{time, body, mass, position}"
                 )
             _check_finite(owner, f"payload_steps[{i}].time", step.time, minimum=0.0)
+            check_number(owner, f"payload_steps[{i}].time", step.time, "event_time")
             step.to_payload()
         for i, payload in enumerate(self.plant_payloads):
             if not isinstance(payload, PayloadSpec):
@@ -710,6 +711,8 @@ class EstimatorSpec:
             if value is not None:
                 positive = name in ("position_std", "velocity_std")
                 _check_vector(owner, name, value, None, minimum=0.0, strict=positive)
+                key = "torque" if name == "disturbance_process_std" else "noise_std"
+                check_numbers(owner, name, value, key)
         if self.payload_body is not None and (
             not isinstance(self.payload_body, str) or not self.payload_body
         ):
@@ -717,6 +720,7 @@ class EstimatorSpec:
                 f"{owner}.payload_body = {self.payload_body!r} is not allowed: a body's name"
             )
         _check_vector(owner, "payload_position", self.payload_position, 3)
+        check_numbers(owner, "payload_position", self.payload_position, "position")
 
     def payload_model(self, robot):
         """The controller's arm with 1 kg at the payload's point (None without
