@@ -270,6 +270,10 @@ class NmpcSpec:
     warm_start: bool = True  # start each solve from the shifted previous solution
     # s, cap on one solve's wall time (a failure: fallback torque, flagged); None: no cap.
     max_solve_time: float | None = None
+    # A reference governor (NmpcConfig.reference_governor): a reference that needs more
+    # than this fraction of the torque limit is tracked scaled towards its centre, so the
+    # arm is not led where it cannot be held; 0.7 is measured; None: as given (the paper).
+    reference_governor: float | None = None
 
     def __post_init__(self):
         owner = "NmpcSpec"
@@ -382,6 +386,7 @@ class NmpcSpec:
             tolerance=self.tolerance,
             warm_start=self.warm_start,
             max_solve_time=self.max_solve_time,
+            reference_governor=self.reference_governor,
         )
 
 

@@ -150,9 +150,24 @@ class NmpcConfig:
     # e.g. an estimator's): x⁺ = F(x, u + d), and u_ref = τ_ID − d, so that a constant d
     # leaves no steady-state error (offset-free MPC). d is an NLP parameter: no rebuild.
     disturbance_input: bool = False
+    # A reference governor: when the reference over the horizon needs more torque than
+    # this fraction of torque_limit, the NMPC tracks it scaled towards its centre
+    # (terminal_pose, at rest) by the largest factor that the fraction can follow, so it
+    # is not led into a pose it cannot hold. None: the reference as given (the paper).
+    reference_governor: float | None = None
 
     def __post_init__(self):
         _check_int("horizon", self.horizon, 1)
+        governor = self.reference_governor
+        if governor is not None and not (
+            isinstance(governor, int | float)
+            and not isinstance(governor, bool)
+            and 0.0 < governor <= 1.0
+        ):
+            raise ValueError(
+                f"NmpcConfig.reference_governor = {governor!r} is not allowed: a fraction of "
+                "the torque limit in (0, 1], or None"
+            )
         if not isinstance(self.disturbance_input, bool):
             raise ValueError(
                 f"NmpcConfig.disturbance_input = {self.disturbance_input!r} is not allowed: "
@@ -722,6 +737,46 @@ def make_problem(x0, preview, config: NmpcConfig, model: ArmModel | None = None)
     return OcpProblem(x0=x0, x_ref=x_ref, u_ref=u_ref)
 
 
+GOVERNOR_BISECTIONS = 12  # the scale factor to 2^-12
+
+
+def _governed(nodes, feedforward, config: NmpcConfig, model: ArmModel, disturbance=None):
+    """The preview nodes scaled towards the centre c = [q*, 0, 0] (q*: terminal_pose) by
+    the largest α in [0, 1] whose inverse-dynamics torque (less d) stays within
+    ``reference_governor``·torque_limit, with that torque; the nodes unchanged if they
+    already do. Positions, velocities and accelerations all scale by α about c."""
+    limit = config.reference_governor * np.array(config.torque_limit)
+    d = 0.0 if disturbance is None else np.asarray(disturbance, dtype=float)
+
+    def excess(torque):
+        return float(np.max(np.abs(torque - d) - limit))
+
+    if excess(feedforward) <= 0.0:
+        return nodes, feedforward
+    n = config.num_joints
+    centre = np.zeros(nodes.shape[1])
+    if config.terminal_pose is not None:
+        centre[:n] = config.terminal_pose
+
+    def scaled(alpha):
+        governed = centre + alpha * (nodes - centre)
+        with np.errstate(invalid="ignore", over="ignore"):
+            return governed, _feedforward(governed, config, model)
+
+    low, high = 0.0, 1.0
+    best = scaled(0.0)
+    if excess(best[1]) > 0.0:
+        return best  # not even the centre can be held: track the centre
+    for _ in range(GOVERNOR_BISECTIONS):
+        middle = 0.5 * (low + high)
+        candidate = scaled(middle)
+        if np.all(np.isfinite(candidate[1])) and excess(candidate[1]) <= 0.0:
+            low, best = middle, candidate
+        else:
+            high = middle
+    return best
+
+
 def make_checked_problem(
     x0, preview, config: NmpcConfig, model: ArmModel | None = None, disturbance=None
 ) -> tuple[OcpProblem | None, ReferenceReport]:
@@ -738,6 +793,8 @@ def make_checked_problem(
     if not np.all(np.isfinite(nodes)):
         return None, _NON_FINITE
     checked, report, feedforward = _checked_nodes(nodes, config, model)
+    if config.reference_governor is not None and np.all(np.isfinite(feedforward)):
+        checked, feedforward = _governed(checked, feedforward, config, model, disturbance)
     if config.torque_reference == "feedforward" and not np.all(np.isfinite(feedforward)):
         # No finite torque reference: a reference the controller cannot use, reported
         # (as a non-finite one) rather than raised inside the simulation.

@@ -13,7 +13,10 @@ settings) by one fault, for a run of ``duration`` seconds:
   0.05 rad/s on the velocities, a fresh draw every control sample (seed 1);
 - ``sensor dropout``: the measurement is NaN for 0.1 s from 0.45·T;
 - ``reference 1.5 rad``: amplitudes of 1.5 rad, which the 20 N·m limit
-  cannot follow (a fault of the task rather than of the loop).
+  cannot follow (a fault of the task rather than of the loop);
+- ``reference 1.5 rad, governed``: the same, the NMPC with a reference
+  governor (``reference_governor: 0.7``: the reference scaled towards its
+  centre where it needs more than 70 % of the torque limit).
 
 :func:`run_fault_study` runs every case with both controllers and writes
 ``fault_study.md`` (the table), ``fault_study.json`` (the metrics records)
@@ -84,7 +87,15 @@ def _large_reference(duration: float) -> dict:
     )
 
 
-# name -> changes of the Scenario for a run of ``duration`` s.
+GOVERNOR = 0.7  # the governed NMPC's torque fraction (NmpcSpec.reference_governor)
+
+
+def _governed_reference(duration: float) -> dict:
+    # The NMPC with a reference governor (the PID as in "reference 1.5 rad").
+    return {**_large_reference(duration), "nmpc": {"reference_governor": GOVERNOR}}
+
+
+# name -> changes of the Scenario for a run of ``duration`` s ("nmpc": of the NMPC's spec).
 FAULT_CASES: dict[str, Callable[[float], dict]] = {
     "none": lambda duration: {},
     "mass +50 %": _mass,
@@ -92,6 +103,7 @@ FAULT_CASES: dict[str, Callable[[float], dict]] = {
     "noise": _noise,
     "sensor dropout": _dropout,
     "reference 1.5 rad": _large_reference,
+    "reference 1.5 rad, governed": _governed_reference,
 }
 
 
@@ -107,7 +119,11 @@ def fault_study_scenarios(
     for case in cases:
         for base in paper_scenarios([dt], duration, plant=plant):
             changes = FAULT_CASES[case](duration)
-            name = f"{base.controller.kind}_{case.replace(' ', '_').replace('%', 'pct')}"
+            nmpc = changes.pop("nmpc", None)
+            if nmpc and base.controller.kind == "nmpc":
+                changes["controller"] = dataclasses.replace(base.controller, **nmpc)
+            slug = case.replace(" ", "_").replace("%", "pct").replace(",", "")
+            name = f"{base.controller.kind}_{slug}"
             runs.append((case, dataclasses.replace(base, name=name, **changes)))
     return runs
 
