@@ -736,11 +736,19 @@ class EstimatorSpec:
 
         unit = Payload(body=self.payload_body, mass=1.0, position=tuple(self.payload_position))
         try:
-            return robot.with_payloads((*robot.payloads, unit)).arm_model()
+            model = robot.with_payloads((*robot.payloads, unit)).arm_model()
         except ValueError as error:  # ModelError: the body is not the model's
             where = f"payloads[{len(robot.payloads)}].body"
             text = str(error).split(": ", 1)[-1].replace(where, "")
             raise ValueError(f"EstimatorSpec.payload_body{text}") from None
+        if not _payload_acts(robot.arm_model(), model):
+            raise ValueError(
+                f"EstimatorSpec.payload_body = {self.payload_body!r} with payload_position = "
+                f"{list(self.payload_position)!r} is not allowed: a mass there acts on no joint "
+                "(a body fixed to the world, or a point on the axes), so the filter cannot "
+                "observe it"
+            )
+        return model
 
     def to_config(self, n: int, *, period: float, method: str, substeps: int, model: str):
         """The EkfConfig for n joints sampled every ``period`` s, predicting as the NMPC."""
@@ -1122,6 +1130,24 @@ def _paper_arm_text(params: ArmParams) -> str:
 
 
 @functools.lru_cache(maxsize=64)
+def _payload_acts(model, with_payload, samples: int = 8) -> bool:
+    """Whether 1 kg added in ``with_payload`` changes the forward dynamics at some of a
+    few seeded random states (else its mass is unobservable)."""
+    import casadi as ca
+
+    n = model.num_joints
+    rng = np.random.default_rng(0)
+    x, u = ca.SX.sym("x", 2 * n), ca.SX.sym("u", n)
+    difference = ca.Function(
+        "difference", [x, u], [model.forward_dynamics(x, u) - with_payload.forward_dynamics(x, u)]
+    )
+    for _ in range(samples):
+        value = difference(rng.uniform(-1.0, 1.0, 2 * n), rng.uniform(-1.0, 1.0, n))
+        if float(np.max(np.abs(np.array(value)))) > 1e-9:
+            return True
+    return False
+
+
 def _robot_model(model: str | None, params: ArmParams, payloads: tuple):
     """The RobotModel of a scenario's arm, parsed once per (file, params, payloads)."""
     from drake_arm.robot_model import LoadRobotModel, RobotModel

@@ -418,6 +418,11 @@ def test_payload_estimator_and_steps_name_their_bad_fields():
 
     with pytest.raises(ValueError, match=r"EstimatorSpec.payload_body = 'link9' is not a body"):
         default_scenario(estimator=EstimatorSpec(payload_body="link9"))
+    # A mass on the base (welded to the world) or on the shoulder's axis moves with no
+    # joint: unobservable.
+    for body in ("base", "link1"):
+        with pytest.raises(ValueError, match=rf"payload_body = '{body}'.*acts on no joint"):
+            default_scenario(estimator=EstimatorSpec(payload_body=body))
     bad = FaultSpec(payload_steps=[PayloadStepSpec(time=1.0, body="link7", mass=0.3)])
     with pytest.raises(ValueError, match=r"FaultSpec.payload_steps\[0\].body = 'link7'"):
         default_scenario(faults=bad)
