@@ -13,10 +13,12 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
+from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
-from pydrake.trajectories import Trajectory
+from pydrake.trajectories import PiecewisePolynomial, Trajectory
 
 
 def preview_width(num_joints: int) -> int:
@@ -236,30 +238,61 @@ class TrajectoryReference(JointReference):
     """Any Drake ``Trajectory`` with n rows and 1 column (e.g. a ``PiecewisePolynomial``), rad.
 
     Velocities and accelerations are the trajectory's own derivatives; before
-    its start and after its end the trajectory is held (zero velocity).
+    its start and after its end the trajectory is held (zero velocity). With a
+    ``period`` (s) it repeats instead: q_ref(t) = q(start + (t − start) mod period),
+    for a trajectory whose end joins its start smoothly (a periodic spline).
     """
 
-    def __init__(self, trajectory: Trajectory):
+    def __init__(self, trajectory: Trajectory, *, period: float | None = None):
         if trajectory.rows() < 1 or trajectory.cols() != 1:
             raise ValueError(
                 f"trajectory has shape ({trajectory.rows()}, {trajectory.cols()}); expected "
                 "(n, 1) with n >= 1 joints"
             )
+        if period is not None and not (
+            isinstance(period, int | float) and math.isfinite(period) and period > 0
+        ):
+            raise ValueError(f"period = {period!r} is not allowed: a finite number > 0 (s)")
         self._trajectory = trajectory
         self._velocity = trajectory.MakeDerivative(1)
         self._acceleration = trajectory.MakeDerivative(2)
+        self._period = None if period is None else float(period)
 
     @property
     def num_joints(self) -> int:
         return self._trajectory.rows()
 
-    def evaluate(self, t: float):
+    @property
+    def trajectory(self) -> Trajectory:
+        return self._trajectory
+
+    @property
+    def period(self) -> float | None:
+        """s, or None for a trajectory held after its end."""
+        return self._period
+
+    def _times(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(the times mapped into the trajectory's span, held: True where outside it)."""
         start, end = self._trajectory.start_time(), self._trajectory.end_time()
-        q = self._trajectory.value(min(max(t, start), end)).ravel()
-        if t < start or t > end:
-            n = self.num_joints
-            return q, np.zeros(n), np.zeros(n)
-        return q, self._velocity.value(t).ravel(), self._acceleration.value(t).ravel()
+        times = np.asarray(times, dtype=float)
+        if self._period is not None:
+            return start + np.mod(times - start, self._period), np.zeros(times.shape, bool)
+        return np.clip(times, start, end), (times < start) | (times > end)
+
+    def evaluate(self, t: float):
+        rows = self.evaluate_many(np.array([float(t)]))[0]
+        n = self.num_joints
+        return rows[:n], rows[n : 2 * n], rows[2 * n :]
+
+    def evaluate_many(self, times: np.ndarray) -> np.ndarray:
+        mapped, held = self._times(np.atleast_1d(times))
+        points = list(mapped)
+        q = np.asarray(self._trajectory.vector_values(points)).T
+        v = np.asarray(self._velocity.vector_values(points)).T
+        vdot = np.asarray(self._acceleration.vector_values(points)).T
+        v[held] = 0.0
+        vdot[held] = 0.0
+        return np.hstack([q, v, vdot]).reshape(len(points), preview_width(self.num_joints))
 
     def check_within(
         self, limit=None, t_end=None, samples: int = 2001, *, lower=None, upper=None
@@ -346,3 +379,140 @@ def unpack_preview(
         )
     nodes = preview.reshape(-1, width)
     return nodes[:, 0:n], nodes[:, n : 2 * n], nodes[:, 2 * n : 3 * n]
+
+
+# --- recorded trajectories: CSV files -------------------------------------------------
+
+
+def read_csv_table(path, widths: Sequence[int], names: Sequence[str]) -> tuple[np.ndarray, list]:
+    """The numbers of a CSV file (rows, one of ``widths`` columns) and each row's line number.
+
+    Lines that are empty or start with ``#`` are skipped, and so is a first line
+    whose first cell is not a number (a header). Every row must have the same
+    count of columns, one of ``widths``; ``names`` names the columns in messages
+    (the widest layout's). A cell that is not a finite number, a wrong count of
+    columns and times (column 1) that do not increase strictly are each a
+    ValueError naming the file, the row (line) and the column.
+    """
+    path = Path(path)
+    try:
+        lines = path.read_text().splitlines()
+    except OSError as error:
+        raise ValueError(f"{path}: cannot be read ({error.strerror or error})") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a text (CSV) file") from None
+    rows, line_numbers, width = [], [], None
+    for number, line in enumerate(lines, start=1):
+        text = line.strip()
+        if not text or text.startswith("#"):
+            continue
+        cells = [cell.strip() for cell in text.split(",")]
+        if not rows and width is None and not _is_number_text(cells[0]):
+            width = -1  # the header: skipped, but the column count comes from the data
+            continue
+        if len(cells) not in widths:
+            allowed = " or ".join(str(w) for w in widths)
+            raise ValueError(
+                f"{path}: row {number} has {len(cells)} columns; expected {allowed} "
+                f"({', '.join(names)})"
+            )
+        if rows and len(cells) != len(rows[0]):
+            raise ValueError(
+                f"{path}: row {number} has {len(cells)} columns; the rows before have "
+                f"{len(rows[0])}"
+            )
+        values = []
+        for column, cell in enumerate(cells):
+            try:
+                value = float(cell)
+            except ValueError:
+                value = math.nan
+            if not math.isfinite(value):
+                raise ValueError(
+                    f"{path}: row {number}, column {column + 1} ({names[column]}) = {cell!r} is "
+                    "not allowed: a finite number"
+                )
+            values.append(value)
+        if rows and not values[0] > rows[-1][0]:
+            kind = "repeats" if values[0] == rows[-1][0] else "goes back from"
+            raise ValueError(
+                f"{path}: row {number}, column 1 ({names[0]}) = {cells[0]} {kind} the time "
+                f"before ({rows[-1][0]:g} s, row {line_numbers[-1]}): times must increase "
+                "strictly"
+            )
+        rows.append(values)
+        line_numbers.append(number)
+    if len(rows) < 2:
+        raise ValueError(f"{path}: it has {len(rows)} data rows; give at least 2")
+    return np.array(rows), line_numbers
+
+
+def _is_number_text(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def joint_trajectory_columns(num_joints: int) -> tuple[str, ...]:
+    """The columns of a joint-trajectory CSV: t, q1..qn, then (optional) v1..vn."""
+    joints = range(1, num_joints + 1)
+    return ("t", *(f"q{i}" for i in joints), *(f"v{i}" for i in joints))
+
+
+def LoadJointTrajectoryCsv(
+    path, num_joints: int, *, lower=None, upper=None, velocity_limit=None
+) -> TrajectoryReference:
+    """A recorded joint trajectory: CSV rows t (s), q_1..q_n (rad) [, v_1..v_n (rad/s)].
+
+    Positions only: a cubic spline with continuous second derivatives through
+    the rows, at rest at the first and last time (clamped end conditions, v = 0).
+    With velocities: the cubic Hermite spline through the positions and
+    velocities of every row (its accelerations are piecewise linear and may
+    jump at the rows). Held after the last row, and before the first one.
+    ``lower``/``upper`` (rad, n) and ``velocity_limit`` (rad/s, n): a row
+    outside them is a ValueError naming the file, the row and the column, as
+    are the bad files of :func:`read_csv_table`.
+    """
+    n = num_joints
+    names = joint_trajectory_columns(n)
+    table, line_numbers = read_csv_table(path, (1 + n, 1 + 2 * n), names)
+    checks = []
+    if lower is not None and upper is not None:
+        lo, hi = np.asarray(lower, dtype=float), np.asarray(upper, dtype=float)
+        checks += [(1 + j, lo[j], hi[j], "rad") for j in range(n)]
+    if velocity_limit is not None and table.shape[1] == 1 + 2 * n:
+        limit = np.asarray(velocity_limit, dtype=float)
+        checks += [(1 + n + j, -limit[j], limit[j], "rad/s") for j in range(n)]
+    for column, lo_j, hi_j, unit in checks:
+        outside = np.flatnonzero((table[:, column] < lo_j) | (table[:, column] > hi_j))
+        if outside.size:
+            row = int(outside[0])
+            raise ValueError(
+                f"{path}: row {line_numbers[row]}, column {column + 1} ({names[column]}) = "
+                f"{table[row, column]:.6g} {unit} is outside the bounds [{lo_j:.4g}, "
+                f"{hi_j:.4g}] {unit}"
+            )
+    times, q = table[:, 0], table[:, 1 : 1 + n].T
+    if table.shape[1] == 1 + 2 * n:
+        trajectory = PiecewisePolynomial.CubicHermite(times, q, table[:, 1 + n :].T)
+    else:
+        zero = np.zeros((n, 1))
+        trajectory = PiecewisePolynomial.CubicWithContinuousSecondDerivatives(times, q, zero, zero)
+    return TrajectoryReference(trajectory)
+
+
+def SaveJointTrajectoryCsv(path, times, q, v=None) -> Path:
+    """Write rows t, q (and v) as a CSV that :func:`LoadJointTrajectoryCsv` reads back exactly
+    (17 significant digits), with a header line; atomically."""
+    from drake_arm.outputs import write_text_atomic
+
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    columns = [np.asarray(times, dtype=float)[:, None], q]
+    if v is not None:
+        columns.append(np.atleast_2d(np.asarray(v, dtype=float)))
+    table = np.hstack(columns)
+    names = joint_trajectory_columns(q.shape[1])[: table.shape[1]]
+    lines = [",".join(names)] + [",".join(f"{value:.17g}" for value in row) for row in table]
+    return write_text_atomic(Path(path), "\n".join(lines) + "\n")

@@ -48,6 +48,7 @@ import numpy as np
 
 from drake_arm.arm_model import JointLimits
 from drake_arm.controllers.ocp import BACKENDS
+from drake_arm.end_effector import SHAPES
 from drake_arm.params import ArmParams
 from drake_arm.references import Sinusoid
 
@@ -446,6 +447,170 @@ def default_reference() -> SinusoidSpec:
 
 
 @dataclasses.dataclass
+class EndEffectorPath:
+    """A path of a point of the arm in the workspace, tracked through joint references from
+    inverse kinematics (``drake_arm.end_effector``); in YAML ``!EndEffectorPath``.
+
+    The point is ``offset`` (m, in the frame) on ``frame``, a body or frame of the
+    model (left out: the body moved by the last joint). ``shape`` picks the path:
+    ``circle`` and ``figure8`` (``center``, ``radius``, ``normal``, ``period``,
+    ``start_angle``), ``line`` (``start`` → ``end`` → ``start`` in ``period``) or
+    ``waypoints`` (rows [t, x, y, z] in ``waypoints``, or in the CSV ``file`` with
+    columns t, x, y, z). The IK is solved every ``sample_step`` s (or less) from
+    ``initial_guess`` (rad, n; left out: q = 0 moved into the bounds). The arm starts
+    on the reference (at q_ref(0) with v_ref(0)) unless ``initial_state`` says otherwise.
+    """
+
+    frame: str | None = None  # a body or frame of the model; None: the last joint's body
+    offset: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])  # m
+    shape: str = "circle"  # circle, line, figure8 or waypoints
+    center: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])  # m
+    radius: float = 0.1  # m (the figure-eight's half width)
+    normal: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 1.0])
+    period: float = 6.0  # s, one lap, or there and back for a line
+    start_angle: float = 0.0  # rad, where on the circle (figure-eight) the lap starts
+    start: list[float] = dataclasses.field(default_factory=list)  # m, a line's first end
+    end: list[float] = dataclasses.field(default_factory=list)  # m, a line's other end
+    waypoints: list[list[float]] = dataclasses.field(default_factory=list)  # [t s, x, y, z m]
+    file: str = ""  # CSV of waypoints (t, x, y, z), relative to the scenario file
+    sample_step: float = 0.02  # s, at most this between two IK samples
+    initial_guess: list[float] = dataclasses.field(default_factory=list)  # rad (n)
+
+    def __post_init__(self):
+        owner = "EndEffectorPath"
+        _listify(self, ("offset", "initial_guess"))
+        _check_choice(owner, "shape", self.shape, SHAPES)
+        if self.frame is not None and (not isinstance(self.frame, str) or not self.frame):
+            raise ValueError(f"{owner}.frame = {self.frame!r} is not allowed: a body's name")
+        _check_vector(owner, "offset", self.offset, 3)
+        _check_positive(owner, "sample_step", self.sample_step)
+        if self.initial_guess:
+            _check_vector(owner, "initial_guess", self.initial_guess, None)
+        if self.shape == "waypoints":
+            if bool(self.waypoints) == bool(self.file):
+                raise ValueError(
+                    f"{owner}: shape waypoints takes either waypoints (rows [t, x, y, z]) or "
+                    "file (a CSV with columns t, x, y, z), one of the two"
+                )
+        elif self.waypoints or self.file:
+            raise ValueError(
+                f"{owner}: waypoints and file are for shape waypoints, not {self.shape!r}"
+            )
+        self.to_path()  # the path's own checks
+
+    def to_path(self):
+        """The :class:`~drake_arm.end_effector.CartesianPath` of this spec."""
+        from drake_arm.end_effector import CartesianPath
+
+        waypoints = self.waypoints
+        if self.shape == "waypoints" and self.file:
+            from drake_arm.references import read_csv_table
+
+            waypoints, _ = read_csv_table(self.file, (4,), ("t", "x", "y", "z"))
+        try:
+            return CartesianPath(
+                shape=self.shape,
+                center=tuple(self.center),
+                radius=self.radius,
+                normal=tuple(self.normal),
+                period=self.period,
+                start_angle=self.start_angle,
+                start=tuple(self.start),
+                end=tuple(self.end),
+                waypoints=tuple(tuple(row) for row in waypoints),
+            )
+        except ValueError as error:
+            raise ValueError(str(error).replace("CartesianPath.", "EndEffectorPath.")) from None
+
+    def to_reference(self, robot, limits: JointLimits, *, model: str = "the model"):
+        """The :class:`~drake_arm.end_effector.EndEffectorPathReference` for ``robot`` within
+        ``limits`` (cached: the IK runs once per spec, model and limits)."""
+        n = robot.num_joints
+        guess = _per_joint("EndEffectorPath", "initial_guess", self.initial_guess or None,
+                           n, model=model)  # fmt: skip
+        key = (
+            _frozen(dataclasses.asdict(self)),
+            self._file_stamp(),
+            robot.key,
+            tuple(limits.position_lower),
+            tuple(limits.position_upper),
+            tuple(limits.velocity),
+            None if guess is None else tuple(guess),
+        )
+        return _end_effector_reference(key, robot, limits, guess, self)
+
+    def _file_stamp(self):
+        if not self.file:
+            return None
+        try:
+            return Path(self.file).stat().st_mtime_ns
+        except OSError:
+            return None
+
+
+def _frozen(value):
+    if isinstance(value, dict):
+        return tuple((k, _frozen(v)) for k, v in value.items())
+    if isinstance(value, list | tuple):
+        return tuple(_frozen(v) for v in value)
+    return value
+
+
+_EE_CACHE: dict = {}
+
+
+def _end_effector_reference(key, robot, limits: JointLimits, guess, spec: "EndEffectorPath"):
+    """The IK of ``spec`` once per ``key`` (the Scenario asks for its reference often)."""
+    from drake_arm.end_effector import MakeEndEffectorPathReference
+
+    if key not in _EE_CACHE:
+        if len(_EE_CACHE) >= 16:
+            _EE_CACHE.pop(next(iter(_EE_CACHE)))
+        _EE_CACHE[key] = MakeEndEffectorPathReference(
+            robot,
+            spec.to_path(),
+            frame=spec.frame,
+            offset=tuple(spec.offset),
+            lower=limits.position_lower,
+            upper=limits.position_upper,
+            velocity_limit=limits.velocity,
+            initial_guess=guess,
+            sample_step=spec.sample_step,
+        )
+    return _EE_CACHE[key]
+
+
+@dataclasses.dataclass
+class JointTrajectory:
+    """A recorded joint trajectory from a CSV file; in YAML ``!JointTrajectory``.
+
+    Columns: t (s), q_1..q_n (rad), optionally v_1..v_n (rad/s); a header line and
+    ``#`` comments are skipped. Positions only: a cubic spline at rest at both ends
+    (clamped); with velocities: the cubic Hermite spline; held after the last row
+    (``references.LoadJointTrajectoryCsv``). ``file`` is relative to the scenario file.
+    """
+
+    file: str = ""  # the CSV file
+
+    def __post_init__(self):
+        if not isinstance(self.file, str) or not self.file:
+            raise ValueError(
+                f"JointTrajectory.file = {self.file!r} is not allowed: a CSV file's path"
+            )
+
+    def to_reference(self, robot, limits: JointLimits, *, model: str = "the model"):
+        from drake_arm.references import LoadJointTrajectoryCsv
+
+        return LoadJointTrajectoryCsv(
+            self.file,
+            robot.num_joints,
+            lower=limits.position_lower,
+            upper=limits.position_upper,
+            velocity_limit=limits.velocity,
+        )
+
+
+@dataclasses.dataclass
 class SimulatorSpec:
     """How the continuous plant is integrated (a subset of Drake's SimulatorConfig)."""
 
@@ -580,7 +745,11 @@ class Scenario:
     # The controller; in YAML a `!PidSpec` tag picks the PID, no tag (or `!NmpcSpec`) the NMPC.
     controller: NmpcSpec | PidSpec = dataclasses.field(default_factory=NmpcSpec)
     # The default reference: cosines (phase π/2), so that it starts at rest, as the arm does.
-    reference: SinusoidSpec = dataclasses.field(default_factory=lambda: default_reference())
+    # In YAML `!EndEffectorPath` picks a path of a point in the workspace (joint references
+    # from inverse kinematics), `!JointTrajectory` a recorded trajectory (CSV).
+    reference: SinusoidSpec | EndEffectorPath | JointTrajectory = dataclasses.field(
+        default_factory=lambda: default_reference()
+    )
     # x0 = [q; v] (2n: rad, rad/s); None (the default): at rest at q_ref(0).
     initial_state: list[float] | None = None
     duration: float = 10.0  # s, simulated time
@@ -621,6 +790,11 @@ class Scenario:
             )
         if not isinstance(self.faults, FaultSpec):
             raise ValueError(f"{owner}.faults = {self.faults!r} is not allowed: a FaultSpec")
+        if not isinstance(self.reference, SinusoidSpec | EndEffectorPath | JointTrajectory):
+            raise ValueError(
+                f"{owner}.reference = {self.reference!r} is not allowed: a SinusoidSpec, an "
+                "EndEffectorPath or a JointTrajectory"
+            )
         if self.faults.plant_arm is not None and not self.is_paper_arm:
             raise ValueError(
                 f"{owner}.faults.plant_arm is the paper's arm's parameters; with model = "
@@ -649,7 +823,12 @@ class Scenario:
         # Everything sized by the model: parse it (once per file, cached) and resolve.
         robot = self.robot  # a ModelError names the file and the joint
         n, where = robot.num_joints, self.model_label
-        reference = self.joint_reference()
+        try:
+            reference = self.joint_reference()
+        except ValueError as e:
+            if isinstance(self.reference, SinusoidSpec):
+                raise
+            raise ValueError(f"{owner}.reference: {e}") from None
         limits = self.limits
         if self.initial_state is not None:
             _check_vector(
@@ -735,7 +914,7 @@ class Scenario:
             # The LQR terminal weight's rest pose, unless the spec gives one: the reference's
             # centre. to_config resolves the spec's own; the substeps then use the same pose.
             config = spec.to_config(
-                limits, terminal_pose=tuple(self.joint_reference().offset), model=self.model_label
+                limits, terminal_pose=self.reference_centre(), model=self.model_label
             )
             auto = spec.prediction_substeps is None and spec.prediction_method == "rk4"
             if not auto or spec.coriolis == "paper":
@@ -767,15 +946,43 @@ class Scenario:
 
     def joint_reference(self):
         """The reference as a :class:`~drake_arm.references.JointReference` of n joints."""
-        return self.reference.to_reference(self.num_joints, model=self.model_label)
+        if isinstance(self.reference, SinusoidSpec):
+            return self.reference.to_reference(self.num_joints, model=self.model_label)
+        return self.reference.to_reference(
+            self.robot, self._reference_limits(), model=self.model_label
+        )
+
+    def _reference_limits(self) -> JointLimits:
+        """The controller's bounds, resolved without the reference (which the LQR terminal
+        pose of ``controller_config`` needs): what the IK and a recorded trajectory obey."""
+        config = self.controller.to_config(self.robot.limits, model=self.model_label)
+        return JointLimits(
+            position_lower=config.position_lower,
+            position_upper=config.position_upper,
+            velocity=config.velocity_limit,
+            effort=config.torque_limit,
+        )
+
+    def reference_centre(self) -> tuple[float, ...]:
+        """rad (n): a sinusoid's offset, else the mean of the reference's samples."""
+        reference = self.joint_reference()
+        if isinstance(reference, Sinusoid):
+            return tuple(reference.offset)
+        if hasattr(reference, "centre"):
+            return tuple(float(q) for q in reference.centre())
+        times = np.linspace(0.0, self.duration, 201)
+        return tuple(float(q) for q in reference.evaluate_many(times)[:, : self.num_joints].mean(0))
 
     @property
     def x0(self) -> list[float]:
         """The initial state: ``initial_state``, or at rest at q_ref(0) when that is None."""
         if self.initial_state is not None:
             return list(self.initial_state)
-        q_ref, _, _ = self.joint_reference().evaluate(0.0)
-        return [float(q) for q in q_ref] + [0.0] * len(q_ref)
+        q_ref, v_ref, _ = self.joint_reference().evaluate(0.0)
+        if isinstance(self.reference, SinusoidSpec):
+            return [float(q) for q in q_ref] + [0.0] * len(q_ref)
+        # A path or a recorded trajectory may start moving: the arm starts on it.
+        return [float(q) for q in q_ref] + [float(v) for v in v_ref]
 
     @property
     def plant_params(self) -> ArmParams:
@@ -965,6 +1172,11 @@ def _load(*, data=None, filename=None, folder: Path | None = None) -> Scenario:
         if isinstance(model, str) and model and "://" not in model and folder is not None:
             # A model path is relative to the scenario file's folder.
             raw["model"] = str((folder / model).resolve())
+        reference = raw.get("reference")
+        if isinstance(reference, dict) and folder is not None:
+            file = reference.get("file")
+            if isinstance(file, str) and file:  # so is a reference's CSV file
+                reference["file"] = str((folder / file).resolve())
     _check_yaml_node(raw, Scenario, "")
     scenario = _revalidate(yaml_load_typed(schema=Scenario, data=yaml_dump(raw)))
     config = scenario.controller_config()  # the controller's own checks

@@ -1,0 +1,176 @@
+"""End-effector path references: inverse kinematics along Cartesian paths, splined.
+
+Oracles: MultibodyPlant's ``CalcPointsPositions`` (through
+``RobotModel.end_effector_positions``) for the point the IK references put on
+the path, to 1e-6 m at the samples (the task's bound; the solver's polish
+reaches 1e-9 m); central differences of q_ref for v_ref and v̇_ref; the shapes'
+own geometry (radius, plane) by hand.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from drake_arm.end_effector import (
+    CartesianPath,
+    MakeEndEffectorPathReference,
+    plane_axes,
+)
+from drake_arm.robot_model import LoadRobotModel
+from drake_arm.scenario import ScenarioError, loads_scenario
+
+PAPER_ARM = "package://drake_arm/two_link_arm.urdf"
+THREE_LINK = "package://drake_arm/three_link_arm.urdf"
+IIWA = "package://drake_arm/iiwa14.urdf"
+PI = math.pi
+
+# The issue's circle for the paper's arm: the tip (link2, 1 m along it) in the x-z plane.
+CIRCLE = CartesianPath(
+    shape="circle", center=(0.3, 0.0, 1.7), radius=0.2, normal=(0.0, 1.0, 0.0), period=6.0
+)
+
+
+def _reference(source, path, frame, offset, *, guess=None, step=0.05):
+    robot = LoadRobotModel(source)
+    limits = robot.limits
+    reference = MakeEndEffectorPathReference(
+        robot,
+        path,
+        frame=frame,
+        offset=offset,
+        lower=limits.position_lower,
+        upper=limits.position_upper,
+        velocity_limit=limits.velocity,
+        initial_guess=guess,
+        sample_step=step,
+    )
+    return robot, reference
+
+
+CASES = {
+    "paper_arm_circle": (PAPER_ARM, CIRCLE, "link2", (0.0, 0.0, 1.0), None),
+    "three_link_line": (
+        THREE_LINK,
+        CartesianPath(shape="line", start=(0.59, 0.12, 0.7), end=(0.59, 0.4, 0.46), period=4.0),
+        "tool",  # welded to the forearm: merged into its joint's node
+        (0.0, 0.0, 0.0),
+        [0.2, 0.5, 0.8],
+    ),
+    "iiwa_figure8": (
+        IIWA,
+        CartesianPath(
+            shape="figure8", center=(0.55, 0.0, 0.55), radius=0.2, normal=(1.0, 0.0, 0.0),
+            period=8.0,
+        ),  # fmt: skip
+        "iiwa_link_7",
+        (0.0, 0.0, 0.1),
+        [0.0, 0.5, 0.0, -1.2, 0.0, 0.6, 0.0],
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_ik_reference_puts_the_point_on_the_path(case):
+    source, path, frame, offset, guess = CASES[case]
+    robot, reference = _reference(source, path, frame, offset, guess=guess)
+    times = reference.sample_times
+    q = reference.evaluate_many(times)[:, : robot.num_joints]
+    drake = robot.end_effector_positions(q, reference.frame, offset)
+    np.testing.assert_allclose(drake, path.positions(times), rtol=0, atol=1e-6)
+    # Between the samples the spline is an interpolation: close, not exact (5 cm steps).
+    middle = (times[:-1] + times[1:]) / 2
+    q_middle = reference.evaluate_many(middle)[:, : robot.num_joints]
+    between = robot.end_effector_positions(q_middle, reference.frame, offset)
+    assert np.max(np.linalg.norm(between - path.positions(middle), axis=1)) < 1e-4
+    # Inside the bounds the controller enforces.
+    limits = robot.limits
+    assert np.all(q >= np.array(limits.position_lower)) and np.all(q <= limits.position_upper)
+
+
+def test_velocities_and_accelerations_are_the_splines_derivatives_and_a_lap_repeats():
+    robot, reference = _reference(PAPER_ARM, CIRCLE, "link2", (0.0, 0.0, 1.0))
+    n, h = robot.num_joints, 1e-5
+    times = np.array([0.013, 1.7, 2.95, 5.999, 7.3])  # 7.3 s: the second lap
+    rows = reference.evaluate_many(times)
+    plus, minus = reference.evaluate_many(times + h), reference.evaluate_many(times - h)
+    np.testing.assert_allclose(rows[:, n : 2 * n], (plus - minus)[:, :n] / (2 * h), atol=1e-6)
+    np.testing.assert_allclose(
+        rows[:, 2 * n :], (plus - minus)[:, n : 2 * n] / (2 * h), atol=1e-4
+    )
+    # Periodic: one period later the same position, velocity and acceleration, and the
+    # joint path closes smoothly at t = T (the periodic end condition).
+    np.testing.assert_allclose(reference.evaluate_many(times + 6.0), rows, atol=1e-12)
+    across = reference.evaluate_many(np.array([6.0 - 1e-9, 6.0 + 1e-9]))
+    np.testing.assert_allclose(across[0], across[1], atol=1e-6)
+    # evaluate and evaluate_many agree.
+    q, v, vdot = reference.evaluate(1.7)
+    np.testing.assert_array_equal(np.concatenate([q, v, vdot]), rows[1])
+
+
+def test_the_shapes_geometry():
+    u, w = plane_axes((0.0, 1.0, 0.0))
+    np.testing.assert_array_equal(u, [1.0, 0.0, 0.0])  # x: the first axis normal to y
+    np.testing.assert_allclose(w, [0.0, 0.0, -1.0])  # y × x
+    times = np.linspace(0.0, 6.0, 37)
+    p = CIRCLE.positions(times)
+    np.testing.assert_allclose(np.linalg.norm(p - [0.3, 0.0, 1.7], axis=1), 0.2, atol=1e-15)
+    np.testing.assert_array_equal(p[:, 1], 0.0)
+    np.testing.assert_allclose(p[0], [0.5, 0.0, 1.7], atol=1e-15)
+    eight = CartesianPath(shape="figure8", center=(1, 2, 3), radius=0.5, normal=(0, 0, 2))
+    q = eight.positions(np.linspace(0.0, 1.0, 201))  # holds φ = π/4 (t = 1/8)
+    np.testing.assert_allclose(q[:, 2], 3.0)
+    assert np.ptp(q[:, 0]) == pytest.approx(1.0) and np.ptp(q[:, 1]) == pytest.approx(0.5)
+    line = CartesianPath(shape="line", start=(0, 0, 1), end=(1, 0, 1), period=2.0)
+    np.testing.assert_allclose(line.positions([0.0, 0.5, 1.0, 2.0])[:, 0], [0, 0.5, 1, 0])
+    rows = ((0, 0, 0, 1), (1, 1, 0, 1), (3, 1, 1, 1))
+    waypoints = CartesianPath(shape="waypoints", waypoints=rows)
+    np.testing.assert_allclose(
+        waypoints.positions([0.0, 1.0, 3.0, 9.0]), [[0, 0, 1], [1, 0, 1], [1, 1, 1], [1, 1, 1]],
+        atol=1e-15,
+    )  # fmt: skip
+
+
+def test_unreachable_and_singular_points_are_errors_naming_the_time_and_point():
+    far = CartesianPath(
+        shape="circle", center=(0.3, 0.0, 1.9), radius=0.3, normal=(0.0, 1.0, 0.0), period=2.0
+    )
+    # By hand: the first sample (every 0.02 s) farther than L1 + L2 = 2 m from the shoulder.
+    times = np.linspace(0.0, 2.0, 101)
+    first = int(np.flatnonzero(np.linalg.norm(far.positions(times), axis=1) > 2.0)[0])
+    assert times[first] == pytest.approx(1.12)
+    with pytest.raises(ValueError, match=r"\[0.02107, 0, 2.01\] m at t = 1.12 s is out of reach"):
+        _reference(PAPER_ARM, far, "link2", (0.0, 0.0, 1.0), step=0.02)
+    # The line ends with the arm stretched straight up (|p| = L1 + L2 = 2 m at t = 1 s).
+    stretched = CartesianPath(shape="line", start=(0.0, 0.0, 1.5), end=(0.0, 0.0, 2.0), period=2.0)
+    with pytest.raises(ValueError, match=r"\[0, 0, 2\] m at t = 1 s is singular"):
+        _reference(PAPER_ARM, stretched, "link2", (0.0, 0.0, 1.0), step=0.02)
+    with pytest.raises(ValueError, match="frame = 'tool' is not a body or frame"):
+        _reference(PAPER_ARM, CIRCLE, "tool", (0.0, 0.0, 1.0))
+
+
+SCENARIO = """
+name: circle
+reference: !EndEffectorPath {{frame: link2, offset: [0.0, 0.0, 1.0], shape: circle,
+  center: [0.3, 0.0, 1.7], radius: 0.2, normal: [0.0, 1.0, 0.0], period: 6.0{extra}}}
+duration: 1.0
+"""
+
+
+def test_scenario_tag_and_its_errors():
+    scenario = loads_scenario(SCENARIO.format(extra=""))
+    reference = scenario.joint_reference()
+    q0, v0, _ = reference.evaluate(0.0)
+    np.testing.assert_array_equal(scenario.x0, np.concatenate([q0, v0]))  # starts on it
+    assert reference is scenario.joint_reference()  # the IK runs once
+    for extra, message in (
+        (", shape: spiral", "EndEffectorPath.shape = 'spiral' is not allowed"),
+        (", radius: -1.0", "EndEffectorPath.radius = -1.0 is not allowed"),
+        (", offset: [1.0, 2.0]", r"EndEffectorPath.offset = \[1.0, 2.0\] is not allowed"),
+        (", frame: tool", "Scenario.reference: frame = 'tool' is not a body or frame"),
+        (", radius: 0.5", r"Scenario.reference: the point .* at t = .* s is out of reach"),
+        (", waypoints: [[0, 0, 0, 1]]", "waypoints and file are for shape waypoints"),
+        (", colour: red", "unknown key 'reference.colour'"),
+    ):
+        with pytest.raises(ScenarioError, match=message):
+            loads_scenario(SCENARIO.format(extra=extra))
