@@ -593,13 +593,16 @@ class JointTrajectory:
     file: str = ""  # the CSV file
 
     def __post_init__(self):
-        if not isinstance(self.file, str) or not self.file:
+        if not isinstance(self.file, str):
             raise ValueError(
                 f"JointTrajectory.file = {self.file!r} is not allowed: a CSV file's path"
             )
 
     def to_reference(self, robot, limits: JointLimits, *, model: str = "the model"):
         from drake_arm.references import LoadJointTrajectoryCsv
+
+        if not self.file:  # checked here: the YAML loader builds the default first
+            raise ValueError("JointTrajectory.file = '' is not allowed: give a CSV file's path")
 
         return LoadJointTrajectoryCsv(
             self.file,
