@@ -1,7 +1,7 @@
 """drake-arm: run the paper's NMPC-vs-PID comparison, or one scenario, and write the results.
 
     drake-arm compare [--duration S] [--dt 0.01 0.1] [--backend casadi|fast|drake] [--out DIR]
-    drake-arm run --scenario FILE.yaml [--out DIR]
+    drake-arm run --scenario FILE.yaml [--out DIR] [--meshcat [--realtime-rate R]]
 
 Both write into DIR: metrics.json, table.md, the PNG plots, replay.html (a
 self-contained Meshcat animation) and the diagram picture; ``run`` also
@@ -17,6 +17,8 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+
+import numpy as np
 
 from drake_arm import metrics
 from drake_arm.controllers.ocp import BACKENDS
@@ -71,9 +73,13 @@ class ProgressBar:
         self._stream.flush()
 
 
-def _run_all(scenarios: Sequence[Scenario], *, progress: bool):
+def _run_all(
+    scenarios: Sequence[Scenario], *, progress: bool, meshcat=None, realtime_rate=None
+):
     """Every scenario's run. Ctrl-C stops the current run at its next integration step
-    (never inside a solver) and raises KeyboardInterrupt: no outputs are written."""
+    (never inside a solver) and raises KeyboardInterrupt: no outputs are written.
+    With ``meshcat`` each run is drawn there live (``realtime_rate``: see
+    SimulateClosedLoop)."""
     from drake_arm.diagram import SimulateClosedLoop
     from drake_arm.interrupts import CatchInterrupt
 
@@ -82,7 +88,9 @@ def _run_all(scenarios: Sequence[Scenario], *, progress: bool):
         for index, scenario in enumerate(scenarios, start=1):
             label = f"[{index}/{len(scenarios)}] {scenario.name}"
             bar = ProgressBar(label) if progress else None
-            result = SimulateClosedLoop(scenario, progress=bar, stop=stop)
+            result = SimulateClosedLoop(
+                scenario, progress=bar, stop=stop, meshcat=meshcat, realtime_rate=realtime_rate
+            )
             if stop.requested:
                 raise KeyboardInterrupt
             if bar is not None:
@@ -99,24 +107,45 @@ def _trace(result):
 
 
 def _end_effector(scenario) -> dict:
-    """The end effector drawn for ``scenario``'s simulated arm: the paper's arm's point mass
-    at the end of link2 (L2 along it), else the origin of the model's last body."""
+    """The end effector drawn for ``scenario``'s simulated arm: an end-effector task's point,
+    else the paper's arm's point mass at the end of link2 (L2 along it), else the origin of
+    the model's last body."""
+    from drake_arm.scenario import EndEffectorPath
+
+    if isinstance(scenario.reference, EndEffectorPath):
+        reference = scenario.joint_reference()
+        return {"body": reference.frame, "offset": reference.offset}
     if scenario.is_paper_arm:
         return {"body": "link2", "offset": (0.0, 0.0, scenario.plant_params.L2)}
     return {}
 
 
+def _target(results):
+    """The first run's end-effector target path p*(t_k) (K, 3), m, or None."""
+    reference = getattr(results[0], "reference", None)
+    if not hasattr(reference, "target_positions"):
+        return None
+    return reference.target_positions(results[0].t)
+
+
 def _write_replay(path: Path, results, robot) -> Path | None:
     """replay.html with the arms of ``results`` (one dt) beside the reference.
 
-    Arms in the plots' colours; a run that stopped early ends the replay there.
+    Arms in the plots' colours; a run that stopped early ends the replay there. For an
+    end-effector task, the target path and each arm's trace of the tracked point too.
     """
     from drake_arm.replay import WriteTraceReplayHtml
 
     traces = [_trace(result) for result in results if len(result.t) > 1]
     if not traces:
         return None
-    return WriteTraceReplayHtml(path, traces, robot=robot)
+    target = _target(results)
+    if target is None:
+        return WriteTraceReplayHtml(path, traces, robot=robot)
+    point = _end_effector(results[0].scenario)
+    return WriteTraceReplayHtml(
+        path, traces, robot=robot, end_effector=(point["body"], point["offset"]), target=target
+    )
 
 
 def _replay_runs(results):
@@ -142,7 +171,14 @@ def write_outputs(out_dir: Path, results, *, title: str) -> tuple[list[dict], li
     files = [metrics.write_metrics_json(out_dir / "metrics.json", records)]
     table = metrics.table2_markdown(records)
     text = f"# {title}\n\n{table}\n"
-    if all(result.scenario.is_paper_arm for result in results):
+    if any("end_effector_error" in record for record in records):
+        text += (
+            "EE: the position error ‖p − p*‖ of the tracked point against its target path, "
+            "in mm (metrics.json: end_effector_error, in m).\n\n"
+        )
+    if all(result.scenario.is_paper_arm for result in results) and not any(
+        "end_effector_error" in record for record in records
+    ):
         # The paper's own numbers beside ours only where the arm is the paper's.
         text += f"{READING_NOTE}\n## The paper's Table 2\n\n" + paper_table2_markdown()
     else:
@@ -162,12 +198,14 @@ def write_outputs(out_dir: Path, results, *, title: str) -> tuple[list[dict], li
     completed = [r for r in plotted if r.completed]
     if completed:
         files += write_comparison_plots(
-            out_dir, [_trace(r) for r in completed], robot, **end_effector
-        )
+            out_dir, [_trace(r) for r in completed], robot, target=_target(completed),
+            **end_effector,
+        )  # fmt: skip
     if len(completed) < len(plotted):
         files += write_comparison_plots(
-            out_dir / "stopped_runs", [_trace(r) for r in plotted], robot, **end_effector
-        )
+            out_dir / "stopped_runs", [_trace(r) for r in plotted], robot,
+            target=_target(plotted), **end_effector,
+        )  # fmt: skip
     replay = _write_replay(out_dir / "replay.html", _replay_runs(results), robot)
     if replay is not None:
         files.append(replay)
@@ -197,12 +235,23 @@ def run_comparison(
     return records, files
 
 
-def run_scenario(scenario: Scenario, out_dir=DEFAULT_OUT, *, progress: bool = True, inputs=()):
+def run_scenario(
+    scenario: Scenario,
+    out_dir=DEFAULT_OUT,
+    *,
+    progress: bool = True,
+    inputs=(),
+    meshcat: bool = False,
+    realtime_rate: float | None = None,
+):
     """One closed loop: the outputs of :func:`write_outputs` plus logs.npz, logs.csv, the YAML
     (``out_dir`` checked before anything runs; marked incomplete until every file is
-    written). ``inputs``: files the run must not overwrite (the scenario file)."""
-    out_dir = _checked_out(out_dir, inputs)
-    (result,) = _run_all([scenario], progress=progress)
+    written). ``inputs``: files the run must not overwrite (the scenario file). ``meshcat``:
+    serve a live Meshcat view of the run (its URL printed on stderr) at ``realtime_rate``
+    times real time (None: as fast as it goes)."""
+    out_dir = _checked_out(out_dir, [*inputs, *_reference_files(scenario)])
+    live = _live_view(scenario) if meshcat else None
+    (result,) = _run_all([scenario], progress=progress, meshcat=live, realtime_rate=realtime_rate)
     with OutputFolder(out_dir):
         records, files = write_outputs(out_dir, [result], title=f"Scenario {scenario.name}")
         result.save_npz(out_dir / "logs.npz")
@@ -213,6 +262,28 @@ def run_scenario(scenario: Scenario, out_dir=DEFAULT_OUT, *, progress: bool = Tr
             result.save_timing_csv(out_dir / "timing.csv")
             files.append(out_dir / "timing.csv")
     return records, files
+
+
+def _reference_files(scenario: Scenario) -> list[Path]:
+    """The reference's input files (a recorded trajectory, waypoints): never overwritten."""
+    file = getattr(scenario.reference, "file", "")
+    return [Path(file)] if file else []
+
+
+def _live_view(scenario: Scenario):
+    """A Meshcat for watching the run live, its URL on stderr; an end-effector task's target
+    path drawn in it."""
+    from pydrake.geometry import Meshcat, Rgba
+
+    meshcat = Meshcat()
+    sys.stderr.write(f"drake-arm: Meshcat live view at {meshcat.web_url()} (open it now)\n")
+    reference = scenario.joint_reference()
+    if hasattr(reference, "target_positions"):
+        path = reference.path
+        times = np.linspace(0.0, min(path.end_time, scenario.duration), 400)
+        points = reference.target_positions(times)
+        meshcat.SetLine("/drake/drake_arm_paths/target", points.T, 2.0, Rgba(0, 0, 0, 1))
+    return meshcat
 
 
 def _checked_out(out_dir, inputs=()) -> Path:
@@ -272,6 +343,13 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--duration", type=_positive_float, help="override the scenario's duration, s")
     run.add_argument("--out", type=_out_dir, default=DEFAULT_OUT, help="output folder")
     run.add_argument("--quiet", action="store_true", help="no progress or table on the terminal")
+    run.add_argument(
+        "--meshcat", action="store_true", help="watch the run live in Meshcat (prints the URL)"
+    )
+    run.add_argument(
+        "--realtime-rate", type=_positive_float, metavar="R",
+        help="with --meshcat: run at R times real time (default: as fast as it goes)",
+    )  # fmt: skip
     return parser
 
 
@@ -299,7 +377,16 @@ def _main(argv) -> int:
                 scenario = dataclasses.replace(scenario, duration=args.duration)
             except ValueError as e:
                 raise CliError(str(e)) from None
-        records, files = run_scenario(scenario, args.out, progress=progress, inputs=[args.scenario])
+        if args.realtime_rate is not None and not args.meshcat:
+            raise CliError("--realtime-rate is for watching: give --meshcat too")
+        records, files = run_scenario(
+            scenario,
+            args.out,
+            progress=progress,
+            inputs=[args.scenario],
+            meshcat=args.meshcat,
+            realtime_rate=args.realtime_rate,
+        )
     if progress:
         print(metrics.print_table(records))
         stopped = [r for r in records if not r["completed"]]

@@ -20,6 +20,7 @@ x(t_k), x_ref(t_k), and the u_k (with its solve's statistics) applied from t_k.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable
 
@@ -349,6 +350,8 @@ class RunResult:
     # (nmpc.TIMING_NAMES); machine-dependent, so kept apart from the deterministic logs.
     timing: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
     timing_names: tuple[str, ...] = ()
+    # The reference the run tracked (the scenario's, or the one given to SimulateClosedLoop).
+    reference: JointReference | None = None
 
     @property
     def name(self) -> str:
@@ -519,8 +522,14 @@ def SimulateClosedLoop(
     controller_model: ArmModel | None = None,
     controller: LeafSystem | None = None,
     stop=None,
+    realtime_rate: float | None = None,
 ) -> RunResult:
     """Build the scenario's closed loop, simulate it for its duration, return the logs.
+
+    With ``meshcat`` the arm is drawn there live as it moves (and recorded);
+    ``realtime_rate`` (> 0) slows the simulation to that multiple of real time
+    (Drake's ``Simulator.set_target_realtime_rate``; None: as fast as it goes), for
+    watching.
 
     ``progress(t, duration)`` is called about every 1 % of the run. The run
     stops early, cleanly, when the state is not finite, |θ_i| exceeds
@@ -543,6 +552,14 @@ def SimulateClosedLoop(
     diagram.set_name(f"closed_loop_{scenario.name}")
     simulator = Simulator(diagram)
     ApplySimulatorConfig(scenario.simulator.to_config(), simulator)
+    if realtime_rate is not None:
+        if isinstance(realtime_rate, bool) or not (
+            isinstance(realtime_rate, int | float) and 0 < realtime_rate < math.inf
+        ):
+            raise ValueError(
+                f"realtime_rate = {realtime_rate!r} is not allowed: a finite number > 0"
+            )
+        simulator.set_target_realtime_rate(float(realtime_rate))
     context = simulator.get_mutable_context()
     closed_loop.SetInitialState(context, scenario.x0)
     outcome: dict = {"reason": None, "left_bounds": None, "left_bounds_time": None}
@@ -588,6 +605,7 @@ def SimulateClosedLoop(
         diagram=diagram,
         left_bounds_time=outcome["left_bounds_time"],
         left_bounds=outcome["left_bounds"],
+        reference=closed_loop.reference_source.reference,
         **logs,
     )
 

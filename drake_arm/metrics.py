@@ -42,6 +42,33 @@ def tracking_errors(x: np.ndarray, x_ref: np.ndarray) -> dict[str, list[float]]:
     }
 
 
+def end_effector_errors(points: np.ndarray, targets: np.ndarray) -> dict[str, float]:
+    """Mean, max and RMS of ‖p_k − p*_k‖ (m) over the rows of points and targets (K, 3):
+    the position error of the tracked point of an end-effector task."""
+    points, targets = np.asarray(points, dtype=float), np.asarray(targets, dtype=float)
+    if points.shape[0] == 0:
+        return {"mean": math.nan, "max": math.nan, "rms": math.nan}
+    error = np.linalg.norm(points - targets, axis=1)
+    return {
+        "mean": float(error.mean()),
+        "max": float(error.max()),
+        "rms": float(np.sqrt(np.mean(error**2))),
+    }
+
+
+def run_end_effector_errors(result) -> dict[str, float] | None:
+    """:func:`end_effector_errors` of a run whose reference is an end-effector path (the
+    simulated arm's point, by MultibodyPlant's kinematics, against the path p*(t_k)); None
+    for a joint-space task."""
+    reference = getattr(result, "reference", None)
+    if not hasattr(reference, "target_positions"):
+        return None
+    robot = result.scenario.plant_robot
+    q = np.asarray(result.x, dtype=float)[:, : robot.num_joints]
+    points = robot.end_effector_positions(q, reference.frame, reference.offset)
+    return end_effector_errors(points.reshape(-1, 3), reference.target_positions(result.t))
+
+
 def torque_summary(u: np.ndarray, torque_limit) -> dict:
     """Largest |τ_i| per joint (N·m) and the violations of |τ_i| ≤ torque_limit_i.
 
@@ -91,8 +118,10 @@ def compute_metrics(
     success: np.ndarray | None = None,
     stopped_reason: str | None = None,
     faults: dict | None = None,
+    end_effector_error: dict | None = None,
 ) -> dict:
-    """One run's entry of ``metrics.json`` (README, "metrics.json") from its sampled logs."""
+    """One run's entry of ``metrics.json`` (README, "metrics.json") from its sampled logs;
+    ``end_effector_error`` (m, :func:`end_effector_errors`) only for end-effector tasks."""
     record = {
         "name": name,
         "controller": controller,
@@ -105,6 +134,8 @@ def compute_metrics(
         "stopped_reason": stopped_reason,
         "error": tracking_errors(x, x_ref),
     }
+    if end_effector_error is not None:
+        record["end_effector_error"] = dict(end_effector_error)
     record.update(torque_summary(u, torque_limit))
     limit = np.atleast_1d(np.asarray(torque_limit, dtype=float))
     n = len(record["torque_abs_max"])
@@ -178,6 +209,7 @@ def metrics_from_run(result) -> dict:
         solve_time=result.stat("solve_time")[solved] if is_nmpc else None,
         success=result.stat("success")[solved] if is_nmpc else None,
         stopped_reason=result.stopped_reason,
+        end_effector_error=run_end_effector_errors(result),
         faults=fault_summary(
             result.stats,
             result.stat_names,
@@ -231,28 +263,42 @@ def _timing_cells(run: dict) -> list[str]:
     return [_number(timing["mean"]), _number(timing["max"])]
 
 
-def _header(n: int) -> str:
+def _header(n: int, end_effector: bool = False) -> str:
     joints = " ".join(f"| J{i} mean | J{i} max | J{i} RMS" for i in range(1, n + 1))
-    columns = 4 + 3 * n
+    if end_effector:
+        joints += " | EE mean (mm) | EE max (mm) | EE RMS (mm)"
+    columns = 4 + 3 * n + (3 if end_effector else 0)
     return (
         f"| dt (s) | run {joints} | solve mean (s) | solve max (s) |\n" + "| --- " * columns + "|"
     )
 
 
+def _end_effector_cells(run: dict) -> list[str]:
+    error = run.get("end_effector_error")
+    if error is None:
+        return ["–"] * 3
+    return [_number(None if error[stat] is None else 1e3 * error[stat], 3)
+            for stat in ("mean", "max", "rms")]  # fmt: skip
+
+
 def table2_markdown(runs: Sequence[dict]) -> str:
     """A table laid out like the paper's Table 2: errors in rad, solve times in s.
 
-    One group of columns per joint (as many as the runs' arm has). Runs are
+    One group of columns per joint (as many as the runs' arm has), and for
+end-effector tasks the tracked point's position error in mm. Runs are
     grouped by dt; where a dt has one NMPC and one PID run, an
     "improvement (%)" row gives 100·(PID − NMPC)/PID for each error column.
     """
     n = max((len(run["error"]["mean"]) for run in runs), default=2)
-    lines = [_header(n)]
+    # End-effector tasks: the tracked point's position error (mm) beside the joints'.
+    end_effector = any("end_effector_error" in run for run in runs)
+    ee = _end_effector_cells if end_effector else (lambda run: [])
+    lines = [_header(n, end_effector)]
     for dt in sorted({run["dt"] for run in runs}):
         group = [run for run in runs if run["dt"] == dt]
         for run in group:
             label = run["name"] + ("" if run.get("completed", True) else " (stopped early)")
-            cells = [f"{dt:g}", label, *_error_cells(run, n), *_timing_cells(run)]
+            cells = [f"{dt:g}", label, *_error_cells(run, n), *ee(run), *_timing_cells(run)]
             lines.append("| " + " | ".join(cells) + " |")
         nmpc = [run for run in group if run["controller"] == "nmpc"]
         pid = [run for run in group if run["controller"] == "pid"]
@@ -267,6 +313,7 @@ def table2_markdown(runs: Sequence[dict]) -> str:
                 for stat in ("mean", "max", "rms")
             ]
             label = "improvement (%)" if comparable else "improvement (%): n/a, a run stopped"
+            cells += ["–"] * (3 if end_effector else 0)
             lines.append("| " + " | ".join([f"{dt:g}", label, *cells, "–", "–"]) + " |")
     return "\n".join(lines) + "\n"
 

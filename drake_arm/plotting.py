@@ -67,6 +67,8 @@ CONTROLLER_LABELS: Mapping[str, str] = {"nmpc": "NMPC", "pid": "PID"}
 _LINE_STYLES = ("-", "--", ":", "-.")
 _REFERENCE_STYLE = dict(color="0.55", linewidth=3.2, alpha=0.55, solid_capstyle="round")
 _LIMIT_STYLE = dict(color="black", linewidth=1.0, linestyle=(0, (6, 3)))
+# An end-effector task's target path p*(t): thin, over the (wide, grey) reference.
+_TARGET_STYLE = dict(color="black", linewidth=0.9, label="target path")
 _DPI = 120
 # Two references closer than this (rad, at the samples of the coarser one)
 # are the same reference, drawn once. Visual only: it absorbs the error of
@@ -477,6 +479,7 @@ def end_effector_figure(
     *,
     body: str | None = None,
     offset=None,
+    target=None,
 ) -> Figure:
     """Fig. 3: the end-effector paths in the world frame against the reference path.
 
@@ -487,7 +490,9 @@ def end_effector_figure(
     figure's height following the paths' extent so a flat arc near the top of
     the workspace is not a thin line in a square. Otherwise three axes show
     the orthographic projections on x-y (top), x-z (front) and y-z (side),
-    equal scales in each.
+    equal scales in each. ``target`` (K, 3), m: an end-effector task's path p*(t),
+    drawn as a thin black line over the reference; with it a spatial arm's
+    figure adds a fourth, perspective 3-D view of the paths and the target.
     """
     traces = _check_traces(traces)
     robot, body, offset = _robot_and_point(robot, body, offset)
@@ -496,7 +501,8 @@ def end_effector_figure(
         end_effector_path(ref.x_ref, robot, body=body, offset=offset) for ref in references
     ]
     paths = [end_effector_path(trace.x, robot, body=body, offset=offset) for trace in traces]
-    points = np.vstack(reference_paths + paths)
+    target = None if target is None else np.asarray(target, dtype=float).reshape(-1, 3)
+    points = np.vstack(reference_paths + paths + ([] if target is None else [target]))
     margin = 0.05 * max(arm_reach(robot), float(np.max(np.ptp(points, axis=0))), 1e-3)
     at_origin = bool(np.allclose(arm_origin(robot), 0.0, atol=1e-12))
     if is_planar_path(points):
@@ -507,8 +513,11 @@ def end_effector_figure(
         panels = [(axes[0], 0, 2)]
         title = "End-effector path in the world frame (○ marks the start)"
     else:
-        figure, grid = _new_figure(1, 3, size=(14.0, 5.6), sharex=False)
-        panels = [(ax, h, v) for ax, (_, h, v) in zip(grid[0], _PROJECTIONS, strict=True)]
+        if target is None:
+            figure, grid = _new_figure(1, 3, size=(14.0, 5.6), sharex=False)
+        else:  # room for the 3-D view
+            figure, grid = _new_figure(1, 4, size=(18.0, 5.6), sharex=False)
+        panels = [(ax, h, v) for ax, (_, h, v) in zip(grid[0], _PROJECTIONS, strict=False)]
         title = "End-effector path in the world frame, three projections (○ marks the start)"
     for ax, h, v in panels:
         for reference, path in zip(references, reference_paths, strict=True):
@@ -528,6 +537,8 @@ def end_effector_figure(
                 label=trace.name,
             )
             ax.plot(path[0, h], path[0, v], marker="o", color=style.color, markersize=5)
+        if target is not None:
+            ax.plot(target[:, h], target[:, v], **_TARGET_STYLE)
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(True, alpha=0.3)
         if len(panels) == 1:
@@ -540,10 +551,29 @@ def end_effector_figure(
             ax.set_ylabel(f"{_AXIS_NAMES[v]} [m]")
             view = next(name for name, hh, vv in _PROJECTIONS if (hh, vv) == (h, v))
             ax.set_title(f"{view} ({_AXIS_NAMES[h]}-{_AXIS_NAMES[v]})", fontsize="medium")
+    if len(panels) > 1 and target is not None:
+        _view_3d(figure, grid[0][3], traces, paths, target)
     if len(panels) > 1:
         figure.suptitle(title)
     _figure_legend(figure, panels[0][0])
     return figure
+
+
+def _view_3d(figure: Figure, placeholder, traces, paths, target) -> None:
+    """A perspective 3-D view of the paths and the target, in place of ``placeholder``."""
+    spec = placeholder.get_subplotspec()
+    placeholder.remove()
+    ax = figure.add_subplot(spec, projection="3d")
+    ax.plot(*target.T, color="black", linewidth=0.9)
+    for style, path in zip(_styles(traces), paths, strict=True):
+        ax.plot(*path.T, color=style.color, linestyle=style.linestyle, linewidth=1.2)
+    points = np.vstack([target, *paths])
+    extent = np.ptp(points, axis=0)
+    ax.set_box_aspect(np.maximum(extent, 0.15 * extent.max() + 1e-9))  # equal, or flat kept visible
+    for name, set_label in zip(_AXIS_NAMES, (ax.set_xlabel, ax.set_ylabel, ax.set_zlabel),
+                               strict=True):  # fmt: skip
+        set_label(f"{name} [m]")
+    ax.set_title("3-D view", fontsize="medium")
 
 
 def joint_angles_figure(traces: Sequence[Trace], joint_names=None) -> Figure:
@@ -704,9 +734,12 @@ def plot_end_effector_paths(
     *,
     body: str | None = None,
     offset=None,
+    target=None,
 ) -> Path:
     """Write Fig. 3 (end-effector paths, :func:`end_effector_figure`) to the PNG ``path``."""
-    return _save(end_effector_figure(traces, robot, body=body, offset=offset), path)
+    return _save(
+        end_effector_figure(traces, robot, body=body, offset=offset, target=target), path
+    )
 
 
 def plot_joint_angles(path, traces: Sequence[Trace], joint_names=None) -> Path:
@@ -737,11 +770,13 @@ def write_comparison_plots(
     body: str | None = None,
     offset=None,
     joint_names=None,
+    target=None,
 ) -> list[Path]:
     """Write every figure into ``out_dir`` under the names of :data:`FIGURE_FILES`.
 
     ``robot``, ``body`` and ``offset`` pick the arm and its end effector
-    (:func:`end_effector_figure`; None: the paper's arm), ``joint_names`` the
+    (:func:`end_effector_figure`; None: the paper's arm; ``target`` an end-effector
+    task's path), ``joint_names`` the
     rows' titles (None: the traces'). Returns the paths in the order end
     effector, joint angles, tracking errors, torques, solve times.
     """
@@ -749,8 +784,9 @@ def write_comparison_plots(
     traces = _check_traces(traces)
     return [
         plot_end_effector_paths(
-            out_dir / FIGURE_FILES["end_effector"], traces, robot, body=body, offset=offset
-        ),
+            out_dir / FIGURE_FILES["end_effector"], traces, robot, body=body, offset=offset,
+            target=target,
+        ),  # fmt: skip
         plot_joint_angles(out_dir / FIGURE_FILES["joint_angles"], traces, joint_names),
         plot_tracking_errors(out_dir / FIGURE_FILES["tracking_errors"], traces, joint_names),
         plot_torques(out_dir / FIGURE_FILES["torques"], traces, joint_names),

@@ -315,6 +315,8 @@ def WriteReplayHtml(
     reference_color: Rgba = REFERENCE_COLOR,
     loop: bool = True,
     legend: bool = True,
+    end_effector: tuple | None = None,
+    target: np.ndarray | None = None,
 ) -> Path:
     """Record the arms' motion in Meshcat and save it as one self-contained HTML file.
 
@@ -346,6 +348,10 @@ def WriteReplayHtml(
             downsampled to at most one sample per frame.
         loop: replay the animation over and over (else play once and hold).
         legend: overlay a legend naming each arm's colour (plain HTML).
+        end_effector: (body or frame, offset m) of a tracked point: each arm's
+            trace of it over the whole run is drawn as a line in the arm's colour.
+        target: (K, 3) m, an end-effector task's target path, drawn as a black
+            line beside every arm (at its base's offset).
 
     Each copy is the model instance ``<arm name made safe>::<robot name>``
     (Meshcat path ``/drake/drake_arm_replay/<arm>/<robot>/<body>``); the
@@ -468,14 +474,34 @@ def WriteReplayHtml(
     animation.set_repetitions(_MAX_LOOP_REPETITIONS if loop else 1)
     meshcat.PublishRecording()
 
+    meshcat.Delete(_PATHS)
+    lines = []  # (name, (K, 3) points, colour) drawn still, beside each arm
+    if end_effector is not None:
+        body, point = end_effector
+        for (name, q), offset in zip(angles.items(), offsets, strict=True):
+            trace = robot.end_effector_positions(q, body, point) + [offset, 0.0, 0.0]
+            lines.append((f"{_slug(name)}_trace", trace, arm_colors[name]))
+    if target is not None:
+        target = np.asarray(target, dtype=float).reshape(-1, 3)
+        for k, offset in enumerate(sorted(set(offsets))):
+            lines.append((f"target_{k}", target + [offset, 0.0, 0.0], _TARGET_COLOR))
+    for name, points, color in lines:
+        meshcat.SetLine(f"{_PATHS}/{name}", points.T, 2.0, color)
+
     page = meshcat.StaticHtml()
     if legend:
         entries = list(arm_colors.items())
         if reference_angles is not None:
             entries.append(("reference (translucent)", reference_color))
+        if target is not None:
+            entries.append(("target path (line)", _TARGET_COLOR))
         page = _insert_before_body_end(page, _legend_html(entries, float(t[-1] - t[0]), overlap))
     path.parent.mkdir(parents=True, exist_ok=True)
     return write_text_atomic(path, page)
+
+
+_PATHS = "/drake/drake_arm_paths"  # Meshcat path of the still lines (traces, target)
+_TARGET_COLOR = Rgba(0.0, 0.0, 0.0, 1.0)
 
 
 def _insert_before_body_end(page: str, fragment: str) -> str:
@@ -516,7 +542,8 @@ def WriteTraceReplayHtml(
     arm follows that densest trace's ``x_ref``. Each arm is named by its
     trace and coloured as in :mod:`drake_arm.plotting`'s figures.
     ``options`` go to :func:`WriteReplayHtml` (``spacing``,
-    ``frames_per_second``, ``loop``, ``legend``, ``reference_color``).
+    ``frames_per_second``, ``loop``, ``legend``, ``reference_color``,
+    ``end_effector``, ``target``).
     """
     traces = list(traces)
     colors = trace_colors(traces)  # also checks the traces (non-empty, unique names)

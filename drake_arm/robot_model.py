@@ -409,11 +409,11 @@ class RobotModel:
         return self._arm_model
 
     def end_effector_positions(self, q: np.ndarray, body: str | None = None, offset=(0, 0, 0)):
-        """World positions (K, 3) of a point fixed in ``body`` (default: the end-effector
-        body) for joint positions q (K, n), m."""
+        """World positions (K, 3) of a point fixed in ``body`` (a body or a frame; default:
+        the end-effector body) for joint positions q (K, n), m."""
         plant = self._plant
         context = plant.CreateDefaultContext()
-        frame = plant.GetBodyByName(body or self.end_effector_body, self._instance).body_frame()
+        frame = plant.GetFrameByName(body or self.end_effector_body, self._instance)
         q = np.atleast_2d(np.asarray(q, dtype=float))
         points = np.empty((q.shape[0], 3))
         offset = np.asarray(offset, dtype=float).reshape(3, 1)

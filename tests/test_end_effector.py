@@ -8,6 +8,7 @@ own geometry (radius, plane) by hand.
 """
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -174,3 +175,74 @@ def test_scenario_tag_and_its_errors():
     ):
         with pytest.raises(ScenarioError, match=message):
             loads_scenario(SCENARIO.format(extra=extra))
+
+
+def test_end_effector_error_of_a_run_against_a_hand_computation():
+    """A run's `end_effector_error`: the arm held on the IK samples gives 0 (to the IK's
+    1e-9 m); rotated by δ about the shoulder (the world's y axis through the origin) every
+    point moves by 2·|p|·sin(δ/2), the chord of its circle about the shoulder."""
+    from types import SimpleNamespace
+
+    from drake_arm.metrics import run_end_effector_errors
+
+    scenario = loads_scenario(SCENARIO.format(extra=""))
+    reference = scenario.joint_reference()
+    t = reference.sample_times[:50]
+    q = reference.evaluate_many(t)[:, :2]
+    run = SimpleNamespace(scenario=scenario, reference=reference, t=t, x=np.hstack([q, 0 * q]))
+    exact = run_end_effector_errors(run)
+    assert exact["max"] < 1e-8 and exact["rms"] <= exact["max"]
+    delta = 1e-3
+    run.x = np.hstack([q + [delta, 0.0], 0 * q])
+    chord = 2 * np.linalg.norm(reference.target_positions(t), axis=1) * np.sin(delta / 2)
+    moved = run_end_effector_errors(run)
+    assert moved["mean"] == pytest.approx(chord.mean(), abs=1e-8)
+    assert moved["max"] == pytest.approx(chord.max(), abs=1e-8)
+    assert moved["rms"] == pytest.approx(np.sqrt(np.mean(chord**2)), abs=1e-8)
+    # A joint-space task has none.
+    assert run_end_effector_errors(SimpleNamespace(reference=None)) is None
+
+
+def test_cli_run_of_a_path_writes_the_end_effector_error_plot_and_replay(tmp_path):
+    import json
+
+    from test_replay import _messages
+
+    from drake_arm.cli import main
+
+    (tmp_path / "circle.yaml").write_text(SCENARIO.format(extra=""))
+    assert main(["run", "--scenario", str(tmp_path / "circle.yaml"), "--out",
+                 str(tmp_path / "out"), "--quiet"]) == 0  # fmt: skip
+    (run,) = json.loads((tmp_path / "out" / "metrics.json").read_text())["runs"]
+    error = run["end_effector_error"]
+    assert 0 < error["mean"] <= error["rms"] <= error["max"] < 2e-3  # m
+    table = (tmp_path / "out" / "table.md").read_text()
+    assert "EE RMS (mm)" in table and f"{1e3 * error['rms']:.3f}" in table
+    assert "The paper's Table 2" not in table  # a workspace task, not the paper's study
+    # The replay draws the target circle (beside the arm at x offset 0) and the tip's trace.
+    page = (tmp_path / "out" / "replay.html").read_text()
+    lines = {m["path"]: m for m in _messages(page) if "drake_arm_paths" in m.get("path", "")}
+    assert set(lines) == {"/drake/drake_arm_paths/target_0",
+                          "/drake/drake_arm_paths/NMPC_dt_0_1_trace"}  # fmt: skip
+    target = lines["/drake/drake_arm_paths/target_0"]["object"]["geometries"][0]
+    _, _, data = target["data"]["attributes"]["position"]["array"]  # msgpack ext: float32
+    vertices = np.frombuffer(data, np.float32)
+    np.testing.assert_allclose(
+        np.linalg.norm(vertices.reshape(-1, 3) - [0.3, 0.0, 1.7], axis=1), 0.2, atol=1e-6
+    )
+
+
+def test_cli_live_meshcat_prints_its_url_and_checks_the_rate(tmp_path, capsys):
+    from drake_arm.cli import main
+
+    (tmp_path / "circle.yaml").write_text(SCENARIO.format(extra="").replace("1.0\n", "0.3\n"))
+    out = str(tmp_path / "out")
+    scenario = str(tmp_path / "circle.yaml")
+    assert main(["run", "--scenario", scenario, "--out", out, "--quiet", "--meshcat",
+                 "--realtime-rate", "4"]) == 0  # fmt: skip
+    assert re.search(r"Meshcat live view at http://\S+:\d+", capsys.readouterr().err)
+    assert main(["run", "--scenario", scenario, "--out", out, "--realtime-rate", "4"]) == 2
+    assert "give --meshcat too" in capsys.readouterr().err
+    assert main(["run", "--scenario", scenario, "--out", out, "--meshcat",
+                 "--realtime-rate", "0"]) == 2  # fmt: skip
+    assert "must be a finite number > 0" in capsys.readouterr().err
