@@ -74,7 +74,7 @@ import casadi as ca
 import numpy as np
 from pydrake.math import RigidTransform
 from pydrake.multibody.plant import MultibodyPlant
-from pydrake.multibody.tree import BodyIndex, JointIndex, ModelInstanceIndex
+from pydrake.multibody.tree import BodyIndex, FrameIndex, JointIndex, ModelInstanceIndex
 from pydrake.systems.framework import Context
 
 Column = ca.SX | ca.MX | ca.DM | np.ndarray | Sequence[float]
@@ -483,7 +483,8 @@ class CasadiDynamics:
     def frame_position(
         self, q: Column, body_name: str, offset: Sequence[float] = (0.0, 0.0, 0.0)
     ) -> ca.SX | ca.MX | ca.DM:
-        """World position (3) of the point at ``offset`` (m, in the body's frame) of a body."""
+        """World position (3) of the point at ``offset`` (m, in that frame) of a body, or of a
+        frame fixed to one (e.g. a URDF ``<frame>``) when no body has the name."""
         key = (body_name, tuple(float(a) for a in offset))
         if key not in self._frame_functions:
             self._frame_functions[key] = self._frame_function(body_name, np.array(key[1]))
@@ -503,6 +504,17 @@ class CasadiDynamics:
                 if plant.HasBodyNamed(body_name, self._instance)
                 else []
             )
+        X_BF = RigidTransform()
+        if not found:  # a frame fixed to a body: the point is offset in that frame
+            frames = [
+                plant.get_frame(FrameIndex(i))
+                for i in range(plant.num_frames())
+                if plant.get_frame(FrameIndex(i)).name() == body_name
+                and (self._instance is None or plant.get_frame(FrameIndex(i)).model_instance()
+                     == self._instance)
+            ]  # fmt: skip
+            if len(frames) == 1:
+                found, X_BF = [frames[0].body()], frames[0].GetFixedPoseInBodyFrame()
         if len(found) != 1:
             raise ValueError(
                 f"body '{body_name}': {'no' if not found else 'more than one'} body of that name"
@@ -510,6 +522,7 @@ class CasadiDynamics:
         node_index, X_NB = self._bodies[int(found[0].index())]
         if node_index is None:
             raise ValueError(f"body '{body_name}' is not part of this model")
+        X_NB = X_NB @ X_BF
         q = ca.SX.sym("q", self.num_positions)
         point = X_NB.translation() + X_NB.rotation().matrix() @ offset  # in the node's frame
         position = ca.DM(point)

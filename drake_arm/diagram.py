@@ -144,7 +144,9 @@ def _add_controller(
         config = scenario.controller_config()
         if isinstance(spec, NmpcSpec):
             model = scenario.controller_model() if model is None else model
-            controller = NmpcController(config, model)
+            # An end-effector cost (EndEffectorPath tracking: cost) reads its targets p*(t).
+            target = reference.target_positions if config.tracks_end_effector else None
+            controller = NmpcController(config, model, end_effector_target=target)
         elif isinstance(spec, PidSpec):
             controller = PidController(config)
         else:  # Scenario.__post_init__ rules this out

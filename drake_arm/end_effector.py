@@ -44,7 +44,7 @@ from pydrake.multibody.tree import JacobianWrtVariable
 from pydrake.solvers import Solve
 from pydrake.trajectories import PiecewisePolynomial
 
-from drake_arm.references import TrajectoryReference
+from drake_arm.references import JointReference, TrajectoryReference
 
 SHAPES = ("circle", "line", "figure8", "waypoints")
 POSITION_TOLERANCE = 1e-9  # m, |p(q_k) − p*(t_k)| after polishing each IK sample
@@ -351,6 +351,69 @@ class EndEffectorPathReference(TrajectoryReference):
     def centre(self) -> np.ndarray:
         """rad (n): the mean of the IK samples (the LQR terminal weight's rest pose)."""
         return self.samples[:-1].mean(axis=0) if self.path.periodic else self.samples.mean(0)
+
+
+class PathTargetReference(JointReference):
+    """An end-effector path tracked in the NMPC's cost, without inverse kinematics along it.
+
+    The joint reference is the constant pose q₀ (rad), the joint-space regulariser of the
+    cost (the arm's redundancy), with v_ref = v̇_ref = 0; the task is the path itself
+    (:meth:`target_positions`), as for :class:`EndEffectorPathReference`. ``start_state``
+    is [q₀; v₀] with q₀ the inverse kinematics of p*(0) (the one IK solve) and v₀ = J⁺ṗ*(0),
+    so that the arm starts on the path, moving along it.
+    """
+
+    def __init__(self, path: CartesianPath, *, frame: str, offset, q0, v0):
+        self.path = path
+        self.frame = frame
+        self.offset = tuple(float(v) for v in offset)
+        self._q0 = np.array(q0, dtype=float)
+        self.start_state = np.concatenate([self._q0, np.asarray(v0, dtype=float)])
+
+    @property
+    def num_joints(self) -> int:
+        return self._q0.size
+
+    def evaluate(self, t: float):
+        n = self.num_joints
+        return self._q0.copy(), np.zeros(n), np.zeros(n)
+
+    def evaluate_many(self, times: np.ndarray) -> np.ndarray:
+        n, count = self.num_joints, len(np.atleast_1d(times))
+        return np.hstack([np.tile(self._q0, (count, 1)), np.zeros((count, 2 * n))])
+
+    def target_positions(self, times) -> np.ndarray:
+        """p*(t) (K, 3), m."""
+        return self.path.positions(times)
+
+    def centre(self) -> np.ndarray:
+        return self._q0.copy()
+
+
+def MakePathTargetReference(
+    robot, path: CartesianPath, *, frame=None, offset=(0.0, 0.0, 0.0), lower, upper,
+    initial_guess=None,
+) -> PathTargetReference:  # fmt: skip
+    """The :class:`PathTargetReference` of ``path``: IK of its first point only."""
+    offset = np.asarray(offset, dtype=float).reshape(3)
+    (q0,) = SolvePathIk(
+        robot, path.positions([0.0]), np.array([0.0]), frame=frame, offset=offset,
+        lower=lower, upper=upper, initial_guess=initial_guess,
+    )  # fmt: skip
+    drake_frame = ResolveFrame(robot, frame)
+    plant = robot.plant
+    context = plant.CreateDefaultContext()
+    plant.SetPositions(context, robot.model_instance, q0)
+    J = plant.CalcJacobianTranslationalVelocity(
+        context, JacobianWrtVariable.kQDot, drake_frame, offset, plant.world_frame(),
+        plant.world_frame(),
+    )  # fmt: skip
+    h = 1e-6 * path.end_time  # ṗ*(0) by a central difference (a periodic path: exact enough)
+    p_dot = (path.positions([h]) - path.positions([-h]))[0] / (2 * h)
+    if not path.periodic:
+        p_dot = (path.positions([h]) - path.positions([0.0]))[0] / h
+    v0 = np.linalg.lstsq(J, p_dot, rcond=None)[0]
+    return PathTargetReference(path, frame=drake_frame.name(), offset=offset, q0=q0, v0=v0)
 
 
 def MakeEndEffectorPathReference(

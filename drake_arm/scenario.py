@@ -475,11 +475,18 @@ class EndEffectorPath:
     file: str = ""  # CSV of waypoints (t, x, y, z), relative to the scenario file
     sample_step: float = 0.02  # s, at most this between two IK samples
     initial_guess: list[float] = dataclasses.field(default_factory=list)  # rad (n)
+    # "ik": joint references from inverse kinematics along the path (any controller);
+    # "cost": the NMPC penalises the point's distance to the path in its cost (no IK but
+    # for the start pose; Q then regularises the joints towards that pose).
+    tracking: str = "ik"
+    weight: float = 1e5  # 1/m², the NMPC's end-effector weight W_p (tracking: cost)
 
     def __post_init__(self):
         owner = "EndEffectorPath"
         _listify(self, ("offset", "initial_guess"))
         _check_choice(owner, "shape", self.shape, SHAPES)
+        _check_choice(owner, "tracking", self.tracking, ("ik", "cost"))
+        _check_positive(owner, "weight", self.weight)
         if self.frame is not None and (not isinstance(self.frame, str) or not self.frame):
             raise ValueError(f"{owner}.frame = {self.frame!r} is not allowed: a body's name")
         _check_vector(owner, "offset", self.offset, 3)
@@ -561,11 +568,22 @@ _EE_CACHE: dict = {}
 
 def _end_effector_reference(key, robot, limits: JointLimits, guess, spec: "EndEffectorPath"):
     """The IK of ``spec`` once per ``key`` (the Scenario asks for its reference often)."""
-    from drake_arm.end_effector import MakeEndEffectorPathReference
+    from drake_arm.end_effector import MakeEndEffectorPathReference, MakePathTargetReference
 
     if key not in _EE_CACHE:
         if len(_EE_CACHE) >= 16:
             _EE_CACHE.pop(next(iter(_EE_CACHE)))
+    if key not in _EE_CACHE and spec.tracking == "cost":
+        _EE_CACHE[key] = MakePathTargetReference(
+            robot,
+            spec.to_path(),
+            frame=spec.frame,
+            offset=tuple(spec.offset),
+            lower=limits.position_lower,
+            upper=limits.position_upper,
+            initial_guess=guess,
+        )
+    if key not in _EE_CACHE:
         _EE_CACHE[key] = MakeEndEffectorPathReference(
             robot,
             spec.to_path(),
@@ -798,6 +816,15 @@ class Scenario:
                 f"{owner}.reference = {self.reference!r} is not allowed: a SinusoidSpec, an "
                 "EndEffectorPath or a JointTrajectory"
             )
+        if (
+            isinstance(self.reference, EndEffectorPath)
+            and self.reference.tracking == "cost"
+            and not isinstance(self.controller, NmpcSpec)
+        ):
+            raise ValueError(
+                f"{owner}.reference.tracking = 'cost' is the NMPC's end-effector cost: use "
+                "an NmpcSpec controller, or tracking: ik"
+            )
         if self.faults.plant_arm is not None and not self.is_paper_arm:
             raise ValueError(
                 f"{owner}.faults.plant_arm is the paper's arm's parameters; with model = "
@@ -919,6 +946,17 @@ class Scenario:
             config = spec.to_config(
                 limits, terminal_pose=self.reference_centre(), model=self.model_label
             )
+            if isinstance(self.reference, EndEffectorPath) and self.reference.tracking == "cost":
+                reference = self.joint_reference()
+                try:
+                    config = dataclasses.replace(
+                        config,
+                        end_effector_weight=self.reference.weight,
+                        end_effector_frame=reference.frame,
+                        end_effector_offset=reference.offset,
+                    )
+                except ValueError as error:
+                    raise ValueError(f"reference: tracking: cost: {error}") from None
             auto = spec.prediction_substeps is None and spec.prediction_method == "rk4"
             if not auto or spec.coriolis == "paper":
                 return config
@@ -981,7 +1019,10 @@ class Scenario:
         """The initial state: ``initial_state``, or at rest at q_ref(0) when that is None."""
         if self.initial_state is not None:
             return list(self.initial_state)
-        q_ref, v_ref, _ = self.joint_reference().evaluate(0.0)
+        reference = self.joint_reference()
+        if hasattr(reference, "start_state"):  # an end-effector cost: on the path, moving
+            return [float(x) for x in reference.start_state]
+        q_ref, v_ref, _ = reference.evaluate(0.0)
         if isinstance(self.reference, SinusoidSpec):
             return [float(q) for q in q_ref] + [0.0] * len(q_ref)
         # A path or a recorded trajectory may start moving: the arm starts on it.

@@ -246,3 +246,117 @@ def test_cli_live_meshcat_prints_its_url_and_checks_the_rate(tmp_path, capsys):
     assert main(["run", "--scenario", scenario, "--out", out, "--meshcat",
                  "--realtime-rate", "0"]) == 2  # fmt: skip
     assert "must be a finite number > 0" in capsys.readouterr().err
+
+
+# --- Mode (b): the NMPC penalises the end-effector error in its cost, no IK along the path.
+
+
+def test_end_effector_cost_term_equals_the_plants_kinematics():
+    """The transcribed cost with W_p > 0 minus the same cost with W_p = 0 is
+    W_p Σ_{k=1..N} ‖p(q_k) − p*_k‖², p from MultibodyPlant's CalcPointsPositions."""
+    import dataclasses
+
+    from drake_arm.controllers.ocp import NmpcConfig, OcpProblem
+    from drake_arm.controllers.transcription import Transcription
+
+    robot = LoadRobotModel(IIWA)
+    model = robot.arm_model()
+    n, N, weight, offset = 7, 4, 1e4, (0.0, 0.0, 0.1)
+    limits = model.limits
+    base = NmpcConfig(
+        horizon=N, dt=0.05, Q=(1.0,) * 14, R=(1e-3,) * 7, terminal_cost="stage",
+        position_lower=limits.position_lower, position_upper=limits.position_upper,
+        velocity_limit=limits.velocity, torque_limit=limits.effort,
+        prediction_method="implicit_midpoint",
+    )  # fmt: skip
+    with_ee = dataclasses.replace(
+        base, end_effector_weight=weight, end_effector_frame="iiwa_link_7",
+        end_effector_offset=offset,
+    )  # fmt: skip
+    rng = np.random.default_rng(3)
+    X = rng.uniform(-1.0, 1.0, (N + 1, 2 * n))
+    U = rng.uniform(-5.0, 5.0, (N, n))
+    p_ref = rng.uniform(-0.5, 0.5, (N + 1, 3))
+    problem = OcpProblem(x0=X[0], x_ref=0.5 * X, u_ref=0.5 * U, p_ref=p_ref)
+    plain, tracked = Transcription(base, model), Transcription(with_ee, model)
+    w = plain.pack(X, U)
+    f_plain = float(plain.oracle(w, plain.parameters(problem))[0])
+    f_tracked = float(tracked.oracle(w, tracked.parameters(problem))[0])
+    points = robot.end_effector_positions(X[1:, :n], "iiwa_link_7", offset)
+    expected = weight * np.sum((points - p_ref[1:]) ** 2)
+    assert f_tracked - f_plain == pytest.approx(expected, rel=1e-12)
+    assert plain.num_p + 3 * (N + 1) == tracked.num_p
+    with pytest.raises(ValueError, match="give OcpProblem.p_ref"):
+        tracked.parameters(OcpProblem(x0=X[0], x_ref=X, u_ref=U))
+    with pytest.raises(ValueError, match="backend = 'fast'.*end_effector_weight > 0"):
+        dataclasses.replace(with_ee, backend="fast")
+
+
+COST = SCENARIO.replace("period: 6.0{extra}", "period: 6.0, tracking: cost{extra}").replace(
+    "name: circle\n",
+    "name: circle_cost\ncontroller: {{Q: [0.01, 0.01, 0.01, 0.01], terminal_cost: stage}}\n",
+)
+
+
+def test_nmpc_end_effector_cost_tracks_the_circle_without_ik():
+    from drake_arm.diagram import SimulateClosedLoop
+    from drake_arm.metrics import metrics_from_run
+
+    scenario = loads_scenario(COST.format(extra="").replace("duration: 1.0", "duration: 3.0"))
+    reference = scenario.joint_reference()
+    # No IK along the path: the joint reference is the start pose, the task the circle.
+    q0, v0, _ = reference.evaluate(2.0)
+    np.testing.assert_array_equal(q0, reference.evaluate(0.0)[0])
+    assert not np.any(v0)
+    tip = scenario.robot.end_effector_positions(np.array([scenario.x0[:2]]), "link2", (0, 0, 1))
+    np.testing.assert_allclose(tip[0], [0.5, 0.0, 1.7], atol=1e-9)  # starts on the circle
+    assert scenario.controller_config().end_effector_weight == 1e5
+    record = metrics_from_run(SimulateClosedLoop(scenario))
+    assert record["completed"] and record["solver_failures"] == 0
+    assert record["torque_violations"] == 0 and record["faults"]["left_bounds_time"] is None
+    assert record["end_effector_error"]["rms"] < 2e-3  # m, the issue's bound
+    for text, message in (
+        (COST.format(extra="").replace(
+            "{Q: [0.01, 0.01, 0.01, 0.01], terminal_cost: stage}", "!PidSpec {kp: 1}"),
+         "tracking = 'cost' is the NMPC's"),
+        (COST.format(extra="").replace("terminal_cost: stage", "backend: fast"),
+         "backend = 'fast'.*is not allowed with end_effector_weight > 0"),
+    ):  # fmt: skip
+        with pytest.raises(ScenarioError, match=message):
+            loads_scenario(text)
+
+
+def test_a_urdf_frame_in_the_casadi_kinematics_the_ik_and_the_metrics():
+    """A `<frame>` fixed to link2 (the tip, turned 0.3 rad): CasADi's frame_position equals
+    MultibodyPlant's CalcPointsPositions on that frame to 1e-12 at random q, and a path of a
+    point offset in it is reproduced by the IK references to 1e-6 m."""
+    from drake_arm.casadi_dynamics import CasadiDynamics
+    from drake_arm.resources import MODELS_DIR
+    from drake_arm.robot_model import RobotModel
+
+    text = (MODELS_DIR / "two_link_arm.urdf").read_text().replace(
+        "</robot>", '<frame name="tip" link="link2" xyz="0 0 1" rpy="0 0.3 0"/></robot>'
+    )
+    robot = RobotModel("two_link_arm with a tip frame", text=text)
+    plant = robot.plant
+    dynamics = CasadiDynamics(plant, robot.model_instance)
+    context = plant.CreateDefaultContext()
+    frame = plant.GetFrameByName("tip")
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        q, offset = rng.uniform(-PI, PI, 2), rng.uniform(-0.3, 0.3, 3)
+        plant.SetPositions(context, q)
+        drake = plant.CalcPointsPositions(context, frame, offset, plant.world_frame()).ravel()
+        got = np.asarray(dynamics.frame_position(q, "tip", offset)).ravel()
+        np.testing.assert_allclose(got, drake, rtol=0, atol=1e-12)
+    limits = robot.limits
+    offset = (0.05, 0.0, 0.0)  # 5 cm along the frame's turned x axis
+    reference = MakeEndEffectorPathReference(
+        robot, CIRCLE, frame="tip", offset=offset, lower=limits.position_lower,
+        upper=limits.position_upper, velocity_limit=limits.velocity, sample_step=0.1,
+    )  # fmt: skip
+    q = reference.evaluate_many(reference.sample_times)[:, :2]
+    np.testing.assert_allclose(
+        robot.end_effector_positions(q, "tip", offset), CIRCLE.positions(reference.sample_times),
+        rtol=0, atol=1e-6,
+    )  # fmt: skip

@@ -201,8 +201,17 @@ class NmpcController(LeafSystem):
         model: ArmModel | None = None,
         *,
         backend: OcpBackend | None = None,
+        end_effector_target=None,
     ):
         super().__init__()
+        # An end-effector cost (config.end_effector_weight > 0) needs its targets p*(t)
+        # ((K,) s -> (K, 3) m): a fixed function of time, like the config.
+        if config.tracks_end_effector != (end_effector_target is not None):
+            raise ValueError(
+                "end_effector_target: give it (times -> (K, 3) m) exactly when "
+                "config.end_effector_weight > 0"
+            )
+        self._end_effector_target = end_effector_target
         if model is None and backend is not None:
             model = backend.model
         model = checked_model(config, model)  # None: the paper's equations
@@ -322,6 +331,13 @@ class NmpcController(LeafSystem):
             self._config,
             self._model,
         )
+        if problem is not None and self._end_effector_target is not None:
+            times = context.get_time() + self._config.h * np.arange(self._config.horizon + 1)
+            p_ref = np.asarray(self._end_effector_target(times), dtype=float)
+            if np.all(np.isfinite(p_ref)):
+                problem = dataclasses.replace(problem, p_ref=p_ref)
+            else:  # an unusable reference, reported as a non-finite one
+                problem, reference = None, dataclasses.replace(reference, finite=False)
         solution, status = None, None
         if not measurement_ok:
             status = "NonFinite_Measurement"

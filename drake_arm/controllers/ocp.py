@@ -145,8 +145,18 @@ class NmpcConfig:
     # failure (fallback torque, flagged). IPOPT stops itself (max_wall_time); other
     # backends are judged after the fact. A binding cap makes runs depend on the machine.
     max_solve_time: float | None = None
+    # An end-effector task tracked in the cost (no inverse kinematics): with a weight
+    # W_p > 0 (1/m²) the cost adds Σ_{k=1..N} W_p‖p(q_k) − p*_k‖², p(q) the world position
+    # of the point end_effector_offset (m) of end_effector_frame (a body) by the model's
+    # CasADi kinematics, p*_k the targets (OcpProblem.p_ref); Q then acts as the
+    # joint-space regulariser (for a redundant arm). 0 (the default): the cost of eq. (18)
+    # exactly. Backend "casadi" with ipopt_hessian "exact" only.
+    end_effector_weight: float = 0.0
+    end_effector_frame: str | None = None
+    end_effector_offset: tuple[float, ...] = (0.0, 0.0, 0.0)
 
     def __post_init__(self):
+        self._check_end_effector()
         _check_int("horizon", self.horizon, 1)
         object.__setattr__(self, "horizon", int(self.horizon))
         _check_int("prediction_substeps", self.prediction_substeps, 1)
@@ -218,6 +228,42 @@ class NmpcConfig:
     def nu(self) -> int:
         """n, the size of the input u = τ."""
         return len(self.R)
+
+    @property
+    def tracks_end_effector(self) -> bool:
+        """True when the cost has the end-effector term (``end_effector_weight`` > 0)."""
+        return self.end_effector_weight > 0.0
+
+    def _check_end_effector(self) -> None:
+        weight = self.end_effector_weight
+        if isinstance(weight, bool) or not isinstance(weight, int | float) or not (
+            math.isfinite(weight) and weight >= 0
+        ):
+            raise ValueError(
+                f"NmpcConfig.end_effector_weight = {weight!r} is not allowed: a finite number "
+                ">= 0 (1/m²)"
+            )
+        object.__setattr__(self, "end_effector_weight", float(weight))
+        offset = tuple(float(v) for v in self.end_effector_offset)
+        if len(offset) != 3 or not all(math.isfinite(v) for v in offset):
+            raise ValueError(
+                f"NmpcConfig.end_effector_offset = {self.end_effector_offset!r} is not "
+                "allowed: 3 finite numbers (m)"
+            )
+        object.__setattr__(self, "end_effector_offset", offset)
+        if weight == 0:
+            return
+        if not isinstance(self.end_effector_frame, str) or not self.end_effector_frame:
+            raise ValueError(
+                f"NmpcConfig.end_effector_frame = {self.end_effector_frame!r} is not allowed "
+                "with end_effector_weight > 0: the name of the body that carries the point"
+            )
+        if self.backend != "casadi" or self.ipopt_hessian != "exact":
+            raise ValueError(
+                f"NmpcConfig.backend = {self.backend!r} (ipopt_hessian {self.ipopt_hessian!r}) "
+                "is not allowed with end_effector_weight > 0: the end-effector cost is solved "
+                "by backend 'casadi' with ipopt_hessian 'exact'"
+            )
 
     @property
     def solve_time_cap(self) -> float | None:
@@ -302,6 +348,9 @@ class OcpProblem:
     x0: np.ndarray
     x_ref: np.ndarray
     u_ref: np.ndarray
+    # (N + 1, 3) m: the end-effector targets p*(t + k·h) of an end-effector cost
+    # (NmpcConfig.end_effector_weight > 0); None otherwise.
+    p_ref: np.ndarray | None = None
 
     def __post_init__(self):
         x_ref = np.asarray(self.x_ref, dtype=float)
@@ -311,7 +360,11 @@ class OcpProblem:
         object.__setattr__(self, "x0", _frozen_array("x0", self.x0, (nx,)))
         object.__setattr__(self, "x_ref", _frozen_array("x_ref", x_ref, (horizon + 1, nx)))
         object.__setattr__(self, "u_ref", _frozen_array("u_ref", self.u_ref, (horizon, nx // 2)))
-        for name in ("x0", "x_ref", "u_ref"):
+        names = ("x0", "x_ref", "u_ref")
+        if self.p_ref is not None:
+            object.__setattr__(self, "p_ref", _frozen_array("p_ref", self.p_ref, (horizon + 1, 3)))
+            names += ("p_ref",)
+        for name in names:
             if not np.all(np.isfinite(getattr(self, name))):
                 raise ValueError(f"{name} has non-finite entries: {getattr(self, name)}")
 

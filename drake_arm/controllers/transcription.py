@@ -139,12 +139,20 @@ class Transcription:
             constraints.append(self._defect(X[:, k], U[:, k], X[:, k + 1]))  # eq. (20)
         dx_N = X[:, N] - X_ref[:, N]
         cost += ca.dot(dx_N, Q_N @ dx_N)
+        parameters = [x_hat, ca.vec(X_ref), ca.vec(U_ref)]
+        if config.tracks_end_effector:  # the end-effector term (NmpcConfig), nodes 1..N
+            P_ref = ca.SX.sym("P_ref", 3, N + 1)
+            position = _end_effector_position(config, model)
+            for k in range(1, N + 1):
+                dp = position(X[:NU, k]) - P_ref[:, k]
+                cost += config.end_effector_weight * ca.dot(dp, dp)
+            parameters.append(ca.vec(P_ref))
 
         # The model as a CasADi Function (fast from Python), for the warm start's last node.
         self.step_function = self._transition_function()
 
         w = ca.vertcat(ca.vec(X), ca.vec(U))
-        p = ca.vertcat(x_hat, ca.vec(X_ref), ca.vec(U_ref))
+        p = ca.vertcat(*parameters)
         g = ca.vertcat(*constraints)
         self.nlp = {"x": w, "p": p, "f": cost, "g": g}
         self.oracle = ca.Function("nlp", [w, p], [cost, g], ["x", "p"], ["f", "g"])
@@ -238,7 +246,17 @@ class Transcription:
     # --- Packing --------------------------------------------------------------------------
 
     def parameters(self, problem: OcpProblem, out: np.ndarray | None = None) -> np.ndarray:
-        """p = [x̂; vec(X_ref); vec(U_ref)] of ``problem`` (written into ``out`` if given)."""
+        """p = [x̂; vec(X_ref); vec(U_ref)] of ``problem`` (written into ``out`` if given),
+        and vec(P_ref) after them for an end-effector cost."""
+        if self.config.tracks_end_effector:
+            if problem.p_ref is None:
+                raise ValueError("the OCP has an end-effector cost: give OcpProblem.p_ref")
+            p = np.concatenate(
+                [problem.x0, problem.x_ref.ravel(), problem.u_ref.ravel(), problem.p_ref.ravel()]
+            )
+            if out is not None:
+                out[:] = p
+            return p if out is None else out
         if out is None:
             return np.concatenate([problem.x0, problem.x_ref.ravel(), problem.u_ref.ravel()])
         NX, size = self.config.nx, problem.x_ref.size
@@ -356,6 +374,19 @@ class TranscribedBackend(OcpBackend):
     def model_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The NLP's own model x_{k+1} = F(x_k, u_k) in floats (RK4, or its linearisation)."""
         return self._transcription.model_step(x, u)
+
+
+def _end_effector_position(config: NmpcConfig, model: ArmModel):
+    """q ↦ p(q), the world position of the config's end-effector point (CasADi kinematics of
+    the model's parse; a model without it is a ValueError)."""
+    dynamics = getattr(model, "dynamics", None)
+    if not hasattr(dynamics, "frame_position"):
+        raise ValueError(
+            "NmpcConfig.end_effector_weight > 0 needs a model generated from a parse "
+            f"(GeneratedArmModel), not {type(model).__name__}"
+        )
+    frame, offset = config.end_effector_frame, config.end_effector_offset
+    return lambda q: dynamics.frame_position(q, frame, offset)
 
 
 def _shift_rows(rows: np.ndarray) -> np.ndarray:
