@@ -442,7 +442,22 @@ def WriteReplayHtml(
     plant_context = plant.GetMyContextFromRoot(context)
     kept, kept_frames = replay_frames(t, frames_per_second)
 
+    lines = []  # (name, (K, 3) points, colour) drawn still, beside each arm
+    if end_effector is not None:
+        body, point = end_effector
+        for (name, q), offset in zip(angles.items(), offsets, strict=True):
+            trace = robot.end_effector_positions(q, body, point) + [offset, 0.0, 0.0]
+            lines.append((f"{_slug(name)}_trace", trace, arm_colors[name]))
+    if target is not None:
+        target = np.asarray(target, dtype=float).reshape(-1, 3)
+        for k, offset in enumerate(sorted(set(offsets))):
+            lines.append((f"target_{k}", target + [offset, 0.0, 0.0], _TARGET_COLOR))
     bounds = _scene_bounds(plant, scene_graph, plant_context, models, position_indices, kept)
+    if lines:  # the camera frames the lines too
+        points = np.vstack([line for _, line, _ in lines])
+        low = np.minimum(np.array(bounds[0::2]), points.min(axis=0))
+        high = np.maximum(np.array(bounds[1::2]), points.max(axis=0))
+        bounds = (low[0], high[0], low[1], high[1], low[2], high[2])
     _frame_camera(meshcat, bounds)
     meshcat.SetProperty("/Background", "visible", False)  # white: the arms' true colours
     meshcat.SetProperty("/Axes", "visible", False)
@@ -475,16 +490,6 @@ def WriteReplayHtml(
     meshcat.PublishRecording()
 
     meshcat.Delete(_PATHS)
-    lines = []  # (name, (K, 3) points, colour) drawn still, beside each arm
-    if end_effector is not None:
-        body, point = end_effector
-        for (name, q), offset in zip(angles.items(), offsets, strict=True):
-            trace = robot.end_effector_positions(q, body, point) + [offset, 0.0, 0.0]
-            lines.append((f"{_slug(name)}_trace", trace, arm_colors[name]))
-    if target is not None:
-        target = np.asarray(target, dtype=float).reshape(-1, 3)
-        for k, offset in enumerate(sorted(set(offsets))):
-            lines.append((f"target_{k}", target + [offset, 0.0, 0.0], _TARGET_COLOR))
     for name, points, color in lines:
         meshcat.SetLine(f"{_PATHS}/{name}", points.T, 2.0, color)
 

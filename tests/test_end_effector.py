@@ -7,6 +7,7 @@ reaches 1e-9 m); central differences of q_ref for v_ref and v̇_ref; the shapes'
 own geometry (radius, plane) by hand.
 """
 
+import dataclasses
 import math
 import re
 
@@ -148,6 +149,11 @@ def test_unreachable_and_singular_points_are_errors_naming_the_time_and_point():
         _reference(PAPER_ARM, stretched, "link2", (0.0, 0.0, 1.0), step=0.02)
     with pytest.raises(ValueError, match="frame = 'tool' is not a body or frame"):
         _reference(PAPER_ARM, CIRCLE, "tool", (0.0, 0.0, 1.0))
+    # A lap in 50 ms: about 25 m/s at the tip, beyond the joints' 10 rad/s.
+    fast = dataclasses.replace(CIRCLE, period=0.05)
+    with pytest.raises(ValueError, match=r"t = 0.01 s: joint 1 must move at .* rad/s from the "
+                                         r"sample before \(limit 10 rad/s\)"):  # fmt: skip
+        _reference(PAPER_ARM, fast, "link2", (0.0, 0.0, 1.0), step=0.01)
 
 
 SCENARIO = """
