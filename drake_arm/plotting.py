@@ -568,8 +568,13 @@ def _view_3d(figure: Figure, placeholder, traces, paths, target) -> None:
     for style, path in zip(_styles(traces), paths, strict=True):
         ax.plot(*path.T, color=style.color, linestyle=style.linestyle, linewidth=1.2)
     points = np.vstack([target, *paths])
-    extent = np.ptp(points, axis=0)
-    ax.set_box_aspect(np.maximum(extent, 0.15 * extent.max() + 1e-9))  # equal, or flat kept visible
+    # Equal scales: a cube around the points (a flat path stays flat, not stretched).
+    centre = (points.min(axis=0) + points.max(axis=0)) / 2
+    half = max(float(np.max(np.ptp(points, axis=0))) / 2, 1e-3)
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+    ax.set_zlim(centre[2] - half, centre[2] + half)
+    ax.set_box_aspect((1.0, 1.0, 1.0))
     for name, set_label in zip(_AXIS_NAMES, (ax.set_xlabel, ax.set_ylabel, ax.set_zlabel),
                                strict=True):  # fmt: skip
         set_label(f"{name} [m]")

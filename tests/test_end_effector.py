@@ -366,3 +366,23 @@ def test_a_urdf_frame_in_the_casadi_kinematics_the_ik_and_the_metrics():
         robot.end_effector_positions(q, "tip", offset), CIRCLE.positions(reference.sample_times),
         rtol=0, atol=1e-6,
     )  # fmt: skip
+
+
+def test_end_effector_figure_draws_the_target_and_a_3d_view_for_a_spatial_arm():
+    from drake_arm.plotting import Trace, end_effector_figure
+
+    path, frame, offset, guess = CASES["iiwa_figure8"][1:]
+    robot, reference = _reference(IIWA, path, frame, offset, guess=guess)
+    t = reference.sample_times[:40]
+    x_ref = reference.evaluate_many(t)[:, :14]
+    trace = Trace(name="NMPC dt=0.05", controller="nmpc", dt=0.05, t=t, x=x_ref, x_ref=x_ref,
+                  u=np.zeros((t.size, 7)), torque_limit=100.0)  # fmt: skip
+    target = reference.target_positions(t)
+    figure = end_effector_figure([trace], robot, body=frame, offset=offset, target=target)
+    assert len(figure.axes) == 4 and figure.axes[3].name == "3d"
+    for ax, (h, v) in zip(figure.axes[:3], ((0, 1), (0, 2), (1, 2)), strict=True):
+        (line,) = [line for line in ax.lines if line.get_label() == "target path"]
+        np.testing.assert_array_equal(line.get_xydata(), target[:, [h, v]])
+    # Equal scales in 3-D: the same span on every axis (the flat path is not stretched).
+    limits = np.array(figure.axes[3].get_w_lims()).reshape(3, 2)  # (min, max) of x, y, z
+    np.testing.assert_allclose(np.diff(limits, axis=1).ravel(), np.ptp(target[:, 1]), rtol=1e-9)
