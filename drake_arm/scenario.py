@@ -567,35 +567,33 @@ _EE_CACHE: dict = {}
 
 
 def _end_effector_reference(key, robot, limits: JointLimits, guess, spec: "EndEffectorPath"):
-    """The IK of ``spec`` once per ``key`` (the Scenario asks for its reference often)."""
+    """The reference of ``spec`` built once per ``key`` (the Scenario asks for its reference
+    often; the IK along a path takes a fraction of a second): the 16 latest are kept."""
     from drake_arm.end_effector import MakeEndEffectorPathReference, MakePathTargetReference
 
-    if key not in _EE_CACHE:
-        if len(_EE_CACHE) >= 16:
-            _EE_CACHE.pop(next(iter(_EE_CACHE)))
-    if key not in _EE_CACHE and spec.tracking == "cost":
-        _EE_CACHE[key] = MakePathTargetReference(
+    if key in _EE_CACHE:
+        return _EE_CACHE[key]
+    common = dict(
+        frame=spec.frame,
+        offset=tuple(spec.offset),
+        lower=limits.position_lower,
+        upper=limits.position_upper,
+        initial_guess=guess,
+    )
+    if spec.tracking == "cost":  # the IK of the first point only
+        reference = MakePathTargetReference(robot, spec.to_path(), **common)
+    else:
+        reference = MakeEndEffectorPathReference(
             robot,
             spec.to_path(),
-            frame=spec.frame,
-            offset=tuple(spec.offset),
-            lower=limits.position_lower,
-            upper=limits.position_upper,
-            initial_guess=guess,
-        )
-    if key not in _EE_CACHE:
-        _EE_CACHE[key] = MakeEndEffectorPathReference(
-            robot,
-            spec.to_path(),
-            frame=spec.frame,
-            offset=tuple(spec.offset),
-            lower=limits.position_lower,
-            upper=limits.position_upper,
             velocity_limit=limits.velocity,
-            initial_guess=guess,
             sample_step=spec.sample_step,
+            **common,
         )
-    return _EE_CACHE[key]
+    if len(_EE_CACHE) >= 16:
+        _EE_CACHE.pop(next(iter(_EE_CACHE)))
+    _EE_CACHE[key] = reference
+    return reference
 
 
 @dataclasses.dataclass
