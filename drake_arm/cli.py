@@ -23,7 +23,14 @@ import numpy as np
 from drake_arm import metrics
 from drake_arm.controllers.ocp import BACKENDS
 from drake_arm.outputs import OutputFolder, check_out_dir, write_text_atomic
-from drake_arm.scenario import PLANTS, Scenario, ScenarioError, load_scenario, save_scenario
+from drake_arm.scenario import (
+    PLANTS,
+    Scenario,
+    ScenarioError,
+    check_scenario,
+    load_scenario,
+    save_scenario,
+)
 from drake_arm.studies.paper_2020 import (
     PAPER_DT_VALUES,
     PAPER_DURATION,
@@ -249,6 +256,7 @@ def run_scenario(
     written). ``inputs``: files the run must not overwrite (the scenario file). ``meshcat``:
     serve a live Meshcat view of the run (its URL printed on stderr) at ``realtime_rate``
     times real time (None: as fast as it goes)."""
+    check_scenario(scenario)  # again, before the folder: it may have changed since it was built
     out_dir = _checked_out(out_dir, [*inputs, *_reference_files(scenario)])
     live = _live_view(scenario) if meshcat else None
     (result,) = _run_all([scenario], progress=progress, meshcat=live, realtime_rate=realtime_rate)
@@ -310,6 +318,12 @@ def _out_dir(text: str) -> Path:
     return Path(text)
 
 
+def _scenario_file(text: str) -> Path:
+    if not text.strip():  # Path("") would be the working folder
+        raise argparse.ArgumentTypeError("'' is not allowed: give a scenario YAML file")
+    return Path(text)
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse that raises instead of exiting, so main() can return the status."""
 
@@ -339,7 +353,7 @@ def _parser() -> argparse.ArgumentParser:
     run = commands.add_parser(
         "run", help="one closed loop from a YAML scenario", description=__doc__
     )
-    run.add_argument("--scenario", type=Path, required=True, help="scenario YAML file")
+    run.add_argument("--scenario", type=_scenario_file, required=True, help="scenario YAML file")
     run.add_argument("--duration", type=_positive_float, help="override the scenario's duration, s")
     run.add_argument("--out", type=_out_dir, default=DEFAULT_OUT, help="output folder")
     run.add_argument("--quiet", action="store_true", help="no progress or table on the terminal")
@@ -400,11 +414,21 @@ def _main(argv) -> int:
                     f"({record['faults']['left_bounds']})"
                 )
         print(f"wrote {len(files)} files into {args.out}")
+    # Exit 3: a run could not progress and was stopped by the simulation's rules (its
+    # wall-clock budget or minimum step); its outputs are written, marked not completed.
+    if any(record.get("stopped_by") in UNFINISHED for record in records):
+        return 3
     return 0
 
 
+# RunResult.stopped_by of a run the simulation's rules stopped (exit status 3).
+UNFINISHED = ("wall_time", "min_step")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """The ``drake-arm`` command; returns the exit status (0 ok, 2 bad input, 1 failure)."""
+    """The ``drake-arm`` command; returns the exit status (0 ok, also when a run stopped
+    early by itself, e.g. past its abort angle; 2 bad input; 3 a run stopped by its
+    wall-clock budget or minimum step, outputs written; 1 failure; 130 interrupted)."""
     try:
         return _main(argv)
     except (CliError, ScenarioError) as e:

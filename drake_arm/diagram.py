@@ -20,6 +20,7 @@ x(t_k), x_ref(t_k), and the u_k (with its solve's statistics) applied from t_k.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from collections.abc import Callable
@@ -40,14 +41,59 @@ from pydrake.systems.framework import (
     LeafSystem,
     OutputPort,
 )
-from pydrake.systems.primitives import LogVectorOutput, Multiplexer, VectorLogSink
+from pydrake.systems.primitives import (
+    Demultiplexer,
+    LogVectorOutput,
+    Multiplexer,
+    VectorLogSink,
+)
 from pydrake.systems.rendering import MultibodyPositionToGeometryPose
 
 from drake_arm.arm_model import ArmModel
 from drake_arm.faults import MeasurementNoise, SensorDropout, TorqueDisturbance
 from drake_arm.plant import TwoLinkArm
 from drake_arm.references import JointReference, ReferenceSource
-from drake_arm.scenario import NmpcSpec, PidSpec, Scenario
+from drake_arm.scenario import (
+    NmpcSpec,
+    PidSpec,
+    Scenario,
+    check_reference_abort_angle,
+    check_scenario,
+)
+
+# How a run that did not reach its duration stopped (RunResult.stopped_by): the arm's own
+# behaviour ("abort_angle", "not_finite"), the user ("interrupted"), or the simulation's
+# rules for a run that cannot progress ("wall_time", "min_step") and failures ("failed").
+STOP_CAUSES = ("abort_angle", "not_finite", "interrupted", "wall_time", "min_step", "failed")
+# Drake's message when error control wants a step below the integrator's minimum.
+_MIN_STEP_MESSAGE = "Error control wants to select step smaller than minimum allowed"
+
+
+class DrakeAssertionError(RuntimeError):
+    """A check inside Drake failed (pydrake raises those as SystemExit, which would end the
+    calling program): raised instead, with Drake's message."""
+
+
+def _no_system_exit(function):
+    """``function`` with Drake's failed asserts (SystemExit "Failure at ...") raised as a
+    :class:`DrakeAssertionError`; any other SystemExit (sys.exit) passes through."""
+
+    @functools.wraps(function)
+    def wrapper(*args, **kwargs):
+        try:
+            return function(*args, **kwargs)
+        except SystemExit as error:
+            if not _is_drake_assertion(error):
+                raise
+            raise DrakeAssertionError(
+                f"{function.__name__}: a check inside Drake failed: {error}"
+            ) from None
+
+    return wrapper
+
+
+def _is_drake_assertion(error: SystemExit) -> bool:
+    return isinstance(error.code, str) and error.code.startswith("Failure at ")
 
 
 def pid_stat_names(num_joints: int) -> tuple[str, ...]:
@@ -75,7 +121,13 @@ class ClosedLoop:
     torque_disturbance: TorqueDisturbance | None = None  # controller → plant torque
     measurement_noise: MeasurementNoise | None = None  # plant state → controller
     sensor_dropout: SensorDropout | None = None  # after the noise, → controller
-    measured_state_port: OutputPort | None = None  # what the controller reads
+    measured_state_port: OutputPort | None = None  # what the sensors give (after faults)
+    # The scenario's estimator (between the sensors and the controller) and its loggers.
+    estimator: LeafSystem | None = None  # ExtendedKalmanFilter
+    estimate_logger: VectorLogSink | None = None  # x̂ (2n) at every sample
+    disturbance_logger: VectorLogSink | None = None  # d̂ (n) at every sample
+    variance_logger: VectorLogSink | None = None  # diag P (2n or 3n) at every sample
+    mass_logger: VectorLogSink | None = None  # m̂ (1, kg) at every sample
 
     @property
     def controller_kind(self) -> str:
@@ -206,6 +258,7 @@ def _check_given_controller(controller, scenario: Scenario) -> None:
         )
 
 
+@_no_system_exit
 def BuildClosedLoop(
     *,
     scenario: Scenario,
@@ -233,6 +286,7 @@ def BuildClosedLoop(
     """
     if not isinstance(scenario, Scenario):
         raise TypeError(f"scenario must be a Scenario, got {type(scenario).__name__}")
+    check_scenario(scenario)  # again: it may have been changed since it was built
     limits = scenario.limits
     if reference is None:
         reference = scenario.joint_reference()
@@ -245,12 +299,21 @@ def BuildClosedLoop(
         reference.check_within(
             t_end=scenario.duration, lower=limits.position_lower, upper=limits.position_upper
         )
+        check_reference_abort_angle(reference, scenario.abort_angle, scenario.duration)
     plant, scene_graph, state_port, torque_port = _add_plant(builder, scenario)
     controller, source, statistics_port, names = _add_controller(
         builder, scenario, reference, controller_model, controller
     )
     faults = _add_faults(builder, scenario, state_port, controller.GetOutputPort("control"))
-    builder.Connect(faults["measured_state_port"], controller.GetInputPort("estimated_state"))
+    estimated = faults["measured_state_port"]
+    estimator = _add_estimator(builder, scenario, estimated, controller.GetOutputPort("control"))
+    if estimator is not None:
+        estimated = estimator.get_output_port_estimated_state()
+        if getattr(controller.config, "disturbance_input", False):  # offset-free NMPC
+            builder.Connect(
+                estimator.get_output_port_disturbance(), controller.GetInputPort("disturbance")
+            )
+    builder.Connect(estimated, controller.GetInputPort("estimated_state"))
     builder.Connect(faults.pop("applied_torque_port"), torque_port)
 
     if meshcat is not None:
@@ -278,8 +341,42 @@ def BuildClosedLoop(
         torque_logger=log(controller.GetOutputPort("control"), "torque_logger"),
         statistics_logger=log(statistics_port, "statistics_logger"),
         statistics_names=names,
+        estimator=estimator,
+        estimate_logger=None if estimator is None else log(estimated, "estimate_logger"),
+        disturbance_logger=None
+        if estimator is None
+        else log(estimator.get_output_port_disturbance(), "disturbance_logger"),
+        variance_logger=None
+        if estimator is None
+        else log(estimator.get_output_port_variance(), "variance_logger"),
+        mass_logger=None
+        if estimator is None
+        else log(estimator.get_output_port_payload_mass(), "mass_logger"),
         **faults,
     )
+
+
+def _add_estimator(builder: DiagramBuilder, scenario: Scenario, measured_port, control_port):
+    """The scenario's ExtendedKalmanFilter on the sensors' port (None without one)."""
+    config = scenario.estimator_config()
+    if config is None:
+        return None
+    from drake_arm.estimators import ExtendedKalmanFilter
+
+    payload_model = scenario.estimator.payload_model(scenario.robot)
+    estimator = builder.AddSystem(
+        ExtendedKalmanFilter(config, scenario.controller_model(), payload_model)
+    )
+    estimator.set_name("estimator")
+    if config.measurement == "position":  # encoders: q of the measured [q; v]
+        n = scenario.num_joints
+        split = builder.AddSystem(Demultiplexer([n, n]))
+        split.set_name("encoders")
+        builder.Connect(measured_port, split.get_input_port(0))
+        measured_port = split.get_output_port(0)
+    builder.Connect(measured_port, estimator.get_input_port_measurement())
+    builder.Connect(control_port, estimator.get_input_port_control())
+    return estimator
 
 
 def _add_faults(builder: DiagramBuilder, scenario: Scenario, state_port, control_port) -> dict:
@@ -352,6 +449,19 @@ class RunResult:
     # (nmpc.TIMING_NAMES); machine-dependent, so kept apart from the deterministic logs.
     timing: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
     timing_names: tuple[str, ...] = ()
+    # The estimator's logs (K rows; 0 columns without an estimator): x̂ (2n), the
+    # disturbance d̂ (n, N·m) and the diagonal of its covariance P (2n or 3n).
+    x_hat: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
+    d_hat: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
+    variance: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
+    mass_hat: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))  # kg (K,)
+
+    @property
+    def has_estimator(self) -> bool:
+        return self.x_hat.size > 0
+    # Why it stopped early, one of STOP_CAUSES ("wall_time", "min_step", ...); None if it
+    # reached its duration.
+    stopped_by: str | None = None
     # The reference the run tracked (the scenario's, or the one given to SimulateClosedLoop).
     reference: JointReference | None = None
 
@@ -388,9 +498,15 @@ class RunResult:
         _save_table(path, table, columns)
 
     def save_npz(self, path) -> None:
-        """Write the time series (t, x, x_ref, u, stats, stat_names) to a .npz file."""
+        """Write the time series (t, x, x_ref, u, stats, stat_names; with an estimator
+        also x_hat, d_hat, variance) to a .npz file."""
         from drake_arm.outputs import atomic_path
 
+        estimates = (
+            dict(x_hat=self.x_hat, d_hat=self.d_hat, variance=self.variance, mass_hat=self.mass_hat)
+            if self.has_estimator
+            else {}
+        )
         with atomic_path(path) as temporary, open(temporary, "wb") as file:
             np.savez(
                 file,
@@ -400,6 +516,7 @@ class RunResult:
                 u=self.u,
                 stats=self.stats,
                 stat_names=np.array(self.stat_names),
+                **estimates,
             )
 
     def save_csv(self, path) -> None:
@@ -413,8 +530,14 @@ class RunResult:
             + [f"tau{i}" for i in joints]
             + list(self.stat_names)
         )
-        table = np.column_stack([self.t, self.x, self.x_ref, self.u, self.stats])
-        _save_table(path, table, columns)
+        blocks = [self.t, self.x, self.x_ref, self.u, self.stats]
+        if self.has_estimator:
+            n = self.u.shape[1]
+            columns += [f"{name}_hat" for name in state] + [f"d{i}_hat" for i in joints]
+            columns += [f"var_{entry}" for entry in range(self.variance.shape[1])]
+            columns.append("payload_mass_hat")
+            blocks += [self.x_hat, self.d_hat.reshape(-1, n), self.variance, self.mass_hat]
+        _save_table(path, np.column_stack(blocks), columns)
 
 
 def _save_table(path, table: np.ndarray, columns) -> None:
@@ -438,13 +561,21 @@ def _aligned(closed_loop: ClosedLoop, context) -> dict[str, np.ndarray]:
         return np.array(data[start : start + count], dtype=float)
 
     t = np.array(state.sample_times()[:count], dtype=float)
-    return dict(
+    logs = dict(
         t=t,
         x=rows(closed_loop.state_logger, 0),
         x_ref=rows(closed_loop.reference_logger, 0),
         u=rows(closed_loop.torque_logger, 1),
         stats=rows(closed_loop.statistics_logger, 1),
     )
+    if closed_loop.estimator is not None:  # the posterior of t_k, logged after its update
+        logs.update(
+            x_hat=rows(closed_loop.estimate_logger, 0),
+            d_hat=rows(closed_loop.disturbance_logger, 0),
+            variance=rows(closed_loop.variance_logger, 0),
+            mass_hat=rows(closed_loop.mass_logger, 0)[:, 0],
+        )
+    return logs
 
 
 def _bounds_exit(x, limits) -> str | None:
@@ -478,7 +609,8 @@ def _make_monitor(closed_loop: ClosedLoop, diagram, outcome: dict, progress, dur
     next_report = [0.0]
     t_now = [0.0]
 
-    def stop_run(reason: str):
+    def stop_run(reason: str, cause: str):
+        outcome["stopped_by"] = cause
         if outcome["left_bounds"] is not None and outcome["left_bounds_time"] < t_now[0]:
             reason += (
                 f"; the state left its bounds first at t = {outcome['left_bounds_time']:.4g} s "
@@ -491,10 +623,16 @@ def _make_monitor(closed_loop: ClosedLoop, diagram, outcome: dict, progress, dur
         t = t_now[0] = root_context.get_time()
         if stop is not None and stop.requested:
             outcome["interrupted"] = True
-            return stop_run(f"interrupted at t = {t:.4g} s")
+            return stop_run(f"interrupted at t = {t:.4g} s", "interrupted")
+        if time.perf_counter() > outcome["deadline"]:
+            return stop_run(
+                f"the wall-clock budget of {outcome['budget']:.4g} s "
+                f"(SimulatorSpec.max_wall_time) was exceeded at t = {t:.4g} s",
+                "wall_time",
+            )
         x = port.Eval(plant.GetMyContextFromRoot(root_context))
         if not np.all(np.isfinite(x)):
-            return stop_run(f"the state is not finite at t = {t:.4g} s: {x}")
+            return stop_run(f"the state is not finite at t = {t:.4g} s: {x}", "not_finite")
         if outcome["left_bounds"] is None:
             # The first integration step that ends outside the controller's bounds
             # (steps are at most SimulatorSpec.max_step_size long).
@@ -505,7 +643,8 @@ def _make_monitor(closed_loop: ClosedLoop, diagram, outcome: dict, progress, dur
         if worst > abort_angle:
             return stop_run(
                 f"|θ| = {worst:.4g} rad exceeds the abort angle {abort_angle:.4g} rad "
-                f"at t = {t:.4g} s"
+                f"at t = {t:.4g} s",
+                "abort_angle",
             )
         if progress is not None and t >= next_report[0]:
             progress(t, duration)
@@ -515,6 +654,38 @@ def _make_monitor(closed_loop: ClosedLoop, diagram, outcome: dict, progress, dur
     return monitor
 
 
+def _payload_steps(closed_loop: ClosedLoop, root_context) -> list:
+    """The scenario's payload steps: each payload body's mass set to 0 in the plant's
+    context now, and (time, a function that gives it its mass) to call at its time."""
+    steps = closed_loop.scenario.payload_step_bodies()
+    if not steps:
+        return []
+    plant = closed_loop.plant
+    plant_context = plant.GetMyMutableContextFromRoot(root_context)
+    result = []
+    for step_time, name, mass in steps:
+        body = plant.GetBodyByName(name)
+        body.SetMass(plant_context, 0.0)
+        result.append((step_time, lambda body=body, mass=mass: body.SetMass(plant_context, mass)))
+    return result
+
+
+def _record_failure(outcome: dict, error: BaseException, t: float, min_step: float) -> None:
+    """The stop reason of a simulation that raised: the minimum-step rule, or a failure."""
+    text = str(error).strip()
+    message = text.splitlines()[0] if text else type(error).__name__
+    if _MIN_STEP_MESSAGE in message:
+        outcome["stopped_by"] = "min_step"
+        outcome["reason"] = (
+            f"the integrator's step fell below SimulatorSpec.min_step_size = {min_step:g} s at "
+            f"t = {t:.4g} s (the dynamics blow up or are too stiff to integrate)"
+        )
+    else:
+        outcome["stopped_by"] = "failed"
+        outcome["reason"] = f"the simulation failed at t = {t:.4g} s: {message}"
+
+
+@_no_system_exit
 def SimulateClosedLoop(
     scenario: Scenario,
     *,
@@ -540,6 +711,16 @@ def SimulateClosedLoop(
     ``stop`` (a :class:`~drake_arm.interrupts.StopRequest`) ends the run at the
     next integration step once it is requested (Ctrl-C under ``CatchInterrupt``),
     with ``stopped_reason`` "interrupted at t = ...".
+
+    Two rules end a run that cannot progress (``scenario.simulator``): the
+    integrator's error control wanting a step below ``min_step_size``, and the
+    wall-clock budget ``max_wall_time`` (checked at every integrator step). Either
+    stops the run there with the reason ("the integrator's step fell below 1e-12 s
+    at t = 0.2 s ...", "the wall-clock budget of 1100 s ... was exceeded at t = ..."),
+    ``stopped_by`` "min_step" or "wall_time" (:data:`STOP_CAUSES`). The scenario
+    is checked again first (a field changed after it was built raises a
+    ScenarioError naming it), and a check failing inside Drake raises a
+    :class:`DrakeAssertionError`, never a SystemExit.
     """
     builder = DiagramBuilder()
     closed_loop = BuildClosedLoop(
@@ -553,7 +734,13 @@ def SimulateClosedLoop(
     diagram = builder.Build()
     diagram.set_name(f"closed_loop_{scenario.name}")
     simulator = Simulator(diagram)
-    ApplySimulatorConfig(scenario.simulator.to_config(), simulator)
+    spec = scenario.simulator
+    ApplySimulatorConfig(spec.to_config(), simulator)
+    integrator = simulator.get_mutable_integrator()
+    # Error control that wants a shorter step than this raises (caught below); a step cut
+    # short by an event (a sample time) is not counted.
+    integrator.set_requested_minimum_step_size(spec.min_step_size)
+    integrator.set_throw_on_minimum_step_size_violation(True)
     if realtime_rate is not None:
         if isinstance(realtime_rate, bool) or not (
             isinstance(realtime_rate, int | float) and 0 < realtime_rate < math.inf
@@ -564,7 +751,17 @@ def SimulateClosedLoop(
         simulator.set_target_realtime_rate(float(realtime_rate))
     context = simulator.get_mutable_context()
     closed_loop.SetInitialState(context, scenario.x0)
-    outcome: dict = {"reason": None, "left_bounds": None, "left_bounds_time": None}
+    budget = spec.wall_time_budget(scenario.duration / scenario.dt)
+    if realtime_rate is not None:  # a run slowed down for watching takes that much longer
+        budget += scenario.duration / float(realtime_rate)
+    outcome: dict = {
+        "reason": None,
+        "stopped_by": None,
+        "left_bounds": None,
+        "left_bounds_time": None,
+        "budget": budget,
+        "deadline": math.inf,
+    }
     simulator.set_monitor(
         _make_monitor(closed_loop, diagram, outcome, progress, scenario.duration, stop)
     )
@@ -574,14 +771,21 @@ def SimulateClosedLoop(
     if record is not None:
         record.clear()  # this run's updates only
     start = time.perf_counter()
+    outcome["deadline"] = start + budget
+    steps = _payload_steps(closed_loop, context)  # [(time, set its mass)] by time
     try:
         simulator.Initialize()
-        status = simulator.AdvanceTo(scenario.duration)
-        if status.reason() != SimulatorStatus.ReturnReason.kReachedBoundaryTime:
-            outcome["reason"] = outcome["reason"] or status.FormatMessage()
-    except Exception as e:  # a controller or the integrator gave up: keep what was logged
-        message = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        outcome["reason"] = f"the simulation failed at t = {context.get_time():.4g} s: {message}"
+        for step_time, pick_up in [*steps, (scenario.duration, None)]:
+            status = simulator.AdvanceTo(min(step_time, scenario.duration))
+            if status.reason() != SimulatorStatus.ReturnReason.kReachedBoundaryTime:
+                outcome["reason"] = outcome["reason"] or status.FormatMessage()
+                break
+            if pick_up is not None and step_time < scenario.duration:
+                pick_up()
+    except (Exception, SystemExit) as e:  # a controller or the integrator gave up: keep the logs
+        if isinstance(e, SystemExit) and not _is_drake_assertion(e):
+            raise
+        _record_failure(outcome, e, context.get_time(), spec.min_step_size)
     wall_time = time.perf_counter() - start
     if meshcat is not None:
         meshcat.StopRecording()
@@ -604,6 +808,7 @@ def SimulateClosedLoop(
         wall_time=wall_time,
         final_time=float(context.get_time()),
         stopped_reason=outcome["reason"],
+        stopped_by=outcome["stopped_by"] or (None if outcome["reason"] is None else "failed"),
         diagram=diagram,
         left_bounds_time=outcome["left_bounds_time"],
         left_bounds=outcome["left_bounds"],
@@ -615,6 +820,8 @@ def SimulateClosedLoop(
 __all__ = [
     "BuildClosedLoop",
     "ClosedLoop",
+    "DrakeAssertionError",
+    "STOP_CAUSES",
     "pid_stat_names",
     "RunResult",
     "SimulateClosedLoop",

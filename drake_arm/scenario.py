@@ -47,10 +47,20 @@ from pathlib import Path
 import numpy as np
 
 from drake_arm.arm_model import JointLimits
+from drake_arm.bounds import check_number, check_numbers, check_rk4_steps, check_samples
 from drake_arm.controllers.ocp import BACKENDS
 from drake_arm.end_effector import SHAPES
 from drake_arm.params import ArmParams
 from drake_arm.references import Sinusoid
+from drake_arm.yaml_input import (
+    TaggedMapping,
+    describe_yaml_error,
+    one_line,
+    parse_yaml,
+    read_yaml_file,
+    short_repr,
+    short_text,
+)
 
 PLANTS = ("multibody", "lagrange", "paper")  # "paper": Lagrangian arm with eq. (11) as printed
 # Beyond this many automatic RK4 substeps per prediction step, loading asks for a choice.
@@ -88,15 +98,52 @@ def _check_positive(owner: str, name: str, value, *, allow_inf=False) -> None:
 
 
 def _check_vector(
-    owner: str, name: str, value, size: int | None, *, minimum=-math.inf, strict=False, what=""
+    owner: str,
+    name: str,
+    value,
+    size: int | None,
+    *,
+    minimum=-math.inf,
+    strict=False,
+    what="",
+    key: str | None = None,
 ):
-    """Check a list of ``size`` finite numbers (each >= or > ``minimum``); ``size`` None:
-    any non-empty length (checked against the model later)."""
+    """Check a list of ``size`` finite numbers (each >= or > ``minimum``, and in
+    ``bounds.LIMITS[key]``); ``size`` None: any non-empty length (checked against the model
+    later)."""
     if not isinstance(value, list | tuple) or (len(value) != size if size else not value):
         count = f"{size} numbers" if size else "numbers"
         raise ValueError(f"{owner}.{name} = {value!r} is not allowed: give a list of {count}{what}")
     for i, entry in enumerate(value):
         _check_finite(owner, f"{name}[{i}]", entry, minimum=minimum, strict=strict)
+    if key is not None:
+        check_numbers(owner, name, value, key)
+
+
+MAX_NAME_LENGTH = 100  # characters of Scenario.name
+
+
+def _check_name(owner: str, name) -> None:
+    """A run's name goes into table.md, plots, metrics.json and the terminal: 1 to
+    MAX_NAME_LENGTH printable characters (Python's str.isprintable: no control characters,
+    escapes, line breaks or tabs), not only spaces, and no "|" (a table.md column)."""
+    rule = (
+        f"a name is 1 to {MAX_NAME_LENGTH} printable characters (letters, digits, spaces, "
+        "punctuation; no control characters or '|')"
+    )
+    if not isinstance(name, str) or not name.strip():
+        raise ValueError(f"{owner}.name = {short_repr(name)} is not allowed: {rule}")
+    if len(name) > MAX_NAME_LENGTH:
+        raise ValueError(
+            f"{owner}.name = {short_repr(name)} is not allowed: it has {len(name)} characters; "
+            + rule
+        )
+    bad = next((i for i, c in enumerate(name) if not c.isprintable() or c == "|"), None)
+    if bad is not None:
+        raise ValueError(
+            f"{owner}.name = {short_repr(name)} is not allowed: its character {bad + 1} is "
+            f"{name[bad]!r} (U+{ord(name[bad]):04X}); {rule}"
+        )
 
 
 def _listify(spec, names) -> None:
@@ -162,9 +209,30 @@ class PayloadSpec:
         from drake_arm.robot_model import Payload
 
         try:
-            return Payload(body=self.body, mass=self.mass, position=tuple(self.position))
+            payload = Payload(body=self.body, mass=self.mass, position=tuple(self.position))
         except (TypeError, ValueError) as error:
             raise ValueError(str(error).replace("Payload.", "PayloadSpec.")) from None
+        check_number("PayloadSpec", "mass", self.mass, "payload_mass")
+        check_numbers("PayloadSpec", "position", self.position, "position")
+        return payload
+
+
+@dataclasses.dataclass
+class PayloadStepSpec:
+    """A point mass the plant picks up at ``time`` (s): from then on it carries ``mass`` (kg)
+    at ``position`` (m, in the body's frame) on ``body``; the controller is not told."""
+
+    time: float = 0.0  # s, >= 0
+    body: str = ""
+    mass: float = 0.0  # kg, > 0
+    position: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])  # m
+
+    def to_payload(self):
+        spec = PayloadSpec(body=self.body, mass=self.mass, position=self.position)
+        try:
+            return spec.to_payload()
+        except ValueError as error:
+            raise ValueError(str(error).replace("PayloadSpec.", "PayloadStepSpec.")) from None
 
 
 @dataclasses.dataclass
@@ -207,49 +275,42 @@ class NmpcSpec:
     def __post_init__(self):
         owner = "NmpcSpec"
         _listify(self, ("Q", "R", "angle_limit", "velocity_limit", "torque_limit", "terminal_pose"))
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
-            raise ValueError(f"{owner}.horizon = {self.horizon!r} is not allowed: an integer >= 1")
-        _check_finite(owner, "dt", self.dt, minimum=0.0, strict=True)
+        check_number(owner, "horizon", self.horizon, "horizon")
+        check_number(owner, "dt", self.dt, "control_period")
         if self.prediction_step is not None:
-            _check_finite(owner, "prediction_step", self.prediction_step, minimum=0.0, strict=True)
-        _check_vector(owner, "Q", self.Q, None, minimum=0.0)
-        _check_vector(owner, "R", self.R, None, minimum=0.0, strict=True)
+            check_number(owner, "prediction_step", self.prediction_step, "prediction_step")
+        _check_vector(owner, "Q", self.Q, None, minimum=0.0, key="state_weight")
+        _check_vector(owner, "R", self.R, None, minimum=0.0, strict=True, key="torque_weight")
         _check_choice(owner, "terminal_cost", self.terminal_cost, ("lqr", "stage"))
         _check_choice(owner, "torque_reference", self.torque_reference, ("feedforward", "zero"))
         for name in ("angle_limit", "velocity_limit", "torque_limit"):
             value = getattr(self, name)
             if value is not None:
-                _check_vector(owner, name, value, None, minimum=0.0, strict=True)
+                _check_vector(owner, name, value, None, minimum=0.0, strict=True, key=name)
         if self.terminal_pose is not None:
-            _check_vector(owner, "terminal_pose", self.terminal_pose, None)
+            _check_vector(owner, "terminal_pose", self.terminal_pose, None, key="angle")
         _check_choice(
             owner, "prediction_method", self.prediction_method, ("rk4", "implicit_midpoint")
         )
         _check_choice(owner, "ipopt_hessian", self.ipopt_hessian, ("exact", "gauss-newton"))
-        if self.prediction_substeps is not None and (
-            isinstance(self.prediction_substeps, bool)
-            or not isinstance(self.prediction_substeps, int)
-            or not 1 <= self.prediction_substeps <= 1000
-        ):
-            raise ValueError(
-                f"{owner}.prediction_substeps = {self.prediction_substeps!r} is not allowed: an "
-                "integer from 1 to 1000, or null (chosen from the model's joint damping)"
-            )
+        if self.prediction_substeps is not None:
+            try:
+                check_number(
+                    owner, "prediction_substeps", self.prediction_substeps, "prediction_substeps"
+                )
+            except ValueError as error:
+                raise ValueError(
+                    f"{error}; or null (chosen from the model's joint damping)"
+                ) from None
         _check_choice(owner, "coriolis", self.coriolis, ("lagrange", "paper"))
         _check_choice(owner, "backend", self.backend, BACKENDS)
-        if (
-            isinstance(self.max_iter, bool)
-            or not isinstance(self.max_iter, int)
-            or self.max_iter < 1
-        ):
-            raise ValueError(
-                f"{owner}.max_iter = {self.max_iter!r} is not allowed: an integer >= 1"
-            )
-        _check_finite(owner, "tolerance", self.tolerance, minimum=0.0, strict=True)
+        check_number(owner, "max_iter", self.max_iter, "max_iter")
+        check_number(owner, "tolerance", self.tolerance, "tolerance")
         if not isinstance(self.warm_start, bool):
             raise ValueError(f"{owner}.warm_start = {self.warm_start!r}: give true or false")
         if self.max_solve_time is not None:
-            _check_positive(owner, "max_solve_time", self.max_solve_time, allow_inf=True)
+            check_number(owner, "max_solve_time", self.max_solve_time, "max_solve_time")
+        check_rk4_steps(owner, self.horizon, self.prediction_substeps or 1)
 
     @property
     def kind(self) -> str:
@@ -356,13 +417,13 @@ class PidSpec:
         owner = "PidSpec"
         _listify(self, ("kp", "ki", "kd", "torque_limit", "angle_limit", "velocity_limit"))
         for name in ("kp", "ki", "kd"):
-            _check_vector(owner, name, getattr(self, name), None, minimum=0.0)
-        _check_finite(owner, "dt", self.dt, minimum=0.0, strict=True)
+            _check_vector(owner, name, getattr(self, name), None, minimum=0.0, key="gain")
+        check_number(owner, "dt", self.dt, "control_period")
         _check_choice(owner, "anti_windup", self.anti_windup, ("none", "clamp"))
         for name in ("torque_limit", "angle_limit", "velocity_limit"):
             value = getattr(self, name)
             if value is not None:
-                _check_vector(owner, name, value, None, minimum=0.0, strict=True)
+                _check_vector(owner, name, value, None, minimum=0.0, strict=True, key=name)
 
     @property
     def kind(self) -> str:
@@ -406,6 +467,10 @@ class PidSpec:
         )
 
 
+# The bounds (bounds.LIMITS) of SinusoidSpec's fields: a_i and A_i are angles.
+_SINUSOID_KEYS = dict(offset="angle", amplitude="angle", frequency="frequency", phase="phase")
+
+
 @dataclasses.dataclass
 class SinusoidSpec:
     """Per-joint sinusoids θ_ref,i(t) = a_i + A_i·sin(ω_i·t + φ_i); see references.Sinusoid.
@@ -422,7 +487,8 @@ class SinusoidSpec:
     def __post_init__(self):
         _listify(self, [field.name for field in dataclasses.fields(self)])
         for field in dataclasses.fields(self):
-            _check_vector("SinusoidSpec", field.name, getattr(self, field.name), None)
+            key = _SINUSOID_KEYS[field.name]
+            _check_vector("SinusoidSpec", field.name, getattr(self, field.name), None, key=key)
 
     def to_reference(self, num_joints: int | None = None, *, model: str = "the model") -> Sinusoid:
         """The :class:`Sinusoid` reference of this spec, for ``num_joints`` joints (one entry
@@ -631,20 +697,43 @@ class JointTrajectory:
 
 @dataclasses.dataclass
 class SimulatorSpec:
-    """How the continuous plant is integrated (a subset of Drake's SimulatorConfig)."""
+    """How the continuous plant is integrated (a subset of Drake's SimulatorConfig), and the
+    two rules that end a run that cannot progress (``SimulateClosedLoop``)."""
 
     integration_scheme: str = "runge_kutta3"  # any of Drake's GetIntegrationSchemes()
     max_step_size: float = 0.01  # s
     accuracy: float = 1e-6  # relative, error-controlled; tracking errors are ~1e-3 rad
+    # s, the minimum step: when the error control wants a shorter one (dynamics that blow up
+    # or are too stiff), the run stops and says so. The shipped studies' smallest such step
+    # is 1.8e-4 s (the PID at dt = 0.1 s as the arm falls); a step cut short by a sample
+    # time is not counted.
+    min_step_size: float = 1e-12
+    # s, the run's wall-clock budget: once exceeded, the run stops at its next integrator
+    # step and says so. None: 600 s + 0.1 s per control sample (1100 s for the paper's 50 s
+    # at dt = 0.01 s, which take ~5 s, 60 s on a loaded 2-core machine); inf: no budget.
+    max_wall_time: float | None = None
 
     def __post_init__(self):
         from pydrake.systems.analysis import GetIntegrationSchemes
 
-        _check_choice(
-            "SimulatorSpec", "integration_scheme", self.integration_scheme, GetIntegrationSchemes()
-        )
-        _check_finite("SimulatorSpec", "max_step_size", self.max_step_size, minimum=0, strict=True)
-        _check_finite("SimulatorSpec", "accuracy", self.accuracy, minimum=0, strict=True)
+        owner = "SimulatorSpec"
+        _check_choice(owner, "integration_scheme", self.integration_scheme, GetIntegrationSchemes())
+        check_number(owner, "max_step_size", self.max_step_size, "max_step_size")
+        check_number(owner, "accuracy", self.accuracy, "accuracy")
+        check_number(owner, "min_step_size", self.min_step_size, "min_step_size")
+        if self.min_step_size > self.max_step_size:
+            raise ValueError(
+                f"{owner}.min_step_size = {self.min_step_size!r} s is not allowed: it must be at "
+                f"most max_step_size = {self.max_step_size!r} s"
+            )
+        if self.max_wall_time is not None:
+            check_number(owner, "max_wall_time", self.max_wall_time, "max_wall_time")
+
+    def wall_time_budget(self, samples: float) -> float:
+        """s, the wall-clock budget of a run of ``samples`` control samples (inf: none)."""
+        if self.max_wall_time is not None:
+            return self.max_wall_time
+        return 600.0 + 0.1 * samples
 
     def to_config(self):
         """Drake's ``SimulatorConfig`` of this spec (error-controlled), for
@@ -670,9 +759,9 @@ class TorquePulseSpec:
     def __post_init__(self):
         owner = "TorquePulseSpec"
         _listify(self, ("torque",))
-        _check_finite(owner, "start", self.start, minimum=0.0)
-        _check_finite(owner, "duration", self.duration, minimum=0.0, strict=True)
-        _check_vector(owner, "torque", self.torque, None)
+        check_number(owner, "start", self.start, "event_time")
+        check_number(owner, "duration", self.duration, "event_duration")
+        _check_vector(owner, "torque", self.torque, None, key="torque")
 
     def to_pulse(self, num_joints: int | None = None, *, model: str = "the model"):
         from drake_arm.faults import TorquePulse
@@ -709,6 +798,8 @@ class FaultSpec:
     noise_std: list[float] = dataclasses.field(default_factory=lambda: [0.0])
     noise_period: float | None = None  # s; None: the controller's dt
     sensor_dropouts: list[list[float]] = dataclasses.field(default_factory=list)  # [start, s]
+    # Payloads the plant picks up during the run (a step in mass at their time).
+    payload_steps: list[PayloadStepSpec] = dataclasses.field(default_factory=list)
 
     def __post_init__(self):
         owner = "FaultSpec"
@@ -721,18 +812,28 @@ class FaultSpec:
                     f"{owner}.torque_pulses[{i}] = {pulse!r} is not allowed: "
                     "a mapping {start, duration, torque}"
                 )
+        for i, step in enumerate(self.payload_steps):
+            if not isinstance(step, PayloadStepSpec):
+                raise ValueError(
+                    f"{owner}.payload_steps[{i}] = {step!r} is not allowed: a mapping "
+                    "{time, body, mass, position}"
+                )
+            _check_finite(owner, f"payload_steps[{i}].time", step.time, minimum=0.0)
+            check_number(owner, f"payload_steps[{i}].time", step.time, "event_time")
+            step.to_payload()
         for i, payload in enumerate(self.plant_payloads):
             if not isinstance(payload, PayloadSpec):
                 raise ValueError(
                     f"{owner}.plant_payloads[{i}] = {payload!r} is not allowed: a mapping "
                     "{body, mass, position}"
                 )
-        _check_vector(owner, "noise_std", self.noise_std, None, minimum=0.0)
+        _check_vector(owner, "noise_std", self.noise_std, None, minimum=0.0, key="noise_std")
         if self.noise_period is not None:
-            _check_positive(owner, "noise_period", self.noise_period)
+            check_number(owner, "noise_period", self.noise_period, "noise_period")
         for i, interval in enumerate(self.sensor_dropouts):
             _check_vector(owner, f"sensor_dropouts[{i}]", interval, 2, minimum=0.0)
-            _check_positive(owner, f"sensor_dropouts[{i}][1]", interval[1])
+            check_number(owner, f"sensor_dropouts[{i}][0]", interval[0], "event_time")
+            check_number(owner, f"sensor_dropouts[{i}][1]", interval[1], "event_duration")
 
     @property
     def active(self) -> bool:
@@ -743,6 +844,100 @@ class FaultSpec:
             or self.torque_pulses
             or any(self.noise_std)
             or self.sensor_dropouts
+            or self.payload_steps
+        )
+
+
+@dataclasses.dataclass
+class EstimatorSpec:
+    """A state estimator between the sensors and the controller (an extended Kalman filter,
+    :mod:`drake_arm.estimators`); left out, the controller reads the measured state itself.
+
+    ``measurement``: ``state`` (the measured [q; v], after the faults' noise and dropouts)
+    or ``position`` (encoders: q only; the filter estimates v). ``disturbance``: also
+    estimate an input-disturbance torque per joint (offset-free MPC). The standard
+    deviations (one per joint, or one number for every joint) are EkfConfig's; left out,
+    its documented defaults.
+    """
+
+    measurement: str = "state"  # "state" or "position"
+    disturbance: bool = False
+    position_std: list[float] | None = None  # rad: encoder noise (default 5e-4)
+    velocity_std: list[float] | None = None  # rad/s: velocity noise, "state" only (5e-3)
+    position_process_std: list[float] | None = None  # rad per sample (1e-5)
+    velocity_process_std: list[float] | None = None  # rad/s per sample (1e-3)
+    disturbance_process_std: list[float] | None = None  # N·m per sample (2.0)
+    # Adaptive: estimate the mass (kg, from 0) of a payload at payload_position (m) on
+    # payload_body (e.g. a load picked up during the run); None: no mass estimate.
+    payload_body: str | None = None
+    payload_position: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+    _STD_FIELDS = (
+        "position_std",
+        "velocity_std",
+        "position_process_std",
+        "velocity_process_std",
+        "disturbance_process_std",
+    )
+
+    def __post_init__(self):
+        from drake_arm.estimators import MEASUREMENTS
+
+        owner = "EstimatorSpec"
+        _listify(self, self._STD_FIELDS)
+        _check_choice(owner, "measurement", self.measurement, MEASUREMENTS)
+        if not isinstance(self.disturbance, bool):
+            raise ValueError(
+                f"{owner}.disturbance = {self.disturbance!r} is not allowed: true or false"
+            )
+        for name in self._STD_FIELDS:
+            value = getattr(self, name)
+            if value is not None:
+                positive = name in ("position_std", "velocity_std")
+                _check_vector(owner, name, value, None, minimum=0.0, strict=positive)
+                key = "torque" if name == "disturbance_process_std" else "noise_std"
+                check_numbers(owner, name, value, key)
+        if self.payload_body is not None and (
+            not isinstance(self.payload_body, str) or not self.payload_body
+        ):
+            raise ValueError(
+                f"{owner}.payload_body = {self.payload_body!r} is not allowed: a body's name"
+            )
+        _check_vector(owner, "payload_position", self.payload_position, 3)
+        check_numbers(owner, "payload_position", self.payload_position, "position")
+
+    def payload_model(self, robot):
+        """The controller's arm with 1 kg at the payload's point (None without
+        payload_body): the filter's model of the payload's effect."""
+        if self.payload_body is None:
+            return None
+        from drake_arm.robot_model import Payload
+
+        unit = Payload(body=self.payload_body, mass=1.0, position=tuple(self.payload_position))
+        try:
+            return robot.with_payloads((*robot.payloads, unit)).arm_model()
+        except ValueError as error:  # ModelError: the body is not the model's
+            where = f"payloads[{len(robot.payloads)}].body"
+            text = str(error).split(": ", 1)[-1].replace(where, "")
+            raise ValueError(f"EstimatorSpec.payload_body{text}") from None
+
+    def to_config(self, n: int, *, period: float, method: str, substeps: int, model: str):
+        """The EkfConfig for n joints sampled every ``period`` s, predicting as the NMPC."""
+        from drake_arm.estimators import EkfConfig
+
+        given = {
+            name: tuple(_per_joint("EstimatorSpec", name, getattr(self, name), n, model=model))
+            for name in self._STD_FIELDS
+            if getattr(self, name) is not None
+        }
+        return EkfConfig(
+            period=period,
+            measurement=self.measurement,
+            disturbance=self.disturbance,
+            payload_mass=self.payload_body is not None,
+            prediction_method=method,
+            prediction_substeps=substeps,
+            **given,
         )
 
 
@@ -777,11 +972,13 @@ class Scenario:
     abort_angle: float = 2.0 * math.pi  # rad
     simulator: SimulatorSpec = dataclasses.field(default_factory=SimulatorSpec)
     faults: FaultSpec = dataclasses.field(default_factory=FaultSpec)  # none by default
+    # A state estimator between the sensors and the controller; None: the controller reads
+    # the measured state (after the faults' noise and dropouts) itself.
+    estimator: EstimatorSpec | None = None
 
     def __post_init__(self):
         owner = "Scenario"
-        if not isinstance(self.name, str) or not self.name:
-            raise ValueError(f"{owner}.name = {self.name!r} is not allowed: a non-empty string")
+        _check_name(owner, self.name)
         if self.model is not None and (not isinstance(self.model, str) or not self.model):
             raise ValueError(
                 f"{owner}.model = {self.model!r} is not allowed: a URDF/SDF path or a "
@@ -799,7 +996,9 @@ class Scenario:
                     f"{owner}.payloads[{i}] = {payload!r} is not allowed: a mapping "
                     "{body, mass, position}"
                 )
-        if self.plant != "multibody" and (self.payloads or self.faults.plant_payloads):
+        if self.plant != "multibody" and (
+            self.payloads or self.faults.plant_payloads or self.faults.payload_steps
+        ):
             raise ValueError(
                 f"{owner}.plant = {self.plant!r} takes no payloads: use plant = multibody"
             )
@@ -823,6 +1022,11 @@ class Scenario:
                 f"{owner}.reference.tracking = 'cost' is the NMPC's end-effector cost: use "
                 "an NmpcSpec controller, or tracking: ik"
             )
+        if self.estimator is not None and not isinstance(self.estimator, EstimatorSpec):
+            raise ValueError(
+                f"{owner}.estimator = {self.estimator!r} is not allowed: a mapping "
+                "{measurement, disturbance, ...}"
+            )
         if self.faults.plant_arm is not None and not self.is_paper_arm:
             raise ValueError(
                 f"{owner}.faults.plant_arm is the paper's arm's parameters; with model = "
@@ -837,17 +1041,23 @@ class Scenario:
                 f"{owner}.controller.coriolis = 'paper' is the paper's arm's printed eq. (11); "
                 f"with model = {self.model!r} use 'lagrange'"
             )
-        _check_finite(owner, "duration", self.duration, minimum=0.0, strict=True)
+        check_number(owner, "duration", self.duration, "duration")
         if self.duration < self.controller.dt:
             # Not one control sample would be logged: an empty run, not a completed one.
             raise ValueError(
                 f"{owner}.duration = {self.duration!r} is not allowed: it must be at least the "
                 f"controller's dt = {self.controller.dt!r} s (one control sample)"
             )
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            # numpy's generators take seeds >= 0 (the noise is drawn from (seed, k)).
-            raise ValueError(f"{owner}.seed = {self.seed!r} is not allowed: an integer >= 0")
-        _check_finite(owner, "abort_angle", self.abort_angle, minimum=0.0, strict=True)
+        check_samples(owner, self.duration, self.controller.dt)
+        if self.faults.noise_period is not None and any(self.faults.noise_std):
+            check_samples(owner, self.duration, self.faults.noise_period, "noise draws")
+        # numpy's generators take seeds >= 0 (the noise is drawn from (seed, k)).
+        check_number(owner, "seed", self.seed, "seed")
+        check_number(owner, "abort_angle", self.abort_angle, "abort_angle")
+        for name, spec in (("arm", self.arm), ("simulator", self.simulator)):
+            wanted = ArmSpec if name == "arm" else SimulatorSpec
+            if not isinstance(spec, wanted):
+                raise ValueError(f"{owner}.{name} = {spec!r} is not allowed: a {wanted.__name__}")
         # Everything sized by the model: parse it (once per file, cached) and resolve.
         robot = self.robot  # a ModelError names the file and the joint
         n, where = robot.num_joints, self.model_label
@@ -877,7 +1087,20 @@ class Scenario:
                     f"{i} ({float(x0[i]):.6g} {unit}) must be inside the controller's bounds, "
                     f"from {x_min[i]:.4g} {unit} to {x_max[i]:.4g} {unit}"
                 )
+            beyond = np.flatnonzero(np.abs(x0[:n]) > self.abort_angle)
+            if beyond.size:
+                i = int(beyond[0])
+                raise ValueError(
+                    f"{owner}.initial_state = {[float(v) for v in x0]!r} is not allowed with "
+                    f"{owner}.abort_angle = {self.abort_angle!r} rad: |entry {i}| = "
+                    f"{abs(float(x0[i])):.6g} rad is beyond it, so the run would stop at t = 0"
+                )
         _per_joint("FaultSpec", "noise_std", self.faults.noise_std, 2 * n, model=where)
+        if self.faults.plant_payloads or self.faults.payload_steps:
+            self._check_plant_payloads()
+        if self.estimator is not None:
+            self.estimator_config()  # the per-joint sizes and EkfConfig's own checks
+            self.estimator.payload_model(robot)  # the payload's body exists
         for pulse in self.faults.torque_pulses:
             pulse.to_pulse(n, model=where)
         # The reference must stay inside the position bounds of the controller (the NMPC's
@@ -886,6 +1109,7 @@ class Scenario:
             _check_reference_within(reference, limits, self.duration)
         except ValueError as e:
             raise ValueError(f"{owner}.reference: {e}") from None
+        check_reference_abort_angle(reference, self.abort_angle, self.duration)
 
     # -- the arm -------------------------------------------------------------------------
 
@@ -910,8 +1134,39 @@ class Scenario:
     def plant_robot(self):
         """The simulated arm's RobotModel: ``robot`` with ``faults.plant_arm`` (the paper's
         arm) and ``faults.plant_payloads`` applied."""
-        payloads = tuple(p.to_payload() for p in (*self.payloads, *self.faults.plant_payloads))
+        payloads = (*self.payloads, *self.faults.plant_payloads, *self.faults.payload_steps)
+        payloads = tuple(p.to_payload() for p in payloads)
         return _robot_model(self.model, self.plant_params, payloads)
+
+    def _check_plant_payloads(self) -> None:
+        """The plant's own payloads are on bodies of the model (named by their field)."""
+        import re
+
+        try:
+            _ = self.plant_robot  # parsed with its payloads (cached)
+        except ValueError as error:  # a ModelError naming the combined payloads[i]
+            match = re.search(r"payloads\[(\d+)\]\.body", str(error))
+            if match is None:
+                raise
+            i = int(match.group(1)) - len(self.payloads)
+            plant = len(self.faults.plant_payloads)
+            field = (
+                f"FaultSpec.plant_payloads[{i}].body"
+                if i < plant
+                else f"FaultSpec.payload_steps[{i - plant}].body"
+            )
+            text = str(error)[match.end() :]
+            raise ValueError(f"{field}{text}") from None
+
+    def payload_step_bodies(self) -> list[tuple[float, str, float]]:
+        """(time, plant body name, mass) of each ``faults.payload_steps``, by time: the
+        plant_robot's payload bodies that carry no mass before their time."""
+        first = len(self.payloads) + len(self.faults.plant_payloads)
+        steps = [
+            (step.time, f"payload_{first + i}_on_{step.body}", float(step.mass))
+            for i, step in enumerate(self.faults.payload_steps)
+        ]
+        return sorted(steps)
 
     @property
     def num_joints(self) -> int:
@@ -932,7 +1187,15 @@ class Scenario:
 
     def controller_config(self):
         """The controller's own config (NmpcConfig or PidConfig), sized and bounded by the
-        model (limits the scenario leaves out are the model's)."""
+        model (limits the scenario leaves out are the model's). An NMPC with an estimator
+        of the disturbance takes it as an input (``disturbance_input``: offset-free)."""
+        config = self._spec_config()
+        if self.estimator is not None and self.estimator.disturbance:
+            if isinstance(self.controller, NmpcSpec):
+                config = dataclasses.replace(config, disturbance_input=True)
+        return config
+
+    def _spec_config(self):
         robot = self.robot
         limits = robot.limits  # a ModelError (a ValueError) names a missing limit
         if isinstance(self.controller, NmpcSpec):
@@ -971,6 +1234,33 @@ class Scenario:
                 )
             return dataclasses.replace(config, prediction_substeps=substeps)
         return self.controller.to_config(limits, model=self.model_label)
+
+    def estimator_config(self):
+        """The :class:`~drake_arm.estimators.EkfConfig` of ``estimator`` (None without one):
+        sampled with the controller, predicting with the NMPC's discretisation (for a PID,
+        RK4 with the model's automatic substeps)."""
+        if self.estimator is None:
+            return None
+        config = self.controller_config()
+        if isinstance(self.controller, NmpcSpec):
+            method, substeps = config.prediction_method, config.prediction_substeps
+            if method == "rk4" and self.controller.h != self.dt:
+                # The filter predicts over dt, the NMPC over h: the same substep length.
+                substeps = max(1, math.ceil(substeps * self.dt / self.controller.h - 1e-9))
+        else:
+            from drake_arm.controllers.ocp import prediction_substeps_for
+
+            method = "rk4"
+            substeps = prediction_substeps_for(self.controller_model(), self.dt)
+            if substeps > MAX_AUTO_SUBSTEPS:
+                method, substeps = "implicit_midpoint", 1
+        return self.estimator.to_config(
+            self.num_joints,
+            period=self.dt,
+            method=method,
+            substeps=substeps,
+            model=self.model_label,
+        )
 
     @property
     def limits(self) -> JointLimits:
@@ -1055,6 +1345,19 @@ def _check_reference_within(reference, limits: JointLimits, duration: float) -> 
     reference.check_within(t_end=duration, lower=limits.position_lower, upper=limits.position_upper)
 
 
+def check_reference_abort_angle(reference, abort_angle: float, duration: float) -> None:
+    """A reference that reaches beyond ``abort_angle`` within ``duration`` is an error naming
+    both fields: the run would stop as soon as the arm followed it."""
+    try:
+        reference.check_within(abort_angle, t_end=duration)
+    except ValueError as e:
+        raise ValueError(
+            f"Scenario.reference is not allowed with Scenario.abort_angle = {abort_angle:.6g} "
+            f"rad (the run stops once any |θ_i| exceeds it): {e}; keep the reference within "
+            "abort_angle or raise abort_angle"
+        ) from None
+
+
 @functools.lru_cache(maxsize=64)
 def _paper_arm_text(params: ArmParams) -> str:
     from drake_arm.plant import urdf_with_params
@@ -1100,6 +1403,19 @@ def _revalidate(value):
     return value
 
 
+def check_scenario(scenario: "Scenario") -> None:
+    """Check ``scenario`` again, as its constructors did (on a copy): a Scenario changed
+    after it was built (``s.controller.dt = -1``) raises a ScenarioError naming the field.
+    ``BuildClosedLoop`` and ``SimulateClosedLoop`` call it before building anything."""
+    if not isinstance(scenario, Scenario):
+        raise TypeError(f"scenario must be a Scenario, got {type(scenario).__name__}")
+    try:
+        _revalidate(scenario)
+    except (TypeError, ValueError) as error:
+        text = one_line(str(error)) or type(error).__name__
+        raise ScenarioError(f"scenario {scenario.name!r}: {text}") from None
+
+
 def _is_number(value, schema) -> bool:
     """Whether YAML ``value`` reads as ``schema`` (float or int) the way yaml_load_typed does."""
     if isinstance(value, bool):
@@ -1114,8 +1430,10 @@ def _is_number(value, schema) -> bool:
     return isinstance(value, int | float)
 
 
-def _check_yaml_node(node, schema, path: str) -> None:
-    """Check raw YAML data against a schema type, naming the field of a mismatch.
+def _check_yaml_node(node, schema, path: str):
+    """Check raw YAML data against a schema type, naming the field of a mismatch; return the
+    data as ``yaml_load_typed`` reads it (a variant's tag as its ``_tag`` key, a tag that
+    names a field's own type dropped).
 
     yaml_load_typed checks these too, but its messages do not say where in
     the file the problem is (e.g. "'int' object is not iterable").
@@ -1124,48 +1442,55 @@ def _check_yaml_node(node, schema, path: str) -> None:
     if schema in (float, int):
         if not _is_number(node, schema):
             wanted = "an integer" if schema is int else "a number"
-            raise ValueError(f"{path} = {node!r} is not allowed: expected {wanted}")
+            raise ValueError(f"{path} = {short_repr(node)} is not allowed: expected {wanted}")
     elif schema is bool:
         if not isinstance(node, bool) and node not in ("true", "false"):
-            raise ValueError(f"{path} = {node!r} is not allowed: expected true or false")
+            raise ValueError(f"{path} = {short_repr(node)} is not allowed: expected true or false")
     elif schema is str:
         if not isinstance(node, str):
-            raise ValueError(f"{path} = {node!r} is not allowed: expected a string")
+            raise ValueError(f"{path} = {short_repr(node)} is not allowed: expected a string")
     elif origin is list:
         if not isinstance(node, list):
-            raise ValueError(f"{path} = {node!r} is not allowed: expected a list")
-        for i, item in enumerate(node):
-            _check_yaml_node(item, args[0], f"{path}[{i}]")
+            raise ValueError(f"{path} = {short_repr(node)} is not allowed: expected a list")
+        return [_check_yaml_node(item, args[0], f"{path}[{i}]") for i, item in enumerate(node)]
     elif origin in (typing.Union, types.UnionType):
         options = [a for a in args if a is not type(None)]
         if node is None and len(options) < len(args):
-            return
+            return None
         if len(options) == 1:
-            _check_yaml_node(node, options[0], path)
-            return
+            return _check_yaml_node(node, options[0], path)
         if not isinstance(node, dict):
-            raise ValueError(f"{path} = {node!r} is not allowed: expected a mapping")
+            raise ValueError(f"{path} = {short_repr(node)} is not allowed: expected a mapping")
+        # The tag, not a key: a key written `_tag` is an unknown key like any other.
         tags = {f"!{option.__name__}": option for option in options}
-        tag = node.get("_tag", f"!{options[0].__name__}")
+        tag = node.tag if isinstance(node, TaggedMapping) else f"!{options[0].__name__}"
         if tag not in tags:
             raise ValueError(
-                f"{path}: the tag {tag} is not allowed: choose one of {', '.join(tags)}"
+                f"{path}: the tag {short_text(tag)} is not allowed: choose one of "
+                f"{', '.join(tags)} (no tag: {next(iter(tags))})"
             )
-        _check_yaml_node({k: v for k, v in node.items() if k != "_tag"}, tags[tag], path)
+        return {"_tag": tag} | _check_yaml_node(dict(node), tags[tag], path)
     elif dataclasses.is_dataclass(schema):
+        where = path or "the document"
         if not isinstance(node, dict):
+            raise ValueError(f"{where} = {short_repr(node)} is not allowed: expected a mapping")
+        if isinstance(node, TaggedMapping) and node.tag != f"!{schema.__name__}":
             raise ValueError(
-                f"{path or 'the document'} = {node!r} is not allowed: expected a mapping"
+                f"{where}: the tag {short_text(node.tag)} is not allowed: {where} takes no tag "
+                f"(its type is {schema.__name__})"
             )
         fields = {f.name: f.type for f in dataclasses.fields(schema)}
+        checked = {}
         for key, value in node.items():
-            where = f"{path}.{key}" if path else str(key)
+            key_path = f"{path}.{key}" if path else str(key)
             if key not in fields:
                 raise ValueError(
-                    f"unknown key {where!r} in {schema.__name__}: allowed keys are "
+                    f"unknown key {short_repr(key_path)} in {schema.__name__}: allowed keys are "
                     + ", ".join(fields)
                 )
-            _check_yaml_node(value, fields[key], where)
+            checked[key] = _check_yaml_node(value, fields[key], key_path)
+        return checked
+    return node
 
 
 # Fields that take one number for every joint as well as a list: a scalar in the YAML
@@ -1185,13 +1510,18 @@ _BROADCAST_FIELDS = {
     "phase",
     "torque",
     "noise_std",
+    "position_std",
+    "velocity_std",
+    "position_process_std",
+    "velocity_process_std",
+    "disturbance_process_std",
 }
 
 
 def _scalars_to_lists(node):
     """The raw YAML with a number in a broadcast field turned into a one-entry list."""
     if isinstance(node, dict):
-        return {
+        items = {
             key: [value]
             if key in _BROADCAST_FIELDS
             and isinstance(value, int | float)
@@ -1199,28 +1529,29 @@ def _scalars_to_lists(node):
             else _scalars_to_lists(value)
             for key, value in node.items()
         }
+        return TaggedMapping(node.tag, items) if isinstance(node, TaggedMapping) else items
     if isinstance(node, list):
         return [_scalars_to_lists(item) for item in node]
     return node
 
 
-def _load(*, data=None, filename=None, folder: Path | None = None) -> Scenario:
-    from pydrake.common.yaml import yaml_dump, yaml_load, yaml_load_typed
+def _load(text: str, *, folder: Path) -> Scenario:
+    from pydrake.common.yaml import yaml_dump, yaml_load_typed
 
-    raw = yaml_load(data=data, filename=filename)
+    raw = parse_yaml(text)  # the limits of drake_arm.yaml_input, then what yaml_load reads
     if isinstance(raw, dict):
         raw = _scalars_to_lists(raw)
         model = raw.get("model")
-        if isinstance(model, str) and model and "://" not in model and folder is not None:
+        if isinstance(model, str) and model and "://" not in model:
             # A model path is relative to the scenario file's folder.
             raw["model"] = str((folder / model).resolve())
         reference = raw.get("reference")
-        if isinstance(reference, dict) and folder is not None:
+        if isinstance(reference, dict):
             file = reference.get("file")
             if isinstance(file, str) and file:  # so is a reference's CSV file
                 reference["file"] = str((folder / file).resolve())
-    _check_yaml_node(raw, Scenario, "")
-    scenario = _revalidate(yaml_load_typed(schema=Scenario, data=yaml_dump(raw)))
+    checked = _check_yaml_node(raw, Scenario, "")
+    scenario = _revalidate(yaml_load_typed(schema=Scenario, data=yaml_dump(checked)))
     config = scenario.controller_config()  # the controller's own checks
     if scenario.controller.kind == "nmpc" and config.terminal_cost == "lqr":
         from drake_arm.controllers.ocp import terminal_weight
@@ -1229,47 +1560,47 @@ def _load(*, data=None, filename=None, folder: Path | None = None) -> Scenario:
     return scenario
 
 
-def _describe(error: Exception) -> str:
-    """One line for a loading error; YAML syntax errors (PyYAML's, through Drake's loader)
-    say so."""
-    if type(error).__module__.split(".")[0] == "yaml":
-        mark = getattr(error, "problem_mark", None)
-        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark else ""
-        return f"not valid YAML{where}: {_first_line(error)}"
-    return _first_line(error)
+def _describe(error: Exception, text: str | None = None) -> str:
+    """One line (of bounded length) for a loading error: YAML syntax errors (PyYAML's) say
+    where (line, column) and what."""
+    import yaml
 
-
-def _first_line(error: Exception) -> str:
-    text = str(error).strip()
-    return text.splitlines()[0] if text else type(error).__name__
+    if isinstance(error, yaml.YAMLError):
+        return describe_yaml_error(error, text)
+    return one_line(str(error)) or type(error).__name__
 
 
 def load_scenario(filename) -> Scenario:
     """Load and check a :class:`Scenario` YAML file.
 
-    Unknown keys, wrong types, impossible values and a missing file raise a
-    :class:`ScenarioError` naming the file and the field; the controller's
-    own config is built once, so its checks run here too.
+    Unknown keys, wrong types, impossible values and a file that is missing or cannot be
+    read (a directory, not a regular file, unreadable, larger than
+    ``yaml_input.MAX_YAML_BYTES``) raise a :class:`ScenarioError` naming the file and the
+    field; the controller's own config is built once, so its checks run here too.
     """
     path = Path(filename)
-    if not path.is_file():
-        raise ScenarioError(f"scenario file {str(path)!r} does not exist")
     try:
-        return _load(filename=str(path), folder=path.resolve().parent)
+        text = read_yaml_file(path)
+    except ValueError as e:
+        raise ScenarioError(str(e)) from None
+    try:
+        return _load(text, folder=path.resolve().parent)
     except ImportError:
         raise
     except Exception as e:  # yaml errors, RuntimeError/ValueError/TypeError of the loader
-        raise ScenarioError(f"{path}: {_describe(e)}") from None
+        raise ScenarioError(f"{path}: {_describe(e, text)}") from None
 
 
 def loads_scenario(data: str) -> Scenario:
     """Load a :class:`Scenario` from a YAML string (as :func:`load_scenario`)."""
+    if not isinstance(data, str):
+        raise ScenarioError(f"scenario: {short_repr(data)} is not allowed: give YAML text (a str)")
     try:
-        return _load(data=data, folder=Path.cwd())
+        return _load(data, folder=Path.cwd())
     except ImportError:
         raise
     except Exception as e:
-        raise ScenarioError(f"scenario: {_describe(e)}") from None
+        raise ScenarioError(f"scenario: {_describe(e, data)}") from None
 
 
 def save_scenario(scenario: Scenario, filename=None) -> str | None:

@@ -170,17 +170,18 @@ def test_scenario_tag_and_its_errors():
     q0, v0, _ = reference.evaluate(0.0)
     np.testing.assert_array_equal(scenario.x0, np.concatenate([q0, v0]))  # starts on it
     assert reference is scenario.joint_reference()  # the IK runs once
-    for extra, message in (
-        (", shape: spiral", "EndEffectorPath.shape = 'spiral' is not allowed"),
-        (", radius: -1.0", "EndEffectorPath.radius = -1.0 is not allowed"),
-        (", offset: [1.0, 2.0]", r"EndEffectorPath.offset = \[1.0, 2.0\] is not allowed"),
-        (", frame: tool", "Scenario.reference: frame = 'tool' is not a body or frame"),
-        (", radius: 0.5", r"Scenario.reference: the point .* at t = .* s is out of reach"),
-        (", waypoints: [[0, 0, 0, 1]]", "waypoints and file are for shape waypoints"),
-        (", colour: red", "unknown key 'reference.colour'"),
-    ):
+    text = SCENARIO.format(extra="")
+    for old, new, message in (
+        ("shape: circle", "shape: spiral", "EndEffectorPath.shape = 'spiral' is not allowed"),
+        ("radius: 0.2", "radius: -1.0", "EndEffectorPath.radius = -1.0 is not allowed"),
+        ("[0.0, 0.0, 1.0]", "[1.0, 2.0]", r"EndEffectorPath.offset = \[1.0, 2.0\] is not"),
+        ("frame: link2", "frame: tool", "Scenario.reference: frame = 'tool' is not a body"),
+        ("radius: 0.2", "radius: 0.5", r"Scenario.reference: the point .* at t = .* s is out of"),
+        ("period: 6.0", "period: 6.0, waypoints: [[0, 0, 0, 1]]", "waypoints and file are for"),
+        ("period: 6.0", "period: 6.0, colour: red", "unknown key 'reference.colour'"),
+    ):  # fmt: skip
         with pytest.raises(ScenarioError, match=message):
-            loads_scenario(SCENARIO.format(extra=extra))
+            loads_scenario(text.replace(old, new))
 
 
 def test_end_effector_error_of_a_run_against_a_hand_computation():

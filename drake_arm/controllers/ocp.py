@@ -31,6 +31,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from drake_arm.arm_model import ArmModel, EquationsArmModel, checked_limits, per_joint
+from drake_arm.bounds import check_number, check_numbers, check_rk4_steps
 from drake_arm.params import check_positive_finite
 from drake_arm.references import preview_width
 
@@ -145,6 +146,10 @@ class NmpcConfig:
     # failure (fallback torque, flagged). IPOPT stops itself (max_wall_time); other
     # backends are judged after the fact. A binding cap makes runs depend on the machine.
     max_solve_time: float | None = None
+    # The prediction takes an input-disturbance torque d (n, N·m; OcpProblem.disturbance,
+    # e.g. an estimator's): x⁺ = F(x, u + d), and u_ref = τ_ID − d, so that a constant d
+    # leaves no steady-state error (offset-free MPC). d is an NLP parameter: no rebuild.
+    disturbance_input: bool = False
     # An end-effector task tracked in the cost (no inverse kinematics): with a weight
     # W_p > 0 (1/m²) the cost adds Σ_{k=1..N} W_p‖p(q_k) − p*_k‖², p(q) the world position
     # of the point end_effector_offset (m) of end_effector_frame (a body) by the model's
@@ -158,8 +163,21 @@ class NmpcConfig:
     def __post_init__(self):
         self._check_end_effector()
         _check_int("horizon", self.horizon, 1)
-        object.__setattr__(self, "horizon", int(self.horizon))
+        if not isinstance(self.disturbance_input, bool):
+            raise ValueError(
+                f"NmpcConfig.disturbance_input = {self.disturbance_input!r} is not allowed: "
+                "True or False"
+            )
+        object.__setattr__(
+            self, "horizon", check_number("NmpcConfig", "horizon", self.horizon, "horizon")
+        )
         _check_int("prediction_substeps", self.prediction_substeps, 1)
+        substeps = self.prediction_substeps
+        substeps = check_number(
+            "NmpcConfig", "prediction_substeps", substeps, "prediction_substeps"
+        )
+        object.__setattr__(self, "prediction_substeps", substeps)
+        check_rk4_steps("NmpcConfig", self.horizon, self.prediction_substeps)
         _check_choice("prediction_method", self.prediction_method, PREDICTION_METHODS)
         _check_choice("ipopt_hessian", self.ipopt_hessian, IPOPT_HESSIANS)
         if self.prediction_method != "rk4" and self.prediction_substeps != 1:
@@ -168,8 +186,10 @@ class NmpcConfig:
                 f"with prediction_method = {self.prediction_method!r}: substeps are RK4's; give 1"
             )
         check_positive_finite("NmpcConfig", "dt", self.dt)
+        check_number("NmpcConfig", "dt", self.dt, "control_period")
         if self.prediction_step is not None:
             check_positive_finite("NmpcConfig", "prediction_step", self.prediction_step)
+            check_number("NmpcConfig", "prediction_step", self.prediction_step, "prediction_step")
         try:
             n = len(self.R)
         except TypeError:
@@ -181,12 +201,17 @@ class NmpcConfig:
             )
         object.__setattr__(self, "R", _diagonal("R", self.R, n, strictly_positive=True))
         object.__setattr__(self, "Q", _diagonal("Q", self.Q, 2 * n, strictly_positive=False))
+        check_numbers("NmpcConfig", "R", self.R, "torque_weight")
+        check_numbers("NmpcConfig", "Q", self.Q, "state_weight")
         _check_choice("terminal_cost", self.terminal_cost, TERMINAL_COSTS)
         _check_choice("torque_reference", self.torque_reference, TORQUE_REFERENCES)
         names = ("position_lower", "position_upper", "velocity_limit", "torque_limit")
         values = checked_limits("NmpcConfig", n, names, [getattr(self, name) for name in names])
         for name, value in zip(names, values, strict=True):
             object.__setattr__(self, name, value)
+        keys = ("angle", "angle", "velocity_limit", "torque_limit")
+        for name, key in zip(names, keys, strict=True):
+            check_numbers("NmpcConfig", name, getattr(self, name), key, allow_inf=key == "angle")
         if self.terminal_pose is not None:
             pose = per_joint(
                 "NmpcConfig",
@@ -197,10 +222,14 @@ class NmpcConfig:
                 positive=False,
             )
             object.__setattr__(self, "terminal_pose", pose)
+            check_numbers("NmpcConfig", "terminal_pose", pose, "angle")
         _check_choice("backend", self.backend, BACKENDS)
         _check_int("max_iter", self.max_iter, 1)
-        object.__setattr__(self, "max_iter", int(self.max_iter))
+        object.__setattr__(
+            self, "max_iter", check_number("NmpcConfig", "max_iter", self.max_iter, "max_iter")
+        )
         check_positive_finite("NmpcConfig", "tolerance", self.tolerance)
+        check_number("NmpcConfig", "tolerance", self.tolerance, "tolerance")
         if not isinstance(self.warm_start, bool):
             raise ValueError(
                 f"NmpcConfig.warm_start = {self.warm_start!r} is not allowed: give True or False"
@@ -212,6 +241,7 @@ class NmpcConfig:
                     f"NmpcConfig.max_solve_time = {value!r} is not allowed: it must be a number "
                     "> 0 (s; inf for no cap) or None (no cap)"
                 )
+            check_number("NmpcConfig", "max_solve_time", value, "max_solve_time")
             object.__setattr__(self, "max_solve_time", float(value))
 
     @property
@@ -348,6 +378,8 @@ class OcpProblem:
     x0: np.ndarray
     x_ref: np.ndarray
     u_ref: np.ndarray
+    # N·m (n): the input disturbance of NmpcConfig.disturbance_input (None: zero).
+    disturbance: np.ndarray | None = None
     # (N + 1, 3) m: the end-effector targets p*(t + k·h) of an end-effector cost
     # (NmpcConfig.end_effector_weight > 0); None otherwise.
     p_ref: np.ndarray | None = None
@@ -360,13 +392,15 @@ class OcpProblem:
         object.__setattr__(self, "x0", _frozen_array("x0", self.x0, (nx,)))
         object.__setattr__(self, "x_ref", _frozen_array("x_ref", x_ref, (horizon + 1, nx)))
         object.__setattr__(self, "u_ref", _frozen_array("u_ref", self.u_ref, (horizon, nx // 2)))
-        names = ("x0", "x_ref", "u_ref")
+        if self.disturbance is not None:
+            d = _frozen_array("disturbance", self.disturbance, (nx // 2,))
+            object.__setattr__(self, "disturbance", d)
         if self.p_ref is not None:
             object.__setattr__(self, "p_ref", _frozen_array("p_ref", self.p_ref, (horizon + 1, 3)))
-            names += ("p_ref",)
-        for name in names:
-            if not np.all(np.isfinite(getattr(self, name))):
-                raise ValueError(f"{name} has non-finite entries: {getattr(self, name)}")
+        for name in ("x0", "x_ref", "u_ref", "disturbance", "p_ref"):
+            value = getattr(self, name)
+            if value is not None and not np.all(np.isfinite(value)):
+                raise ValueError(f"{name} has non-finite entries: {value}")
 
     @property
     def horizon(self) -> int:
@@ -653,11 +687,13 @@ def _feedforward(nodes: np.ndarray, config: NmpcConfig, model: ArmModel) -> np.n
     return model.inverse_dynamics(q_ref, v_ref, vdot_ref)
 
 
-def _x_u_ref(nodes: np.ndarray, feedforward: np.ndarray, config: NmpcConfig):
+def _x_u_ref(nodes: np.ndarray, feedforward: np.ndarray, config: NmpcConfig, disturbance=None):
     x_ref = np.ascontiguousarray(nodes[:, : config.nx])
     if config.torque_reference == "zero":
         return x_ref, np.zeros((config.horizon, config.nu))
     limit = np.array(config.torque_limit)
+    if disturbance is not None:  # the actuator's share: u + d = τ_ID
+        feedforward = feedforward - disturbance
     return x_ref, np.clip(feedforward, -limit, limit)
 
 
@@ -738,13 +774,15 @@ def make_problem(x0, preview, config: NmpcConfig, model: ArmModel | None = None)
 
 
 def make_checked_problem(
-    x0, preview, config: NmpcConfig, model: ArmModel | None = None
+    x0, preview, config: NmpcConfig, model: ArmModel | None = None, disturbance=None
 ) -> tuple[OcpProblem | None, ReferenceReport]:
     """:func:`check_reference` and :func:`make_problem` of its clipped preview in one pass.
 
     What the NMPC calls every sample: the reference's inverse dynamics is
     evaluated once. The problem is None (and the report not ``finite``) when
     the preview is not finite, or its feed-forward torque is not (overflow).
+    ``disturbance`` (n, N·m; with ``config.disturbance_input``) goes into the problem
+    and is taken off the torque reference.
     """
     model = EquationsArmModel() if model is None else model
     nodes = _preview_nodes(preview, config)
@@ -755,6 +793,10 @@ def make_checked_problem(
         # No finite torque reference: a reference the controller cannot use, reported
         # (as a non-finite one) rather than raised inside the simulation.
         return None, dataclasses.replace(report, finite=False)
+    if config.disturbance_input:
+        d = np.zeros(config.nu) if disturbance is None else np.asarray(disturbance, dtype=float)
+        x_ref, u_ref = _x_u_ref(checked, feedforward, config, d)
+        return OcpProblem(x0=x0, x_ref=x_ref, u_ref=u_ref, disturbance=d), report
     x_ref, u_ref = _x_u_ref(checked, feedforward, config)
     return OcpProblem(x0=x0, x_ref=x_ref, u_ref=u_ref), report
 
