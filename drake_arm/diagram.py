@@ -196,7 +196,9 @@ def _add_controller(
         config = scenario.controller_config()
         if isinstance(spec, NmpcSpec):
             model = scenario.controller_model() if model is None else model
-            controller = NmpcController(config, model)
+            # An end-effector cost (EndEffectorPath tracking: cost) reads its targets p*(t).
+            target = reference.target_positions if config.tracks_end_effector else None
+            controller = NmpcController(config, model, end_effector_target=target)
         elif isinstance(spec, PidSpec):
             controller = PidController(config)
         else:  # Scenario.__post_init__ rules this out
@@ -460,6 +462,8 @@ class RunResult:
     # Why it stopped early, one of STOP_CAUSES ("wall_time", "min_step", ...); None if it
     # reached its duration.
     stopped_by: str | None = None
+    # The reference the run tracked (the scenario's, or the one given to SimulateClosedLoop).
+    reference: JointReference | None = None
 
     @property
     def name(self) -> str:
@@ -691,8 +695,14 @@ def SimulateClosedLoop(
     controller_model: ArmModel | None = None,
     controller: LeafSystem | None = None,
     stop=None,
+    realtime_rate: float | None = None,
 ) -> RunResult:
     """Build the scenario's closed loop, simulate it for its duration, return the logs.
+
+    With ``meshcat`` the arm is drawn there live as it moves (and recorded);
+    ``realtime_rate`` (> 0) slows the simulation to that multiple of real time
+    (Drake's ``Simulator.set_target_realtime_rate``; None: as fast as it goes), for
+    watching.
 
     ``progress(t, duration)`` is called about every 1 % of the run. The run
     stops early, cleanly, when the state is not finite, |θ_i| exceeds
@@ -731,9 +741,19 @@ def SimulateClosedLoop(
     # short by an event (a sample time) is not counted.
     integrator.set_requested_minimum_step_size(spec.min_step_size)
     integrator.set_throw_on_minimum_step_size_violation(True)
+    if realtime_rate is not None:
+        if isinstance(realtime_rate, bool) or not (
+            isinstance(realtime_rate, int | float) and 0 < realtime_rate < math.inf
+        ):
+            raise ValueError(
+                f"realtime_rate = {realtime_rate!r} is not allowed: a finite number > 0"
+            )
+        simulator.set_target_realtime_rate(float(realtime_rate))
     context = simulator.get_mutable_context()
     closed_loop.SetInitialState(context, scenario.x0)
     budget = spec.wall_time_budget(scenario.duration / scenario.dt)
+    if realtime_rate is not None:  # a run slowed down for watching takes that much longer
+        budget += scenario.duration / float(realtime_rate)
     outcome: dict = {
         "reason": None,
         "stopped_by": None,
@@ -792,6 +812,7 @@ def SimulateClosedLoop(
         diagram=diagram,
         left_bounds_time=outcome["left_bounds_time"],
         left_bounds=outcome["left_bounds"],
+        reference=closed_loop.reference_source.reference,
         **logs,
     )
 

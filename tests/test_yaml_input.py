@@ -201,8 +201,8 @@ def test_a_syntax_error_says_what_and_where(text, expected):
     [
         ("arm: !Foo {M1: 2}\n", "arm: the tag !Foo is not allowed: arm takes no tag (its type "
          "is ArmSpec)"),
-        ("reference: !Bar {}\n", "reference: the tag !Bar is not allowed: reference takes no "
-         "tag (its type is SinusoidSpec)"),
+        ("reference: !Bar {}\n", "reference: the tag !Bar is not allowed: choose one of "
+         "!SinusoidSpec, !EndEffectorPath, !JointTrajectory (no tag: !SinusoidSpec)"),
         ("faults: {plant_arm: !PidSpec {}}\n", "faults.plant_arm: the tag !PidSpec is not "
          "allowed: faults.plant_arm takes no tag (its type is ArmSpec)"),
         ("controller: !!python/object:os.system {}\n", "controller: the tag "
