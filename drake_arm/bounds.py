@@ -82,10 +82,10 @@ LIMITS: dict[str, Limit] = {
         low_open=True,
     ),
     "event_time": Limit(
-        0.0, 1e6, "s", "the start of an event within the longest run allowed (1e6 s)"
+        0.0, 1e6, "s", "the start of an event within the longest run allowed, 1e6 s"
     ),
     "event_duration": Limit(
-        0.0, 1e6, "s", "a positive length within the longest run allowed (1e6 s)", low_open=True
+        0.0, 1e6, "s", "a positive length within the longest run allowed, 1e6 s", low_open=True
     ),
     # -- the NMPC's problem --------------------------------------------------------------
     "horizon": Limit(
@@ -93,7 +93,7 @@ LIMITS: dict[str, Limit] = {
         1000,
         "",
         "the OCP grows with N; at N = 10,000 building it takes "
-        "minutes and gigabytes (N = 1e30 cannot be allocated)",
+        "minutes and gigabytes, and N = 1e30 cannot be allocated",
         integer=True,
     ),
     "prediction_substeps": Limit(
@@ -135,14 +135,13 @@ LIMITS: dict[str, Limit] = {
         0.0,
         1e3,
         "rad",
-        "a bound beyond 1000 rad bounds nothing (the run's abort_angle stops it first)",
+        "a bound beyond 1000 rad bounds nothing: the run's abort_angle stops it first",
         low_open=True,
     ),
-    "angle": Limit(-1e3, 1e3, "rad", "an angle beyond ±1000 rad (159 turns) is no arm's pose"),
+    "angle": Limit(-1e3, 1e3, "rad", "an angle beyond ±1000 rad, 159 turns, is no arm's pose"),
     "velocity_limit": Limit(
-        0.0, 1e4, "rad/s", "a bound beyond 10,000 rad/s (95,000 rpm) bounds nothing", low_open=True
+        0.0, 1e4, "rad/s", "a bound beyond 10,000 rad/s, 95,000 rpm, bounds nothing", low_open=True
     ),
-    "velocity": Limit(-1e4, 1e4, "rad/s", "beyond the largest velocity_limit allowed"),
     "torque_limit": Limit(
         0.0,
         1e6,
@@ -162,7 +161,7 @@ LIMITS: dict[str, Limit] = {
         0.0,
         1e9,
         "",
-        "a PID gain beyond 1e9 (N·m per rad, rad·s or rad/s) only "
+        "a PID gain beyond 1e9, in N·m per rad, rad·s or rad/s, only "
         "saturates the torque at every sample",
     ),
     "frequency": Limit(
@@ -170,7 +169,7 @@ LIMITS: dict[str, Limit] = {
         1e4,
         "rad/s",
         "beyond 10,000 rad/s no controller sampled at "
-        "0.1 ms or slower can follow (its Nyquist rate is 31,416 rad/s)",
+        "0.1 ms or slower can follow: its Nyquist rate is 31,416 rad/s",
     ),
     "phase": Limit(-1e4, 1e4, "rad", "sin(ω·t + φ) loses its digits for |φ| beyond 1e4 rad"),
     "noise_std": Limit(0.0, 1e3, "", "rad or rad/s; noise beyond 1000 is no sensor"),
@@ -187,19 +186,19 @@ LIMITS: dict[str, Limit] = {
         1e4,
         "kg",
         "from 1 g to 10 t: a lighter mass makes the dynamics too "
-        "stiff to integrate (1e-300 divides by ~0), a heavier one no arm lifts",
+        "stiff to integrate and 1e-300 kg divides by ~0; a heavier one no arm lifts",
     ),
     "payload_mass": Limit(0.0, 1e4, "kg", "up to 10 t, more than any arm lifts", low_open=True),
     "length": Limit(1e-3, 1e2, "m", "from 1 mm to 100 m"),
     "position": Limit(-1e2, 1e2, "m", "within 100 m of its body"),
-    "gravity": Limit(0.0, 100.0, "m/s²", "up to ~10 g (Jupiter's is 24.8 m/s²)", low_open=True),
+    "gravity": Limit(0.0, 100.0, "m/s²", "up to ~10 g; Jupiter's is 24.8 m/s²", low_open=True),
     # -- the simulator -----------------------------------------------------------------
     "max_step_size": Limit(
         1e-5,
         10.0,
         "s",
         "below 10 µs a run takes over 100,000 integrator "
-        "steps per simulated second (1e-300 never advances time)",
+        "steps per simulated second, and 1e-300 s never advances time",
     ),
     "min_step_size": Limit(
         1e-15,

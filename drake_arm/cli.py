@@ -193,8 +193,12 @@ def run_comparison(
 ) -> tuple[list[dict], list[Path]]:
     """The paper's comparison: NMPC and PID at each dt; writes every output into out_dir
     (checked before anything runs; marked incomplete until every file is written)."""
+    try:  # the options' bounds (e.g. --dt 1e-9), before the output folder is made
+        scenarios = paper_scenarios(dt_values, duration, backend=backend, plant=plant)
+    except ValueError as error:
+        options = f"--dt {' '.join(f'{dt:g}' for dt in dt_values)} --duration {duration:g}"
+        raise CliError(f"{options}: {error}") from None
     out_dir = _checked_out(out_dir)
-    scenarios = paper_scenarios(dt_values, duration, backend=backend, plant=plant)
     start = time.perf_counter()
     results = _run_all(scenarios, progress=progress)
     with OutputFolder(out_dir):

@@ -286,7 +286,9 @@ def BuildClosedLoop(
         reference.check_within(
             t_end=scenario.duration, lower=limits.position_lower, upper=limits.position_upper
         )
-        check_reference_abort_angle(reference, scenario.abort_angle, scenario.duration)
+        check_reference_abort_angle(
+            reference, scenario.abort_angle, scenario.duration, "BuildClosedLoop's reference"
+        )
     plant, scene_graph, state_port, torque_port = _add_plant(builder, scenario)
     controller, source, statistics_port, names = _add_controller(
         builder, scenario, reference, controller_model, controller

@@ -858,14 +858,17 @@ def _check_reference_within(reference, limits: JointLimits, duration: float) -> 
     reference.check_within(t_end=duration, lower=limits.position_lower, upper=limits.position_upper)
 
 
-def check_reference_abort_angle(reference, abort_angle: float, duration: float) -> None:
+def check_reference_abort_angle(
+    reference, abort_angle: float, duration: float, name: str = "Scenario.reference"
+) -> None:
     """A reference that reaches beyond ``abort_angle`` within ``duration`` is an error naming
-    both fields: the run would stop as soon as the arm followed it."""
+    both fields (the reference's ``name``): the run would stop as soon as the arm followed
+    it."""
     try:
         reference.check_within(abort_angle, t_end=duration)
     except ValueError as e:
         raise ValueError(
-            f"Scenario.reference is not allowed with Scenario.abort_angle = {abort_angle:.6g} "
+            f"{name} is not allowed with Scenario.abort_angle = {abort_angle:.6g} "
             f"rad (the run stops once any |θ_i| exceeds it): {e}; keep the reference within "
             "abort_angle or raise abort_angle"
         ) from None

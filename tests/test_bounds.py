@@ -349,3 +349,33 @@ def test_drake_asserts_are_errors_not_system_exit():
     with pytest.raises(SystemExit) as error:  # a program's own exit is not converted
         exits()
     assert error.value.code == 4
+
+
+def test_compare_options_out_of_bounds_exit_2_before_the_folder_is_made(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["compare", "--dt", "1e-9", "--out", str(out), "--quiet"]) == 2
+    message = capsys.readouterr().err
+    assert (
+        "--dt 1e-09" in message and "NmpcSpec.dt = 1e-09" in message and "[0.0001, 10] s" in message
+    )
+    assert main(["compare", "--duration", "1e308", "--out", str(out), "--quiet"]) == 2
+    assert "Scenario.duration = 1e+308" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_a_reference_given_to_the_builder_is_checked_against_abort_angle():
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.trajectories import PiecewisePolynomial
+
+    from drake_arm.diagram import BuildClosedLoop
+    from drake_arm.references import TrajectoryReference
+
+    scenario = default_scenario(controller=NmpcSpec(angle_limit=100.0), duration=1.0)
+    ramp = PiecewisePolynomial.FirstOrderHold([0.0, 1.0], np.array([[0.0, 7.0], [0.0, 0.0]]))
+    with pytest.raises(
+        ValueError,
+        match=r"reference is not allowed with Scenario\.abort_angle = 6\.28319 rad.*joint 1",
+    ):
+        BuildClosedLoop(
+            scenario=scenario, builder=DiagramBuilder(), reference=TrajectoryReference(ramp)
+        )
