@@ -173,6 +173,7 @@ LIMITS: dict[str, Limit] = {
     ),
     "phase": Limit(-1e4, 1e4, "rad", "sin(ω·t + φ) loses its digits for |φ| beyond 1e4 rad"),
     "noise_std": Limit(0.0, 1e3, "", "rad or rad/s; noise beyond 1000 is no sensor"),
+    "torque_std": Limit(0.0, 1e6, "N·m", "a torque's spread within the largest torque allowed"),
     "abort_angle": Limit(
         0.0,
         1e3,

@@ -51,6 +51,15 @@ from drake_arm.bounds import check_number, check_numbers, check_rk4_steps, check
 from drake_arm.controllers.ocp import BACKENDS
 from drake_arm.params import ArmParams
 from drake_arm.references import Sinusoid
+from drake_arm.yaml_input import (
+    TaggedMapping,
+    describe_yaml_error,
+    one_line,
+    parse_yaml,
+    read_yaml_file,
+    short_repr,
+    short_text,
+)
 
 PLANTS = ("multibody", "lagrange", "paper")  # "paper": Lagrangian arm with eq. (11) as printed
 # Beyond this many automatic RK4 substeps per prediction step, loading asks for a choice.
@@ -108,6 +117,32 @@ def _check_vector(
         _check_finite(owner, f"{name}[{i}]", entry, minimum=minimum, strict=strict)
     if key is not None:
         check_numbers(owner, name, value, key)
+
+
+MAX_NAME_LENGTH = 100  # characters of Scenario.name
+
+
+def _check_name(owner: str, name) -> None:
+    """A run's name goes into table.md, plots, metrics.json and the terminal: 1 to
+    MAX_NAME_LENGTH printable characters (Python's str.isprintable: no control characters,
+    escapes, line breaks or tabs), not only spaces, and no "|" (a table.md column)."""
+    rule = (
+        f"a name is 1 to {MAX_NAME_LENGTH} printable characters (letters, digits, spaces, "
+        "punctuation; no control characters or '|')"
+    )
+    if not isinstance(name, str) or not name.strip():
+        raise ValueError(f"{owner}.name = {short_repr(name)} is not allowed: {rule}")
+    if len(name) > MAX_NAME_LENGTH:
+        raise ValueError(
+            f"{owner}.name = {short_repr(name)} is not allowed: it has {len(name)} characters; "
+            + rule
+        )
+    bad = next((i for i, c in enumerate(name) if not c.isprintable() or c == "|"), None)
+    if bad is not None:
+        raise ValueError(
+            f"{owner}.name = {short_repr(name)} is not allowed: its character {bad + 1} is "
+            f"{name[bad]!r} (U+{ord(name[bad]):04X}); {rule}"
+        )
 
 
 def _listify(spec, names) -> None:
@@ -179,6 +214,24 @@ class PayloadSpec:
         check_number("PayloadSpec", "mass", self.mass, "payload_mass")
         check_numbers("PayloadSpec", "position", self.position, "position")
         return payload
+
+
+@dataclasses.dataclass
+class PayloadStepSpec:
+    """A point mass the plant picks up at ``time`` (s): from then on it carries ``mass`` (kg)
+    at ``position`` (m, in the body's frame) on ``body``; the controller is not told."""
+
+    time: float = 0.0  # s, >= 0
+    body: str = ""
+    mass: float = 0.0  # kg, > 0
+    position: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])  # m
+
+    def to_payload(self):
+        spec = PayloadSpec(body=self.body, mass=self.mass, position=self.position)
+        try:
+            return spec.to_payload()
+        except ValueError as error:
+            raise ValueError(str(error).replace("PayloadSpec.", "PayloadStepSpec.")) from None
 
 
 @dataclasses.dataclass
@@ -561,6 +614,8 @@ class FaultSpec:
     noise_std: list[float] = dataclasses.field(default_factory=lambda: [0.0])
     noise_period: float | None = None  # s; None: the controller's dt
     sensor_dropouts: list[list[float]] = dataclasses.field(default_factory=list)  # [start, s]
+    # Payloads the plant picks up during the run (a step in mass at their time).
+    payload_steps: list[PayloadStepSpec] = dataclasses.field(default_factory=list)
 
     def __post_init__(self):
         owner = "FaultSpec"
@@ -573,6 +628,14 @@ class FaultSpec:
                     f"{owner}.torque_pulses[{i}] = {pulse!r} is not allowed: "
                     "a mapping {start, duration, torque}"
                 )
+        for i, step in enumerate(self.payload_steps):
+            if not isinstance(step, PayloadStepSpec):
+                raise ValueError(
+                    f"{owner}.payload_steps[{i}] = {step!r} is not allowed: a mapping "
+                    "{time, body, mass, position}"
+                )
+            check_number(owner, f"payload_steps[{i}].time", step.time, "event_time")
+            step.to_payload()
         for i, payload in enumerate(self.plant_payloads):
             if not isinstance(payload, PayloadSpec):
                 raise ValueError(
@@ -596,6 +659,98 @@ class FaultSpec:
             or self.torque_pulses
             or any(self.noise_std)
             or self.sensor_dropouts
+            or self.payload_steps
+        )
+
+
+@dataclasses.dataclass
+class EstimatorSpec:
+    """A state estimator between the sensors and the controller (an extended Kalman filter,
+    :mod:`drake_arm.estimators`); left out, the controller reads the measured state itself.
+
+    ``measurement``: ``state`` (the measured [q; v], after the faults' noise and dropouts)
+    or ``position`` (encoders: q only; the filter estimates v). ``disturbance``: also
+    estimate an input-disturbance torque per joint (offset-free MPC). The standard
+    deviations (one per joint, or one number for every joint) are EkfConfig's; left out,
+    its documented defaults.
+    """
+
+    measurement: str = "state"  # "state" or "position"
+    disturbance: bool = False
+    position_std: list[float] | None = None  # rad: encoder noise (default 5e-4)
+    velocity_std: list[float] | None = None  # rad/s: velocity noise, "state" only (5e-3)
+    position_process_std: list[float] | None = None  # rad per sample (1e-5)
+    velocity_process_std: list[float] | None = None  # rad/s per sample (1e-3)
+    disturbance_process_std: list[float] | None = None  # N·m per sample (2.0)
+    # Adaptive: estimate the mass (kg, from 0) of a payload at payload_position (m) on
+    # payload_body (e.g. a load picked up during the run); None: no mass estimate.
+    payload_body: str | None = None
+    payload_position: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+    _STD_FIELDS = (
+        "position_std",
+        "velocity_std",
+        "position_process_std",
+        "velocity_process_std",
+        "disturbance_process_std",
+    )
+
+    def __post_init__(self):
+        from drake_arm.estimators import MEASUREMENTS
+
+        owner = "EstimatorSpec"
+        _listify(self, self._STD_FIELDS)
+        _check_choice(owner, "measurement", self.measurement, MEASUREMENTS)
+        if not isinstance(self.disturbance, bool):
+            raise ValueError(
+                f"{owner}.disturbance = {self.disturbance!r} is not allowed: true or false"
+            )
+        for name in self._STD_FIELDS:
+            value = getattr(self, name)
+            if value is not None:
+                positive = name in ("position_std", "velocity_std")
+                key = "torque_std" if name == "disturbance_process_std" else "noise_std"
+                _check_vector(owner, name, value, None, minimum=0.0, strict=positive, key=key)
+        if self.payload_body is not None and (
+            not isinstance(self.payload_body, str) or not self.payload_body
+        ):
+            raise ValueError(
+                f"{owner}.payload_body = {self.payload_body!r} is not allowed: a body's name"
+            )
+        _check_vector(owner, "payload_position", self.payload_position, 3, key="position")
+
+    def payload_model(self, robot):
+        """The controller's arm with 1 kg at the payload's point (None without
+        payload_body): the filter's model of the payload's effect."""
+        if self.payload_body is None:
+            return None
+        from drake_arm.robot_model import Payload
+
+        unit = Payload(body=self.payload_body, mass=1.0, position=tuple(self.payload_position))
+        try:
+            return robot.with_payloads((*robot.payloads, unit)).arm_model()
+        except ValueError as error:  # ModelError: the body is not the model's
+            where = f"payloads[{len(robot.payloads)}].body"
+            text = str(error).split(": ", 1)[-1].replace(where, "")
+            raise ValueError(f"EstimatorSpec.payload_body{text}") from None
+
+    def to_config(self, n: int, *, period: float, method: str, substeps: int, model: str):
+        """The EkfConfig for n joints sampled every ``period`` s, predicting as the NMPC."""
+        from drake_arm.estimators import EkfConfig
+
+        given = {
+            name: tuple(_per_joint("EstimatorSpec", name, getattr(self, name), n, model=model))
+            for name in self._STD_FIELDS
+            if getattr(self, name) is not None
+        }
+        return EkfConfig(
+            period=period,
+            measurement=self.measurement,
+            disturbance=self.disturbance,
+            payload_mass=self.payload_body is not None,
+            prediction_method=method,
+            prediction_substeps=substeps,
+            **given,
         )
 
 
@@ -626,11 +781,13 @@ class Scenario:
     abort_angle: float = 2.0 * math.pi  # rad
     simulator: SimulatorSpec = dataclasses.field(default_factory=SimulatorSpec)
     faults: FaultSpec = dataclasses.field(default_factory=FaultSpec)  # none by default
+    # A state estimator between the sensors and the controller; None: the controller reads
+    # the measured state (after the faults' noise and dropouts) itself.
+    estimator: EstimatorSpec | None = None
 
     def __post_init__(self):
         owner = "Scenario"
-        if not isinstance(self.name, str) or not self.name:
-            raise ValueError(f"{owner}.name = {self.name!r} is not allowed: a non-empty string")
+        _check_name(owner, self.name)
         if self.model is not None and (not isinstance(self.model, str) or not self.model):
             raise ValueError(
                 f"{owner}.model = {self.model!r} is not allowed: a URDF/SDF path or a "
@@ -648,7 +805,9 @@ class Scenario:
                     f"{owner}.payloads[{i}] = {payload!r} is not allowed: a mapping "
                     "{body, mass, position}"
                 )
-        if self.plant != "multibody" and (self.payloads or self.faults.plant_payloads):
+        if self.plant != "multibody" and (
+            self.payloads or self.faults.plant_payloads or self.faults.payload_steps
+        ):
             raise ValueError(
                 f"{owner}.plant = {self.plant!r} takes no payloads: use plant = multibody"
             )
@@ -658,6 +817,11 @@ class Scenario:
             )
         if not isinstance(self.faults, FaultSpec):
             raise ValueError(f"{owner}.faults = {self.faults!r} is not allowed: a FaultSpec")
+        if self.estimator is not None and not isinstance(self.estimator, EstimatorSpec):
+            raise ValueError(
+                f"{owner}.estimator = {self.estimator!r} is not allowed: a mapping "
+                "{measurement, disturbance, ...}"
+            )
         if self.faults.plant_arm is not None and not self.is_paper_arm:
             raise ValueError(
                 f"{owner}.faults.plant_arm is the paper's arm's parameters; with model = "
@@ -722,6 +886,11 @@ class Scenario:
                     f"{abs(float(x0[i])):.6g} rad is beyond it, so the run would stop at t = 0"
                 )
         _per_joint("FaultSpec", "noise_std", self.faults.noise_std, 2 * n, model=where)
+        if self.faults.plant_payloads or self.faults.payload_steps:
+            self._check_plant_payloads()
+        if self.estimator is not None:
+            self.estimator_config()  # the per-joint sizes and EkfConfig's own checks
+            self.estimator.payload_model(robot)  # the payload's body exists
         for pulse in self.faults.torque_pulses:
             pulse.to_pulse(n, model=where)
         # The reference must stay inside the position bounds of the controller (the NMPC's
@@ -755,8 +924,39 @@ class Scenario:
     def plant_robot(self):
         """The simulated arm's RobotModel: ``robot`` with ``faults.plant_arm`` (the paper's
         arm) and ``faults.plant_payloads`` applied."""
-        payloads = tuple(p.to_payload() for p in (*self.payloads, *self.faults.plant_payloads))
+        payloads = (*self.payloads, *self.faults.plant_payloads, *self.faults.payload_steps)
+        payloads = tuple(p.to_payload() for p in payloads)
         return _robot_model(self.model, self.plant_params, payloads)
+
+    def _check_plant_payloads(self) -> None:
+        """The plant's own payloads are on bodies of the model (named by their field)."""
+        import re
+
+        try:
+            _ = self.plant_robot  # parsed with its payloads (cached)
+        except ValueError as error:  # a ModelError naming the combined payloads[i]
+            match = re.search(r"payloads\[(\d+)\]\.body", str(error))
+            if match is None:
+                raise
+            i = int(match.group(1)) - len(self.payloads)
+            plant = len(self.faults.plant_payloads)
+            field = (
+                f"FaultSpec.plant_payloads[{i}].body"
+                if i < plant
+                else f"FaultSpec.payload_steps[{i - plant}].body"
+            )
+            text = str(error)[match.end() :]
+            raise ValueError(f"{field}{text}") from None
+
+    def payload_step_bodies(self) -> list[tuple[float, str, float]]:
+        """(time, plant body name, mass) of each ``faults.payload_steps``, by time: the
+        plant_robot's payload bodies that carry no mass before their time."""
+        first = len(self.payloads) + len(self.faults.plant_payloads)
+        steps = [
+            (step.time, f"payload_{first + i}_on_{step.body}", float(step.mass))
+            for i, step in enumerate(self.faults.payload_steps)
+        ]
+        return sorted(steps)
 
     @property
     def num_joints(self) -> int:
@@ -777,7 +977,15 @@ class Scenario:
 
     def controller_config(self):
         """The controller's own config (NmpcConfig or PidConfig), sized and bounded by the
-        model (limits the scenario leaves out are the model's)."""
+        model (limits the scenario leaves out are the model's). An NMPC with an estimator
+        of the disturbance takes it as an input (``disturbance_input``: offset-free)."""
+        config = self._spec_config()
+        if self.estimator is not None and self.estimator.disturbance:
+            if isinstance(self.controller, NmpcSpec):
+                config = dataclasses.replace(config, disturbance_input=True)
+        return config
+
+    def _spec_config(self):
         robot = self.robot
         limits = robot.limits  # a ModelError (a ValueError) names a missing limit
         if isinstance(self.controller, NmpcSpec):
@@ -805,6 +1013,33 @@ class Scenario:
                 )
             return dataclasses.replace(config, prediction_substeps=substeps)
         return self.controller.to_config(limits, model=self.model_label)
+
+    def estimator_config(self):
+        """The :class:`~drake_arm.estimators.EkfConfig` of ``estimator`` (None without one):
+        sampled with the controller, predicting with the NMPC's discretisation (for a PID,
+        RK4 with the model's automatic substeps)."""
+        if self.estimator is None:
+            return None
+        config = self.controller_config()
+        if isinstance(self.controller, NmpcSpec):
+            method, substeps = config.prediction_method, config.prediction_substeps
+            if method == "rk4" and self.controller.h != self.dt:
+                # The filter predicts over dt, the NMPC over h: the same substep length.
+                substeps = max(1, math.ceil(substeps * self.dt / self.controller.h - 1e-9))
+        else:
+            from drake_arm.controllers.ocp import prediction_substeps_for
+
+            method = "rk4"
+            substeps = prediction_substeps_for(self.controller_model(), self.dt)
+            if substeps > MAX_AUTO_SUBSTEPS:
+                method, substeps = "implicit_midpoint", 1
+        return self.estimator.to_config(
+            self.num_joints,
+            period=self.dt,
+            method=method,
+            substeps=substeps,
+            model=self.model_label,
+        )
 
     @property
     def limits(self) -> JointLimits:
@@ -928,7 +1163,7 @@ def check_scenario(scenario: "Scenario") -> None:
     try:
         _revalidate(scenario)
     except (TypeError, ValueError) as error:
-        raise ScenarioError(f"scenario {scenario.name!r}: {_first_line(error)}") from None
+        raise ScenarioError(f"scenario {scenario.name!r}: {one_line(str(error))}") from None
 
 
 def _is_number(value, schema) -> bool:
@@ -945,8 +1180,10 @@ def _is_number(value, schema) -> bool:
     return isinstance(value, int | float)
 
 
-def _check_yaml_node(node, schema, path: str) -> None:
-    """Check raw YAML data against a schema type, naming the field of a mismatch.
+def _check_yaml_node(node, schema, path: str):
+    """Check raw YAML data against a schema type, naming the field of a mismatch; return the
+    data as ``yaml_load_typed`` reads it (a variant's tag as its ``_tag`` key, a tag that
+    names a field's own type dropped).
 
     yaml_load_typed checks these too, but its messages do not say where in
     the file the problem is (e.g. "'int' object is not iterable").
@@ -955,48 +1192,55 @@ def _check_yaml_node(node, schema, path: str) -> None:
     if schema in (float, int):
         if not _is_number(node, schema):
             wanted = "an integer" if schema is int else "a number"
-            raise ValueError(f"{path} = {node!r} is not allowed: expected {wanted}")
+            raise ValueError(f"{path} = {short_repr(node)} is not allowed: expected {wanted}")
     elif schema is bool:
         if not isinstance(node, bool) and node not in ("true", "false"):
-            raise ValueError(f"{path} = {node!r} is not allowed: expected true or false")
+            raise ValueError(f"{path} = {short_repr(node)} is not allowed: expected true or false")
     elif schema is str:
         if not isinstance(node, str):
-            raise ValueError(f"{path} = {node!r} is not allowed: expected a string")
+            raise ValueError(f"{path} = {short_repr(node)} is not allowed: expected a string")
     elif origin is list:
         if not isinstance(node, list):
-            raise ValueError(f"{path} = {node!r} is not allowed: expected a list")
-        for i, item in enumerate(node):
-            _check_yaml_node(item, args[0], f"{path}[{i}]")
+            raise ValueError(f"{path} = {short_repr(node)} is not allowed: expected a list")
+        return [_check_yaml_node(item, args[0], f"{path}[{i}]") for i, item in enumerate(node)]
     elif origin in (typing.Union, types.UnionType):
         options = [a for a in args if a is not type(None)]
         if node is None and len(options) < len(args):
-            return
+            return None
         if len(options) == 1:
-            _check_yaml_node(node, options[0], path)
-            return
+            return _check_yaml_node(node, options[0], path)
         if not isinstance(node, dict):
-            raise ValueError(f"{path} = {node!r} is not allowed: expected a mapping")
+            raise ValueError(f"{path} = {short_repr(node)} is not allowed: expected a mapping")
+        # The tag, not a key: a key written `_tag` is an unknown key like any other.
         tags = {f"!{option.__name__}": option for option in options}
-        tag = node.get("_tag", f"!{options[0].__name__}")
+        tag = node.tag if isinstance(node, TaggedMapping) else f"!{options[0].__name__}"
         if tag not in tags:
             raise ValueError(
-                f"{path}: the tag {tag} is not allowed: choose one of {', '.join(tags)}"
+                f"{path}: the tag {short_text(tag)} is not allowed: choose one of "
+                f"{', '.join(tags)} (no tag: {next(iter(tags))})"
             )
-        _check_yaml_node({k: v for k, v in node.items() if k != "_tag"}, tags[tag], path)
+        return {"_tag": tag} | _check_yaml_node(dict(node), tags[tag], path)
     elif dataclasses.is_dataclass(schema):
+        where = path or "the document"
         if not isinstance(node, dict):
+            raise ValueError(f"{where} = {short_repr(node)} is not allowed: expected a mapping")
+        if isinstance(node, TaggedMapping) and node.tag != f"!{schema.__name__}":
             raise ValueError(
-                f"{path or 'the document'} = {node!r} is not allowed: expected a mapping"
+                f"{where}: the tag {short_text(node.tag)} is not allowed: {where} takes no tag "
+                f"(its type is {schema.__name__})"
             )
         fields = {f.name: f.type for f in dataclasses.fields(schema)}
+        checked = {}
         for key, value in node.items():
-            where = f"{path}.{key}" if path else str(key)
+            key_path = f"{path}.{key}" if path else str(key)
             if key not in fields:
                 raise ValueError(
-                    f"unknown key {where!r} in {schema.__name__}: allowed keys are "
+                    f"unknown key {short_repr(key_path)} in {schema.__name__}: allowed keys are "
                     + ", ".join(fields)
                 )
-            _check_yaml_node(value, fields[key], where)
+            checked[key] = _check_yaml_node(value, fields[key], key_path)
+        return checked
+    return node
 
 
 # Fields that take one number for every joint as well as a list: a scalar in the YAML
@@ -1016,13 +1260,18 @@ _BROADCAST_FIELDS = {
     "phase",
     "torque",
     "noise_std",
+    "position_std",
+    "velocity_std",
+    "position_process_std",
+    "velocity_process_std",
+    "disturbance_process_std",
 }
 
 
 def _scalars_to_lists(node):
     """The raw YAML with a number in a broadcast field turned into a one-entry list."""
     if isinstance(node, dict):
-        return {
+        items = {
             key: [value]
             if key in _BROADCAST_FIELDS
             and isinstance(value, int | float)
@@ -1030,23 +1279,24 @@ def _scalars_to_lists(node):
             else _scalars_to_lists(value)
             for key, value in node.items()
         }
+        return TaggedMapping(node.tag, items) if isinstance(node, TaggedMapping) else items
     if isinstance(node, list):
         return [_scalars_to_lists(item) for item in node]
     return node
 
 
-def _load(*, data=None, filename=None, folder: Path | None = None) -> Scenario:
-    from pydrake.common.yaml import yaml_dump, yaml_load, yaml_load_typed
+def _load(text: str, *, folder: Path) -> Scenario:
+    from pydrake.common.yaml import yaml_dump, yaml_load_typed
 
-    raw = yaml_load(data=data, filename=filename)
+    raw = parse_yaml(text)  # the limits of drake_arm.yaml_input, then what yaml_load reads
     if isinstance(raw, dict):
         raw = _scalars_to_lists(raw)
         model = raw.get("model")
-        if isinstance(model, str) and model and "://" not in model and folder is not None:
+        if isinstance(model, str) and model and "://" not in model:
             # A model path is relative to the scenario file's folder.
             raw["model"] = str((folder / model).resolve())
-    _check_yaml_node(raw, Scenario, "")
-    scenario = _revalidate(yaml_load_typed(schema=Scenario, data=yaml_dump(raw)))
+    checked = _check_yaml_node(raw, Scenario, "")
+    scenario = _revalidate(yaml_load_typed(schema=Scenario, data=yaml_dump(checked)))
     config = scenario.controller_config()  # the controller's own checks
     if scenario.controller.kind == "nmpc" and config.terminal_cost == "lqr":
         from drake_arm.controllers.ocp import terminal_weight
@@ -1055,47 +1305,47 @@ def _load(*, data=None, filename=None, folder: Path | None = None) -> Scenario:
     return scenario
 
 
-def _describe(error: Exception) -> str:
-    """One line for a loading error; YAML syntax errors (PyYAML's, through Drake's loader)
-    say so."""
-    if type(error).__module__.split(".")[0] == "yaml":
-        mark = getattr(error, "problem_mark", None)
-        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark else ""
-        return f"not valid YAML{where}: {_first_line(error)}"
-    return _first_line(error)
+def _describe(error: Exception, text: str | None = None) -> str:
+    """One line (of bounded length) for a loading error: YAML syntax errors (PyYAML's) say
+    where (line, column) and what."""
+    import yaml
 
-
-def _first_line(error: Exception) -> str:
-    text = str(error).strip()
-    return text.splitlines()[0] if text else type(error).__name__
+    if isinstance(error, yaml.YAMLError):
+        return describe_yaml_error(error, text)
+    return one_line(str(error)) or type(error).__name__
 
 
 def load_scenario(filename) -> Scenario:
     """Load and check a :class:`Scenario` YAML file.
 
-    Unknown keys, wrong types, impossible values and a missing file raise a
-    :class:`ScenarioError` naming the file and the field; the controller's
-    own config is built once, so its checks run here too.
+    Unknown keys, wrong types, impossible values and a file that is missing or cannot be
+    read (a directory, not a regular file, unreadable, larger than
+    ``yaml_input.MAX_YAML_BYTES``) raise a :class:`ScenarioError` naming the file and the
+    field; the controller's own config is built once, so its checks run here too.
     """
     path = Path(filename)
-    if not path.is_file():
-        raise ScenarioError(f"scenario file {str(path)!r} does not exist")
     try:
-        return _load(filename=str(path), folder=path.resolve().parent)
+        text = read_yaml_file(path)
+    except ValueError as e:
+        raise ScenarioError(str(e)) from None
+    try:
+        return _load(text, folder=path.resolve().parent)
     except ImportError:
         raise
     except Exception as e:  # yaml errors, RuntimeError/ValueError/TypeError of the loader
-        raise ScenarioError(f"{path}: {_describe(e)}") from None
+        raise ScenarioError(f"{path}: {_describe(e, text)}") from None
 
 
 def loads_scenario(data: str) -> Scenario:
     """Load a :class:`Scenario` from a YAML string (as :func:`load_scenario`)."""
+    if not isinstance(data, str):
+        raise ScenarioError(f"scenario: {short_repr(data)} is not allowed: give YAML text (a str)")
     try:
-        return _load(data=data, folder=Path.cwd())
+        return _load(data, folder=Path.cwd())
     except ImportError:
         raise
     except Exception as e:
-        raise ScenarioError(f"scenario: {_describe(e)}") from None
+        raise ScenarioError(f"scenario: {_describe(e, data)}") from None
 
 
 def save_scenario(scenario: Scenario, filename=None) -> str | None:

@@ -173,6 +173,18 @@ YAML_CASES = {
         "faults: {sensor_dropouts: [[1, 1.0e+300]]}\n",
         ["FaultSpec.sensor_dropouts[0][1]", "1e+300", "(0, 1e6] s"],
     ),
+    "estimator std": (
+        "estimator: {position_std: 1.0e+9}\n",
+        ["EstimatorSpec.position_std", "1000000000.0", "[0, 1000]"],
+    ),
+    "estimator disturbance std": (
+        "estimator: {disturbance: true, disturbance_process_std: 1.0e+300}\n",
+        ["EstimatorSpec.disturbance_process_std", "1e+300", "[0, 1e6] N·m"],
+    ),
+    "payload step time": (
+        "faults: {payload_steps: [{time: 1.0e+300, body: link2, mass: 0.3}]}\n",
+        ["FaultSpec.payload_steps[0].time", "1e+300", "[0, 1e6] s"],
+    ),
     "frequency": (
         "reference: {frequency: 1.0e+9}\n",
         ["SinusoidSpec.frequency", "1000000000.0", "[-10000, 10000] rad/s"],
