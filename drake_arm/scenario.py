@@ -87,15 +87,6 @@ def _check_finite(owner: str, name: str, value, *, minimum=-math.inf, strict=Fal
         raise ValueError(f"{owner}.{name} = {value!r} is not allowed: it must be a number {bound}")
 
 
-def _check_positive(owner: str, name: str, value, *, allow_inf=False) -> None:
-    """A number > 0 (and finite unless ``allow_inf``)."""
-    ok = isinstance(value, int | float) and not isinstance(value, bool) and value > 0
-    ok = ok and (allow_inf or math.isfinite(value))
-    if not ok:
-        bound = "> 0 (inf allowed)" if allow_inf else "> 0 and finite"
-        raise ValueError(f"{owner}.{name} = {value!r} is not allowed: it must be a number {bound}")
-
-
 def _check_vector(
     owner: str,
     name: str,
