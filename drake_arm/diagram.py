@@ -462,6 +462,9 @@ class RunResult:
     @property
     def has_estimator(self) -> bool:
         return self.x_hat.size > 0
+    # Why it stopped early, one of STOP_CAUSES ("wall_time", "min_step", ...); None if it
+    # reached its duration.
+    stopped_by: str | None = None
 
     @property
     def name(self) -> str:

@@ -625,6 +625,7 @@ class FaultSpec:
                     f"{owner}.payload_steps[{i}] = {step!r} is not allowed: a mapping "
                     "{time, body, mass, position}"
                 )
+            _check_finite(owner, f"payload_steps[{i}].time", step.time, minimum=0.0)
             check_number(owner, f"payload_steps[{i}].time", step.time, "event_time")
             step.to_payload()
         for i, payload in enumerate(self.plant_payloads):
@@ -700,15 +701,17 @@ class EstimatorSpec:
             value = getattr(self, name)
             if value is not None:
                 positive = name in ("position_std", "velocity_std")
-                key = "torque_std" if name == "disturbance_process_std" else "noise_std"
-                _check_vector(owner, name, value, None, minimum=0.0, strict=positive, key=key)
+                _check_vector(owner, name, value, None, minimum=0.0, strict=positive)
+                key = "torque" if name == "disturbance_process_std" else "noise_std"
+                check_numbers(owner, name, value, key)
         if self.payload_body is not None and (
             not isinstance(self.payload_body, str) or not self.payload_body
         ):
             raise ValueError(
                 f"{owner}.payload_body = {self.payload_body!r} is not allowed: a body's name"
             )
-        _check_vector(owner, "payload_position", self.payload_position, 3, key="position")
+        _check_vector(owner, "payload_position", self.payload_position, 3)
+        check_numbers(owner, "payload_position", self.payload_position, "position")
 
     def payload_model(self, robot):
         """The controller's arm with 1 kg at the payload's point (None without
@@ -1154,7 +1157,8 @@ def check_scenario(scenario: "Scenario") -> None:
     try:
         _revalidate(scenario)
     except (TypeError, ValueError) as error:
-        raise ScenarioError(f"scenario {scenario.name!r}: {one_line(str(error))}") from None
+        text = one_line(str(error)) or type(error).__name__
+        raise ScenarioError(f"scenario {scenario.name!r}: {text}") from None
 
 
 def _is_number(value, schema) -> bool:

@@ -179,7 +179,7 @@ YAML_CASES = {
     ),
     "estimator disturbance std": (
         "estimator: {disturbance: true, disturbance_process_std: 1.0e+300}\n",
-        ["EstimatorSpec.disturbance_process_std", "1e+300", "[0, 1e6] N·m"],
+        ["EstimatorSpec.disturbance_process_std", "1e+300", "[-1e6, 1e6] N·m"],
     ),
     "payload step time": (
         "faults: {payload_steps: [{time: 1.0e+300, body: link2, mass: 0.3}]}\n",
