@@ -44,6 +44,7 @@ from drake_arm.scenario import (
     load_scenario,
     loads_scenario,
 )
+from drake_arm.studies.estimation_study import estimation_study_scenarios
 from drake_arm.studies.fault_study import fault_study_scenarios
 from drake_arm.studies.paper_2020 import paper_scenarios
 
@@ -79,7 +80,11 @@ def test_defaults_and_shipped_studies_are_inside_the_bounds():
     for path in sorted((Path(__file__).parent.parent / "scenarios").glob("*.yaml")):
         scenario = load_scenario(path)
         assert scenario.duration / scenario.dt <= MAX_SAMPLES
-    scenarios = [*paper_scenarios(), *(s for _, s in fault_study_scenarios())]
+    scenarios = [
+        *paper_scenarios(),
+        *(s for _, s in fault_study_scenarios()),
+        *(s for _, _, s in estimation_study_scenarios()),
+    ]
     assert len(scenarios) >= 4
     for scenario in scenarios:
         check_scenario(scenario)
