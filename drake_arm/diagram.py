@@ -299,7 +299,9 @@ def BuildClosedLoop(
         reference.check_within(
             t_end=scenario.duration, lower=limits.position_lower, upper=limits.position_upper
         )
-        check_reference_abort_angle(reference, scenario.abort_angle, scenario.duration)
+        check_reference_abort_angle(
+            reference, scenario.abort_angle, scenario.duration, "BuildClosedLoop's reference"
+        )
     plant, scene_graph, state_port, torque_port = _add_plant(builder, scenario)
     controller, source, statistics_port, names = _add_controller(
         builder, scenario, reference, controller_model, controller
@@ -455,6 +457,9 @@ class RunResult:
     d_hat: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
     variance: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
     mass_hat: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))  # kg (K,)
+    # Why it stopped early, one of STOP_CAUSES ("wall_time", "min_step", ...); None if it
+    # reached its duration.
+    stopped_by: str | None = None
 
     @property
     def has_estimator(self) -> bool:

@@ -88,15 +88,6 @@ def _check_finite(owner: str, name: str, value, *, minimum=-math.inf, strict=Fal
         raise ValueError(f"{owner}.{name} = {value!r} is not allowed: it must be a number {bound}")
 
 
-def _check_positive(owner: str, name: str, value, *, allow_inf=False) -> None:
-    """A number > 0 (and finite unless ``allow_inf``)."""
-    ok = isinstance(value, int | float) and not isinstance(value, bool) and value > 0
-    ok = ok and (allow_inf or math.isfinite(value))
-    if not ok:
-        bound = "> 0 (inf allowed)" if allow_inf else "> 0 and finite"
-        raise ValueError(f"{owner}.{name} = {value!r} is not allowed: it must be a number {bound}")
-
-
 def _check_vector(
     owner: str,
     name: str,
@@ -1358,14 +1349,17 @@ def _check_reference_within(reference, limits: JointLimits, duration: float) -> 
     reference.check_within(t_end=duration, lower=limits.position_lower, upper=limits.position_upper)
 
 
-def check_reference_abort_angle(reference, abort_angle: float, duration: float) -> None:
+def check_reference_abort_angle(
+    reference, abort_angle: float, duration: float, name: str = "Scenario.reference"
+) -> None:
     """A reference that reaches beyond ``abort_angle`` within ``duration`` is an error naming
-    both fields: the run would stop as soon as the arm followed it."""
+    both fields (the reference's ``name``): the run would stop as soon as the arm followed
+    it."""
     try:
         reference.check_within(abort_angle, t_end=duration)
     except ValueError as e:
         raise ValueError(
-            f"Scenario.reference is not allowed with Scenario.abort_angle = {abort_angle:.6g} "
+            f"{name} is not allowed with Scenario.abort_angle = {abort_angle:.6g} "
             f"rad (the run stops once any |θ_i| exceeds it): {e}; keep the reference within "
             "abort_angle or raise abort_angle"
         ) from None

@@ -44,6 +44,7 @@ from drake_arm.scenario import (
     load_scenario,
     loads_scenario,
 )
+from drake_arm.studies.estimation_study import estimation_study_scenarios
 from drake_arm.studies.fault_study import fault_study_scenarios
 from drake_arm.studies.paper_2020 import paper_scenarios
 
@@ -79,7 +80,11 @@ def test_defaults_and_shipped_studies_are_inside_the_bounds():
     for path in sorted((Path(__file__).parent.parent / "scenarios").glob("*.yaml")):
         scenario = load_scenario(path)
         assert scenario.duration / scenario.dt <= MAX_SAMPLES
-    scenarios = [*paper_scenarios(), *(s for _, s in fault_study_scenarios())]
+    scenarios = [
+        *paper_scenarios(),
+        *(s for _, s in fault_study_scenarios()),
+        *(s for _, _, s in estimation_study_scenarios()),
+    ]
     assert len(scenarios) >= 4
     for scenario in scenarios:
         check_scenario(scenario)
@@ -172,6 +177,18 @@ YAML_CASES = {
     "dropout": (
         "faults: {sensor_dropouts: [[1, 1.0e+300]]}\n",
         ["FaultSpec.sensor_dropouts[0][1]", "1e+300", "(0, 1e6] s"],
+    ),
+    "estimator std": (
+        "estimator: {position_std: 1.0e+9}\n",
+        ["EstimatorSpec.position_std", "1000000000.0", "[0, 1000]"],
+    ),
+    "estimator disturbance std": (
+        "estimator: {disturbance: true, disturbance_process_std: 1.0e+300}\n",
+        ["EstimatorSpec.disturbance_process_std", "1e+300", "[-1e6, 1e6] N·m"],
+    ),
+    "payload step time": (
+        "faults: {payload_steps: [{time: 1.0e+300, body: link2, mass: 0.3}]}\n",
+        ["FaultSpec.payload_steps[0].time", "1e+300", "[0, 1e6] s"],
     ),
     "frequency": (
         "reference: {frequency: 1.0e+9}\n",
@@ -349,3 +366,33 @@ def test_drake_asserts_are_errors_not_system_exit():
     with pytest.raises(SystemExit) as error:  # a program's own exit is not converted
         exits()
     assert error.value.code == 4
+
+
+def test_compare_options_out_of_bounds_exit_2_before_the_folder_is_made(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["compare", "--dt", "1e-9", "--out", str(out), "--quiet"]) == 2
+    message = capsys.readouterr().err
+    assert (
+        "--dt 1e-09" in message and "NmpcSpec.dt = 1e-09" in message and "[0.0001, 10] s" in message
+    )
+    assert main(["compare", "--duration", "1e308", "--out", str(out), "--quiet"]) == 2
+    assert "Scenario.duration = 1e+308" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_a_reference_given_to_the_builder_is_checked_against_abort_angle():
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.trajectories import PiecewisePolynomial
+
+    from drake_arm.diagram import BuildClosedLoop
+    from drake_arm.references import TrajectoryReference
+
+    scenario = default_scenario(controller=NmpcSpec(angle_limit=100.0), duration=1.0)
+    ramp = PiecewisePolynomial.FirstOrderHold([0.0, 1.0], np.array([[0.0, 7.0], [0.0, 0.0]]))
+    with pytest.raises(
+        ValueError,
+        match=r"reference is not allowed with Scenario\.abort_angle = 6\.28319 rad.*joint 1",
+    ):
+        BuildClosedLoop(
+            scenario=scenario, builder=DiagramBuilder(), reference=TrajectoryReference(ramp)
+        )
