@@ -548,11 +548,11 @@ class EndEffectorPath:
         _listify(self, ("offset", "initial_guess"))
         _check_choice(owner, "shape", self.shape, SHAPES)
         _check_choice(owner, "tracking", self.tracking, ("ik", "cost"))
-        _check_positive(owner, "weight", self.weight)
+        _check_finite(owner, "weight", self.weight, minimum=0.0, strict=True)
         if self.frame is not None and (not isinstance(self.frame, str) or not self.frame):
             raise ValueError(f"{owner}.frame = {self.frame!r} is not allowed: a body's name")
         _check_vector(owner, "offset", self.offset, 3)
-        _check_positive(owner, "sample_step", self.sample_step)
+        _check_finite(owner, "sample_step", self.sample_step, minimum=0.0, strict=True)
         if self.initial_guess:
             _check_vector(owner, "initial_guess", self.initial_guess, None)
         if self.shape == "waypoints":
