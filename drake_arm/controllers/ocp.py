@@ -42,13 +42,15 @@ TERMINAL_COSTS = ("lqr", "stage")
 PREDICTION_METHODS = ("rk4", "implicit_midpoint")
 IPOPT_HESSIANS = ("exact", "gauss-newton")
 TORQUE_REFERENCES = ("feedforward", "zero")
-BACKENDS = ("casadi", "drake", "fast")
+BACKENDS = ("casadi", "drake", "fast", "compiled")
 
 # Lazily imported backend classes, by name: (module, class).
 _BACKEND_CLASSES = {
     "casadi": ("drake_arm.controllers.casadi_backend", "CasadiBackend"),
     "drake": ("drake_arm.controllers.drake_backend", "DrakeBackend"),
     "fast": ("drake_arm.controllers.fast_backend", "SqpBackend"),  # SQP, IPOPT fallback
+    # One generated, compiled C function per step (SQP, daqp), IPOPT fallback.
+    "compiled": ("drake_arm.controllers.compiled_backend", "CompiledBackend"),
 }
 
 
@@ -137,7 +139,8 @@ class NmpcConfig:
     # rad (n), the rest pose q* of the LQR terminal weight (linearised at [q*, 0] with its
     # holding torque); None: q* = 0 (the paper's upright arm).
     terminal_pose: tuple[float, ...] | None = None
-    backend: str = "casadi"  # "casadi" (IPOPT), "drake" (MathematicalProgram), "fast" (SQP)
+    # "casadi" (IPOPT), "drake" (MathematicalProgram), "fast" (SQP), "compiled" (C SQP step)
+    backend: str = "casadi"
     max_iter: int = 100  # solver iteration limit per sample
     tolerance: float = 1e-8  # solver convergence tolerance (IPOPT's tol)
     warm_start: bool = True  # start each solve from the shifted previous solution

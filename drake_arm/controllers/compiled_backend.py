@@ -1,0 +1,538 @@
+"""The compiled NMPC backend: one CasADi-generated C function per control step.
+
+The OCP is the shared multiple-shooting
+:class:`~drake_arm.controllers.transcription.Transcription` (same w, p, cost,
+RK4 defects and bounds as the IPOPT backend). One Gauss-Newton SQP iteration
+is written out in CasADi and exported to C as a whole:
+
+1. linearise the RK4 model at every node of the current plan (x_k, u_k):
+   A_k, B_k and the defect r_k = F(x_k, u_k) − x_{k+1} (CasADi's exact Jacobians);
+2. condense: x_0 = x̂ is fixed, so the state steps are affine in the input steps,
+   Δx = c + G·Δu (forward recursion Δx_{k+1} = A_k Δx_k + B_k Δu_k + r_k), and the QP
+   is dense in Δu alone (nN variables): H = 2(GᵀQ̄G + R̄), the state bounds of
+   nodes 1..N as 2nN general rows G·Δu, the torque bounds as simple bounds;
+3. solve it with a dense active-set QP solver (``daqp``, statically linked into
+   the library, or CasADi's own ``qrqp``);
+4. expand: X ← X + [x̂ − x_0; c + G·Δu], U ← U + Δu.
+
+``mode="rti"`` takes one such step per control sample from the shifted previous
+plan (real-time iteration; the first sample, with no plan, is converged by
+IPOPT). ``mode="converged"`` repeats it until the step is small,
+max |Δw| <= ``config.tolerance``, at most ``config.max_iter`` times, inside the
+same C call: iteration k + 1 runs only if iteration k has not converged (nested
+CasADi conditionals, so a solve that converges in 3 steps costs 3 QPs). The C
+function also returns the plan's largest RK4 defect and its cost.
+
+The function is generated once per problem, compiled with the system C
+compiler (``-O3``) into a shared library that is cached on disk under the
+hash of its C source, compiler and flags (so repeated runs, processes and the
+test suite compile once), loaded with ``ca.external`` and called through
+``Function.buffer()`` on preallocated arrays.
+
+Safety, as in :mod:`~drake_arm.controllers.fast_backend`: a fast plan is used
+only if it converged (``"converged"``), is finite, within the bounds up to
+``bound_tolerance``, and its largest RK4 defect is below ``bound_tolerance``
+(``"converged"``) or ``rti_defect_limit`` (``"rti"``). Else the same problem is
+solved by IPOPT on the same Transcription in the same call (``fallback``), and
+the :class:`~drake_arm.controllers.fast_backend.SqpSolution` says why. The
+returned u_0 is always clipped into the torque bounds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from drake_arm.arm_model import ArmModel
+from drake_arm.controllers.casadi_backend import CasadiBackend
+from drake_arm.controllers.fast_backend import (
+    RTI_STATUS,
+    SqpSolution,
+    _as_sqp_solution,
+    _BufferedStep,
+)
+from drake_arm.controllers.ocp import NmpcConfig, OcpProblem, OcpSolution, shift_solution
+from drake_arm.controllers.transcription import TranscribedBackend, Transcription
+
+COMPILED_MODES = ("converged", "rti")
+COMPILED_QP_SOLVERS = ("daqp", "qrqp")
+# Environment variable naming the folder of compiled libraries (default: the user's cache).
+CACHE_ENV = "DRAKE_ARM_CACHE_DIR"
+
+# The layout of the C function's "info" output.
+INFO_NAMES = ("iterations", "converged", "step_norm", "max_defect", "cost")
+_INFO = {name: i for i, name in enumerate(INFO_NAMES)}
+
+
+def _check_choice(name: str, value, choices) -> None:
+    if value not in choices:
+        raise ValueError(
+            f"CompiledOptions.{name} = {value!r} is not allowed: choose one of {tuple(choices)}"
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class CompiledOptions:
+    """How :class:`CompiledBackend` builds and checks its compiled step."""
+
+    mode: str = "converged"  # "converged": SQP steps until max|Δw| <= tolerance; "rti": one
+    qpsol: str = "daqp"  # the dense QP solver inside the C function, one of COMPILED_QP_SOLVERS
+    flags: tuple[str, ...] = ("-O3",)  # C compiler flags
+    fallback: bool = True  # a rejected fast plan is redone by IPOPT in the same call
+    bound_tolerance: float = 1e-6  # N·m, rad, rad/s: allowed bound violation (and defect)
+    rti_defect_limit: float = 0.05  # rad, rad/s: largest dynamics defect an RTI plan may have
+    # The folder of cached libraries; None: $DRAKE_ARM_CACHE_DIR, else ~/.cache/drake_arm.
+    cache_dir: str | None = None
+
+    def __post_init__(self):
+        _check_choice("mode", self.mode, COMPILED_MODES)
+        _check_choice("qpsol", self.qpsol, COMPILED_QP_SOLVERS)
+        flags = self.flags
+        if isinstance(flags, str) or not all(isinstance(flag, str) for flag in flags):
+            raise ValueError(
+                f"CompiledOptions.flags = {flags!r} is not allowed: give a tuple of strings"
+            )
+        object.__setattr__(self, "flags", tuple(flags))
+        if not isinstance(self.fallback, bool):
+            raise ValueError(
+                f"CompiledOptions.fallback = {self.fallback!r} is not allowed: give True or False"
+            )
+        for name in ("bound_tolerance", "rti_defect_limit"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (
+                isinstance(value, int | float) and math.isfinite(value) and value > 0
+            ):
+                raise ValueError(
+                    f"CompiledOptions.{name} = {value!r} is not allowed: it must be finite and > 0"
+                )
+        if self.cache_dir is not None and (
+            not isinstance(self.cache_dir, str | os.PathLike) or not str(self.cache_dir).strip()
+        ):
+            raise ValueError(
+                f"CompiledOptions.cache_dir = {self.cache_dir!r} is not allowed: give a folder "
+                "path or None"
+            )
+
+
+def cache_folder(options: CompiledOptions = CompiledOptions()) -> Path:
+    """Where compiled steps are kept: ``options.cache_dir``, $DRAKE_ARM_CACHE_DIR, or
+    $XDG_CACHE_HOME/drake_arm/compiled (default ~/.cache/drake_arm/compiled)."""
+    if options.cache_dir is not None:
+        return Path(options.cache_dir).expanduser()
+    if os.environ.get(CACHE_ENV):
+        return Path(os.environ[CACHE_ENV]).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(Path.home(), ".cache")
+    return Path(base) / "drake_arm" / "compiled"
+
+
+def _c_compiler() -> str:
+    for name in ("cc", "gcc", "clang"):
+        path = shutil.which(name)
+        if path is not None:
+            return path
+    raise RuntimeError("CompiledBackend needs a C compiler (cc, gcc or clang); none was found")
+
+
+def _casadi_folder() -> Path:
+    return Path(ca.__file__).resolve().parent
+
+
+# --- The step as CasADi Functions -------------------------------------------------------
+
+
+def step_functions(
+    transcription: Transcription, qpsol: str = "daqp", bound_tolerance: float = 1e-6
+) -> dict[str, ca.Function]:
+    """The pieces of one Gauss-Newton SQP step on ``transcription``'s NLP (module docstring).
+
+    "prep" (w, p) -> (H, g, A, lba, uba, lbx, ubx, c, G): the condensed QP in Δu and the
+    affine state steps Δx = c + G·Δu; "qp" the CasADi conic on it; "expand"
+    (w, p, Δu, c, G) -> (w⁺, max|Δw|, 1 if w⁺ is within the bounds up to
+    ``bound_tolerance`` else 0); "check" (w, p) -> (largest |RK4 defect|, cost);
+    "step" (w, p) -> (w⁺, max|Δw|, inside), the composition (MX).
+    """
+    config = transcription.config
+    if transcription.linearization is None and config.prediction_method != "rk4":
+        raise ValueError(
+            f"NmpcConfig.prediction_method = {config.prediction_method!r} is not allowed with "
+            "the compiled backend: its step is written for the explicit 'rk4' prediction"
+        )
+    N, nx, nu = config.horizon, config.nx, config.nu
+    num_x, num_w, num_p = transcription.num_x, transcription.num_w, transcription.num_p
+    F = transcription.step_function  # an SX Function (RK4 or the linear model)
+
+    xs, us = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
+    x_next = F(xs, us)
+    linearise = ca.Function(
+        "linearise", [xs, us], [x_next, ca.jacobian(x_next, xs), ca.jacobian(x_next, us)]
+    )
+
+    w, p, du = ca.SX.sym("w", num_w), ca.SX.sym("p", num_p), ca.SX.sym("du", nu * N)
+    X = ca.reshape(w[:num_x], nx, N + 1)
+    U = ca.reshape(w[num_x:], nu, N)
+    x_hat = p[:nx]
+    X_ref = ca.reshape(p[nx : nx + num_x], nx, N + 1)
+    U_ref = ca.reshape(p[nx + num_x :], nu, N)
+
+    dx0 = x_hat - X[:, 0]
+    dx, steps, defects = dx0, [], []
+    for k in range(N):
+        F_k, A_k, B_k = linearise(X[:, k], U[:, k])
+        r_k = F_k - X[:, k + 1]
+        defects.append(r_k)
+        dx = A_k @ dx + B_k @ du[k * nu : (k + 1) * nu] + r_k
+        steps.append(dx)
+    Dx = ca.vertcat(*steps)  # the steps of x_1..x_N, affine in du
+    G = ca.densify(ca.jacobian(Dx, du))
+    c = ca.substitute(Dx, du, ca.DM.zeros(nu * N))
+
+    Q = np.diag(config.Q)
+    Q_bar = ca.DM(np.kron(np.eye(N), Q))
+    Q_bar[(N - 1) * nx :, (N - 1) * nx :] = transcription.terminal_weight
+    R_bar = ca.DM(np.kron(np.eye(N), np.diag(config.R)))
+    X_next = ca.vec(X[:, 1:])
+    e_x = X_next + c - ca.vec(X_ref[:, 1:])
+    e_u = ca.vec(U) - ca.vec(U_ref)
+    H = ca.densify(2 * (G.T @ Q_bar @ G) + 2 * R_bar)
+    H = 0.5 * (H + H.T)
+    g = 2 * (G.T @ (Q_bar @ e_x)) + 2 * (R_bar @ e_u)
+    x_min, x_max = config.state_bounds()
+    u_min, u_max = config.torque_bounds()
+    lba = ca.DM(np.tile(x_min, N)) - (X_next + c)
+    uba = ca.DM(np.tile(x_max, N)) - (X_next + c)
+    lbx = ca.DM(np.tile(u_min, N)) - ca.vec(U)
+    ubx = ca.DM(np.tile(u_max, N)) - ca.vec(U)
+    prep = ca.Function(
+        "prep", [w, p], [H, g, G, lba, uba, lbx, ubx, c, G],
+        ["w", "p"], ["h", "g", "a", "lba", "uba", "lbx", "ubx", "c", "G"],
+    )  # fmt: skip
+
+    c_in = ca.SX.sym("c", nx * N)
+    G_in = ca.SX.sym("G", nx * N, nu * N)
+    dX = c_in + G_in @ du
+    w_next = ca.vertcat(x_hat, X_next + dX, ca.vec(U) + du)
+    step_norm = ca.mmax(ca.fabs(ca.vertcat(dx0, dX, du)))
+    # A solved QP keeps the new plan within the bounds (its constraints are the bounds of
+    # the linearised plan); a plan outside them (or NaN: every comparison is false)
+    # means the QP failed. Written as comparisons, not fmax, which would skip a NaN.
+    lower = ca.DM(transcription.lower) - bound_tolerance
+    upper = ca.DM(transcription.upper) + bound_tolerance
+    outside = ca.sum1(ca.logic_not(w_next >= lower) + ca.logic_not(w_next <= upper))
+    inside = outside == 0
+    expand = ca.Function("expand", [w, p, du, c_in, G_in], [w_next, step_norm, inside])
+
+    cost, _ = transcription.oracle(w, p)
+    max_defect = ca.mmax(ca.fabs(ca.vertcat(*defects)))
+    check = ca.Function("check", [w, p], [max_defect, cost])
+
+    qp_options = {"error_on_fail": False}
+    if qpsol == "daqp":
+        # DAQP's default primal tolerance (1e-6) is the bound check's own: well inside it.
+        qp_options["daqp"] = {"primal_tol": 1e-9}
+    else:
+        qp_options.update(print_iter=False, print_header=False, print_info=False)
+    qp = ca.conic("step_qp", qpsol, {"h": H.sparsity(), "a": G.sparsity()}, qp_options)
+    wm, pm = ca.MX.sym("w", num_w), ca.MX.sym("p", num_p)
+    data = prep(w=wm, p=pm)
+    solution = qp(
+        h=data["h"], g=data["g"], a=data["a"], lba=data["lba"], uba=data["uba"],
+        lbx=data["lbx"], ubx=data["ubx"],
+    )  # fmt: skip
+    w_plus, norm, inside = expand(wm, pm, solution["x"], data["c"], data["G"])
+    step = ca.Function("step", [wm, pm], [w_plus, norm, inside])
+    return {"prep": prep, "qp": qp, "expand": expand, "check": check, "step": step}
+
+
+def control_step_function(
+    transcription: Transcription,
+    mode: str,
+    qpsol: str = "daqp",
+    bound_tolerance: float = 1e-6,
+    name: str = "nmpc_step",
+) -> ca.Function:
+    """The whole control step (w_guess, p) -> (w, info) as one CasADi Function.
+
+    ``info`` is laid out by :data:`INFO_NAMES`: SQP iterations taken, 1.0 if the last
+    step met max|Δw| <= tolerance, that step's size, the plan's largest RK4 defect and
+    its cost. ``"rti"`` takes one step; ``"converged"`` up to ``config.max_iter``, each
+    after the first only if the one before it was larger than the tolerance.
+    """
+    config = transcription.config
+    parts = step_functions(transcription, qpsol, bound_tolerance)
+    step, check = parts["step"], parts["check"]
+    num_w, num_p = transcription.num_w, transcription.num_p
+    w, p = ca.MX.sym("w", num_w), ca.MX.sym("p", num_p)
+    it, s = ca.MX.sym("it"), ca.MX.sym("s")
+    tolerance = config.tolerance
+    depth = 1 if mode == "rti" else config.max_iter
+    identity = ca.Function("done", [w, p, it, s], [w, it, s])
+    # From the innermost (last) iteration out: level k takes a step, then hands its
+    # result to level k + 1 unless the step was small enough.
+    level = None
+    for k in range(depth, 0, -1):
+        w_next, s_next, inside = step(w, p)
+        # A failed QP (a plan outside the bounds) ends the iteration as not converged: the
+        # next QP would be built on a diverging plan, possibly with NaN data.
+        s_next = ca.if_else(inside, s_next, ca.inf)
+        if level is None:
+            outputs = [w_next, it + 1, s_next]
+        else:
+            follow = ca.Function.conditional(f"follow_{k}", [level], identity)
+            stop = ca.logic_or(s_next <= tolerance, s_next == ca.inf)
+            outputs = follow(stop, w_next, p, it + 1, s_next)
+        level = ca.Function(f"iteration_{k}", [w, p, it, s], outputs)
+    w_final, iterations, last_norm = level(w, p, 0, ca.inf)
+    max_defect, cost = check(w_final, p)
+    info = ca.vertcat(iterations, last_norm <= tolerance, last_norm, max_defect, cost)
+    return ca.Function(name, [w, p], [w_final, info], ["w_guess", "p"], ["w", "info"])
+
+
+# --- Compilation and the on-disk cache --------------------------------------------------
+
+
+def _compile(source: str, library: Path, flags: tuple[str, ...], qpsol: str) -> None:
+    """Compile C ``source`` into the shared library ``library`` (written atomically)."""
+    library.parent.mkdir(parents=True, exist_ok=True)
+    casadi_folder = _casadi_folder()
+    with tempfile.TemporaryDirectory(prefix="build_", dir=library.parent) as build:
+        c_file = Path(build) / (library.stem + ".c")
+        c_file.write_text(source)
+        target = Path(build) / library.name
+        command = [_c_compiler(), *flags, "-fPIC", "-shared", str(c_file), "-o", str(target)]
+        command += ["-I", str(casadi_folder / "include")]
+        if qpsol == "daqp":
+            command.append(str(casadi_folder / "libdaqpstat.a"))
+        command.append("-lm")
+        result = subprocess.run(command, capture_output=True, text=True, check=False)
+        if result.returncode != 0:
+            raise RuntimeError(
+                f"CompiledBackend: compiling {c_file.name} failed ({' '.join(command)}): "
+                f"{result.stderr.strip()[-2000:]}"
+            )
+        os.replace(target, library)  # atomic: a reader sees no library or a whole one
+
+
+def compiled_function(function: ca.Function, options: CompiledOptions) -> tuple[ca.Function, Path]:
+    """``function`` generated to C, compiled (or found in the cache) and loaded.
+
+    The library's name is the hash of its C source, the compiler and the flags, so a
+    changed problem, CasADi version or flag gives a new library and never a stale one.
+    """
+    generator = ca.CodeGenerator(function.name() + ".c", {"with_header": False})
+    generator.add(function)
+    source = generator.dump()
+    compiler = _c_compiler()
+    key = hashlib.sha256(
+        "\n".join([source, compiler, *options.flags, options.qpsol, ca.__version__]).encode()
+    ).hexdigest()[:24]
+    library = cache_folder(options) / f"{function.name()}_{key}.so"
+    if not library.exists():
+        _compile(source, library, options.flags, options.qpsol)
+    return ca.external(function.name(), str(library)), library
+
+
+# Loaded functions by (config, model key, linearize_about, options' solver choice, folder):
+# building the graph and hashing its source costs about as much as a cache look-up.
+_LOADED: dict[tuple, tuple[ca.Function, Path]] = {}
+
+
+class CompiledBackend(TranscribedBackend):
+    """The OCP solved by one compiled C call per control step, with IPOPT as the safety net.
+
+    Same NLP (a :class:`~drake_arm.controllers.transcription.Transcription`, built here
+    or given as ``transcription``), bounds, primal warm start and ``linearize_about`` as
+    :class:`~drake_arm.controllers.casadi_backend.CasadiBackend`; see the module
+    docstring for the method, the cache and the checks. ``library`` is the path of the
+    loaded shared library; ``ipopt`` the fallback backend.
+    """
+
+    def __init__(
+        self,
+        config: NmpcConfig,
+        model: ArmModel | None = None,
+        *,
+        options: CompiledOptions = CompiledOptions(),
+        linearize_about=None,
+        transcription: Transcription | None = None,
+    ):
+        super().__init__(
+            config, model, linearize_about=linearize_about, transcription=transcription
+        )
+        if not isinstance(options, CompiledOptions):
+            raise TypeError(f"options must be a CompiledOptions, got {type(options).__name__}")
+        if options.mode == "rti" and not config.warm_start:
+            raise ValueError(
+                "CompiledOptions.mode = 'rti' needs NmpcConfig.warm_start = True: a real-time "
+                "iteration refines the previous sample's plan"
+            )
+        transcription = self._transcription
+        self._options = options
+        self._ipopt = None
+        if options.fallback or options.mode == "rti":
+            self._ipopt = self._ipopt_backend()
+        key = (
+            config,
+            self._model.key,
+            transcription.linearize_about,
+            options.mode,
+            options.qpsol,
+            options.flags,
+            options.bound_tolerance,
+            str(cache_folder(options)),
+        )
+        if key not in _LOADED:
+            function = control_step_function(
+                transcription, options.mode, options.qpsol, options.bound_tolerance
+            )
+            _LOADED[key] = compiled_function(function, options)
+        self._function, self._library = _LOADED[key]
+
+        self._w = np.zeros(transcription.num_w)
+        self._p = np.zeros(transcription.num_p)
+        self._w_out = np.zeros(transcription.num_w)
+        self._info = np.zeros(len(INFO_NAMES))
+        self._buffer, self._evaluate = self._function.buffer()
+        self._buffer.set_arg(0, memoryview(self._w))
+        self._buffer.set_arg(1, memoryview(self._p))
+        self._buffer.set_res(0, memoryview(self._w_out))
+        self._buffer.set_res(1, memoryview(self._info))
+        self._w_min = transcription.lower - options.bound_tolerance
+        self._w_max = transcription.upper + options.bound_tolerance
+        self._step = _BufferedStep(transcription.step_function, config.nx, config.nu)
+
+    def _ipopt_backend(self) -> CasadiBackend:
+        if self._ipopt is None:
+            transcription = self._transcription
+            self._ipopt = CasadiBackend(
+                transcription.config, transcription.model, transcription=transcription
+            )
+        return self._ipopt
+
+    @property
+    def options(self) -> CompiledOptions:
+        return self._options
+
+    @property
+    def library(self) -> Path:
+        """The shared library the step runs from."""
+        return self._library
+
+    @property
+    def function(self) -> ca.Function:
+        """The loaded C function (w_guess, p) -> (w, info)."""
+        return self._function
+
+    @property
+    def ipopt(self) -> CasadiBackend:
+        """The IPOPT backend on the same Transcription (the fallback)."""
+        return self._ipopt_backend()
+
+    def model_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """x_{k+1} = F(x_k, u_k) of the NLP's model, through a buffered Function."""
+        return self._step(x, u)
+
+    def shift(self, solution: OcpSolution, x0: np.ndarray | None = None) -> OcpSolution:
+        """The primal plan shifted by one node (the compiled step takes no multipliers)."""
+        return shift_solution(solution, x0=x0, step=self.model_step)
+
+    def evaluate(self, w_guess: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+        """One call of the compiled step: (w, info, return code) for the guess w and
+        parameters p (copies; ``info`` laid out by :data:`INFO_NAMES`; a nonzero code: the
+        C function stopped early, then w and info are NaN). No checks: see ``solve``."""
+        self._w[:] = w_guess
+        self._p[:] = p
+        code = self._call()
+        return self._w_out.copy(), self._info.copy(), code
+
+    def _call(self) -> int:
+        """Run the C function on the buffers; its return code (0: it ran to the end).
+
+        A C function that stops early (CasADi's daqp code returns 1 when DAQP's setup
+        fails) writes nothing, and the buffers would still hold the previous call's
+        answer: they are filled with NaN first, and the code is returned.
+        """
+        self._w_out.fill(math.nan)
+        self._info.fill(math.nan)
+        self._evaluate()
+        return self._buffer.ret()
+
+    def solve(self, problem: OcpProblem, warm_start: OcpSolution | None = None) -> OcpSolution:
+        config, options = self._config, self._options
+        if problem.horizon != config.horizon:
+            raise ValueError(
+                f"problem has horizon {problem.horizon}; this backend was built for "
+                f"{config.horizon}"
+            )
+        cold = warm_start is None or not config.warm_start
+        if cold and options.mode == "rti":
+            # No plan to refine (the first sample of a run): converge once with IPOPT.
+            return _as_sqp_solution(
+                self._ipopt_backend().solve(problem, None),
+                fallback=False,
+                fast_status="RTI_Cold_Start",
+            )
+        transcription = self._transcription
+        X_guess, U_guess = self.initial_guess(problem, warm_start)
+        num_x = transcription.num_x
+        self._w[:num_x] = X_guess.ravel()
+        self._w[num_x:] = U_guess.ravel()
+        transcription.parameters(problem, out=self._p)
+        start = time.perf_counter()
+        code = self._call()
+        fast_time = time.perf_counter() - start
+        w, info = self._w_out.copy(), self._info
+        iterations = int(np.nan_to_num(info[_INFO["iterations"]], nan=0.0))
+        status = "QP_Failed" if code != 0 else self._reject_reason(w, info)
+        accepted = status is None
+        if accepted:
+            status = RTI_STATUS if options.mode == "rti" else "Solve_Succeeded"
+        if accepted or not options.fallback:
+            X, U = transcription.unpack(w)
+            limit = np.array(config.torque_limit)
+            return SqpSolution(
+                u0=np.clip(np.nan_to_num(U[0], nan=0.0), -limit, limit),
+                U=U,
+                X=X,
+                cost=float(info[_INFO["cost"]]),
+                success=accepted,
+                status=status,
+                iterations=iterations,
+                solve_time=fast_time,
+                fast_status=status,
+                fast_iterations=iterations,
+                fast_solve_time=fast_time,
+            )
+        reference = self._ipopt_backend().solve(problem, warm_start)
+        return _as_sqp_solution(
+            reference,
+            fallback=True,
+            fast_status=status,
+            fast_iterations=iterations,
+            fast_solve_time=fast_time,
+            solve_time=fast_time + reference.solve_time,
+        )
+
+    def _reject_reason(self, w: np.ndarray, info: np.ndarray) -> str | None:
+        """Why the compiled plan w must not be used, or None if it may."""
+        if not np.all((w >= self._w_min) & (w <= self._w_max)):
+            return "NonFinite_Solution" if not np.all(np.isfinite(w)) else "Out_Of_Bounds"
+        if self._options.mode == "converged":
+            if info[_INFO["converged"]] != 1.0:
+                return "Maximum_Iterations_Exceeded"
+            if not info[_INFO["max_defect"]] <= self._options.bound_tolerance:
+                return "Defect_Too_Large"
+        elif not info[_INFO["max_defect"]] <= self._options.rti_defect_limit:
+            return "RTI_Defect"
+        if not math.isfinite(info[_INFO["cost"]]):
+            return "NonFinite_Solution"
+        return None

@@ -1,0 +1,291 @@
+"""Tests of the compiled backend (drake_arm/controllers/compiled_backend.py).
+
+Oracles: the IPOPT backend on the same NLP (same optimum, same closed loop), the
+uncompiled CasADi graph of the same step (CasADi's virtual machine), discrete LQR
+theory (the linear-model variant), the KKT point as a fixed point of a step, the
+bounds and the RK4 defects. The compiled libraries are cached on disk (the user's
+cache folder, or $DRAKE_ARM_CACHE_DIR), so a test run compiles each at most once.
+"""
+
+import dataclasses
+import importlib.util
+import sys
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+from pydrake.systems.controllers import DiscreteTimeLinearQuadraticRegulator
+
+from drake_arm import dynamics
+from drake_arm.arm_model import EquationsArmModel
+from drake_arm.controllers import compiled_backend, ocp
+from drake_arm.controllers.casadi_backend import CasadiBackend
+from drake_arm.controllers.compiled_backend import (
+    INFO_NAMES,
+    CompiledBackend,
+    CompiledOptions,
+    cache_folder,
+    control_step_function,
+)
+from drake_arm.controllers.fast_backend import RTI_STATUS, SqpSolution
+from drake_arm.controllers.nmpc import STAT_INDEX
+from drake_arm.controllers.ocp import NmpcConfig
+from drake_arm.params import ArmParams
+from drake_arm.references import Sinusoid
+from tests.conftest import UNCONSTRAINED, preview_at
+from tests.test_fast_backend import hard_problems, random_problem, run_closed_loop
+
+INFO = {name: i for i, name in enumerate(INFO_NAMES)}
+
+
+@pytest.fixture(scope="module")
+def converged():
+    return CompiledBackend(NmpcConfig())
+
+
+@pytest.fixture(scope="module")
+def rti():
+    return CompiledBackend(NmpcConfig(), options=CompiledOptions(mode="rti"))
+
+
+@pytest.fixture(scope="module")
+def ipopt():
+    return CasadiBackend(NmpcConfig())
+
+
+# --- Options and registration ----------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("mode", "fast"),
+        ("qpsol", "hpipm"),
+        ("flags", "-O3"),
+        ("fallback", 1),
+        ("bound_tolerance", 0.0),
+        ("rti_defect_limit", float("nan")),
+        ("cache_dir", " "),
+    ],
+)
+def test_options_reject_bad_values_naming_field_and_value(field, value):
+    with pytest.raises(ValueError, match=rf"CompiledOptions\.{field} = {repr(value)[:4]}"):
+        CompiledOptions(**{field: value})
+
+
+def test_make_backend_builds_it_and_bad_configs_are_refused(converged):
+    assert isinstance(ocp.make_backend(NmpcConfig(backend="compiled")), CompiledBackend)
+    with pytest.raises(ValueError, match="prediction_method = 'implicit_midpoint'"):
+        CompiledBackend(NmpcConfig(prediction_method="implicit_midpoint"))
+    with pytest.raises(ValueError, match="needs NmpcConfig.warm_start = True"):
+        CompiledBackend(NmpcConfig(warm_start=False), options=CompiledOptions(mode="rti"))
+    # The library sits in the cache folder under the hash of its source.
+    assert converged.library.parent == cache_folder()
+    assert converged.library.exists() and converged.library.suffix == ".so"
+
+
+def test_cache_folder_follows_the_option_then_the_environment(tmp_path, monkeypatch):
+    monkeypatch.setenv(compiled_backend.CACHE_ENV, str(tmp_path / "env"))
+    assert cache_folder() == tmp_path / "env"
+    assert cache_folder(CompiledOptions(cache_dir=str(tmp_path / "o"))) == tmp_path / "o"
+    monkeypatch.delenv(compiled_backend.CACHE_ENV)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cache_folder() == tmp_path / "xdg" / "drake_arm" / "compiled"
+
+
+def test_a_second_backend_loads_the_cached_library_without_compiling(converged):
+    library = converged.library
+    before = library.stat()
+    compiled_backend._LOADED.clear()  # as in a new process: only the disk cache is left
+    again = CompiledBackend(NmpcConfig())
+    assert again.library == library
+    after = library.stat()
+    assert (after.st_ino, after.st_mtime_ns) == (before.st_ino, before.st_mtime_ns)
+
+
+# --- The compiled function against its own uncompiled graph -----------------------------
+
+
+def test_buffered_calls_give_each_input_its_own_answer(converged, rng):
+    # casadi 3.7.2's exported C SQP returned the first call's answer through
+    # Function.buffer() on every later call: two inputs must give two answers, each
+    # the one CasADi's virtual machine computes from the same graph, uncompiled.
+    config = converged.config
+    transcription = converged.transcription
+    reference = control_step_function(transcription, "converged")
+    answers = []
+    for _ in range(2):
+        problem = random_problem(rng, config, angle=0.5, speed=1.0)
+        guess = transcription.pack(*converged.initial_guess(problem, None))
+        p = transcription.parameters(problem)
+        w, info, code = converged.evaluate(guess, p)
+        assert code == 0
+        expected_w, expected_info = (np.asarray(v).ravel() for v in reference(guess, p))
+        np.testing.assert_allclose(w, expected_w, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(info[:2], expected_info[:2])  # iterations, converged
+        answers.append(w)
+    assert np.max(np.abs(answers[0] - answers[1])) > 1e-2
+
+
+# --- Same optimum as IPOPT --------------------------------------------------------------
+
+
+def test_converged_step_finds_the_ipopt_optimum_on_random_problems(converged, ipopt, rng):
+    config = converged.config
+    for _ in range(15):
+        problem = random_problem(rng, config, angle=1.0, speed=3.0)
+        expected = ipopt.solve(problem)
+        solution = converged.solve(problem)
+        assert expected.success, expected.status
+        assert isinstance(solution, SqpSolution)
+        assert solution.success and not solution.fallback, solution.fast_status
+        assert solution.status == "Solve_Succeeded" and 1 <= solution.iterations <= config.max_iter
+        # As for the fast SQP backend: IPOPT stops ~1e-6 N·m inside weakly active bounds.
+        np.testing.assert_allclose(solution.U, expected.U, rtol=0, atol=1e-5)
+        np.testing.assert_allclose(solution.X, expected.X, rtol=0, atol=1e-6)
+        assert solution.cost == pytest.approx(expected.cost, rel=1e-7)
+        for k in range(config.horizon):
+            defect = solution.X[k + 1] - dynamics.rk4_step(
+                solution.X[k], solution.U[k], config.h, ArmParams()
+            )
+            assert np.max(np.abs(defect)) <= 1e-8
+        np.testing.assert_array_equal(solution.X[0], problem.x0)
+        assert np.all(np.abs(solution.U) <= np.array(config.torque_limit) + 1e-9)
+
+
+def test_unconstrained_linear_ocp_reproduces_lqr(rng):
+    config, q_rest = NmpcConfig(**UNCONSTRAINED), (0.4, -0.7)
+    backend = CompiledBackend(config, linearize_about=q_rest)
+    model = EquationsArmModel()
+    x_rest, u_rest = ocp.rest_point(q_rest, model)
+    A, B = ocp.linearize_rk4(config, model, x_rest, u_rest)
+    K, _ = DiscreteTimeLinearQuadraticRegulator(A, B, np.diag(config.Q), np.diag(config.R))
+    preview = preview_at(Sinusoid(offset=q_rest, amplitude=0.0), 0.0, config)
+    for _ in range(3):
+        x0 = x_rest + rng.normal(scale=[0.2, 0.2, 0.5, 0.5])
+        solution = backend.solve(ocp.make_problem(x0, preview, config))
+        assert solution.success and not solution.fallback, solution.fast_status
+        # Linear model, quadratic cost: the first step is the answer, the second confirms.
+        assert solution.iterations == 2
+        np.testing.assert_allclose(solution.u0, u_rest - K @ (x0 - x_rest), atol=1e-6)
+
+
+# --- Real-time iteration ----------------------------------------------------------------
+
+
+def test_rti_step_from_the_optimum_stays_at_the_optimum(converged, rti, rng):
+    config = converged.config
+    for _ in range(5):
+        problem = random_problem(rng, config, angle=0.5, speed=1.0)
+        optimum = converged.solve(problem)
+        assert optimum.success and not optimum.fallback
+        step = rti.solve(problem, optimum)
+        assert step.success and not step.fallback, step.fast_status
+        assert step.status == RTI_STATUS and step.iterations == 1
+        np.testing.assert_allclose(step.U, optimum.U, rtol=0, atol=1e-7)
+        np.testing.assert_array_equal(step.X[0], problem.x0)
+
+
+def test_rti_without_warm_start_converges_with_ipopt(rti, ipopt):
+    config = rti.config
+    problem = ocp.make_problem(np.zeros(4), preview_at(Sinusoid(), 0.0, config), config)
+    solution = rti.solve(problem)
+    expected = ipopt.solve(problem)
+    assert solution.success and solution.fast_status == "RTI_Cold_Start"
+    np.testing.assert_allclose(solution.U, expected.U, rtol=0, atol=1e-9)
+
+
+# --- Failures: checks and the IPOPT fallback --------------------------------------------
+
+
+def test_rejected_plans_fall_back_to_ipopt_in_the_same_call(converged, ipopt):
+    config = converged.config
+    raw = CompiledBackend(config, options=CompiledOptions(fallback=False))
+    fallbacks = 0
+    for problem in hard_problems(config, 30):
+        unchecked = raw.solve(problem)
+        solution = converged.solve(problem)
+        for answer in (unchecked, solution):
+            assert np.all(np.isfinite(answer.u0))
+            assert np.all(np.abs(answer.u0) <= np.array(config.torque_limit))
+        if unchecked.success:
+            assert not solution.fallback
+            continue
+        fallbacks += 1
+        assert solution.fallback and solution.fast_status == unchecked.status
+        assert unchecked.status in ("Maximum_Iterations_Exceeded", "Out_Of_Bounds", "QP_Failed",
+                                    "NonFinite_Solution", "Defect_Too_Large")  # fmt: skip
+        expected = ipopt.solve(problem)
+        assert solution.success == expected.success and solution.status == expected.status
+        if expected.success:
+            np.testing.assert_allclose(solution.U, expected.U, rtol=0, atol=1e-9)
+    assert fallbacks >= 1, fallbacks
+
+
+def test_an_rti_plan_beyond_the_defect_limit_is_ipopts(rti, ipopt, rng):
+    config = rti.config
+    strict = CompiledBackend(config, options=CompiledOptions(mode="rti", rti_defect_limit=1e-14))
+    problem = random_problem(rng, config, angle=0.5, speed=1.0)
+    nearby = dataclasses.replace(problem, x0=problem.x0 + 0.01)
+    guess = ipopt.solve(nearby)  # a plan near the optimum: one step leaves small defects
+    solution = strict.solve(problem, guess)
+    assert solution.fallback and solution.fast_status == "RTI_Defect"
+    np.testing.assert_allclose(solution.U, ipopt.solve(problem, guess).U, rtol=0, atol=1e-12)
+    assert rti.solve(problem, guess).fast_status == RTI_STATUS
+
+
+def test_infeasible_problem_fails_with_in_limit_torque():
+    config = NmpcConfig(velocity_limit=0.5)  # 5 rad/s cannot drop to 0.5 within 0.1 s
+    problem = ocp.make_problem(
+        np.array([0.0, 0.0, 5.0, 5.0]), preview_at(Sinusoid(), 0.0, config), config
+    )
+    for options in (CompiledOptions(), CompiledOptions(fallback=False)):
+        solution = CompiledBackend(config, options=options).solve(problem)
+        assert not solution.success
+        assert solution.fallback == options.fallback
+        assert np.all(np.isfinite(solution.u0))
+        assert np.all(np.abs(solution.u0) <= np.array(config.torque_limit))
+
+
+# --- In the NmpcController, in closed loop -------------------------------------------
+
+
+def test_converged_mode_gives_the_ipopt_closed_loop(converged, ipopt):
+    config = converged.config
+    expected = run_closed_loop(config, ipopt, 3.0)
+    fast = run_closed_loop(config, converged, 3.0)
+    assert np.all(fast["stats"][:, STAT_INDEX["failures"]] == 0.0)
+    assert np.all(fast["stats"][:, STAT_INDEX["backend_fallbacks"]] == 0.0)
+    np.testing.assert_allclose(fast["x"], expected["x"], rtol=0, atol=1e-8)
+    assert np.max(np.abs(fast["torque"])) <= np.max(config.torque_limit)
+
+
+def test_the_function_has_no_free_inputs(converged):
+    # The whole step is one function of (w_guess, p): nothing else is read at run time.
+    function = converged.function
+    assert function.n_in() == 2 and function.n_out() == 2
+    assert function.size1_out(1) == len(INFO_NAMES)
+    assert isinstance(function, ca.Function)
+
+
+# --- The peer benchmark, end to end -----------------------------------------------------
+
+
+@pytest.mark.slow
+def test_peer_benchmark_smoke_run(capsys):
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "vs_acados.py"
+    spec = importlib.util.spec_from_file_location("vs_acados_benchmark", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up there
+    spec.loader.exec_module(module)
+    assert module.main(["--smoke"]) == 0
+    out = capsys.readouterr().out
+    assert "per-solve wall time" in out and "per-step wall time" in out
+    for name in ("IPOPT (casadi backend)", "compiled: one C function, daqp, converged"):
+        assert name in out
+    # The converged compiled backend keeps IPOPT's closed loop; without acados here (it
+    # is never a dependency) the script says why and goes on.
+    line = next(x for x in out.splitlines() if "max |q" in x and "compiled" in x)
+    assert "same as IPOPT to 1e-8 rad" in line
+    assert "acados SQP" in out or "[skip] acados" in out
