@@ -56,6 +56,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from drake_arm.controllers import ocp  # noqa: E402
 from drake_arm.controllers.casadi_backend import CasadiBackend  # noqa: E402
+from drake_arm.controllers.compiled_backend import CompiledBackend, CompiledOptions  # noqa: E402
 from drake_arm.controllers.fast_backend import SqpBackend, SqpOptions  # noqa: E402
 from drake_arm.controllers.nmpc import STAT_INDEX, STATUSES, NmpcController  # noqa: E402
 from drake_arm.diagram import SimulateClosedLoop  # noqa: E402
@@ -84,10 +85,13 @@ BACKENDS = {
     "sqp no-jit": lambda c, m: SqpBackend(c, m, options=SqpOptions(jit="off")),
     "sqp rti jit": lambda c, m: SqpBackend(c, m, options=SqpOptions(mode="rti", jit="on")),
     "snopt (drake)": _drake_backend,
+    "compiled": lambda c, m: CompiledBackend(c, m),
+    "compiled rti": lambda c, m: CompiledBackend(c, m, options=CompiledOptions(mode="rti")),
 }
 SHORT = {"ipopt": "ipopt (casadi)", "ipoptgn": "ipopt gauss-newton", "sqp": "sqp jit"}
 SHORT["nojit"] = "sqp no-jit"
 SHORT.update({"rti": "sqp rti jit", "snopt": "snopt (drake)"})
+SHORT.update({"compiled": "compiled", "crti": "compiled rti"})
 REFERENCE = "ipopt (casadi)"
 
 
@@ -261,7 +265,9 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--backends",
         nargs="+",
-        default=list(SHORT),
+        # The compiled backend only when asked: its first build at 7 DOF compiles a large
+        # C function (then cached).
+        default=[name for name in SHORT if name not in ("compiled", "crti")],
         choices=list(SHORT),
         help="which backends (ipopt is the reference of the agreement column)",
     )

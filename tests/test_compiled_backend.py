@@ -62,6 +62,7 @@ def ipopt():
     [
         ("mode", "fast"),
         ("qpsol", "hpipm"),
+        ("stopping", "kkt"),
         ("flags", "-O3"),
         ("fallback", 1),
         ("bound_tolerance", 0.0),
@@ -289,3 +290,31 @@ def test_peer_benchmark_smoke_run(capsys):
     line = next(x for x in out.splitlines() if "max |q" in x and "compiled" in x)
     assert "same as IPOPT to 1e-8 rad" in line
     assert "acados SQP" in out or "[skip] acados" in out
+
+
+def test_shift_is_the_shared_shift_with_the_nlps_model(converged, rng):
+    problem = random_problem(rng, converged.config, angle=0.5, speed=1.0)
+    solution = converged.solve(problem)
+    x0 = problem.x0 + 0.01
+    expected = ocp.shift_solution(solution, x0=x0, step=converged.transcription.model_step)
+    shifted = converged.shift(solution, x0)
+    np.testing.assert_array_equal(shifted.X, expected.X)
+    np.testing.assert_array_equal(shifted.U, expected.U)
+    np.testing.assert_array_equal(shifted.u0, expected.u0)
+    assert shifted.warm_start_data is None and isinstance(shifted, SqpSolution)
+
+
+def test_both_stopping_rules_reach_the_same_optimum(converged, rng):
+    # The "step" rule, uncompiled (CasADi's virtual machine), against the compiled default.
+    transcription = converged.transcription
+    by_step = control_step_function(transcription, "converged", stopping="step")
+    for _ in range(3):
+        problem = random_problem(rng, converged.config, angle=0.5, speed=1.0)
+        guess = transcription.pack(*converged.initial_guess(problem, None))
+        p = transcription.parameters(problem)
+        w, info, _ = converged.evaluate(guess, p)
+        w_step, info_step = (np.asarray(v).ravel() for v in by_step(guess, p))
+        assert info[INFO["converged"]] == info_step[INFO["converged"]] == 1.0
+        # The contraction rule stops one step earlier at most, within the tolerance.
+        assert info_step[INFO["iterations"]] - info[INFO["iterations"]] in (0.0, 1.0)
+        np.testing.assert_allclose(w, w_step, rtol=0, atol=1e-7)

@@ -17,11 +17,13 @@ is written out in CasADi and exported to C as a whole:
 
 ``mode="rti"`` takes one such step per control sample from the shifted previous
 plan (real-time iteration; the first sample, with no plan, is converged by
-IPOPT). ``mode="converged"`` repeats it until the step is small,
-max |Δw| <= ``config.tolerance``, at most ``config.max_iter`` times, inside the
-same C call: iteration k + 1 runs only if iteration k has not converged (nested
-CasADi conditionals, so a solve that converges in 3 steps costs 3 QPs). The C
-function also returns the plan's largest RK4 defect and its cost.
+IPOPT). ``mode="converged"`` repeats it until the error left in the plan is
+below ``config.tolerance`` (the step max |Δw| itself, or with
+``stopping="contraction"``, the default, its estimate from the iteration's
+contraction rate), at most ``config.max_iter`` times, inside the same C call:
+iteration k + 1 runs only if iteration k has not converged (nested CasADi
+conditionals, so a solve that converges in 3 steps costs 3 QPs). The C function
+also returns the plan's largest RK4 defect and its cost.
 
 The function is generated once per problem, compiled with the system C
 compiler (``-O3``) into a shared library that is cached on disk under the
@@ -61,11 +63,13 @@ from drake_arm.controllers.fast_backend import (
     _as_sqp_solution,
     _BufferedStep,
 )
-from drake_arm.controllers.ocp import NmpcConfig, OcpProblem, OcpSolution, shift_solution
+from drake_arm.controllers.ocp import NmpcConfig, OcpProblem, OcpSolution
 from drake_arm.controllers.transcription import TranscribedBackend, Transcription
 
 COMPILED_MODES = ("converged", "rti")
 COMPILED_QP_SOLVERS = ("daqp", "qrqp")
+# How the converged mode decides it has converged (see control_step_function).
+STOPPING_RULES = ("contraction", "step")
 # Environment variable naming the folder of compiled libraries (default: the user's cache).
 CACHE_ENV = "DRAKE_ARM_CACHE_DIR"
 
@@ -87,6 +91,9 @@ class CompiledOptions:
 
     mode: str = "converged"  # "converged": SQP steps until max|Δw| <= tolerance; "rti": one
     qpsol: str = "daqp"  # the dense QP solver inside the C function, one of COMPILED_QP_SOLVERS
+    # "contraction": stop when the estimated error left is <= tolerance; "step": when the
+    # last step is (one more QP per solve; see control_step_function).
+    stopping: str = "contraction"
     flags: tuple[str, ...] = ("-O3",)  # C compiler flags
     fallback: bool = True  # a rejected fast plan is redone by IPOPT in the same call
     bound_tolerance: float = 1e-6  # N·m, rad, rad/s: allowed bound violation (and defect)
@@ -97,6 +104,7 @@ class CompiledOptions:
     def __post_init__(self):
         _check_choice("mode", self.mode, COMPILED_MODES)
         _check_choice("qpsol", self.qpsol, COMPILED_QP_SOLVERS)
+        _check_choice("stopping", self.stopping, STOPPING_RULES)
         flags = self.flags
         if isinstance(flags, str) or not all(isinstance(flag, str) for flag in flags):
             raise ValueError(
@@ -259,41 +267,56 @@ def control_step_function(
     qpsol: str = "daqp",
     bound_tolerance: float = 1e-6,
     name: str = "nmpc_step",
+    stopping: str = "contraction",
 ) -> ca.Function:
     """The whole control step (w_guess, p) -> (w, info) as one CasADi Function.
 
-    ``info`` is laid out by :data:`INFO_NAMES`: SQP iterations taken, 1.0 if the last
-    step met max|Δw| <= tolerance, that step's size, the plan's largest RK4 defect and
+    ``info`` is laid out by :data:`INFO_NAMES`: SQP iterations taken, 1.0 if the
+    iteration converged, the last step's size max|Δw|, the plan's largest RK4 defect and
     its cost. ``"rti"`` takes one step; ``"converged"`` up to ``config.max_iter``, each
-    after the first only if the one before it was larger than the tolerance.
+    after the first only if the iteration has not converged: ``stopping="step"`` when
+    the last step max|Δw_k| <= tolerance; ``"contraction"`` also when the error left
+    after it, estimated from the contraction θ = |Δw_k| / |Δw_{k−1}| < 1 of the
+    (linearly converging) Gauss-Newton iteration as θ/(1 − θ)·|Δw_k|, is <= tolerance
+    (the stopping rule of simplified Newton iterations, Hairer & Wanner, Solving ODEs
+    II, IV.8), which saves the last, confirming QP.
     """
+    if stopping not in STOPPING_RULES:
+        raise ValueError(f"stopping = {stopping!r}: choose one of {STOPPING_RULES}")
     config = transcription.config
     parts = step_functions(transcription, qpsol, bound_tolerance)
     step, check = parts["step"], parts["check"]
     num_w, num_p = transcription.num_w, transcription.num_p
     w, p = ca.MX.sym("w", num_w), ca.MX.sym("p", num_p)
-    it, s = ca.MX.sym("it"), ca.MX.sym("s")
+    it, s, converged = ca.MX.sym("it"), ca.MX.sym("s"), ca.MX.sym("converged")
     tolerance = config.tolerance
     depth = 1 if mode == "rti" else config.max_iter
-    identity = ca.Function("done", [w, p, it, s], [w, it, s])
+    identity = ca.Function("done", [w, p, it, s, converged], [w, it, s, converged])
     # From the innermost (last) iteration out: level k takes a step, then hands its
-    # result to level k + 1 unless the step was small enough.
+    # result to level k + 1 unless the iteration has converged or failed.
     level = None
     for k in range(depth, 0, -1):
         w_next, s_next, inside = step(w, p)
         # A failed QP (a plan outside the bounds) ends the iteration as not converged: the
         # next QP would be built on a diverging plan, possibly with NaN data.
         s_next = ca.if_else(inside, s_next, ca.inf)
+        done = s_next <= tolerance
+        if stopping == "contraction":
+            theta = s_next / s  # s: the previous step (inf before the first one)
+            estimate = ca.logic_and(s < ca.inf, theta < 1)
+            small = theta * s_next <= tolerance * (1 - theta)
+            done = ca.logic_or(done, ca.logic_and(estimate, small))
+        done = ca.logic_and(done, inside)
         if level is None:
-            outputs = [w_next, it + 1, s_next]
+            outputs = [w_next, it + 1, s_next, done]
         else:
             follow = ca.Function.conditional(f"follow_{k}", [level], identity)
-            stop = ca.logic_or(s_next <= tolerance, s_next == ca.inf)
-            outputs = follow(stop, w_next, p, it + 1, s_next)
-        level = ca.Function(f"iteration_{k}", [w, p, it, s], outputs)
-    w_final, iterations, last_norm = level(w, p, 0, ca.inf)
+            stop = ca.logic_or(done, s_next == ca.inf)
+            outputs = follow(stop, w_next, p, it + 1, s_next, done)
+        level = ca.Function(f"iteration_{k}", [w, p, it, s, converged], outputs)
+    w_final, iterations, last_norm, final_converged = level(w, p, 0, ca.inf, 0)
     max_defect, cost = check(w_final, p)
-    info = ca.vertcat(iterations, last_norm <= tolerance, last_norm, max_defect, cost)
+    info = ca.vertcat(iterations, final_converged, last_norm, max_defect, cost)
     return ca.Function(name, [w, p], [w_final, info], ["w_guess", "p"], ["w", "info"])
 
 
@@ -386,13 +409,18 @@ class CompiledBackend(TranscribedBackend):
             transcription.linearize_about,
             options.mode,
             options.qpsol,
+            options.stopping,
             options.flags,
             options.bound_tolerance,
             str(cache_folder(options)),
         )
         if key not in _LOADED:
             function = control_step_function(
-                transcription, options.mode, options.qpsol, options.bound_tolerance
+                transcription,
+                options.mode,
+                options.qpsol,
+                options.bound_tolerance,
+                stopping=options.stopping,
             )
             _LOADED[key] = compiled_function(function, options)
         self._function, self._library = _LOADED[key]
@@ -406,6 +434,7 @@ class CompiledBackend(TranscribedBackend):
         self._buffer.set_arg(1, memoryview(self._p))
         self._buffer.set_res(0, memoryview(self._w_out))
         self._buffer.set_res(1, memoryview(self._info))
+        self._u_min, self._u_max = config.torque_bounds()
         self._w_min = transcription.lower - options.bound_tolerance
         self._w_max = transcription.upper + options.bound_tolerance
         self._step = _BufferedStep(transcription.step_function, config.nx, config.nu)
@@ -442,8 +471,20 @@ class CompiledBackend(TranscribedBackend):
         return self._step(x, u)
 
     def shift(self, solution: OcpSolution, x0: np.ndarray | None = None) -> OcpSolution:
-        """The primal plan shifted by one node (the compiled step takes no multipliers)."""
-        return shift_solution(solution, x0=x0, step=self.model_step)
+        """The primal plan shifted by one node (the compiled step takes no multipliers):
+        :func:`~drake_arm.controllers.ocp.shift_solution` with the NLP's model, written
+        with slices instead of stacking."""
+        X, U = solution.X, solution.U
+        X_next, U_next = np.empty_like(X), np.empty_like(U)
+        X_next[:-1] = X[1:]
+        X_next[-1] = self._step(X[-1], U[-1])
+        U_next[:-1] = U[1:]
+        U_next[-1] = U[-1]
+        if x0 is not None:
+            X_next[0] = x0
+        return dataclasses.replace(
+            solution, u0=U_next[0].copy(), U=U_next, X=X_next, warm_start_data=None
+        )
 
     def evaluate(self, w_guess: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
         """One call of the compiled step: (w, info, return code) for the guess w and
@@ -491,16 +532,19 @@ class CompiledBackend(TranscribedBackend):
         code = self._call()
         fast_time = time.perf_counter() - start
         w, info = self._w_out.copy(), self._info
-        iterations = int(np.nan_to_num(info[_INFO["iterations"]], nan=0.0))
+        iterations = info[_INFO["iterations"]]
+        iterations = int(iterations) if iterations == iterations else 0  # NaN: did not run
         status = "QP_Failed" if code != 0 else self._reject_reason(w, info)
         accepted = status is None
         if accepted:
             status = RTI_STATUS if options.mode == "rti" else "Solve_Succeeded"
         if accepted or not options.fallback:
             X, U = transcription.unpack(w)
-            limit = np.array(config.torque_limit)
+            # An accepted plan is finite and within the bounds up to bound_tolerance; a
+            # rejected one (kept because the fallback is off) may not be.
+            u0 = U[0] if accepted else np.nan_to_num(U[0], nan=0.0)
             return SqpSolution(
-                u0=np.clip(np.nan_to_num(U[0], nan=0.0), -limit, limit),
+                u0=np.minimum(np.maximum(u0, self._u_min), self._u_max),
                 U=U,
                 X=X,
                 cost=float(info[_INFO["cost"]]),

@@ -1,0 +1,96 @@
+"""The NMPC's whole control step against its solve, in the paper's runs, per backend.
+
+For each backend, the paper's comparison runs (``drake-arm compare``: NMPC at dt = 0.01
+and 0.1 s, Table 2's weights, h = 0.1 s, N = 5, the MultibodyPlant arm, 50 s each; PID
+runs left out) are simulated in this process, and the NmpcController's own timing
+record gives, per control sample:
+
+  solve  the backend's solve time (for the compiled and fast backends: their C call
+         or ``sqpmethod`` call through ``Function.buffer()``; IPOPT: t_wall_total);
+  step   the whole periodic update: reading the ports (which evaluates the reference
+         preview), the reference check and feed-forward torque, the shifted warm start,
+         the solve, the torque and the statistics.
+
+It prints mean, p50, p99 and max of each (µs), the ratio step / solve (p50 and mean),
+and the wall time of each run's simulation. With ``--compare`` it also times the CLI
+end to end, ``drake-arm compare --backend B`` (simulation, plots, replay, metrics),
+in a subprocess per backend, after a first untimed call that fills the compiled
+backend's cache.
+
+    python benchmarks/control_step.py [--duration 50] [--backends compiled fast] [--compare]
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from drake_arm.controllers.ocp import BACKENDS  # noqa: E402
+from drake_arm.diagram import SimulateClosedLoop  # noqa: E402
+from drake_arm.studies.paper_2020 import paper_scenarios  # noqa: E402
+
+
+def summary_us(times) -> np.ndarray:
+    times = np.asarray(times, dtype=float)
+    return 1e6 * np.array([times.mean(), *np.percentile(times, [50, 99]), times.max()])
+
+
+def measure(backend: str, duration: float) -> None:
+    scenarios = [s for s in paper_scenarios(duration=duration, backend=backend)
+                 if s.controller.kind == "nmpc"]  # fmt: skip
+    for scenario in scenarios:
+        SimulateClosedLoop(scenario)  # builds (and for "compiled" loads) once, untimed
+        start = time.perf_counter()
+        result = SimulateClosedLoop(scenario)
+        wall = time.perf_counter() - start
+        solve = result.column("solve_time")[1:]
+        step = result.column("step_time")[1:]
+        s, t = summary_us(solve), summary_us(step)
+        fallbacks = int(result.column("backend_fallbacks")[-1])
+        print(f"{backend:9s} {scenario.name:11s} {len(step) + 1:6d} samples, run {wall:6.2f} s | "
+              f"solve {s[0]:7.1f} {s[1]:7.1f} {s[2]:7.1f} {s[3]:8.1f} | "
+              f"step {t[0]:7.1f} {t[1]:7.1f} {t[2]:7.1f} {t[3]:8.1f} | "
+              f"step/solve p50 {t[1] / s[1]:5.2f} mean {t[0] / s[0]:5.2f} | "
+              f"fallbacks {fallbacks}")  # fmt: skip
+
+
+def time_compare(backend: str) -> float:
+    command = [sys.executable, "-m", "drake_arm.cli", "compare", "--backend", backend, "--quiet"]
+    with tempfile.TemporaryDirectory() as folder:
+        subprocess.run([*command, "--out", folder], check=True, capture_output=True)  # cache
+        start = time.perf_counter()
+        subprocess.run([*command, "--out", folder], check=True, capture_output=True)
+        return time.perf_counter() - start
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=50.0, help="s per run (50: compare)")
+    parser.add_argument(
+        "--backends", nargs="+", default=["compiled", "fast", "casadi"], choices=BACKENDS
+    )
+    parser.add_argument("--compare", action="store_true", help="also time drake-arm compare")
+    args = parser.parse_args(argv)
+    if not args.duration > 0:
+        print("control_step.py: --duration must be > 0", file=sys.stderr)
+        return 2
+    print("per control sample, µs: mean p50 p99 max (first sample of each run dropped)")
+    for backend in args.backends:
+        measure(backend, args.duration)
+    if args.compare:
+        print("\ndrake-arm compare (4 runs of 50 s, every output), wall time of the CLI:")
+        for backend in args.backends:
+            print(f"  --backend {backend:9s} {time_compare(backend):6.2f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
