@@ -51,10 +51,10 @@ def measure(backend: str, duration: float) -> None:
         start = time.perf_counter()
         result = SimulateClosedLoop(scenario)
         wall = time.perf_counter() - start
-        solve = result.column("solve_time")[1:]
-        step = result.column("step_time")[1:]
+        solve = result.stat("solve_time")[1:]
+        step = result.stat("step_time")[1:]
         s, t = summary_us(solve), summary_us(step)
-        fallbacks = int(result.column("backend_fallbacks")[-1])
+        fallbacks = int(result.stat("backend_fallbacks")[-1])
         print(f"{backend:9s} {scenario.name:11s} {len(step) + 1:6d} samples, run {wall:6.2f} s | "
               f"solve {s[0]:7.1f} {s[1]:7.1f} {s[2]:7.1f} {s[3]:8.1f} | "
               f"step {t[0]:7.1f} {t[1]:7.1f} {t[2]:7.1f} {t[3]:8.1f} | "

@@ -467,7 +467,7 @@ class GeneratedArmModel(ArmModel):
         q, v, a = (ca.SX.sym(name, n) for name in ("q", "v", "a"))
         tau = self._dynamics.inverse_dynamics(q, v, a)
         self._inverse = ca.Function("inverse_dynamics", [q, v, a], [tau])
-        self._inverse_maps: dict[int, ca.Function] = {}
+        self._inverse_maps: dict[int, _BufferedRows] = {}
         self._limits = None
 
     @property
@@ -506,7 +506,34 @@ class GeneratedArmModel(ArmModel):
     def inverse_dynamics(self, q, v, vdot) -> np.ndarray:
         q, v, vdot = (np.atleast_2d(np.asarray(a, dtype=float)) for a in (q, v, vdot))
         count = q.shape[0]
-        function = self._inverse_maps.get(count)
-        if function is None:
-            function = self._inverse_maps[count] = self._inverse.map(count)
-        return np.asarray(function(q.T, v.T, vdot.T), dtype=float).reshape(-1, count).T
+        evaluate = self._inverse_maps.get(count)
+        if evaluate is None:
+            evaluate = self._inverse_maps[count] = _BufferedRows(self._inverse.map(count))
+        return evaluate(q, v, vdot)
+
+
+class _BufferedRows:
+    """A CasADi Function of (n × K) matrices called on (K, n) row arrays through
+    ``Function.buffer()``: a row-major (K, n) array is the column-major (n, K) matrix, so
+    the rows are copied into preallocated inputs and the output read back as rows, without
+    the ~50 µs of converting numpy arrays to DM and back per call. Same Function, same
+    numbers as calling it."""
+
+    def __init__(self, function):
+        self._function = function  # keeps the Function alive for the buffer
+        self._inputs = [
+            np.zeros((function.size2_in(i), function.size1_in(i))) for i in range(function.n_in())
+        ]
+        self._output = np.zeros((function.size2_out(0), function.size1_out(0)))
+        self._buffer, self._evaluate = function.buffer()
+        for i, array in enumerate(self._inputs):
+            self._buffer.set_arg(i, memoryview(array))
+        self._buffer.set_res(0, memoryview(self._output))
+
+    def __call__(self, *rows) -> np.ndarray:
+        for array, value in zip(self._inputs, rows, strict=True):
+            array[...] = value
+        self._evaluate()
+        if self._buffer.ret() != 0:  # never seen for these SX maps; never read a stale answer
+            raise RuntimeError(f"{self._function.name()} failed to evaluate")
+        return self._output.copy()

@@ -318,3 +318,22 @@ def test_both_stopping_rules_reach_the_same_optimum(converged, rng):
         # The contraction rule stops one step earlier at most, within the tolerance.
         assert info_step[INFO["iterations"]] - info[INFO["iterations"]] in (0.0, 1.0)
         np.testing.assert_allclose(w, w_step, rtol=0, atol=1e-7)
+
+
+def test_buffered_inverse_dynamics_is_the_functions_own_call(rng):
+    # GeneratedArmModel's feed-forward torque goes through Function.buffer() (the control
+    # step's largest cost after the solve before): bit for bit the Function's own answer,
+    # and a new input gives a new answer (no stale buffer).
+    from drake_arm.robot_model import GeneratedArmModel
+    from drake_arm.studies.paper_2020 import paper_scenarios
+
+    scenario = next(s for s in paper_scenarios(duration=1.0) if s.controller.kind == "nmpc")
+    model = scenario.controller_model()
+    assert isinstance(model, GeneratedArmModel)
+    for count in (1, 5):
+        q, v, vdot = (rng.normal(size=(count, 2)) for _ in range(3))
+        direct = model._inverse.map(count)(q.T, v.T, vdot.T)
+        expected = np.asarray(direct, dtype=float).reshape(-1, count).T
+        np.testing.assert_array_equal(model.inverse_dynamics(q, v, vdot), expected)
+        other = model.inverse_dynamics(q + 0.1, v, vdot)
+        assert np.max(np.abs(other - expected)) > 1e-3

@@ -31,6 +31,14 @@ hash of its C source, compiler and flags (so repeated runs, processes and the
 test suite compile once), loaded with ``ca.external`` and called through
 ``Function.buffer()`` on preallocated arrays.
 
+Measured on the paper's OCP (N = 5, one run of ``benchmarks/vs_acados.py`` on a
+loaded 2-core VM): p50 per solve 19 µs converged (2.6 QPs) and 8.5 µs RTI, against
+acados' 46 and 19 µs (SQP and SQP_RTI, full condensing + qpOASES) in the same run,
+with IPOPT's closed loop to 3e-10 rad. Building: about 3 s of C compilation per
+problem at N = 5, then about 0.1 s to load from the cache. Dense condensing grows
+as N³ in the C function's size and run time, so this backend is for short horizons;
+it needs ``prediction_method = "rk4"``.
+
 Safety, as in :mod:`~drake_arm.controllers.fast_backend`: a fast plan is used
 only if it converged (``"converged"``), is finite, within the bounds up to
 ``bound_tolerance``, and its largest RK4 defect is below ``bound_tolerance``
@@ -492,11 +500,12 @@ class CompiledBackend(TranscribedBackend):
         C function stopped early, then w and info are NaN). No checks: see ``solve``."""
         self._w[:] = w_guess
         self._p[:] = p
-        code = self._call()
+        code, _ = self._call()
         return self._w_out.copy(), self._info.copy(), code
 
-    def _call(self) -> int:
-        """Run the C function on the buffers; its return code (0: it ran to the end).
+    def _call(self) -> tuple[int, float]:
+        """Run the C function on the buffers: (its return code, 0 if it ran to the end;
+        the wall time of the call alone, s).
 
         A C function that stops early (CasADi's daqp code returns 1 when DAQP's setup
         fails) writes nothing, and the buffers would still hold the previous call's
@@ -504,8 +513,10 @@ class CompiledBackend(TranscribedBackend):
         """
         self._w_out.fill(math.nan)
         self._info.fill(math.nan)
+        start = time.perf_counter()
         self._evaluate()
-        return self._buffer.ret()
+        elapsed = time.perf_counter() - start
+        return self._buffer.ret(), elapsed
 
     def solve(self, problem: OcpProblem, warm_start: OcpSolution | None = None) -> OcpSolution:
         config, options = self._config, self._options
@@ -528,9 +539,7 @@ class CompiledBackend(TranscribedBackend):
         self._w[:num_x] = X_guess.ravel()
         self._w[num_x:] = U_guess.ravel()
         transcription.parameters(problem, out=self._p)
-        start = time.perf_counter()
-        code = self._call()
-        fast_time = time.perf_counter() - start
+        code, fast_time = self._call()
         w, info = self._w_out.copy(), self._info
         iterations = info[_INFO["iterations"]]
         iterations = int(iterations) if iterations == iterations else 0  # NaN: did not run
