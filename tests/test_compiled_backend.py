@@ -337,3 +337,11 @@ def test_buffered_inverse_dynamics_is_the_functions_own_call(rng):
         np.testing.assert_array_equal(model.inverse_dynamics(q, v, vdot), expected)
         other = model.inverse_dynamics(q + 0.1, v, vdot)
         assert np.max(np.abs(other - expected)) > 1e-3
+
+
+def test_an_unusable_cache_folder_is_a_clear_error_before_anything_runs(tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    options = CompiledOptions(cache_dir=str(blocker / "cache"))
+    with pytest.raises(ValueError, match=r"cache folder .*a_file/cache' is not a writable"):
+        CompiledBackend(NmpcConfig(), options=options)

@@ -366,8 +366,19 @@ def compiled_function(function: ca.Function, options: CompiledOptions) -> tuple[
     key = hashlib.sha256(
         "\n".join([source, compiler, *options.flags, options.qpsol, ca.__version__]).encode()
     ).hexdigest()[:24]
-    library = cache_folder(options) / f"{function.name()}_{key}.so"
+    folder = cache_folder(options)
+    library = folder / f"{function.name()}_{key}.so"
     if not library.exists():
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            probe = tempfile.NamedTemporaryFile(dir=folder, prefix=".probe_")
+        except OSError as error:
+            raise ValueError(
+                f"the compiled backend's cache folder {str(folder)!r} is not a writable "
+                f"folder ({error.strerror or error}): set CompiledOptions.cache_dir or "
+                f"${CACHE_ENV} to one"
+            ) from None
+        probe.close()
         _compile(source, library, options.flags, options.qpsol)
     return ca.external(function.name(), str(library)), library
 
