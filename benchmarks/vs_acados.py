@@ -369,6 +369,12 @@ def main(argv=None) -> int:
             lambda: CompiledBackend(config, options=CompiledOptions(mode="rti")),
         ),
     }
+    try:
+        from drake_arm.controllers.drake_backend import DrakeBackend
+
+        makers["drake: MathematicalProgram + SNOPT"] = ("converged", lambda: DrakeBackend(config))
+    except ImportError as error:
+        print(f"[skip] drake backend: {error}")
     loops = {}
     for name, (mode, make) in makers.items():
         backend, build_time = timed(make)

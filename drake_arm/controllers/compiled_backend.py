@@ -32,12 +32,12 @@ test suite compile once), loaded with ``ca.external`` and called through
 ``Function.buffer()`` on preallocated arrays.
 
 Measured on the paper's OCP (N = 5, one run of ``benchmarks/vs_acados.py`` on a
-loaded 2-core VM): p50 per solve 19 µs converged (2.6 QPs) and 8.5 µs RTI, against
-acados' 46 and 19 µs (SQP and SQP_RTI, full condensing + qpOASES) in the same run,
-with IPOPT's closed loop to 3e-10 rad. Building: about 3 s of C compilation per
-problem at N = 5, then about 0.1 s to load from the cache. Dense condensing grows
-as N³ in the C function's size and run time, so this backend is for short horizons;
-it needs ``prediction_method = "rk4"``.
+loaded 2-core VM): p50 per solve 17.8 µs converged (2.6 QPs) and 6.9 µs RTI,
+against acados' 46.5 and 19.0 µs (SQP and SQP_RTI, full condensing + qpOASES) in the
+same run, with IPOPT's closed loop to 3e-10 rad. Building: about 3 s of C
+compilation per problem at N = 5 (0.6 MB of C), then about 0.1 s to load from the
+cache; at N = 10, 1.3 MB, 136 s to compile and 57 µs per solve: the dense condensing
+is for short horizons. It needs ``prediction_method = "rk4"``.
 
 Safety, as in :mod:`~drake_arm.controllers.fast_backend`: a fast plan is used
 only if it converged (``"converged"``), is finite, within the bounds up to
