@@ -386,6 +386,7 @@ def compiled_function(function: ca.Function, options: CompiledOptions) -> tuple[
 # Loaded functions by (config, model key, linearize_about, options' solver choice, folder):
 # building the graph and hashing its source costs about as much as a cache look-up.
 _LOADED: dict[tuple, tuple[ca.Function, Path]] = {}
+_LOADED_SIZE = 32
 
 
 class CompiledBackend(TranscribedBackend):
@@ -434,6 +435,8 @@ class CompiledBackend(TranscribedBackend):
             str(cache_folder(options)),
         )
         if key not in _LOADED:
+            if len(_LOADED) >= _LOADED_SIZE:
+                _LOADED.pop(next(iter(_LOADED)))  # the oldest; its backends keep it alive
             function = control_step_function(
                 transcription,
                 options.mode,
