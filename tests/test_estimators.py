@@ -340,13 +340,15 @@ def test_disturbance_parameter_zero_is_the_nominal_ocp_and_d_shifts_the_torque()
 
 
 def test_offset_free_is_refused_where_it_cannot_work():
-    import dataclasses
 
     from drake_arm.controllers.drake_backend import DrakeBackend
     from drake_arm.controllers.ocp import NmpcConfig, OcpProblem
 
     with pytest.raises(ValueError, match="disturbance_input = True is not allowed with backend"):
-        DrakeBackend(dataclasses.replace(NmpcConfig(), disturbance_input=True))
+        DrakeBackend(NmpcConfig(disturbance_input=True))  # the config is casadi's
+    for backend in ("drake", "compiled"):
+        with pytest.raises(ValueError, match=rf"backend = '{backend}' is not allowed with dist"):
+            NmpcConfig(backend=backend, disturbance_input=True)
     with pytest.raises(ValueError, match="NmpcConfig.disturbance_input = 1"):
         NmpcConfig(disturbance_input=1)
     with pytest.raises(ValueError, match="disturbance has non-finite entries"):

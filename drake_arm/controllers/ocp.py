@@ -186,6 +186,12 @@ class NmpcConfig:
                 f"NmpcConfig.disturbance_input = {self.disturbance_input!r} is not allowed: "
                 "True or False"
             )
+        if self.disturbance_input and self.backend not in ("casadi", "fast"):
+            # drake's defects and compiled's linearisation take no parameters but x̂, refs.
+            raise ValueError(
+                f"NmpcConfig.backend = {self.backend!r} is not allowed with "
+                "disturbance_input = True: the disturbance enters backends 'casadi' and 'fast'"
+            )
         object.__setattr__(
             self, "horizon", check_number("NmpcConfig", "horizon", self.horizon, "horizon")
         )
