@@ -2,10 +2,13 @@
 
     drake-arm compare [--duration S] [--dt 0.01 0.1] [--backend casadi|fast|drake] [--out DIR]
     drake-arm run --scenario FILE.yaml [--out DIR]
+    drake-arm sweep SWEEP.yaml --out DIR [--address tcp://HOST:PORT] [--workers K] [--restart]
 
 Both write into DIR: metrics.json, table.md, the PNG plots, replay.html (a
 self-contained Meshcat animation) and the diagram picture; ``run`` also
-writes the logged time series as logs.npz and logs.csv. See the README, "Outputs".
+writes the logged time series as logs.npz and logs.csv. ``sweep`` runs every run
+of a sweep file on Dask into DIR (results.jsonl, results.csv, plots; rerun to
+resume; see drake_arm/sweep.py). See the README, "Outputs".
 """
 
 from __future__ import annotations
@@ -272,7 +275,55 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--duration", type=_positive_float, help="override the scenario's duration, s")
     run.add_argument("--out", type=_out_dir, default=DEFAULT_OUT, help="output folder")
     run.add_argument("--quiet", action="store_true", help="no progress or table on the terminal")
+    sweep = commands.add_parser(
+        "sweep", help="many runs of a sweep file, on Dask (resumable)", description=__doc__
+    )
+    sweep.add_argument("sweep_file", type=Path, metavar="SWEEP.yaml", help="sweep file")
+    sweep.add_argument("--out", type=_out_dir, required=True, help="output folder")
+    sweep.add_argument(
+        "--address", help="a Dask scheduler, tcp://HOST:PORT (default: an embedded cluster)"
+    )
+    sweep.add_argument(
+        "--workers", type=_positive_int, help="embedded cluster's worker processes (default: cores)"
+    )
+    sweep.add_argument("--restart", action="store_true", help="forget the runs already recorded")
+    sweep.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     return parser
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be an integer >= 1")
+    return value
+
+
+def _sweep(args) -> int:
+    from drake_arm.sweep import load_sweep, run_sweep
+
+    sweep = load_sweep(args.sweep_file)
+    summary = run_sweep(
+        sweep,
+        args.out,
+        address=args.address,
+        workers=args.workers,
+        restart=args.restart,
+        progress=not args.quiet,
+        inputs=[args.sweep_file],
+    )
+    if not args.quiet:
+        fell = sum(
+            1 for r in summary.records if r["status"] == "ok" and not r["metrics"]["completed"]
+        )
+        print(
+            f"sweep: {len(summary.records)} runs ({summary.skipped} recorded before): "
+            f"{summary.count('ok')} ok ({fell} stopped early), {summary.count('error')} raised, "
+            f"{summary.count('crashed')} crashed; wrote {len(summary.files)} files into {args.out}"
+        )
+    return 0
 
 
 def _main(argv) -> int:
@@ -281,6 +332,8 @@ def _main(argv) -> int:
     except SystemExit as e:  # --help
         return int(e.code or 0)
     progress = not args.quiet
+    if args.command == "sweep":
+        return _sweep(args)
     if args.command == "compare":
         if len(set(args.dt)) != len(args.dt):
             raise CliError(f"--dt {' '.join(f'{dt:g}' for dt in args.dt)}: give each dt once")

@@ -1008,14 +1008,16 @@ def load_scenario(filename) -> Scenario:
         raise ScenarioError(f"{path}: {_describe(e)}") from None
 
 
-def loads_scenario(data: str) -> Scenario:
-    """Load a :class:`Scenario` from a YAML string (as :func:`load_scenario`)."""
+def loads_scenario(data: str, *, folder=None, label: str = "scenario") -> Scenario:
+    """Load a :class:`Scenario` from a YAML string (as :func:`load_scenario`); a relative
+    ``model`` path is relative to ``folder`` (None: the working folder), and errors start
+    with ``label``."""
     try:
-        return _load(data=data, folder=Path.cwd())
+        return _load(data=data, folder=Path.cwd() if folder is None else Path(folder))
     except ImportError:
         raise
     except Exception as e:
-        raise ScenarioError(f"scenario: {_describe(e)}") from None
+        raise ScenarioError(f"{label}: {_describe(e)}") from None
 
 
 def save_scenario(scenario: Scenario, filename=None) -> str | None:
