@@ -10,7 +10,12 @@ loop; and the machine's load average (os.getloadavg) before and after, since oth
 the machine change every number. The sweep's results are checked to equal the loop's
 (but for the wall-clock entries).
 
+With ``--interrupts K`` it also measures how fast Ctrl-C stops ``drake-arm sweep``: K times
+it starts the CLI on the same sweep in its own process group, sends SIGINT to the whole group
+(as a terminal does) once the first run is recorded, and times the exit (status 130).
+
     python benchmarks/sweep_speedup.py [--runs 200] [--duration 2] [--workers 1 2]
+                                       [--interrupts 10]
 """
 
 import argparse
@@ -56,6 +61,7 @@ def main(argv=None) -> int:
     parser.add_argument("--runs", type=int, default=200)
     parser.add_argument("--duration", type=float, default=2.0, help="s per run")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--interrupts", type=int, default=0, help="Ctrl-C latency tries")
     args = parser.parse_args(argv)
     load_before = os.getloadavg()
     start = time.perf_counter()
@@ -113,7 +119,39 @@ def main(argv=None) -> int:
         + f" (on {os.cpu_count()} cores; an idle machine is near 0)"
     )
     print("results equal the plain loop's (but for wall-clock entries): yes")
+    if args.interrupts:
+        latencies = interrupt_latencies(sweep_data(args.runs, args.duration), args.interrupts)
+        print(f"Ctrl-C to exit of drake-arm sweep, {len(latencies)} tries: {stats(latencies)}")
     return 0
+
+
+def interrupt_latencies(data: dict, tries: int) -> list[float]:
+    import signal
+    import subprocess
+
+    import yaml
+
+    latencies = []
+    with tempfile.TemporaryDirectory() as folder:
+        sweep_file = Path(folder) / "sweep.yaml"
+        sweep_file.write_text(yaml.safe_dump(data))
+        for i in range(tries):
+            out = Path(folder) / f"out{i}"
+            results = out / "results.jsonl"
+            argv = [sys.executable, "-m", "drake_arm.cli", "sweep", str(sweep_file)]
+            process = subprocess.Popen(
+                [*argv, "--out", str(out), "--quiet"],
+                start_new_session=True,
+                stderr=subprocess.DEVNULL,
+            )
+            while process.poll() is None and not (results.exists() and results.read_text()):
+                time.sleep(0.005)
+            sent = time.perf_counter()
+            os.killpg(process.pid, signal.SIGINT)
+            status = process.wait(timeout=60)
+            latencies.append(time.perf_counter() - sent)
+            assert status == 130, f"exit status {status}"
+    return latencies
 
 
 if __name__ == "__main__":

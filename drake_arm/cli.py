@@ -3,12 +3,15 @@
     drake-arm compare [--duration S] [--dt 0.01 0.1] [--backend casadi|fast|drake] [--out DIR]
     drake-arm run --scenario FILE.yaml [--out DIR]
     drake-arm sweep SWEEP.yaml --out DIR [--address tcp://HOST:PORT] [--workers K] [--restart]
+    drake-arm tune TUNE.yaml --out DIR [--address tcp://HOST:PORT] [--workers K] [--restart]
 
 Both write into DIR: metrics.json, table.md, the PNG plots, replay.html (a
 self-contained Meshcat animation) and the diagram picture; ``run`` also
 writes the logged time series as logs.npz and logs.csv. ``sweep`` runs every run
 of a sweep file on Dask into DIR (results.jsonl, results.csv, plots; rerun to
-resume; see drake_arm/sweep.py). See the README, "Outputs".
+resume; see drake_arm/sweep.py); ``tune`` searches a tune file's parameter
+ranges with Optuna on the same engine (study.db, trials.csv, best.yaml; see
+drake_arm/tune.py). See the README, "Outputs".
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -288,6 +292,16 @@ def _parser() -> argparse.ArgumentParser:
     )
     sweep.add_argument("--restart", action="store_true", help="forget the runs already recorded")
     sweep.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    tune = commands.add_parser(
+        "tune", help="search parameter ranges for the best objective (Optuna, resumable)",
+        description=__doc__,
+    )  # fmt: skip
+    tune.add_argument("tune_file", type=Path, metavar="TUNE.yaml", help="tune file")
+    tune.add_argument("--out", type=_out_dir, required=True, help="output folder")
+    tune.add_argument("--address", help="a Dask scheduler (default: an embedded cluster)")
+    tune.add_argument("--workers", type=_positive_int, help="embedded cluster's worker processes")
+    tune.add_argument("--restart", action="store_true", help="start a new study")
+    tune.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     return parser
 
 
@@ -299,6 +313,30 @@ def _positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"{text!r} must be an integer >= 1")
     return value
+
+
+def _tune(args) -> int:
+    from drake_arm.tune import load_tune, run_tune
+
+    spec = load_tune(args.tune_file)
+    summary = run_tune(
+        spec,
+        args.out,
+        address=args.address,
+        workers=args.workers,
+        restart=args.restart,
+        progress=not args.quiet,
+        inputs=[args.tune_file],
+    )
+    if not args.quiet:
+        params = ", ".join(f"{k} = {v:.6g}" if isinstance(v, float) else f"{k} = {v}"
+                           for k, v in summary.best_params.items())  # fmt: skip
+        print(
+            f"tune: {summary.trials} trials ({summary.new_trials} now); best objective "
+            f"{summary.best_value:.6g} at {params}; wrote {len(summary.files)} files into "
+            f"{args.out} (best.yaml: drake-arm run --scenario {args.out}/best.yaml)"
+        )
+    return 0
 
 
 def _sweep(args) -> int:
@@ -334,6 +372,8 @@ def _main(argv) -> int:
     progress = not args.quiet
     if args.command == "sweep":
         return _sweep(args)
+    if args.command == "tune":
+        return _tune(args)
     if args.command == "compare":
         if len(set(args.dt)) != len(args.dt):
             raise CliError(f"--dt {' '.join(f'{dt:g}' for dt in args.dt)}: give each dt once")
@@ -381,6 +421,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     except KeyboardInterrupt:
         print("drake-arm: interrupted", file=sys.stderr)
+        argv = sys.argv[1:] if argv is None else list(argv)
+        if argv[:1] in (["sweep"], ["tune"]):
+            # Every record is flushed and the folder closed: end the process now rather than
+            # after the interpreter's teardown (a second or more of module finalisation with
+            # Drake and Dask loaded), so that Ctrl-C stops a sweep within a second.
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(130)
         return 130
 
 

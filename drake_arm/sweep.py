@@ -345,6 +345,8 @@ def _draw(rng, spec, size: int, where: str) -> list:
         if not isinstance(args, list) or not args:
             raise SweepError(f"{where}.choice = {args!r} is not allowed: a non-empty list")
         return [copy.deepcopy(args[i]) for i in rng.integers(0, len(args), size=size)]
+    if isinstance(args, list):  # YAML 1.1 reads 1.0e5 (no sign) as text, as the scenarios do
+        args = [_yaml_number(a) for a in args]
     numbers = isinstance(args, list) and len(args) == 2
     numbers = numbers and all(
         isinstance(a, int | float) and not isinstance(a, bool) and math.isfinite(a) for a in args
@@ -368,6 +370,16 @@ def _draw(rng, spec, size: int, where: str) -> list:
     if name == "loguniform":
         return [float(v) for v in np.exp(rng.uniform(math.log(a), math.log(b), size=size))]
     return [float(v) for v in rng.uniform(a, b, size=size)]
+
+
+def _yaml_number(value):
+    """A number written as YAML 1.1 reads it as text (1.0e5) is that number."""
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    return value
 
 
 def _assign(data: dict, path: str, value, where: str) -> None:
@@ -595,12 +607,14 @@ class _Engine:
 
     def __init__(self, client, cluster=None):
         self.client, self.cluster = client, cluster
+        self.stopped = False
 
     def stop_now(self) -> None:
         """End the embedded cluster's workers at once (SIGTERM), runs and all; closing it
         otherwise waits seconds for the runs in progress."""
         if self.cluster is None:
             return
+        self.stopped = True
         import logging
 
         logging.getLogger("distributed").setLevel(logging.CRITICAL)  # the closed connections
@@ -651,11 +665,17 @@ def _engine(address: str | None, workers: int | None):
             yield _Engine(client)
         return
     cluster = local_cluster(workers)
+    engine = None
     try:
         with Client(cluster) as client:
-            yield _Engine(client, cluster)
+            engine = _Engine(client, cluster)
+            yield engine
     finally:
-        cluster.close(timeout=5)
+        # Every result is written by now: a slow shutdown (Dask's nannies can take seconds to
+        # see a worker that was ended) must not fail the sweep, nor delay a Ctrl-C.
+        stopped = engine is not None and engine.stopped
+        with contextlib.suppress(TimeoutError, OSError):
+            cluster.close(timeout=1 if stopped else 10)
 
 
 def _batch_size(elapsed: deque) -> int:
