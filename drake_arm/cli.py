@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import os
 import sys
 import time
 from collections.abc import Sequence
@@ -421,14 +420,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     except KeyboardInterrupt:
         print("drake-arm: interrupted", file=sys.stderr)
-        argv = sys.argv[1:] if argv is None else list(argv)
-        if argv[:1] in (["sweep"], ["tune"]):
-            # Every record is flushed and the folder closed: end the process now rather than
-            # after the interpreter's teardown (a second or more of module finalisation with
-            # Drake and Dask loaded), so that Ctrl-C stops a sweep within a second.
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os._exit(130)
         return 130
 
 

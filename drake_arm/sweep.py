@@ -730,6 +730,7 @@ def _drive(sweep, todo, out: Path, *, address, workers, progress) -> None:
     from distributed import KilledWorker
     from tqdm import tqdm
 
+    from drake_arm import __version__
     from drake_arm.interrupts import CatchInterrupt
     from drake_arm.scenario import save_scenario
 
@@ -800,7 +801,7 @@ def _drive(sweep, todo, out: Path, *, address, workers, progress) -> None:
                             + (": the worker running this run died" if died else ""),
                             "worker": None,
                             "elapsed": None,
-                            "version": None,
+                            "version": __version__,
                         }
                     ]
                 finally:

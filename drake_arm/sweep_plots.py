@@ -105,7 +105,10 @@ def heatmap(records: Sequence[dict], rows: str, columns: str) -> Figure:
             text = "-" if math.isnan(grid[i, j]) else f"{grid[i, j]:.3g}"
             if lost[i, j]:
                 text += f"\n{lost[i, j]} fell/failed"
-            axes.text(j, i, text, ha="center", va="center", fontsize=8, color="white")
+            shade = image.cmap(image.norm(grid[i, j])) if math.isfinite(grid[i, j]) else (1,) * 3
+            dark = 0.299 * shade[0] + 0.587 * shade[1] + 0.114 * shade[2] < 0.5
+            color = "white" if dark else "black"  # readable on the cell's colour
+            axes.text(j, i, text, ha="center", va="center", fontsize=8, color=color)
     axes.set_xticks(range(len(column_values)), [_label(v) for v in column_values])
     axes.set_yticks(range(len(row_values)), [_label(v) for v in row_values])
     axes.set_xlabel(columns)

@@ -43,6 +43,7 @@ import math
 import pickle
 import sys
 import time
+import uuid
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -357,6 +358,7 @@ def _drive(spec: TuneSpec, study, count: int, address, workers, progress) -> int
     from drake_arm.interrupts import CatchInterrupt
 
     space = spec.distributions()
+    token = uuid.uuid4().hex[:8]  # this session's task keys
     pending: dict = {}  # future -> (trial, scenarios)
     asked = finished = 0
     best = math.inf
@@ -391,7 +393,7 @@ def _drive(spec: TuneSpec, study, count: int, address, workers, progress) -> int
                     continue
                 items = [(f"t{trial.number}s{i}", s) for i, s in enumerate(scenarios)]
                 payload = pickle.dumps(_Call(run_batch, items))
-                key = f"drake-arm-tune-{study._study_id}-{trial.number}-{time.monotonic_ns()}"
+                key = f"drake-arm-tune-{token}-{trial.number}"
                 future = client.submit(pickle.loads, payload, key=key, pure=False)
                 pending[future] = (trial, scenarios)
             ready = [future for future in pending if future.done()]

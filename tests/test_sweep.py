@@ -347,7 +347,7 @@ def test_ctrl_c_and_kill_9_leave_a_folder_that_resumes(tmp_path):
     os.killpg(process.pid, signal.SIGINT)  # (how fast it stops: benchmarks/sweep_speedup.py)
     _, err = process.communicate(timeout=60)
     assert process.returncode == 130, err.decode()
-    assert err.decode().strip().splitlines()[-1] == "drake-arm: interrupted"
+    assert "drake-arm: interrupted" in err.decode().splitlines()
     first = read_results(results)
     assert 1 <= len(first) < total and all(r["status"] == "ok" for r in first)
     assert not (out / "results.csv").exists()
@@ -489,3 +489,42 @@ def test_tune_scores_trials_as_serial_runs_and_resumes(tmp_path, cluster):
     assert second.best_value == best.value and second.best_params == best.params
     assert load_scenario(out / "best.yaml").controller.kp[0] == best.params["controller.kp.1"]
     assert len((out / "trials.csv").read_text().splitlines()) == 1 + 6
+
+
+BLOCK_DRAKE_ARM = "import sys; sys.modules['drake_arm'] = None; "  # importing it then fails
+
+
+@pytest.mark.slow
+def test_a_scheduler_without_drake_arm_runs_the_sweep(tmp_path):
+    """The scheduler unpickles task graphs: the sweep's tasks are bytes, so a scheduler on
+    which drake_arm cannot be imported runs them (the workers have it)."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env.pop(TEST_HOOK_ENV, None)
+    scheduler_file = tmp_path / "scheduler.json"
+    code = (
+        BLOCK_DRAKE_ARM + "from distributed.cli.dask_scheduler import main; "
+        f"sys.argv = ['dask-scheduler', '--host', '127.0.0.1', '--port', '0', "
+        f"'--dashboard-address', ':0', '--scheduler-file', {str(scheduler_file)!r}]; main()"
+    )
+    scheduler = subprocess.Popen([sys.executable, "-c", code], env=env, stderr=subprocess.DEVNULL)
+    worker = None
+    try:
+        deadline = time.monotonic() + 60
+        while not scheduler_file.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        address = json.loads(scheduler_file.read_text())["address"]
+        worker = subprocess.Popen(
+            [sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
+             "--no-dashboard"],
+            env=env, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        sweep = load_sweep(write(tmp_path / "s.yaml", PID_SWEEP.replace("seeds: 2", "")))
+        summary = run_sweep(sweep, tmp_path / "out", address=address, progress=False)
+        assert summary.count("ok") == len(sweep.runs) == 6
+        for run, record in zip(sweep.runs, summary.records, strict=True):
+            assert deterministic(record["metrics"]) == deterministic(serial_metrics(run.scenario))
+    finally:
+        for process in (worker, scheduler):
+            if process is not None:
+                process.terminate()
+                process.wait(timeout=30)
