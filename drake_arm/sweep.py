@@ -36,7 +36,7 @@ address. Each run is :func:`~drake_arm.diagram.SimulateClosedLoop` and
 How the Dask pitfalls are handled:
 
 - the scheduler unpickles the task graph: a task is ``pickle.loads`` of bytes
-  whose unpickling runs the batch (:class:`_Call`), so the scheduler needs
+  whose unpickling runs the batch (:class:`PickledCall`), so the scheduler needs
   nothing of drake_arm (the workers do: install drake-arm there);
 - tasks are keyed by their first run's id and a per-sweep token, with
   ``pure=False``, so identical tasks are never merged;
@@ -154,7 +154,7 @@ def load_sweep(filename) -> Sweep:
     try:
         raw = yaml_load(filename=str(path))
     except Exception as error:
-        raise SweepError(f"{path}: not valid YAML: {_first_line(error)}") from None
+        raise SweepError(f"{path}: not valid YAML: {first_line(error)}") from None
     return parse_sweep(raw, folder=path.resolve().parent, label=str(path))
 
 
@@ -169,8 +169,8 @@ def parse_sweep(raw, *, folder=None, label: str = "sweep") -> Sweep:
             raise SweepError(
                 f"{label}: unknown key {key!r}: allowed keys are {', '.join(SWEEP_KEYS)}"
             )
-    base = _base_scenario(raw, folder, label)
-    set_items = _path_mapping(raw.get("set", {}), "set", label)
+    base = load_base_scenario(raw, folder, label)
+    set_items = path_mapping(raw.get("set", {}), "set", label)
     grid = _axes(raw.get("grid", {}), "grid", label)
     zipped = _axes(raw.get("zip", {}), "zip", label)
     lengths = {len(values) for values in zipped.values()}
@@ -197,7 +197,7 @@ def parse_sweep(raw, *, folder=None, label: str = "sweep") -> Sweep:
 
     base_raw = yaml_load(data=save_scenario(base))
     for path, value in set_items.items():
-        _assign(base_raw, path, value, f"{label}: set.{path}")
+        set_path(base_raw, path, value, f"{label}: set.{path}")
     grid_rows = [dict(zip(grid, row, strict=True)) for row in itertools.product(*grid.values())]
     zip_rows = [{}]
     if zipped:
@@ -213,7 +213,7 @@ def parse_sweep(raw, *, folder=None, label: str = "sweep") -> Sweep:
         data = copy.deepcopy(base_raw)
         for path, value in params.items():
             section = owner.get(path, "seeds")
-            _assign(data, path, value, f"{label}: {section}.{path}")
+            set_path(data, path, value, f"{label}: {section}.{path}")
         # The id: a hash of the run's whole scenario data (canonical JSON, which is faster
         # than YAML; the loader then reads the same data).
         text = json.dumps(data, sort_keys=True, separators=(",", ":"))
@@ -239,7 +239,7 @@ def parse_sweep(raw, *, folder=None, label: str = "sweep") -> Sweep:
     )
 
 
-def _base_scenario(raw: dict, folder: Path, label: str) -> Scenario:
+def load_base_scenario(raw: dict, folder: Path, label: str) -> Scenario:
     if ("base" in raw) == ("scenario" in raw):
         raise SweepError(
             f"{label}: give the base scenario as base: FILE or scenario: {{...}} (one of the two)"
@@ -274,7 +274,7 @@ def _check_path(path, section: str, label: str) -> str:
     return path
 
 
-def _path_mapping(node, section: str, label: str) -> dict:
+def path_mapping(node, section: str, label: str) -> dict:
     if not isinstance(node, dict):
         raise SweepError(
             f"{label}: {section} = {node!r} is not allowed: expected a mapping of paths"
@@ -283,7 +283,7 @@ def _path_mapping(node, section: str, label: str) -> dict:
 
 
 def _axes(node, section: str, label: str) -> dict[str, list]:
-    axes = _path_mapping(node, section, label)
+    axes = path_mapping(node, section, label)
     for path, values in axes.items():
         if not isinstance(values, list) or not values:
             raise SweepError(
@@ -316,18 +316,18 @@ def _random(node, label: str) -> tuple[dict, list[dict]]:
         raise SweepError(f"{label}: random.samples = {samples!r} is not allowed: an integer >= 1")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise SweepError(f"{label}: random.seed = {seed!r} is not allowed: an integer >= 0")
-    axes = _path_mapping(node.get("axes", {}), "random.axes", label)
+    axes = path_mapping(node.get("axes", {}), "random.axes", label)
     if not axes:
         raise SweepError(f"{label}: random.axes is empty: give at least one path")
     rng = np.random.default_rng(seed)
     columns = {}
     for path, spec in axes.items():
-        columns[path] = _draw(rng, spec, samples, f"{label}: random.axes.{path}")
+        columns[path] = draw(rng, spec, samples, f"{label}: random.axes.{path}")
     rows = [{path: columns[path][i] for path in axes} for i in range(samples)]
     return axes, rows
 
 
-def _draw(rng, spec, size: int, where: str) -> list:
+def draw(rng, spec, size: int, where: str) -> list:
     """``size`` values of the distribution ``{name: args}`` (module docstring), as Python
     numbers, drawn in one call per axis (so a file's draws depend only on its seed)."""
     if not isinstance(spec, dict) or len(spec) != 1:
@@ -382,7 +382,7 @@ def _yaml_number(value):
     return value
 
 
-def _assign(data: dict, path: str, value, where: str) -> None:
+def set_path(data: dict, path: str, value, where: str) -> None:
     """Set ``path`` (dotted; numbers index lists from 1) in the scenario's YAML data.
 
     A mapping left out (e.g. ``faults.plant_arm``) is created, with its defaults; the
@@ -423,7 +423,7 @@ def _describe_params(params: dict) -> str:
     return ", ".join(f"{path} = {value!r}" for path, value in params.items())
 
 
-def _first_line(error: Exception) -> str:
+def first_line(error: Exception) -> str:
     text = str(error).strip()
     return text.splitlines()[0] if text else type(error).__name__
 
@@ -431,7 +431,7 @@ def _first_line(error: Exception) -> str:
 # -- the runs, on a worker ---------------------------------------------------------------
 
 
-class _Call:
+class PickledCall:
     """Pickled, a call: unpickling it (``pickle.loads`` on a worker) runs ``fn(*args)``.
 
     Dask's scheduler unpickles the task graph; a task ``pickle.loads(bytes)`` holds
@@ -470,11 +470,11 @@ def run_batch(items: Sequence[tuple[str, Scenario]]) -> list[dict]:
         try:
             if run_id in hook.get("raise", ()):
                 raise RuntimeError("the sweep's test hook made this run raise")
-            record["metrics"] = _json_safe(metrics.metrics_from_run(SimulateClosedLoop(scenario)))
+            record["metrics"] = json_safe(metrics.metrics_from_run(SimulateClosedLoop(scenario)))
         except Exception as error:
             record.update(
                 status="error",
-                error=f"{type(error).__name__}: {_first_line(error)}",
+                error=f"{type(error).__name__}: {first_line(error)}",
                 traceback=traceback.format_exc(),
             )
         record.update(worker=worker, elapsed=time.perf_counter() - start, version=__version__)
@@ -482,12 +482,12 @@ def run_batch(items: Sequence[tuple[str, Scenario]]) -> list[dict]:
     return records
 
 
-def _json_safe(value):
+def json_safe(value):
     """NaN and inf as None, tuples and numpy numbers as lists and floats (for JSON)."""
     if isinstance(value, dict):
-        return {key: _json_safe(item) for key, item in value.items()}
+        return {key: json_safe(item) for key, item in value.items()}
     if isinstance(value, list | tuple):
-        return [_json_safe(item) for item in value]
+        return [json_safe(item) for item in value]
     if isinstance(value, np.generic):
         value = value.item()
     if isinstance(value, float) and not math.isfinite(value):
@@ -560,7 +560,7 @@ def check_sweep_out(out_dir, inputs: Sequence = ()) -> Path:
 
 
 @contextlib.contextmanager
-def _locked(out: Path):
+def locked_folder(out: Path):
     """One sweep at a time writes a folder (two would record runs twice)."""
     import fcntl
 
@@ -651,7 +651,7 @@ def local_cluster(workers: int | None = None):
 
 
 @contextlib.contextmanager
-def _engine(address: str | None, workers: int | None):
+def connect(address: str | None, workers: int | None):
     """The client of the cluster at ``address``, or of an embedded :func:`local_cluster`."""
     from distributed import Client
 
@@ -659,7 +659,7 @@ def _engine(address: str | None, workers: int | None):
         try:
             client = Client(address, timeout="20s")
         except (OSError, TimeoutError) as error:
-            reason = _first_line(error)
+            reason = first_line(error)
             raise SweepError(f"--address {address}: cannot connect ({reason})") from None
         with contextlib.closing(client):
             yield _Engine(client)
@@ -703,7 +703,7 @@ def run_sweep(
     if workers is not None and address is not None:
         raise SweepError("--workers is the embedded cluster's; with --address the cluster's own")
     out = check_sweep_out(out_dir, inputs)
-    with _locked(out):
+    with locked_folder(out):
         if restart:
             _clear(out)
         results = out / RESULTS_NAME
@@ -742,7 +742,7 @@ def _drive(sweep, todo, out: Path, *, address, workers, progress) -> None:
     retried: set[str] = set()  # runs whose worker died once
 
     def submit(client, runs):
-        payload = pickle.dumps(_Call(run_batch, [(r.run_id, r.scenario) for r in runs]))
+        payload = pickle.dumps(PickledCall(run_batch, [(r.run_id, r.scenario) for r in runs]))
         key = f"drake-arm-sweep-{token}-{runs[0].run_id}-{len(runs)}"
         pending[client.submit(pickle.loads, payload, key=key, pure=False)] = runs
 
@@ -751,7 +751,7 @@ def _drive(sweep, todo, out: Path, *, address, workers, progress) -> None:
             (out / FAILED_FOLDER).mkdir(exist_ok=True)
             save_scenario(run.scenario, out / FAILED_FOLDER / f"{run.run_id}.yaml")
         line = {"run_id": run.run_id, "index": run.index, "params": run.params, **entry}
-        stream.write(json.dumps(_json_safe(line), allow_nan=False) + "\n")
+        stream.write(json.dumps(json_safe(line), allow_nan=False) + "\n")
         stream.flush()
         counts[entry["status"]] += 1
         bar.update(1)
@@ -762,7 +762,7 @@ def _drive(sweep, todo, out: Path, *, address, workers, progress) -> None:
         CatchInterrupt() as stop,
         tqdm(total=total, initial=finished, unit="run", disable=not progress, file=sys.stderr,
              dynamic_ncols=True, desc="sweep") as bar,
-        _engine(address, workers) as engine,
+        connect(address, workers) as engine,
         _open_results(out / RESULTS_NAME) as stream,
     ):  # fmt: skip
         client = engine.client
@@ -797,7 +797,7 @@ def _drive(sweep, todo, out: Path, *, address, workers, progress) -> None:
                         {
                             "status": "crashed" if died else "error",
                             "metrics": None,
-                            "error": f"{type(error).__name__}: {_first_line(error)}"
+                            "error": f"{type(error).__name__}: {first_line(error)}"
                             + (": the worker running this run died" if died else ""),
                             "worker": None,
                             "elapsed": None,

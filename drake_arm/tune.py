@@ -50,17 +50,17 @@ from pathlib import Path
 from drake_arm.scenario import Scenario, ScenarioError, loads_scenario
 from drake_arm.sweep import (
     DISTRIBUTIONS,
+    PickledCall,
     SweepError,
-    _assign,
-    _base_scenario,
-    _Call,
-    _engine,
-    _first_line,
-    _json_safe,
-    _locked,
-    _path_mapping,
+    connect,
+    first_line,
     flatten,
+    json_safe,
+    load_base_scenario,
+    locked_folder,
+    path_mapping,
     run_batch,
+    set_path,
 )
 
 TUNE_KEYS = ("base", "scenario", "set", "params", "objective", "seeds", "trials", "sampler", "seed")
@@ -142,7 +142,7 @@ class TuneSpec:
         for seed in range(self.seeds):
             data = copy.deepcopy(self.base_data)
             for path, value in values.items():
-                _assign(data, path, value, f"{self.label}: params.{path}")
+                set_path(data, path, value, f"{self.label}: params.{path}")
             data["seed"] = seed
             data["name"] = f"{self.base_name}-{where.replace(' ', '')}-seed{seed}"
             from pydrake.common.yaml import yaml_dump
@@ -168,7 +168,7 @@ def load_tune(filename) -> TuneSpec:
     try:
         raw = yaml_load(filename=str(path))
     except Exception as error:
-        raise SweepError(f"{path}: not valid YAML: {_first_line(error)}") from None
+        raise SweepError(f"{path}: not valid YAML: {first_line(error)}") from None
     return parse_tune(raw, folder=path.resolve().parent, label=str(path))
 
 
@@ -184,7 +184,7 @@ def parse_tune(raw, *, folder=None, label: str = "tune") -> TuneSpec:
     from pydrake.common.yaml import yaml_load
 
     from drake_arm.scenario import save_scenario
-    from drake_arm.sweep import _draw
+    from drake_arm.sweep import draw
 
     folder = Path.cwd() if folder is None else Path(folder)
     if not isinstance(raw, dict):
@@ -193,18 +193,18 @@ def parse_tune(raw, *, folder=None, label: str = "tune") -> TuneSpec:
         if key not in TUNE_KEYS:
             allowed = ", ".join(TUNE_KEYS)
             raise SweepError(f"{label}: unknown key {key!r}: allowed keys are {allowed}")
-    base = _base_scenario(raw, folder, label)
+    base = load_base_scenario(raw, folder, label)
     base_data = yaml_load(data=save_scenario(base))
-    for path, value in _path_mapping(raw.get("set", {}), "set", label).items():
-        _assign(base_data, path, value, f"{label}: set.{path}")
-    params = _path_mapping(raw.get("params", {}), "params", label)
+    for path, value in path_mapping(raw.get("set", {}), "set", label).items():
+        set_path(base_data, path, value, f"{label}: set.{path}")
+    params = path_mapping(raw.get("params", {}), "params", label)
     if not params:
         raise SweepError(f"{label}: params is empty: give the paths to tune and their ranges")
     import numpy as np
 
     for path, spec in params.items():
         where = f"{label}: params.{path}"
-        _draw(np.random.default_rng(0), spec, 1, where)  # the distribution's own checks
+        draw(np.random.default_rng(0), spec, 1, where)  # the distribution's own checks
         ((name, args),) = spec.items()
         if name == "normal":
             raise SweepError(
@@ -317,7 +317,7 @@ def run_tune(
         if Path(item).resolve() in {(out / name).resolve() for name in WRITTEN}:
             raise SweepError(f"--out {out_dir} holds the input {item}: choose another folder")
     optuna.logging.set_verbosity(logging.WARNING)
-    with _locked(out):
+    with locked_folder(out):
         if restart:
             for name in WRITTEN:
                 (out / name).unlink(missing_ok=True)
@@ -366,7 +366,7 @@ def _drive(spec: TuneSpec, study, count: int, address, workers, progress) -> int
     def tell(trial, value, attrs):
         nonlocal finished, best
         for key, item in attrs.items():
-            trial.set_user_attr(key, _json_safe(item))
+            trial.set_user_attr(key, json_safe(item))
         study.tell(trial, value)
         finished += 1
         best = min(best, value)
@@ -377,7 +377,7 @@ def _drive(spec: TuneSpec, study, count: int, address, workers, progress) -> int
         CatchInterrupt() as stop,
         tqdm(total=count, unit="trial", disable=not progress, file=sys.stderr,
              dynamic_ncols=True, desc="tune") as bar,
-        _engine(address, workers) as engine,
+        connect(address, workers) as engine,
     ):  # fmt: skip
         client = engine.client
         threads = sum(client.nthreads().values()) or 1
@@ -392,7 +392,7 @@ def _drive(spec: TuneSpec, study, count: int, address, workers, progress) -> int
                     tell(trial, 2.0 * spec.objective.fall, {"invalid": str(error)})
                     continue
                 items = [(f"t{trial.number}s{i}", s) for i, s in enumerate(scenarios)]
-                payload = pickle.dumps(_Call(run_batch, items))
+                payload = pickle.dumps(PickledCall(run_batch, items))
                 key = f"drake-arm-tune-{token}-{trial.number}"
                 future = client.submit(pickle.loads, payload, key=key, pure=False)
                 pending[future] = (trial, scenarios)
@@ -406,7 +406,7 @@ def _drive(spec: TuneSpec, study, count: int, address, workers, progress) -> int
                     records = future.result()
                 except Exception as error:  # the worker died
                     records = [
-                        {"status": "crashed", "metrics": None, "error": _first_line(error)}
+                        {"status": "crashed", "metrics": None, "error": first_line(error)}
                         for _ in scenarios
                     ]
                 finally:
