@@ -2,10 +2,16 @@
 
     drake-arm compare [--duration S] [--dt 0.01 0.1] [--backend casadi|fast|drake] [--out DIR]
     drake-arm run --scenario FILE.yaml [--out DIR] [--meshcat [--realtime-rate R]]
+    drake-arm sweep SWEEP.yaml --out DIR [--address tcp://HOST:PORT] [--workers K] [--restart]
+    drake-arm tune TUNE.yaml --out DIR [--address tcp://HOST:PORT] [--workers K] [--restart]
 
 Both write into DIR: metrics.json, table.md, the PNG plots, replay.html (a
 self-contained Meshcat animation) and the diagram picture; ``run`` also
-writes the logged time series as logs.npz and logs.csv. See the README, "Outputs".
+writes the logged time series as logs.npz and logs.csv. ``sweep`` runs every run
+of a sweep file on Dask into DIR (results.jsonl, results.csv, plots; rerun to
+resume; see drake_arm/sweep.py); ``tune`` searches a tune file's parameter
+ranges with Optuna on the same engine (study.db, trials.csv, best.yaml; see
+drake_arm/tune.py). See the README, "Outputs".
 """
 
 from __future__ import annotations
@@ -368,7 +374,89 @@ def _parser() -> argparse.ArgumentParser:
         "--realtime-rate", type=_positive_float, metavar="R",
         help="with --meshcat: run at R times real time (default: as fast as it goes)",
     )  # fmt: skip
+    sweep = commands.add_parser(
+        "sweep", help="many runs of a sweep file, on Dask (resumable)", description=__doc__
+    )
+    sweep.add_argument("sweep_file", type=Path, metavar="SWEEP.yaml", help="sweep file")
+    sweep.add_argument("--out", type=_out_dir, required=True, help="output folder")
+    sweep.add_argument(
+        "--address", help="a Dask scheduler, tcp://HOST:PORT (default: an embedded cluster)"
+    )
+    sweep.add_argument(
+        "--workers", type=_positive_int, help="embedded cluster's worker processes (default: cores)"
+    )
+    sweep.add_argument("--restart", action="store_true", help="forget the runs already recorded")
+    sweep.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    tune = commands.add_parser(
+        "tune", help="search parameter ranges for the best objective (Optuna, resumable)",
+        description=__doc__,
+    )  # fmt: skip
+    tune.add_argument("tune_file", type=Path, metavar="TUNE.yaml", help="tune file")
+    tune.add_argument("--out", type=_out_dir, required=True, help="output folder")
+    tune.add_argument("--address", help="a Dask scheduler (default: an embedded cluster)")
+    tune.add_argument("--workers", type=_positive_int, help="embedded cluster's worker processes")
+    tune.add_argument("--restart", action="store_true", help="start a new study")
+    tune.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     return parser
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be an integer >= 1")
+    return value
+
+
+def _tune(args) -> int:
+    from drake_arm.tune import load_tune, run_tune
+
+    spec = load_tune(args.tune_file)
+    summary = run_tune(
+        spec,
+        args.out,
+        address=args.address,
+        workers=args.workers,
+        restart=args.restart,
+        progress=not args.quiet,
+        inputs=[args.tune_file],
+    )
+    if not args.quiet:
+        params = ", ".join(f"{k} = {v:.6g}" if isinstance(v, float) else f"{k} = {v}"
+                           for k, v in summary.best_params.items())  # fmt: skip
+        print(
+            f"tune: {summary.trials} trials ({summary.new_trials} now); best objective "
+            f"{summary.best_value:.6g} at {params}; wrote {len(summary.files)} files into "
+            f"{args.out} (best.yaml: drake-arm run --scenario {args.out}/best.yaml)"
+        )
+    return 0
+
+
+def _sweep(args) -> int:
+    from drake_arm.sweep import load_sweep, run_sweep
+
+    sweep = load_sweep(args.sweep_file)
+    summary = run_sweep(
+        sweep,
+        args.out,
+        address=args.address,
+        workers=args.workers,
+        restart=args.restart,
+        progress=not args.quiet,
+        inputs=[args.sweep_file],
+    )
+    if not args.quiet:
+        fell = sum(
+            1 for r in summary.records if r["status"] == "ok" and not r["metrics"]["completed"]
+        )
+        print(
+            f"sweep: {len(summary.records)} runs ({summary.skipped} recorded before): "
+            f"{summary.count('ok')} ok ({fell} stopped early), {summary.count('error')} raised, "
+            f"{summary.count('crashed')} crashed; wrote {len(summary.files)} files into {args.out}"
+        )
+    return 0
 
 
 def _main(argv) -> int:
@@ -377,6 +465,10 @@ def _main(argv) -> int:
     except SystemExit as e:  # --help
         return int(e.code or 0)
     progress = not args.quiet
+    if args.command == "sweep":
+        return _sweep(args)
+    if args.command == "tune":
+        return _tune(args)
     if args.command == "compare":
         if len(set(args.dt)) != len(args.dt):
             raise CliError(f"--dt {' '.join(f'{dt:g}' for dt in args.dt)}: give each dt once")

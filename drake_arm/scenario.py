@@ -1616,16 +1616,18 @@ def load_scenario(filename) -> Scenario:
         raise ScenarioError(f"{path}: {_describe(e, text)}") from None
 
 
-def loads_scenario(data: str) -> Scenario:
-    """Load a :class:`Scenario` from a YAML string (as :func:`load_scenario`)."""
+def loads_scenario(data: str, *, folder=None, label: str = "scenario") -> Scenario:
+    """Load a :class:`Scenario` from a YAML string (as :func:`load_scenario`); a relative
+    ``model`` path is relative to ``folder`` (None: the working folder), and errors start
+    with ``label``."""
     if not isinstance(data, str):
-        raise ScenarioError(f"scenario: {short_repr(data)} is not allowed: give YAML text (a str)")
+        raise ScenarioError(f"{label}: {short_repr(data)} is not allowed: give YAML text (a str)")
     try:
-        return _load(data, folder=Path.cwd())
+        return _load(data, folder=Path.cwd() if folder is None else Path(folder))
     except ImportError:
         raise
     except Exception as e:
-        raise ScenarioError(f"scenario: {_describe(e, data)}") from None
+        raise ScenarioError(f"{label}: {_describe(e, data)}") from None
 
 
 def save_scenario(scenario: Scenario, filename=None) -> str | None:
