@@ -456,3 +456,27 @@ def test_estimation_study_writes_its_table_plots_and_the_adaptive_convergence(tm
     saved = json.loads(files[1].read_text())
     assert [r["name"] for r in saved["runs"]] == [r["name"] for r in records]
     assert "within 10 %" in files[0].read_text()
+
+
+def test_cli_run_with_an_estimator_writes_its_logs_and_picture(tmp_path):
+    """`drake-arm run` of a scenario with an estimator: logs.csv carries x̂ and d̂ (equal to
+    the Python API's run of the same scenario), and estimation.png is written."""
+    from drake_arm.cli import main
+    from drake_arm.diagram import SimulateClosedLoop
+    from drake_arm.scenario import load_scenario
+
+    path = tmp_path / "encoders.yaml"
+    path.write_text(
+        "name: encoders\ncontroller: {dt: 0.05}\nduration: 1.0\n"
+        "estimator: {measurement: position, disturbance: true}\n"
+        "faults: {noise_std: [0.0005, 0.0005, 0.0, 0.0]}\n"
+    )
+    out = tmp_path / "out"
+    assert main(["run", "--scenario", str(path), "--out", str(out), "--quiet"]) == 0
+    assert (out / "estimation.png").stat().st_size > 0
+    header = (out / "logs.csv").read_text().splitlines()[0].split(",")
+    table = np.loadtxt(out / "logs.csv", delimiter=",", skiprows=1)
+    result = SimulateClosedLoop(load_scenario(path))
+    for i, name in enumerate(["theta1_hat", "theta2_hat", "theta1_dot_hat", "theta2_dot_hat"]):
+        np.testing.assert_allclose(table[:, header.index(name)], result.x_hat[:, i], rtol=1e-9)
+    np.testing.assert_allclose(table[:, header.index("d1_hat")], result.d_hat[:, 0], atol=1e-9)
