@@ -233,3 +233,72 @@ class EquationsArmModel(ArmModel):
             return super().rk4_step(x, u, h, substeps)
         # The same expression as dynamics.rk4_step (bit for bit what the paper's study ran).
         return dynamics.rk4_step(x, u, h, self._params, self._coriolis)
+
+
+class PayloadArmModel(ArmModel):
+    """An arm carrying a payload of mass ``mass`` (kg; a number or a CasADi symbol) at a
+    fixed point, from the arm without it (``base``) and with 1 kg there (``unit``).
+
+    M(q) and the bias torques h(q, v) (Coriolis, gravity, damping) are linear in the
+    payload's mass, so M(q; m) = M₀ + m (M₁ − M₀), h(q, v; m) = h₀ + m (h₁ − h₀) and
+    v̇ = M(q; m)⁻¹ (u − h(q, v; m)), exactly; each M and h from the models' own forward
+    dynamics (v̇(u) = M⁻¹(u − h): the columns of M⁻¹ are v̇(e_i) − v̇(0), h = −M v̇(0)),
+    and the inverse dynamics τ(m) = τ₀ + m (τ₁ − τ₀). The mass is a parameter, not part
+    of ``key``: the NMPC's NLP takes it symbolically (NmpcConfig.payload_input), the
+    estimator as a state.
+    """
+
+    def __init__(self, base: ArmModel, unit: ArmModel, mass=0.0):
+        if not isinstance(base, ArmModel) or not isinstance(unit, ArmModel):
+            raise TypeError("PayloadArmModel takes two ArmModels: the arm without and with 1 kg")
+        if unit.num_joints != base.num_joints:
+            raise ValueError(
+                f"PayloadArmModel: base has {base.num_joints} joints, unit {unit.num_joints}"
+            )
+        self.base, self.unit, self.mass = base, unit, mass
+
+    def with_mass(self, mass) -> PayloadArmModel:
+        """The same arm carrying ``mass``."""
+        return PayloadArmModel(self.base, self.unit, mass)
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return self.base.joint_names
+
+    @property
+    def limits(self) -> JointLimits:
+        return self.base.limits
+
+    @property
+    def key(self) -> tuple:
+        return ("payload", self.base.key, self.unit.key)
+
+    def damping_rate(self, q) -> float:
+        return self.base.damping_rate(q)
+
+    @staticmethod
+    def _mass_and_bias(model: ArmModel, q, v):
+        import casadi as ca
+
+        n = model.num_joints
+        x = ca.vertcat(q, v)
+        accel = lambda u: model.forward_dynamics(x, u)[n:]  # noqa: E731
+        a0 = accel(ca.DM.zeros(n))
+        inverse_mass = ca.horzcat(*[accel(ca.DM(np.eye(n)[:, i])) - a0 for i in range(n)])
+        M = ca.inv(inverse_mass)
+        return M, -M @ a0
+
+    def forward_dynamics(self, x, u):
+        import casadi as ca
+
+        n = self.num_joints
+        q, v = x[:n], x[n:]
+        M0, h0 = self._mass_and_bias(self.base, q, v)
+        M1, h1 = self._mass_and_bias(self.unit, q, v)
+        M = M0 + self.mass * (M1 - M0)
+        h = h0 + self.mass * (h1 - h0)
+        return ca.vertcat(v, ca.solve(M, u - h))
+
+    def inverse_dynamics(self, q, v, vdot) -> np.ndarray:
+        tau0 = self.base.inverse_dynamics(q, v, vdot)
+        return tau0 + float(self.mass) * (self.unit.inverse_dynamics(q, v, vdot) - tau0)

@@ -315,6 +315,10 @@ def BuildClosedLoop(
             builder.Connect(
                 estimator.get_output_port_disturbance(), controller.GetInputPort("disturbance")
             )
+        if getattr(controller.config, "payload_input", False):  # adaptive NMPC
+            builder.Connect(
+                estimator.get_output_port_payload_mass(), controller.GetInputPort("payload_mass")
+            )
     builder.Connect(estimated, controller.GetInputPort("estimated_state"))
     builder.Connect(faults.pop("applied_torque_port"), torque_port)
 
@@ -363,12 +367,14 @@ def _add_estimator(builder: DiagramBuilder, scenario: Scenario, measured_port, c
     config = scenario.estimator_config()
     if config is None:
         return None
+    from drake_arm.arm_model import PayloadArmModel
     from drake_arm.estimators import ExtendedKalmanFilter
 
     payload_model = scenario.estimator.payload_model(scenario.robot)
-    estimator = builder.AddSystem(
-        ExtendedKalmanFilter(config, scenario.controller_model(), payload_model)
-    )
+    model = scenario.controller_model()
+    if isinstance(model, PayloadArmModel):  # the adaptive NMPC's: the filter's base arm
+        model = model.base
+    estimator = builder.AddSystem(ExtendedKalmanFilter(config, model, payload_model))
     estimator.set_name("estimator")
     if config.measurement == "position":  # encoders: q of the measured [q; v]
         n = scenario.num_joints

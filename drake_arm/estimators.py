@@ -39,7 +39,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem
 
-from drake_arm.arm_model import ArmModel
+from drake_arm.arm_model import ArmModel, PayloadArmModel
 
 MEASUREMENTS = ("state", "position")
 METHODS = ("rk4", "implicit_midpoint")
@@ -150,52 +150,8 @@ class EkfConfig:
         }
 
 
-class MassParametrizedModel:
-    """The arm with a payload of symbolic mass m at a fixed point: M(q) and the bias
-    torques h(q, v) (Coriolis, gravity, damping) are linear in m, so from the arm
-    without it (``model``) and with 1 kg there (``payload_model``)
-
-        M(q; m) = M₀ + m (M₁ − M₀),   h(q, v; m) = h₀ + m (h₁ − h₀),
-        v̇ = M(q; m)⁻¹ (u − h(q, v; m)),
-
-    each of M and h from the models' own forward dynamics (v̇(u) = M⁻¹(u − h): the
-    columns of M⁻¹ are v̇(e_i) − v̇(0), h = −M v̇(0)). ``mass`` is set to a CasADi
-    symbol before use."""
-
-    def __init__(self, model: ArmModel, payload_model: ArmModel | None):
-        if payload_model is None or payload_model.num_joints != model.num_joints:
-            raise ValueError(
-                "EkfConfig.payload_mass needs payload_model: the same arm with 1 kg at the "
-                "payload's point"
-            )
-        self._models = (model, payload_model)
-        self.mass = None
-
-    @staticmethod
-    def _mass_and_bias(model: ArmModel, q, v):
-        import casadi as ca
-
-        n = q.shape[0]
-        x = ca.vertcat(q, v)
-        accel = lambda u: model.forward_dynamics(x, u)[n:]  # noqa: E731
-        a0 = accel(ca.DM.zeros(n))
-        inverse_mass = ca.horzcat(*[accel(ca.DM(np.eye(n)[:, i])) - a0 for i in range(n)])
-        M = ca.inv(inverse_mass)
-        return M, -M @ a0
-
-    def forward_dynamics(self, x, u):
-        import casadi as ca
-
-        n = self._models[0].num_joints
-        q, v = x[:n], x[n:]
-        M0, h0 = self._mass_and_bias(self._models[0], q, v)
-        M1, h1 = self._mass_and_bias(self._models[1], q, v)
-        M = M0 + self.mass * (M1 - M0)
-        h = h0 + self.mass * (h1 - h0)
-        return ca.vertcat(v, ca.solve(M, u - h))
-
-    def rk4_step(self, x, u, h: float, substeps: int = 1):
-        return ArmModel.rk4_step(self, x, u, h, substeps)
+# The estimator's model of the payload's effect (the NMPC's too): see PayloadArmModel.
+MassParametrizedModel = PayloadArmModel
 
 
 class _Filter:
@@ -211,7 +167,12 @@ class _Filter:
         self.nm = 1 if config.payload_mass else 0
         self.nz = 2 * n + self.nd + self.nm
         if config.payload_mass:
-            model = MassParametrizedModel(model, payload_model)
+            if payload_model is None:
+                raise ValueError(
+                    "EkfConfig.payload_mass needs payload_model: the same arm with 1 kg at "
+                    "the payload's point"
+                )
+            model = PayloadArmModel(model, payload_model)
         stds = config.stds(n)
         measured = n if config.measurement == "position" else 2 * n
         self.H = np.eye(measured, self.nz)

@@ -1187,7 +1187,21 @@ class Scenario:
 
         if isinstance(self.controller, NmpcSpec) and self.controller.coriolis == "paper":
             return EquationsArmModel(self.arm.to_params(), "paper")
+        if self._adaptive_nmpc:  # the estimated payload in the prediction: m a parameter
+            from drake_arm.arm_model import PayloadArmModel
+
+            robot = self.robot
+            return PayloadArmModel(robot.arm_model(), self.estimator.payload_model(robot))
         return self.robot.arm_model()
+
+    @property
+    def _adaptive_nmpc(self) -> bool:
+        """An NMPC whose estimator estimates a payload's mass: the NMPC then uses it."""
+        return (
+            isinstance(self.controller, NmpcSpec)
+            and self.estimator is not None
+            and self.estimator.payload_body is not None
+        )
 
     def controller_config(self):
         """The controller's own config (NmpcConfig or PidConfig), sized and bounded by the
@@ -1197,6 +1211,8 @@ class Scenario:
         if self.estimator is not None and self.estimator.disturbance:
             if isinstance(self.controller, NmpcSpec):
                 config = dataclasses.replace(config, disturbance_input=True)
+        if self._adaptive_nmpc:
+            config = dataclasses.replace(config, payload_input=True)
         return config
 
     def _spec_config(self):

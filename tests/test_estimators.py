@@ -480,3 +480,65 @@ def test_cli_run_with_an_estimator_writes_its_logs_and_picture(tmp_path):
     for i, name in enumerate(["theta1_hat", "theta2_hat", "theta1_dot_hat", "theta2_dot_hat"]):
         np.testing.assert_allclose(table[:, header.index(name)], result.x_hat[:, i], rtol=1e-9)
     np.testing.assert_allclose(table[:, header.index("d1_hat")], result.d_hat[:, 0], atol=1e-9)
+
+
+def test_adaptive_nmpc_ocp_with_mass_m_is_the_ocp_of_the_arm_carrying_m():
+    """The NLP with payload_input and m = 0.37 kg as a parameter gives IPOPT's plan of the
+    NLP built on Drake's parse of the arm carrying 0.37 kg (to 1e-7), and the feed-forward
+    is that arm's inverse dynamics (to 1e-10)."""
+    import dataclasses
+
+    from drake_arm.arm_model import PayloadArmModel
+    from drake_arm.controllers.casadi_backend import CasadiBackend
+    from drake_arm.controllers.ocp import NmpcConfig, make_checked_problem
+    from drake_arm.references import Sinusoid
+    from drake_arm.resources import PAPER_ARM_URL
+    from drake_arm.robot_model import LoadRobotModel, Payload
+    from tests.conftest import preview_at
+
+    robot = LoadRobotModel(PAPER_ARM_URL)
+    tip = (0.0, 0.0, 1.0)
+    model = PayloadArmModel(
+        robot.arm_model(), robot.with_payloads([Payload("link2", 1.0, tip)]).arm_model()
+    )
+    carried = robot.with_payloads([Payload("link2", 0.37, tip)]).arm_model()
+    # Q_N = Q: the LQR terminal weight is the nominal arm's (linearised without payload).
+    config = NmpcConfig(horizon=5, dt=0.05, terminal_cost="stage")
+    adaptive = dataclasses.replace(config, payload_input=True)
+    preview = preview_at(Sinusoid(), 0.3, config)
+    x0 = np.array([0.01, -0.02, 0.0, 0.1]) + np.concatenate(Sinusoid().evaluate(0.3)[:2])
+    expected_problem, _ = make_checked_problem(x0, preview, config, carried)
+    problem, _ = make_checked_problem(x0, preview, adaptive, model.with_mass(0.37))
+    np.testing.assert_allclose(problem.u_ref, expected_problem.u_ref, atol=1e-10)
+    problem = dataclasses.replace(problem, payload_mass=0.37)
+    plan = CasadiBackend(adaptive, model).solve(problem)
+    expected = CasadiBackend(config, carried).solve(expected_problem)
+    assert plan.success and expected.success
+    np.testing.assert_allclose(plan.U, expected.U, atol=1e-7)
+    np.testing.assert_allclose(plan.X, expected.X, atol=1e-9)
+    with pytest.raises(ValueError, match="payload_input = True needs a PayloadArmModel"):
+        CasadiBackend(adaptive, robot.arm_model())
+    with pytest.raises(ValueError, match="backend = 'compiled' is not allowed with payload"):
+        NmpcConfig(backend="compiled", payload_input=True)
+
+
+def test_adaptive_nmpc_uses_the_estimated_payload():
+    """0.3 kg picked up at t = 1 s: the NMPC that takes the filter's mass estimate tracks
+    the rest of the run at least 2x better (RMS per joint) than the NMPC that does not."""
+    from drake_arm.diagram import SimulateClosedLoop
+    from drake_arm.scenario import EstimatorSpec, FaultSpec, PayloadStepSpec
+
+    tip = [0.0, 0.0, 1.0]
+    step = PayloadStepSpec(time=1.0, body="link2", mass=0.3, position=tip)
+    faults = FaultSpec(payload_steps=[step])
+    adaptive = _paper_nmpc(
+        3.0,
+        faults=faults,
+        estimator=EstimatorSpec(measurement="position", payload_body="link2", payload_position=tip),
+    )
+    assert adaptive.controller_config().payload_input
+    runs = [SimulateClosedLoop(s) for s in (adaptive, _paper_nmpc(3.0, faults=faults))]
+    late = runs[0].t >= 1.5
+    rms = [np.sqrt(np.mean((r.x[late, :2] - r.x_ref[late, :2]) ** 2, axis=0)) for r in runs]
+    assert np.all(rms[0] * 2 <= rms[1]), rms
+    assert abs(runs[0].mass_hat[-1] - 0.3) < 0.03

@@ -238,6 +238,10 @@ class NmpcController(LeafSystem):
             if config.disturbance_input
             else None
         )
+        # The payload's mass m (1, kg) of config.payload_input, e.g. an estimator's.
+        self._payload_mass = (
+            self.DeclareVectorInputPort("payload_mass", 1) if config.payload_input else None
+        )
         self._torque_index = self.DeclareDiscreteState(config.nu)
         initial_stats = np.zeros(len(STAT_NAMES))
         initial_stats[STAT_INDEX["cost"]] = math.nan
@@ -274,6 +278,12 @@ class NmpcController(LeafSystem):
 
     def get_input_port_reference_preview(self):
         return self._reference_preview
+
+    def get_input_port_payload_mass(self):
+        """The ``payload_mass`` input port (1, kg), with ``config.payload_input`` only."""
+        if self._payload_mass is None:
+            raise RuntimeError("this NmpcController has no payload_mass input (payload_input)")
+        return self._payload_mass
 
     def get_input_port_disturbance(self):
         """The ``disturbance`` input port (n, N·m), with ``config.disturbance_input`` only."""
@@ -340,15 +350,23 @@ class NmpcController(LeafSystem):
             disturbance = np.array(self._disturbance.Eval(context), dtype=float)
             # An estimator without an estimate (NaN: reset) gives NaN x̂ as well.
             measurement_ok = measurement_ok and bool(np.all(np.isfinite(disturbance)))
+        model, mass = self._model, None
+        if self._payload_mass is not None:
+            mass = float(self._payload_mass.Eval(context)[0])
+            measurement_ok = measurement_ok and math.isfinite(mass)
+            if measurement_ok:  # the feed-forward of the arm carrying m̂
+                model = self._model.with_mass(mass)
         # The reference is checked (and reported) whatever the measurement; a NaN
         # measurement only stands in for x0 here, the problem is then not solved.
         problem, reference = make_checked_problem(
             x_hat if measurement_ok else np.zeros(self._config.nx),
             preview,
             self._config,
-            self._model,
+            model,
             disturbance if measurement_ok else None,
         )
+        if problem is not None and mass is not None and measurement_ok:
+            problem = dataclasses.replace(problem, payload_mass=mass)
         if problem is not None and self._end_effector_target is not None:
             times = context.get_time() + self._config.h * np.arange(self._config.horizon + 1)
             p_ref = np.asarray(self._end_effector_target(times), dtype=float)

@@ -153,6 +153,9 @@ class NmpcConfig:
     # e.g. an estimator's): x⁺ = F(x, u + d), and u_ref = τ_ID − d, so that a constant d
     # leaves no steady-state error (offset-free MPC). d is an NLP parameter: no rebuild.
     disturbance_input: bool = False
+    # The prediction model is a PayloadArmModel whose payload mass m (kg; OcpProblem's
+    # payload_mass, e.g. an estimator's) is an NLP parameter: adaptive NMPC, no rebuild.
+    payload_input: bool = False
     # A reference governor: when the reference over the horizon needs more torque than
     # this fraction of torque_limit, the NMPC tracks it scaled towards its centre
     # (terminal_pose, at rest) by the largest factor that the fraction can follow, so it
@@ -185,6 +188,15 @@ class NmpcConfig:
             raise ValueError(
                 f"NmpcConfig.disturbance_input = {self.disturbance_input!r} is not allowed: "
                 "True or False"
+            )
+        if not isinstance(self.payload_input, bool):
+            raise ValueError(
+                f"NmpcConfig.payload_input = {self.payload_input!r} is not allowed: True or False"
+            )
+        if self.payload_input and self.backend not in ("casadi", "fast"):
+            raise ValueError(
+                f"NmpcConfig.backend = {self.backend!r} is not allowed with payload_input = "
+                "True: the payload's mass enters backends 'casadi' and 'fast'"
             )
         if self.disturbance_input and self.backend not in ("casadi", "fast"):
             # drake's defects and compiled's linearisation take no parameters but x̂, refs.
@@ -404,6 +416,8 @@ class OcpProblem:
     u_ref: np.ndarray
     # N·m (n): the input disturbance of NmpcConfig.disturbance_input (None: zero).
     disturbance: np.ndarray | None = None
+    # kg: the payload's mass of NmpcConfig.payload_input (None: zero).
+    payload_mass: float | None = None
     # (N + 1, 3) m: the end-effector targets p*(t + k·h) of an end-effector cost
     # (NmpcConfig.end_effector_weight > 0); None otherwise.
     p_ref: np.ndarray | None = None

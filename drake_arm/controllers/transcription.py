@@ -6,7 +6,8 @@ needs around it:
 
 - decision variables w = [vec(X); vec(U)] (X is 2n × (N + 1), U is n × N,
   stored node by node: w = [x_0; ...; x_N; u_0; ...; u_{N-1}]);
-- parameters p = [x̂; vec(X_ref); vec(U_ref)] (and the input disturbance d with
+- parameters p = [x̂; vec(X_ref); vec(U_ref)] (the payload's mass m after d with
+  ``config.payload_input``; and the input disturbance d with
   ``config.disturbance_input``: the defects then take u + d);
 - cost Σ_{k<N} |x_k − x_ref,k|²_Q + |u_k − u_ref,k|²_R + |x_N − x_ref,N|²_{Q_N} (eq. (18));
 - constraints g = [x_0 − x̂; d_0; ...; d_{N-1}] = 0 with the defects
@@ -32,7 +33,7 @@ import dataclasses
 import casadi as ca
 import numpy as np
 
-from drake_arm.arm_model import ArmModel
+from drake_arm.arm_model import ArmModel, PayloadArmModel
 from drake_arm.controllers.ocp import (
     NmpcConfig,
     OcpBackend,
@@ -132,6 +133,17 @@ class Transcription:
         U_ref = ca.SX.sym("U_ref", NU, N)
         # The input disturbance (config.disturbance_input): x⁺ = F(x, u + d).
         d = ca.SX.sym("d", NU) if config.disturbance_input else None
+        # The payload's mass (config.payload_input): the model carries m (a parameter).
+        mass = ca.SX.sym("m") if config.payload_input else None
+        if mass is not None:
+            if not isinstance(model, PayloadArmModel):
+                raise ValueError(
+                    "NmpcConfig.payload_input = True needs a PayloadArmModel (the arm with "
+                    f"and without 1 kg at the payload's point), got {type(model).__name__}"
+                )
+            self._predict_model = model.with_mass(mass)
+        else:
+            self._predict_model = model
         Q, R, Q_N = (ca.DM(W) for W in (np.diag(config.Q), np.diag(config.R), self.terminal_weight))
 
         cost = 0
@@ -146,6 +158,8 @@ class Transcription:
         parameters = [x_hat, ca.vec(X_ref), ca.vec(U_ref)]
         if d is not None:
             parameters.append(d)
+        if mass is not None:
+            parameters.append(mass)
         if config.tracks_end_effector:  # the end-effector term (NmpcConfig), nodes 1..N
             P_ref = ca.SX.sym("P_ref", 3, N + 1)
             position = _end_effector_position(config, model)
@@ -191,7 +205,7 @@ class Transcription:
     def _defect(self, x, u, x_next):
         """The interval's dynamics constraint (ocp.prediction_defect, or the linear model's)."""
         if self.linearization is None:
-            return prediction_defect(self.config, self.model, x, u, x_next)
+            return prediction_defect(self.config, self._predict_model, x, u, x_next)
         return x_next - self._linear_step(x, u)
 
     def _linear_step(self, x, u):
@@ -259,6 +273,9 @@ class Transcription:
         if self.config.disturbance_input:
             d = problem.disturbance
             blocks.append(np.zeros(self.config.nu) if d is None else d)
+        if self.config.payload_input:
+            m = problem.payload_mass
+            blocks.append(np.array([0.0 if m is None else float(m)]))
         if self.config.tracks_end_effector:
             if problem.p_ref is None:
                 raise ValueError("the OCP has an end-effector cost: give OcpProblem.p_ref")
