@@ -7,7 +7,7 @@ Each case changes the paper's runs at one dt (Table 2's settings,
 - ``NMPC``: the measured state, as the paper (and `drake-arm compare`);
 - ``NMPC + EKF``: encoders only (``estimator: {measurement: position}``), the
   velocities from the filter (in ``payload picked up``, adaptive: the filter also
-  estimates the payload's mass, ``payload_body: link2``);
+  estimates the payload's mass, ``payload_body: link2``, and the NMPC predicts with it);
 - ``offset-free NMPC``: encoders and the filter's input-disturbance torque in the
   NMPC's prediction (``estimator: {measurement: position, disturbance: true}``);
 - ``PID``: the paper's PID on the measured state.
