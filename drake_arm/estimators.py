@@ -4,11 +4,13 @@
 its measurements, on the controllers' own :class:`~drake_arm.arm_model.ArmModel`,
 and optionally an input-disturbance torque d per joint (offset-free MPC: the
 torque the model misses, from a heavier link, friction or a push, as a
-random walk). The augmented state is z = [q; v; d]:
+random walk), and optionally the mass m of a payload at a point of a body (adaptive:
+the arm's dynamics are linear in it, :class:`~drake_arm.arm_model.PayloadArmModel`).
+The augmented state is z = [q; v; d; m] (d and m when estimated):
 
 * prediction over one period T with the torque u held (the controller's
   command): x⁺ = Φ(x, u + d) (the NMPC's discretisation: RK4 with substeps,
-  or the implicit midpoint rule), d⁺ = d; P⁺ = A P Aᵀ + W, A = ∂z⁺/∂z by
+  or the implicit midpoint rule), d⁺ = d, m⁺ = m; P⁺ = A P Aᵀ + W, A = ∂z⁺/∂z by
   CasADi's automatic differentiation;
 * correction with y = H z + e: the joint positions (``measurement:
   position``, encoders) or the whole state (``measurement: state``), e ~
@@ -148,10 +150,6 @@ class EkfConfig:
             name: np.array(_stds(owner, name, getattr(self, name), n, allow_zero=zero))
             for name, zero in names
         }
-
-
-# The estimator's model of the payload's effect (the NMPC's too): see PayloadArmModel.
-MassParametrizedModel = PayloadArmModel
 
 
 class _Filter:

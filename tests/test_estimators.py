@@ -363,7 +363,7 @@ def test_mass_parametrized_model_is_the_arm_carrying_that_mass():
     parse of the arm carrying m (here 0.37 kg), at random states and torques, to 1e-10."""
     import casadi as ca
 
-    from drake_arm.estimators import MassParametrizedModel
+    from drake_arm.arm_model import PayloadArmModel
     from drake_arm.resources import THREE_LINK_ARM_URL
     from drake_arm.robot_model import LoadRobotModel, Payload
 
@@ -372,7 +372,7 @@ def test_mass_parametrized_model_is_the_arm_carrying_that_mass():
     point = (0.05, -0.02, 0.3)
     unit = robot.with_payloads([Payload(body, 1.0, point)]).arm_model()
     carried = robot.with_payloads([Payload(body, 0.37, point)]).arm_model()
-    model = MassParametrizedModel(robot.arm_model(), unit)
+    model = PayloadArmModel(robot.arm_model(), unit)
     n = robot.num_joints
     x, u, m = ca.SX.sym("x", 2 * n), ca.SX.sym("u", n), ca.SX.sym("m")
     model.mass = m
