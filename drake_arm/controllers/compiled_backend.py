@@ -71,7 +71,7 @@ from drake_arm.controllers.fast_backend import (
     _as_sqp_solution,
     _BufferedStep,
 )
-from drake_arm.controllers.ocp import NmpcConfig, OcpProblem, OcpSolution
+from drake_arm.controllers.ocp import NmpcConfig, OcpProblem, OcpSolution, replace_plan
 from drake_arm.controllers.transcription import TranscribedBackend, Transcription
 
 COMPILED_MODES = ("converged", "rti")
@@ -504,7 +504,7 @@ class CompiledBackend(TranscribedBackend):
         U_next[-1] = U[-1]
         if x0 is not None:
             X_next[0] = x0
-        return dataclasses.replace(
+        return replace_plan(
             solution, u0=U_next[0].copy(), U=U_next, X=X_next, warm_start_data=None
         )
 
@@ -591,7 +591,7 @@ class CompiledBackend(TranscribedBackend):
 
     def _reject_reason(self, w: np.ndarray, info: np.ndarray) -> str | None:
         """Why the compiled plan w must not be used, or None if it may."""
-        if not np.all((w >= self._w_min) & (w <= self._w_max)):
+        if not ((w >= self._w_min) & (w <= self._w_max)).all():
             return "NonFinite_Solution" if not np.all(np.isfinite(w)) else "Out_Of_Bounds"
         if self._options.mode == "converged":
             if info[_INFO["converged"]] != 1.0:

@@ -162,6 +162,9 @@ class SqpSolution(OcpSolution):
     fast_iterations: int = 0
     fast_solve_time: float = 0.0  # s, wall time of the fast solver call alone
 
+    # ocp.replace_plan may skip __init__: __post_init__ only makes the arrays read-only.
+    _replace_plan_skips_init = True
+
     def __post_init__(self):
         # A value: its arrays are read-only, so copies may share them. The
         # NmpcController keeps solutions in an abstract state, which Drake copies

@@ -12,12 +12,13 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 
 from drake_arm.arm_model import ArmModel
 from drake_arm.controllers.ocp import (
+    CheckedProblemMaker,
     NmpcConfig,
     OcpBackend,
     OcpSolution,
     checked_model,
     make_backend,
-    make_checked_problem,
+    replace_plan,
 )
 
 # Layout of the ``solver_statistics`` output, one entry per name. Deterministic: the same
@@ -41,6 +42,11 @@ STAT_NAMES = (
     "backend_fallbacks",  # samples so far whose plan came from the backend's fallback solver
 )
 STAT_INDEX = {name: i for i, name in enumerate(STAT_NAMES)}
+(
+    _ITERATIONS, _STATUS, _COST, _SUCCESS, _FALLBACK, _FAILURES, _SAMPLES,
+    _CONSECUTIVE_FAILURES, _MEASUREMENT_FAULT, _REFERENCE_FAULT, _REFERENCE_CLIPPED,
+    _TORQUE_REFERENCE_EXCESS, _TIME_OVERRUN, _INFEASIBLE, _BACKEND_FALLBACKS,
+) = range(len(STAT_NAMES))  # fmt: skip
 
 # The columns of TimingRecord.array() after the time: wall-clock seconds, machine-dependent.
 TIMING_NAMES = (
@@ -122,11 +128,14 @@ INFEASIBLE_STATUSES = (
 TIME_CAP_STATUSES = ("Maximum_WallTime_Exceeded", "Maximum_CpuTime_Exceeded", "Solve_Time_Exceeded")
 
 
+_STATUS_CODES = {status: code for code, status in enumerate(STATUSES)}
+
+
 def status_code(status: str) -> int:
     """The code of ``status`` in :data:`STATUSES`, or -1 for an unknown string."""
     try:
-        return STATUSES.index(status)
-    except ValueError:
+        return _STATUS_CODES.get(status, -1)
+    except TypeError:  # unhashable: not a status string
         return -1
 
 
@@ -250,6 +259,12 @@ class NmpcController(LeafSystem):
         )
         self.DeclarePeriodicUnrestrictedUpdateEvent(config.dt, 0.0, self._update)
         self._timing = TimingRecord()
+        # Made once: the per-sample constants of _update.
+        self._make_problem = CheckedProblemMaker(config, model)
+        self._limit = np.array(config.torque_limit)
+        self._minus_limit = -self._limit
+        self._zero_state = np.zeros(config.nx)
+        self._node_times = config.h * np.arange(config.horizon + 1)
 
     @property
     def config(self) -> NmpcConfig:
@@ -305,7 +320,7 @@ class NmpcController(LeafSystem):
         if shifts == 0:
             X = warm.X.copy()
             X[0] = x_hat
-            warm = dataclasses.replace(warm, X=X)
+            warm = replace_plan(warm, X=X)
         return warm
 
     def _fallback_torque(self, memory: _Memory, held: np.ndarray, problem) -> np.ndarray:
@@ -327,44 +342,42 @@ class NmpcController(LeafSystem):
 
     def _update(self, context, state):
         start = time.perf_counter()
-        limit = np.array(self._config.torque_limit)
+        config = self._config
         memory = context.get_abstract_state(self._memory_index).get_value()
         held = context.get_discrete_state(self._torque_index).get_value()
         stats = np.array(context.get_discrete_state(self._stats_index).get_value())
         x_hat = np.array(self._estimated_state.Eval(context), dtype=float)
         preview = self._reference_preview.Eval(context)
 
-        measurement_ok = bool(np.all(np.isfinite(x_hat)))
+        measurement_ok = bool(np.isfinite(x_hat).all())
         disturbance = None
         if self._disturbance is not None:
             disturbance = np.array(self._disturbance.Eval(context), dtype=float)
             # An estimator without an estimate (NaN: reset) gives NaN x̂ as well.
-            measurement_ok = measurement_ok and bool(np.all(np.isfinite(disturbance)))
+            measurement_ok = measurement_ok and bool(np.isfinite(disturbance).all())
         # The reference is checked (and reported) whatever the measurement; a NaN
         # measurement only stands in for x0 here, the problem is then not solved.
-        problem, reference = make_checked_problem(
-            x_hat if measurement_ok else np.zeros(self._config.nx),
+        problem, reference = self._make_problem(
+            x_hat if measurement_ok else self._zero_state,
             preview,
-            self._config,
-            self._model,
             disturbance if measurement_ok else None,
         )
         if problem is not None and self._end_effector_target is not None:
-            times = context.get_time() + self._config.h * np.arange(self._config.horizon + 1)
+            times = context.get_time() + self._node_times
             p_ref = np.asarray(self._end_effector_target(times), dtype=float)
             if np.all(np.isfinite(p_ref)):
                 problem = dataclasses.replace(problem, p_ref=p_ref)
             else:  # an unusable reference, reported as a non-finite one
                 problem, reference = None, dataclasses.replace(reference, finite=False)
         solution, status = None, None
+        cap = config.solve_time_cap
         if not measurement_ok:
             status = "NonFinite_Measurement"
         elif problem is None:
             status = "NonFinite_Reference"
         else:
-            warm = self._warm_start(memory, x_hat) if self._config.warm_start else None
+            warm = self._warm_start(memory, x_hat) if config.warm_start else None
             solution = self._backend.solve(problem, warm)
-            cap = self._config.solve_time_cap
             if solution.success and cap is not None and solution.solve_time > cap:
                 # Converged, but too late for a real-time loop: a failure like any other.
                 solution = dataclasses.replace(
@@ -379,31 +392,31 @@ class NmpcController(LeafSystem):
         else:
             torque = self._fallback_torque(memory, held, problem)
             new_memory = _Memory(plan=memory.plan, age=memory.age + 1, last_solution=solution)
-        torque = np.clip(np.nan_to_num(np.asarray(torque, dtype=float), nan=0.0), -limit, limit)
+        torque = np.asarray(torque, dtype=float)
+        if not np.isfinite(torque).all():
+            torque = np.nan_to_num(torque, nan=0.0)
+        torque = torque.clip(self._minus_limit, self._limit)
 
-        stats[STAT_INDEX["iterations"]] = solution.iterations if solution is not None else 0
-        stats[STAT_INDEX["status"]] = status_code(status)
-        stats[STAT_INDEX["cost"]] = solution.cost if success else math.nan
-        stats[STAT_INDEX["success"]] = float(success)
-        stats[STAT_INDEX["fallback"]] = float(not success)
-        stats[STAT_INDEX["failures"]] += float(not success)
-        stats[STAT_INDEX["samples"]] += 1.0
-        stats[STAT_INDEX["consecutive_failures"]] = (
-            0.0 if success else stats[STAT_INDEX["consecutive_failures"]] + 1.0
-        )
-        stats[STAT_INDEX["measurement_fault"]] = float(not measurement_ok)
-        stats[STAT_INDEX["reference_fault"]] = float(measurement_ok and not reference.finite)
-        stats[STAT_INDEX["reference_clipped"]] = float(reference.clipped)
-        stats[STAT_INDEX["torque_reference_excess"]] = reference.torque_excess
+        stats[_ITERATIONS] = solution.iterations if solution is not None else 0
+        stats[_STATUS] = status_code(status)
+        stats[_COST] = solution.cost if success else math.nan
+        stats[_SUCCESS] = float(success)
+        stats[_FALLBACK] = float(not success)
+        stats[_FAILURES] += float(not success)
+        stats[_SAMPLES] += 1.0
+        stats[_CONSECUTIVE_FAILURES] = 0.0 if success else stats[_CONSECUTIVE_FAILURES] + 1.0
+        stats[_MEASUREMENT_FAULT] = float(not measurement_ok)
+        stats[_REFERENCE_FAULT] = float(measurement_ok and not reference.finite)
+        stats[_REFERENCE_CLIPPED] = float(reference.clipped)
+        stats[_TORQUE_REFERENCE_EXCESS] = reference.torque_excess
         # A backend may report its own stop for the cap (IPOPT) or a generic failure
         # (Drake's kSolverSpecificError for IPOPT's): any solve that reached it counts.
-        cap = self._config.solve_time_cap
         overrun = status in TIME_CAP_STATUSES or (
             cap is not None and solution is not None and solution.solve_time >= cap
         )
-        stats[STAT_INDEX["time_overrun"]] = float(overrun)
-        stats[STAT_INDEX["infeasible"]] = float(status in INFEASIBLE_STATUSES)
-        stats[STAT_INDEX["backend_fallbacks"]] += float(solution is not None and solution.fallback)
+        stats[_TIME_OVERRUN] = float(overrun)
+        stats[_INFEASIBLE] = float(status in INFEASIBLE_STATUSES)
+        stats[_BACKEND_FALLBACKS] += float(solution is not None and solution.fallback)
         state.get_mutable_discrete_state(self._torque_index).SetFromVector(torque)
         state.get_mutable_abstract_state(self._memory_index).set_value(new_memory)
         state.get_mutable_discrete_state(self._stats_index).SetFromVector(stats)

@@ -431,6 +431,28 @@ class OcpProblem:
         """N, the number of shooting intervals."""
         return self.u_ref.shape[0]
 
+    @classmethod
+    def _owning(cls, x0, x_ref: np.ndarray, u_ref: np.ndarray, disturbance=None):
+        """The problem of ``__init__``, taking ownership of x_ref (N + 1, 2n) and u_ref
+        (N, n): new finite float arrays that nothing else holds (made read-only here,
+        not copied). x0 and the disturbance are checked as ``__init__`` checks them."""
+        horizon, nx = x_ref.shape[0] - 1, x_ref.shape[1]
+        if horizon < 1 or nx % 2 or u_ref.shape != (horizon, nx // 2):
+            return cls(x0=x0, x_ref=x_ref, u_ref=u_ref, disturbance=disturbance)
+        x0 = _frozen_array("x0", x0, (nx,))
+        if not np.isfinite(x0).all():
+            raise ValueError(f"x0 has non-finite entries: {x0}")
+        if disturbance is not None:
+            disturbance = _frozen_array("disturbance", disturbance, (nx // 2,))
+            if not np.isfinite(disturbance).all():
+                raise ValueError(f"disturbance has non-finite entries: {disturbance}")
+        x_ref.setflags(write=False)
+        u_ref.setflags(write=False)
+        problem = object.__new__(cls)
+        fields = dict(x0=x0, x_ref=x_ref, u_ref=u_ref, disturbance=disturbance, p_ref=None)
+        problem.__dict__.update(fields)
+        return problem
+
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class OcpSolution:
@@ -470,11 +492,38 @@ class OcpSolution:
     def horizon(self) -> int:
         return self.U.shape[0]
 
+    # replace_plan may skip __init__ for this class (not for subclasses that do not say so):
+    # its __post_init__ only copies the arrays read-only and makes the cost a float.
+    _replace_plan_skips_init = True
+
     def is_finite(self) -> bool:
         """True if the plan and the cost contain no NaN or infinity."""
         return bool(
-            np.all(np.isfinite(self.U)) and np.all(np.isfinite(self.X)) and np.isfinite(self.cost)
+            np.isfinite(self.U).all() and np.isfinite(self.X).all() and np.isfinite(self.cost)
         )
+
+
+def replace_plan(solution: OcpSolution, **fields) -> OcpSolution:
+    """``dataclasses.replace(solution, **fields)`` for a new plan: ``u0``, ``U`` and ``X``
+    given as new float arrays of the fields' shapes that nothing else holds (made
+    read-only here, not copied), ``warm_start_data`` None. The same value as
+    ``dataclasses.replace``, without its copies, for the classes that allow it; any
+    other field, class or array goes through ``dataclasses.replace``."""
+    cls = type(solution)
+    if cls.__dict__.get("_replace_plan_skips_init") and all(
+        (name in ("u0", "U", "X") and isinstance(value, np.ndarray)
+         and value.dtype == np.float64 and value.shape == getattr(solution, name).shape)
+        or (name == "warm_start_data" and value is None)
+        for name, value in fields.items()
+    ):  # fmt: skip
+        new = object.__new__(cls)
+        new.__dict__.update(solution.__dict__)
+        for value in fields.values():
+            if value is not None:
+                value.setflags(write=False)
+        new.__dict__.update(fields)
+        return new
+    return dataclasses.replace(solution, **fields)
 
 
 class OcpBackend(abc.ABC):
@@ -848,23 +897,66 @@ def make_checked_problem(
     ``disturbance`` (n, N·m; with ``config.disturbance_input``) goes into the problem
     and is taken off the torque reference.
     """
-    model = EquationsArmModel() if model is None else model
-    nodes = _preview_nodes(preview, config)
-    if not np.all(np.isfinite(nodes)):
-        return None, _NON_FINITE
-    checked, report, feedforward = _checked_nodes(nodes, config, model)
-    if config.reference_governor is not None and np.all(np.isfinite(feedforward)):
-        checked, feedforward = _governed(checked, feedforward, config, model, disturbance)
-    if config.torque_reference == "feedforward" and not np.all(np.isfinite(feedforward)):
-        # No finite torque reference: a reference the controller cannot use, reported
-        # (as a non-finite one) rather than raised inside the simulation.
-        return None, dataclasses.replace(report, finite=False)
-    if config.disturbance_input:
-        d = np.zeros(config.nu) if disturbance is None else np.asarray(disturbance, dtype=float)
-        x_ref, u_ref = _x_u_ref(checked, feedforward, config, d)
-        return OcpProblem(x0=x0, x_ref=x_ref, u_ref=u_ref, disturbance=d), report
-    x_ref, u_ref = _x_u_ref(checked, feedforward, config)
-    return OcpProblem(x0=x0, x_ref=x_ref, u_ref=u_ref), report
+    return CheckedProblemMaker(config, model)(x0, preview, disturbance)
+
+
+class CheckedProblemMaker:
+    """:func:`make_checked_problem` for one (config, model), with the bounds and limits
+    made once: the NmpcController calls it every sample. The same arithmetic in the same
+    order as :func:`_checked_nodes` and :func:`_x_u_ref`, so the same problems and
+    reports, bit for bit."""
+
+    def __init__(self, config: NmpcConfig, model: ArmModel | None = None):
+        self._config = config
+        self._model = EquationsArmModel() if model is None else model
+        self._x_min, self._x_max = config.state_bounds()
+        self._limit = np.array(config.torque_limit)
+        self._minus_limit = -self._limit
+        self._n, self._N, self._nx = config.num_joints, config.horizon, config.nx
+        self._preview_size = config.preview_size
+        self._governor = config.reference_governor is not None
+        self._feedforward_reference = config.torque_reference == "feedforward"
+        self._zero_reference = config.torque_reference == "zero"
+
+    def __call__(self, x0, preview, disturbance=None):
+        config = self._config
+        n, N, nx = self._n, self._N, self._nx
+        preview = np.asarray(preview, dtype=float).ravel()
+        if preview.size != self._preview_size:
+            _preview_nodes(preview, config)  # raises its ValueError
+        nodes = preview.reshape(N + 1, -1)
+        if not np.isfinite(nodes).all():
+            return None, _NON_FINITE
+        checked = nodes.copy()
+        # ndarray methods: what np.clip and np.max call, without their wrappers.
+        checked[:, :nx] = nodes[:, :nx].clip(self._x_min, self._x_max)
+        with np.errstate(invalid="ignore", over="ignore"):
+            feedforward = self._model.inverse_dynamics(
+                checked[:N, :n], checked[:N, n : 2 * n], checked[:N, 2 * n :]
+            )
+            excess = float((np.abs(feedforward) - self._limit).max())
+        if not math.isfinite(excess):
+            excess = math.inf
+        report = ReferenceReport(
+            finite=True, clipped=bool((checked != nodes).any()), torque_excess=max(excess, 0.0)
+        )
+        if self._governor and np.isfinite(feedforward).all():
+            checked, feedforward = _governed(checked, feedforward, config, self._model, disturbance)
+        if self._feedforward_reference and not np.isfinite(feedforward).all():
+            # No finite torque reference: a reference the controller cannot use, reported
+            # (as a non-finite one) rather than raised inside the simulation.
+            return None, dataclasses.replace(report, finite=False)
+        d = None
+        if config.disturbance_input:
+            d = np.zeros(config.nu) if disturbance is None else np.asarray(disturbance, dtype=float)
+        x_ref = np.ascontiguousarray(checked[:, :nx])
+        if self._zero_reference:
+            u_ref = np.zeros((N, config.nu))
+        else:
+            if d is not None:  # the actuator's share: u + d = τ_ID
+                feedforward = feedforward - d
+            u_ref = feedforward.clip(self._minus_limit, self._limit)
+        return OcpProblem._owning(x0, x_ref, u_ref, d), report
 
 
 def plan_cost(problem: OcpProblem, X, U, Q, R, Q_N) -> float:

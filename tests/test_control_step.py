@@ -1,0 +1,131 @@
+"""The NMPC's control step without its Python overhead (issue 13): the shortcuts of the hot
+path give the same values, bit for bit, as the general code they stand in for."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from drake_arm.arm_model import EquationsArmModel
+from drake_arm.controllers import ocp
+from drake_arm.controllers.fast_backend import SqpSolution
+from drake_arm.references import Sinusoid
+from tests.conftest import preview_at
+
+MODEL = EquationsArmModel()
+
+
+def _reference_problem(x0, preview, config, model, disturbance=None):
+    """make_checked_problem as it was written before CheckedProblemMaker: the module's
+    general steps, one after the other."""
+    nodes = ocp._preview_nodes(preview, config)
+    if not np.all(np.isfinite(nodes)):
+        return None, ocp._NON_FINITE
+    checked, report, feedforward = ocp._checked_nodes(nodes, config, model)
+    if config.reference_governor is not None and np.all(np.isfinite(feedforward)):
+        checked, feedforward = ocp._governed(checked, feedforward, config, model, disturbance)
+    if config.torque_reference == "feedforward" and not np.all(np.isfinite(feedforward)):
+        return None, dataclasses.replace(report, finite=False)
+    if config.disturbance_input:
+        d = np.zeros(config.nu) if disturbance is None else np.asarray(disturbance, dtype=float)
+        x_ref, u_ref = ocp._x_u_ref(checked, feedforward, config, d)
+        return ocp.OcpProblem(x0=x0, x_ref=x_ref, u_ref=u_ref, disturbance=d), report
+    x_ref, u_ref = ocp._x_u_ref(checked, feedforward, config)
+    return ocp.OcpProblem(x0=x0, x_ref=x_ref, u_ref=u_ref), report
+
+
+CONFIGS = {
+    "paper": {},
+    "zero torque, tight bounds": dict(
+        torque_reference="zero", position_lower=-0.5, position_upper=0.5
+    ),
+    "governor": dict(reference_governor=0.8, torque_limit=3.0),
+    "disturbance": dict(disturbance_input=True, velocity_limit=1.0),
+    "disturbance and governor": dict(
+        disturbance_input=True, reference_governor=0.9, torque_limit=4.0
+    ),
+}
+
+
+@pytest.mark.parametrize("fields", CONFIGS.values(), ids=CONFIGS.keys())
+def test_checked_problem_maker_is_the_general_path_bit_for_bit(rng, fields):
+    config = ocp.NmpcConfig(dt=0.01, prediction_step=0.1, **fields)
+    maker = ocp.CheckedProblemMaker(config, MODEL)
+    for t in rng.uniform(0, 20, size=12):
+        reference = Sinusoid(amplitude=rng.uniform(0.2, 2.5, 2), frequency=rng.uniform(0.5, 4, 2))
+        preview = preview_at(reference, t, config)
+        x0 = rng.uniform(-1, 1, 4)
+        d = rng.uniform(-2, 2, 2) if config.disturbance_input else None
+        problem, report = maker(x0, preview, d)
+        expected, expected_report = _reference_problem(x0, preview, config, MODEL, d)
+        assert report == expected_report
+        for name in ("x0", "x_ref", "u_ref", "disturbance", "p_ref"):
+            value, want = getattr(problem, name), getattr(expected, name)
+            if want is None:
+                assert value is None
+                continue
+            assert value.tobytes() == want.tobytes() and value.shape == want.shape, name
+            assert not value.flags.writeable, name
+    # Faults: a non-finite preview, an overflowing feed-forward, a NaN x0.
+    nan_preview = np.full(config.preview_size, np.nan)
+    assert maker(np.zeros(4), nan_preview) == (None, ocp._NON_FINITE)
+    huge = preview_at(Sinusoid(), 1.0, config).reshape(config.horizon + 1, -1)
+    huge[:, 4:] = 1e308  # finite accelerations whose torque overflows
+    problem, report = maker(np.zeros(4), huge.ravel())
+    assert (problem is None) == (config.torque_reference == "feedforward")
+    assert report == _reference_problem(np.zeros(4), huge.ravel(), config, MODEL)[1]
+    with pytest.raises(ValueError, match="x0 has non-finite entries"):
+        maker(np.array([0.0, np.nan, 0.0, 0.0]), preview_at(Sinusoid(), 1.0, config))
+    with pytest.raises(ValueError, match="reference preview has 3 entries"):
+        maker(np.zeros(4), np.zeros(3))
+
+
+def _solutions():
+    U = np.arange(10.0).reshape(5, 2)
+    X = np.arange(24.0).reshape(6, 4) / 7
+    plain = ocp.OcpSolution(
+        u0=U[0], U=U, X=X, cost=1.5, success=True, status="s", iterations=3, solve_time=1e-5
+    )
+    sqp = SqpSolution(
+        u0=U[0], U=U, X=X, cost=1.5, success=True, status="s", iterations=3, solve_time=1e-5,
+        fast_status="s", fast_iterations=2, fast_solve_time=1e-6, warm_start_data="payload",
+    )  # fmt: skip
+    return plain, sqp
+
+
+@pytest.mark.parametrize("kind", ["OcpSolution", "SqpSolution"])
+def test_replace_plan_is_dataclasses_replace(kind):
+    solution = dict(zip(["OcpSolution", "SqpSolution"], _solutions(), strict=True))[kind]
+    X = solution.X.copy()
+    X[0] = [9.0, 8.0, 7.0, 6.0]
+    U = solution.U[::-1].copy()
+    for fields in (dict(X=X), dict(u0=U[0].copy(), U=U, X=X.copy(), warm_start_data=None)):
+        fast = ocp.replace_plan(solution, **fields)
+        want = dataclasses.replace(solution, **{k: np.copy(v) if v is not None else v
+                                                for k, v in fields.items()})  # fmt: skip
+        assert type(fast) is type(want)
+        for field in dataclasses.fields(want):
+            a, b = getattr(fast, field.name), getattr(want, field.name)
+            if isinstance(b, np.ndarray):
+                assert a.tobytes() == b.tobytes() and not a.flags.writeable, field.name
+            else:
+                assert a == b, field.name
+    assert solution.X[0, 0] == 0.0  # the original is untouched
+
+
+def test_replace_plan_leaves_other_fields_and_classes_to_dataclasses(rng):
+    plain, _ = _solutions()
+    # A field replace_plan does not take over, and a list where an array should be: both go
+    # through dataclasses.replace, which checks and converts them.
+    assert ocp.replace_plan(plain, cost=2).cost == 2.0
+    with pytest.raises(ValueError, match="X has shape"):
+        ocp.replace_plan(plain, X=[[0.0]])
+
+    @dataclasses.dataclass(frozen=True, eq=False)
+    class Subclass(ocp.OcpSolution):
+        def __post_init__(self):
+            super().__post_init__()
+            object.__setattr__(self, "status", self.status + "!")
+
+    sub = Subclass(**{f.name: getattr(plain, f.name) for f in dataclasses.fields(plain)})
+    assert ocp.replace_plan(sub, X=plain.X.copy()).status == "s!!"  # its __init__ ran
