@@ -498,9 +498,9 @@ class OcpSolution:
 
     def is_finite(self) -> bool:
         """True if the plan and the cost contain no NaN or infinity."""
-        return bool(
-            np.isfinite(self.U).all() and np.isfinite(self.X).all() and np.isfinite(self.cost)
-        )
+        cost = self.cost  # a float (math.isfinite: the same answer, without numpy's call)
+        finite_cost = math.isfinite(cost) if type(cost) is float else np.isfinite(cost)
+        return bool(np.isfinite(self.U).all() and np.isfinite(self.X).all() and finite_cost)
 
 
 def replace_plan(solution: OcpSolution, **fields) -> OcpSolution:
