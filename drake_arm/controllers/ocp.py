@@ -988,4 +988,4 @@ def shift_solution(
     X = np.vstack([solution.X[1:], tail.reshape(1, nx)])
     if x0 is not None:
         X[0] = np.asarray(x0, dtype=float).reshape(nx)
-    return dataclasses.replace(solution, u0=U[0].copy(), U=U, X=X, warm_start_data=None)
+    return replace_plan(solution, u0=U[0].copy(), U=U, X=X, warm_start_data=None)
