@@ -129,3 +129,20 @@ def test_replace_plan_leaves_other_fields_and_classes_to_dataclasses(rng):
 
     sub = Subclass(**{f.name: getattr(plain, f.name) for f in dataclasses.fields(plain)})
     assert ocp.replace_plan(sub, X=plain.X.copy()).status == "s!!"  # its __init__ ran
+
+
+def test_with_p_ref_is_dataclasses_replace(rng):
+    config = ocp.NmpcConfig()
+    problem, _ = ocp.make_checked_problem(np.zeros(4), preview_at(Sinusoid(), 1.0, config), config)
+    p_ref = rng.uniform(-1, 1, (config.horizon + 1, 3))
+    fast, want = problem.with_p_ref(p_ref), dataclasses.replace(problem, p_ref=p_ref)
+    for name in ("x0", "x_ref", "u_ref", "p_ref"):
+        a, b = getattr(fast, name), getattr(want, name)
+        assert a.tobytes() == b.tobytes() and a.shape == b.shape and not a.flags.writeable
+    assert fast.disturbance is None and problem.p_ref is None
+    p_ref[0, 0] = 5.0
+    assert fast.p_ref[0, 0] != 5.0  # a copy
+    with pytest.raises(ValueError, match="p_ref has shape"):
+        problem.with_p_ref(np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="p_ref has non-finite entries"):
+        problem.with_p_ref(np.full((config.horizon + 1, 3), np.nan))

@@ -366,7 +366,7 @@ class NmpcController(LeafSystem):
             times = context.get_time() + self._node_times
             p_ref = np.asarray(self._end_effector_target(times), dtype=float)
             if np.all(np.isfinite(p_ref)):
-                problem = dataclasses.replace(problem, p_ref=p_ref)
+                problem = problem.with_p_ref(p_ref)
             else:  # an unusable reference, reported as a non-finite one
                 problem, reference = None, dataclasses.replace(reference, finite=False)
         solution, status = None, None

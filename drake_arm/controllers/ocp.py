@@ -453,6 +453,19 @@ class OcpProblem:
         problem.__dict__.update(fields)
         return problem
 
+    def with_p_ref(self, p_ref) -> "OcpProblem":
+        """``dataclasses.replace(self, p_ref=p_ref)`` without re-copying the other arrays
+        (they are read-only): the same value, checked the same way."""
+        if type(self) is not OcpProblem:
+            return dataclasses.replace(self, p_ref=p_ref)
+        p_ref = _frozen_array("p_ref", p_ref, (self.horizon + 1, 3))
+        if not np.isfinite(p_ref).all():
+            raise ValueError(f"p_ref has non-finite entries: {p_ref}")
+        problem = object.__new__(OcpProblem)
+        problem.__dict__.update(self.__dict__)
+        problem.__dict__["p_ref"] = p_ref
+        return problem
+
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class OcpSolution:
