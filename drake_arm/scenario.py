@@ -907,23 +907,7 @@ class EstimatorSpec:
         payload_body): the filter's model of the payload's effect."""
         if self.payload_body is None:
             return None
-        from drake_arm.robot_model import Payload
-
-        unit = Payload(body=self.payload_body, mass=1.0, position=tuple(self.payload_position))
-        try:
-            model = robot.with_payloads((*robot.payloads, unit)).arm_model()
-        except ValueError as error:  # ModelError: the body is not the model's
-            where = f"payloads[{len(robot.payloads)}].body"
-            text = str(error).split(": ", 1)[-1].replace(where, "")
-            raise ValueError(f"EstimatorSpec.payload_body{text}") from None
-        if not _payload_acts(robot.arm_model(), model):
-            raise ValueError(
-                f"EstimatorSpec.payload_body = {self.payload_body!r} with payload_position = "
-                f"{list(self.payload_position)!r} is not allowed: a mass there acts on no joint "
-                "(a body fixed to the world, or a point on the axes), so the filter cannot "
-                "observe it"
-            )
-        return model
+        return _unit_payload_model(robot, self.payload_body, tuple(self.payload_position))
 
     def to_config(self, n: int, *, period: float, method: str, substeps: int, model: str):
         """The EkfConfig for n joints sampled every ``period`` s, predicting as the NMPC."""
@@ -1389,6 +1373,30 @@ def _paper_arm_text(params: ArmParams) -> str:
 
 
 @functools.lru_cache(maxsize=64)
+@functools.lru_cache(maxsize=32)
+def _unit_payload_model(robot, body: str, position: tuple):
+    """``robot`` with 1 kg at ``position`` on ``body``, checked observable; one parse and
+    one CasADi model per (robot, body, point), however often a scenario asks (loading,
+    revalidation, the controller's and the estimator's models)."""
+    from drake_arm.robot_model import Payload
+
+    unit = Payload(body=body, mass=1.0, position=position)
+    try:
+        model = robot.with_payloads((*robot.payloads, unit)).arm_model()
+    except ValueError as error:  # ModelError: the body is not the model's
+        where = f"payloads[{len(robot.payloads)}].body"
+        text = str(error).split(": ", 1)[-1].replace(where, "")
+        raise ValueError(f"EstimatorSpec.payload_body{text}") from None
+    if not _payload_acts(robot.arm_model(), model):
+        raise ValueError(
+            f"EstimatorSpec.payload_body = {body!r} with payload_position = "
+            f"{list(position)!r} is not allowed: a mass there acts on no joint "
+            "(a body fixed to the world, or a point on the axes), so the filter cannot "
+            "observe it"
+        )
+    return model
+
+
 def _payload_acts(model, with_payload, samples: int = 8) -> bool:
     """Whether 1 kg added in ``with_payload`` changes the forward dynamics at some of a
     few seeded random states (else its mass is unobservable)."""
