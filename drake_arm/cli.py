@@ -280,21 +280,10 @@ def run_scenario(
             result.save_timing_csv(out_dir / "timing.csv")
             files.append(out_dir / "timing.csv")
         if result.has_estimator:  # the estimate against the plant's state, ±2σ
-            files.append(_save_estimate_figure(result, out_dir / "estimation.png"))
+            from drake_arm.studies.estimation_study import estimate_figure, save_png
+
+            files.append(save_png(estimate_figure(result), out_dir / "estimation.png"))
     return records, files
-
-
-def _save_estimate_figure(result, path: Path) -> Path:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-
-    from drake_arm.outputs import atomic_path
-    from drake_arm.studies.estimation_study import estimate_figure
-
-    figure = estimate_figure(result)
-    FigureCanvasAgg(figure)
-    with atomic_path(path) as temporary:
-        figure.savefig(temporary, format="png", dpi=100)
-    return path
 
 
 def _reference_files(scenario: Scenario) -> list[Path]:

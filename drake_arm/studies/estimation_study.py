@@ -220,8 +220,6 @@ def run_estimation_study(
     progress: Callable[[str], None] | None = None,
 ) -> tuple[list[dict], list[Path]]:
     """Run every case with every controller; write the table, the records and the plot."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-
     from drake_arm.diagram import SimulateClosedLoop
 
     out_dir = Path(out_dir)
@@ -268,19 +266,23 @@ def run_estimation_study(
     write_text_atomic(files[0], header + estimation_table_markdown(rows) + footer)
     metrics.write_metrics_json(files[1], [r for _, _, r in rows], dt=dt, duration=duration)
     if shown is not None:
-        figure = estimate_figure(shown)
-        FigureCanvasAgg(figure)
-        with atomic_path(files[2]) as temporary:
-            figure.savefig(temporary, format="png", dpi=100)
+        save_png(estimate_figure(shown), files[2])
     else:
         files.pop()
     if adaptive is not None:
-        figure = mass_figure(adaptive, PAYLOAD_MASS, 0.5 * duration)
-        FigureCanvasAgg(figure)
         files.append(out_dir / "estimation_study_mass.png")
-        with atomic_path(files[-1]) as temporary:
-            figure.savefig(temporary, format="png", dpi=100)
+        save_png(mass_figure(adaptive, PAYLOAD_MASS, 0.5 * duration), files[-1])
     return [r for _, _, r in rows], files
+
+
+def save_png(figure, path) -> Path:
+    """Write ``figure`` (a matplotlib Figure) as a PNG, atomically; the path."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    FigureCanvasAgg(figure)
+    with atomic_path(path) as temporary:
+        figure.savefig(temporary, format="png", dpi=100)
+    return Path(path)
 
 
 __all__ = [
