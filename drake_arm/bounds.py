@@ -120,6 +120,14 @@ LIMITS: dict[str, Limit] = {
     "max_solve_time": Limit(
         0.0, math.inf, "s", "a cap on one solve's wall time; inf: no cap", low_open=True
     ),
+    "torque_fraction": Limit(
+        0.0,
+        1.0,
+        "",
+        "a share of the torque limit (the NMPC's guards): 0 leaves no torque to hold the "
+        "arm, and beyond 1 the actuators cannot give it",
+        low_open=True,
+    ),
     "state_weight": Limit(
         0.0, 1e12, "", "a weight beyond 1e12 makes the OCP so ill-conditioned that the solvers fail"
     ),

@@ -168,6 +168,13 @@ def _pair(value) -> list[float]:
     return [float(entry) for entry in value]
 
 
+# The NMPC's default guards (NmpcSpec.reference_governor, NmpcSpec.terminal_hold):
+# fractions of the torque limit. Measured (README "Robustness"): 0.9 and 0.9 keep the
+# paper's arm in its bounds on the 1.5 rad reference for 50 s at dt = 0.01 and 0.1 s.
+SAFE_GOVERNOR = 0.9
+SAFE_HOLD = 0.9
+
+
 @dataclasses.dataclass
 class ArmSpec:
     """The arm's masses, lengths and gravity (the paper's Table 1); see ArmParams."""
@@ -262,13 +269,28 @@ class NmpcSpec:
     warm_start: bool = True  # start each solve from the shifted previous solution
     # s, cap on one solve's wall time (a failure: fallback torque, flagged); None: no cap.
     max_solve_time: float | None = None
+    # The NMPC's two guards against a reference the torque limits cannot follow, on by
+    # default (neither acts while the reference needs at most 90 % of the limit, as the
+    # paper's does: its runs are unchanged). Measured on the paper's arm: each alone lets
+    # the 1.5 rad reference throw the arm out of its bounds, both keep it in (README).
     # A reference governor (NmpcConfig.reference_governor): a reference that needs more
     # than this fraction of the torque limit is tracked scaled towards its centre, so the
-    # arm is not led where it cannot be held; 0.7 is measured; None: as given (the paper).
-    reference_governor: float | None = None
+    # arm is not led where it cannot be held. None: the reference as given.
+    reference_governor: float | None = SAFE_GOVERNOR
+    # The terminal hold (NmpcConfig.terminal_hold): on samples whose reference needs more
+    # than the torque limit, the plan ends at rest at a pose held within this fraction of
+    # the limit. None: off.
+    terminal_hold: float | None = SAFE_HOLD
 
     def __post_init__(self):
         owner = "NmpcSpec"
+        for name in ("reference_governor", "terminal_hold"):
+            value = getattr(self, name)
+            if value is not None:
+                try:
+                    check_number(owner, name, value, "torque_fraction")
+                except ValueError as error:
+                    raise ValueError(f"{error}; or null (off)") from None
         _listify(self, ("Q", "R", "angle_limit", "velocity_limit", "torque_limit", "terminal_pose"))
         check_number(owner, "horizon", self.horizon, "horizon")
         check_number(owner, "dt", self.dt, "control_period")
@@ -319,7 +341,8 @@ class NmpcSpec:
     @staticmethod
     def from_preset(name: str) -> "NmpcSpec":
         """A spec with the settings of ``controllers.ocp.nmpc_preset(name)`` (its limits left
-        to the model: the paper's arm has the presets' ±π, 10 rad/s, 20 N·m)."""
+        to the model: the paper's arm has the presets' ±π, 10 rad/s, 20 N·m; the guards,
+        ``reference_governor`` and ``terminal_hold``, the spec's defaults)."""
         from drake_arm.controllers.ocp import nmpc_preset
 
         config = nmpc_preset(name)
@@ -327,7 +350,15 @@ class NmpcSpec:
         values = {
             k: list(v) if isinstance(v, tuple) else v
             for k, v in dataclasses.asdict(config).items()
-            if k in names and k not in ("velocity_limit", "torque_limit", "terminal_pose")
+            if k in names
+            and k
+            not in (
+                "velocity_limit",
+                "torque_limit",
+                "terminal_pose",
+                "reference_governor",
+                "terminal_hold",
+            )
         }
         return NmpcSpec(**values)
 
@@ -379,6 +410,7 @@ class NmpcSpec:
             warm_start=self.warm_start,
             max_solve_time=self.max_solve_time,
             reference_governor=self.reference_governor,
+            terminal_hold=self.terminal_hold,
         )
 
 

@@ -70,21 +70,24 @@ def test_bad_fraction_names_the_field():
 
 
 @pytest.mark.slow
-def test_the_governed_nmpc_keeps_the_arm_within_its_bounds_on_the_1_5_rad_reference():
+def test_the_guarded_nmpc_keeps_the_arm_within_its_bounds_on_the_1_5_rad_reference():
     """The fault study's 1.5 rad reference (the paper's NMPC at dt = 0.01 s): the arm
-    leaves its bounds at 3.78 s without the governor, and not with it."""
+    leaves its bounds at 3.78 s without the guards, and not with them (the defaults:
+    the reference governor and the terminal hold at 0.9; tests/test_terminal_hold.py)."""
     from drake_arm.diagram import SimulateClosedLoop
     from drake_arm.studies.fault_study import fault_study_scenarios
 
     runs = fault_study_scenarios(
-        0.01, 5.0, cases=["reference 1.5 rad", "reference 1.5 rad, governed"]
+        0.01, 5.0, cases=["reference 1.5 rad, unguarded", "reference 1.5 rad"]
     )
-    (plain, governed) = [s for _, s in runs if s.controller.kind == "nmpc"]
+    (plain, guarded) = [s for _, s in runs if s.controller.kind == "nmpc"]
     assert plain.controller.reference_governor is None
-    assert governed.controller.reference_governor == 0.7
+    assert plain.controller.terminal_hold is None
+    assert guarded.controller_config().reference_governor == 0.9
+    assert guarded.controller_config().terminal_hold == 0.9
     left = SimulateClosedLoop(plain)
-    kept = SimulateClosedLoop(governed)
+    kept = SimulateClosedLoop(guarded)
     assert left.left_bounds_time is not None and left.left_bounds_time < 4.0
     assert kept.completed and kept.left_bounds_time is None
-    limits = governed.limits
+    limits = guarded.limits
     assert np.all(np.abs(kept.x[:, :2]) <= np.array(limits.position_upper))

@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 from drake_arm.scenario import (
+    SAFE_GOVERNOR,
+    SAFE_HOLD,
     FaultSpec,
     NmpcSpec,
     PayloadSpec,
@@ -122,10 +124,12 @@ def test_specs_mirror_the_controllers_configs():
     from drake_arm.controllers.ocp import NmpcConfig
     from drake_arm.controllers.pid import pid_preset
 
-    # The specs leave the limits to the model: the paper's arm's are the configs' defaults.
-    assert NmpcSpec().to_config(PAPER_LIMITS) == NmpcConfig()
+    # The specs leave the limits to the model: the paper's arm's are the configs' defaults;
+    # a spec adds the NMPC's guards (off in the Python API's NmpcConfig, the paper's OCP).
+    guards = dict(reference_governor=SAFE_GOVERNOR, terminal_hold=SAFE_HOLD)
+    assert NmpcSpec().to_config(PAPER_LIMITS) == NmpcConfig(**guards)
     # ... and its terminal pose is the reference's centre, upright.
-    assert Scenario().controller_config() == NmpcConfig(terminal_pose=(0.0, 0.0))
+    assert Scenario().controller_config() == NmpcConfig(terminal_pose=(0.0, 0.0), **guards)
     assert PidSpec().to_config(PAPER_LIMITS) == PidSpec.from_preset("table2_dt0.01").to_config(
         PAPER_LIMITS
     )
@@ -135,7 +139,7 @@ def test_specs_mirror_the_controllers_configs():
     from drake_arm.controllers.ocp import nmpc_preset
 
     assert NmpcSpec.from_preset("table2_dt0.1").to_config(PAPER_LIMITS) == nmpc_preset(
-        "table2_dt0.1"
+        "table2_dt0.1", **guards
     )
 
 

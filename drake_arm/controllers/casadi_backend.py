@@ -92,6 +92,25 @@ class CasadiBackend(TranscribedBackend):
         self._warm_solver = ca.nlpsol(
             "nmpc_warm", "ipopt", nlp, {**common, "ipopt": {**ipopt, **_WARM_START_OPTIONS}}
         )
+        self._ipopt_options = ipopt
+        self._hold_solvers = None  # (cold, warm) on the hold NLP, built on first need
+
+    def _hold(self):
+        """(HoldNlp, cold solver, warm solver) of the terminal hold (built once)."""
+        if self._hold_solvers is None:
+            hold = self._transcription.hold_nlp()
+            # The exact Hessian: the hold's constraints are curved (the holding torque).
+            common = {"print_time": False, "record_time": True}
+            ipopt = self._ipopt_options
+            cold = ca.nlpsol("nmpc_hold_cold", "ipopt", hold.nlp, {**common, "ipopt": ipopt})
+            warm = ca.nlpsol(
+                "nmpc_hold_warm",
+                "ipopt",
+                hold.nlp,
+                {**common, "ipopt": {**ipopt, **_WARM_START_OPTIONS}},
+            )
+            self._hold_solvers = (hold, cold, warm)
+        return self._hold_solvers
 
     def solve(self, problem: OcpProblem, warm_start: OcpSolution | None = None) -> OcpSolution:
         N = self._config.horizon
@@ -107,24 +126,41 @@ class CasadiBackend(TranscribedBackend):
             if isinstance(warm_start.warm_start_data, Multipliers):
                 multipliers = warm_start.warm_start_data
         w_guess = transcription.pack(X_guess, U_guess)
-        if multipliers is None:
-            solver = self._cold_solver
-            lam_x, lam_g = 0.0, 0.0
+        if problem.hold:
+            if self._config.terminal_hold is None:
+                raise ValueError("OcpProblem.hold needs NmpcConfig.terminal_hold")
+            hold, cold, warm = self._hold()
+            # The plan and its multipliers carry over (w', g' extend w, g); the slacks
+            # start at 0, the holding torque at the plan's last input, their multipliers at 0.
+            extra = np.concatenate([np.zeros(2 * self._config.nu), U_guess[-1]])
+            w_guess = np.concatenate([w_guess, extra])
+            bounds = dict(lbx=hold.lower, ubx=hold.upper, lbg=hold.lower_g, ubg=hold.upper_g)
+            if multipliers is None:
+                solver, lam_x, lam_g = cold, 0.0, 0.0
+            else:
+                solver = warm
+                hold_x, hold_g = multipliers.hold_x, multipliers.hold_g
+                if hold_x is None:  # the previous sample had no hold
+                    hold_x, hold_g = np.zeros(hold.num_extra_w), np.zeros(hold.num_extra_g)
+                lam_x = np.concatenate([multipliers.lam_x, hold_x])
+                lam_g = np.concatenate([multipliers.lam_g, hold_g])
         else:
-            solver = self._warm_solver
-            lam_x, lam_g = multipliers.lam_x, multipliers.lam_g
-        result = solver(
-            x0=w_guess,
-            p=p,
-            lbx=transcription.lower_dm,
-            ubx=transcription.upper_dm,
-            lbg=transcription.g_zero,
-            ubg=transcription.g_zero,
-            lam_x0=lam_x,
-            lam_g0=lam_g,
-        )
+            bounds = dict(
+                lbx=transcription.lower_dm,
+                ubx=transcription.upper_dm,
+                lbg=transcription.g_zero,
+                ubg=transcription.g_zero,
+            )
+            if multipliers is None:
+                solver = self._cold_solver
+                lam_x, lam_g = 0.0, 0.0
+            else:
+                solver = self._warm_solver
+                lam_x, lam_g = multipliers.lam_x, multipliers.lam_g
+        result = solver(x0=w_guess, p=p, lam_x0=lam_x, lam_g0=lam_g, **bounds)
         stats = solver.stats()
-        X, U = transcription.unpack(np.asarray(result["x"]).ravel())
+        num_w, num_g = transcription.num_w, transcription.num_g
+        X, U = transcription.unpack(np.asarray(result["x"]).ravel()[:num_w])
         cost = float(result["f"])
         u_min, u_max = self._config.torque_bounds()
         u0 = np.clip(U[0], u_min, u_max)
@@ -137,9 +173,9 @@ class CasadiBackend(TranscribedBackend):
             status=str(stats["return_status"]),
             iterations=int(stats["iter_count"]),
             solve_time=float(stats["t_wall_total"]),
-            warm_start_data=Multipliers(
-                np.asarray(result["lam_x"]).ravel(), np.asarray(result["lam_g"]).ravel()
-            ),
+            # In the NLP's layout (a hold's own multipliers dropped): the next sample's
+            # warm start, whichever NLP it solves.
+            warm_start_data=_multipliers(result, num_w, num_g, problem.hold),
         )
         if solution.success and not solution.is_finite():
             solution = dataclasses.replace(solution, success=False, status="NonFinite_Solution")
@@ -148,3 +184,14 @@ class CasadiBackend(TranscribedBackend):
     def shift(self, solution: OcpSolution, x0: np.ndarray | None = None) -> OcpSolution:
         """Shift the primal plan and IPOPT's multipliers by one node."""
         return self._transcription.shift_warm_start(solution, x0, step=self.model_step)
+
+
+def _multipliers(result: dict, num_w: int, num_g: int, hold: bool) -> Multipliers:
+    """IPOPT's multipliers in the NLP's layout, with the hold's own apart (a hold sample)."""
+    lam_x = np.asarray(result["lam_x"]).ravel()
+    lam_g = np.asarray(result["lam_g"]).ravel()
+    if not hold:
+        return Multipliers(lam_x, lam_g)
+    return Multipliers(
+        lam_x[:num_w].copy(), lam_g[:num_g].copy(), lam_x[num_w:].copy(), lam_g[num_g:].copy()
+    )

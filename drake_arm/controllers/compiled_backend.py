@@ -540,6 +540,13 @@ class CompiledBackend(TranscribedBackend):
                 f"{config.horizon}"
             )
         cold = warm_start is None or not config.warm_start
+        if problem.hold:
+            # The terminal hold (NmpcConfig.terminal_hold) is IPOPT's: its own NLP.
+            return _as_sqp_solution(
+                self._ipopt_backend().solve(problem, warm_start),
+                fallback=False,
+                fast_status="Terminal_Hold",
+            )
         if cold and options.mode == "rti":
             # No plan to refine (the first sample of a run): converge once with IPOPT.
             return _as_sqp_solution(

@@ -215,6 +215,7 @@ class DrakeBackend(OcpBackend):
             raise ValueError("DrakeBackend takes a transcription without linearize_about")
         # The shared NLP: its terminal weight and, for "casadi", its defects' Function.
         self._transcription = transcription_for(config, self._model, transcription=transcription)
+        self._hold = None  # the terminal hold's IPOPT backend (NmpcConfig.terminal_hold)
         N = config.horizon
         NX, NU = config.nx, config.nu
         self._Q_N = self._transcription.terminal_weight
@@ -348,12 +349,22 @@ class DrakeBackend(OcpBackend):
                 2.0 * W, -2.0 * W_reference, reference @ W_reference, is_convex=True
             )
 
+    def _hold_backend(self):
+        """IPOPT on this backend's transcription, for the terminal hold (built once)."""
+        if self._hold is None:
+            from drake_arm.controllers.casadi_backend import CasadiBackend
+
+            self._hold = CasadiBackend(self._config, transcription=self._transcription)
+        return self._hold
+
     def solve(self, problem: OcpProblem, warm_start: OcpSolution | None = None) -> OcpSolution:
         N = self._config.horizon
         if problem.horizon != N:
             raise ValueError(
                 f"problem has horizon {problem.horizon}; this backend was built for {N}"
             )
+        if problem.hold:  # NmpcConfig.terminal_hold: IPOPT's own NLP, not this program
+            return self._hold_backend().solve(problem, warm_start)
         self._update_costs(problem)
         self._x0_bounds.set_bounds(problem.x0, problem.x0)
 

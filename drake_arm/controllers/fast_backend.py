@@ -419,6 +419,13 @@ class SqpBackend(TranscribedBackend):
                 f"problem has horizon {problem.horizon}; this backend was built for {N}"
             )
         cold = warm_start is None or not self._config.warm_start
+        if problem.hold:
+            # The terminal hold (NmpcConfig.terminal_hold) is IPOPT's: its own NLP.
+            return _as_sqp_solution(
+                self._ipopt_backend().solve(problem, warm_start),
+                fallback=False,
+                fast_status="Terminal_Hold",
+            )
         if cold and options.mode == "rti":
             # No plan to refine (the first sample of a run): converge once with IPOPT.
             return _as_sqp_solution(

@@ -161,6 +161,18 @@ class NmpcConfig:
     # (terminal_pose, at rest) by the largest factor that the fraction can follow, so it
     # is not led into a pose it cannot hold. None: the reference as given (the paper).
     reference_governor: float | None = None
+    # A terminal hold (a fraction β in (0, 1]): on a sample whose reference needs more
+    # torque than torque_limit (ReferenceReport.unfollowable, the samples reported; with
+    # disturbance_input, where τ_ID − d does), the OCP also asks that the plan end at
+    # rest, v_N = 0, at a pose the limits hold with margin, |τ_hold(q_N)| ≤ β·torque_limit
+    # (τ_hold the model's holding torque, less d). Held poses are invariant (apply the
+    # holding torque), so the plan never ends where the arm must fall. Both conditions are
+    # soft, with an exact L1 penalty (HOLD_PENALTY), so the OCP stays feasible; the plan's
+    # velocity bounds are backed off by HOLD_VELOCITY_MARGIN (the plant between nodes).
+    # Other samples solve the OCP of eq. (18)-(20) unchanged, by the same solver. IPOPT
+    # solves it (backend "casadi"; "fast", "compiled" and "drake" hand those samples to an
+    # IPOPT backend on their transcription). None: off (the paper's OCP).
+    terminal_hold: float | None = None
     # An end-effector task tracked in the cost (no inverse kinematics): with a weight
     # W_p > 0 (1/m²) the cost adds Σ_{k=1..N} W_p‖p(q_k) − p*_k‖², p(q) the world position
     # of the point end_effector_offset (m) of end_effector_frame (a body) by the model's
@@ -183,6 +195,14 @@ class NmpcConfig:
             raise ValueError(
                 f"NmpcConfig.reference_governor = {governor!r} is not allowed: a fraction of "
                 "the torque limit in (0, 1], or None"
+            )
+        hold = self.terminal_hold
+        if hold is not None and not (
+            isinstance(hold, int | float) and not isinstance(hold, bool) and 0.0 < hold <= 1.0
+        ):
+            raise ValueError(
+                f"NmpcConfig.terminal_hold = {hold!r} is not allowed: a fraction of the "
+                "torque limit in (0, 1], or None"
             )
         if not isinstance(self.disturbance_input, bool):
             raise ValueError(
@@ -421,6 +441,9 @@ class OcpProblem:
     # (N + 1, 3) m: the end-effector targets p*(t + k·h) of an end-effector cost
     # (NmpcConfig.end_effector_weight > 0); None otherwise.
     p_ref: np.ndarray | None = None
+    # Solve this instance with the terminal hold of NmpcConfig.terminal_hold (set by the
+    # NMPC on samples whose reference is unfollowable); False: the OCP of eq. (18)-(20).
+    hold: bool = False
 
     def __post_init__(self):
         x_ref = np.asarray(self.x_ref, dtype=float)
@@ -446,13 +469,13 @@ class OcpProblem:
         return self.u_ref.shape[0]
 
     @classmethod
-    def _owning(cls, x0, x_ref: np.ndarray, u_ref: np.ndarray, disturbance=None):
+    def _owning(cls, x0, x_ref: np.ndarray, u_ref: np.ndarray, disturbance=None, hold=False):
         """The problem of ``__init__``, taking ownership of x_ref (N + 1, 2n) and u_ref
         (N, n): new finite float arrays that nothing else holds (made read-only here,
         not copied). x0 and the disturbance are checked as ``__init__`` checks them."""
         horizon, nx = x_ref.shape[0] - 1, x_ref.shape[1]
         if horizon < 1 or nx % 2 or u_ref.shape != (horizon, nx // 2):
-            return cls(x0=x0, x_ref=x_ref, u_ref=u_ref, disturbance=disturbance)
+            return cls(x0=x0, x_ref=x_ref, u_ref=u_ref, disturbance=disturbance, hold=hold)
         x0 = _frozen_array("x0", x0, (nx,))
         if not np.isfinite(x0).all():
             raise ValueError(f"x0 has non-finite entries: {x0}")
@@ -464,7 +487,13 @@ class OcpProblem:
         u_ref.setflags(write=False)
         problem = object.__new__(cls)
         fields = dict(
-            x0=x0, x_ref=x_ref, u_ref=u_ref, disturbance=disturbance, payload_mass=None, p_ref=None
+            x0=x0,
+            x_ref=x_ref,
+            u_ref=u_ref,
+            disturbance=disturbance,
+            payload_mass=None,
+            p_ref=None,
+            hold=hold,
         )
         problem.__dict__.update(fields)
         return problem
@@ -875,6 +904,13 @@ def make_problem(x0, preview, config: NmpcConfig, model: ArmModel | None = None)
     return OcpProblem(x0=x0, x_ref=x_ref, u_ref=u_ref)
 
 
+# The terminal hold (NmpcConfig.terminal_hold): the L1 penalty per unit of violation
+# (per rad/s of v_N, per N·m of holding torque beyond the bound; exact, i.e. the
+# hard-constrained optimum, wherever it exceeds the conditions' multipliers: up to ~430
+# on the paper arm's 1.5 rad reference), and the plan's velocity bounds' factor.
+HOLD_PENALTY = 1e3
+HOLD_VELOCITY_MARGIN = 0.98
+
 GOVERNOR_BISECTIONS = 12  # the scale factor to 2^-12
 
 
@@ -946,6 +982,7 @@ class CheckedProblemMaker:
         self._governor = config.reference_governor is not None
         self._feedforward_reference = config.torque_reference == "feedforward"
         self._zero_reference = config.torque_reference == "zero"
+        self._hold = config.terminal_hold is not None
 
     def __call__(self, x0, preview, disturbance=None, *, model: ArmModel | None = None):
         """(problem, report) as make_checked_problem's; ``model`` (None: the maker's) for
@@ -972,6 +1009,14 @@ class CheckedProblemMaker:
         report = ReferenceReport(
             finite=True, clipped=bool((checked != nodes).any()), torque_excess=max(excess, 0.0)
         )
+        hold = False
+        if self._hold:  # the terminal hold, where the actuators' share exceeds the limit
+            if config.disturbance_input and disturbance is not None:
+                with np.errstate(invalid="ignore", over="ignore"):
+                    share = np.abs(feedforward - np.asarray(disturbance, dtype=float))
+                    hold = not float((share - self._limit).max()) <= 0.0
+            else:
+                hold = report.torque_excess > 0.0
         if self._governor and np.isfinite(feedforward).all():
             checked, feedforward = _governed(checked, feedforward, config, model, disturbance)
         if self._feedforward_reference and not np.isfinite(feedforward).all():
@@ -988,7 +1033,7 @@ class CheckedProblemMaker:
             if d is not None:  # the actuator's share: u + d = τ_ID
                 feedforward = feedforward - d
             u_ref = feedforward.clip(self._minus_limit, self._limit)
-        return OcpProblem._owning(x0, x_ref, u_ref, d), report
+        return OcpProblem._owning(x0, x_ref, u_ref, d, hold), report
 
 
 def plan_cost(problem: OcpProblem, X, U, Q, R, Q_N) -> float:

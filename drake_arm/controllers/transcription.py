@@ -35,6 +35,8 @@ import numpy as np
 
 from drake_arm.arm_model import ArmModel, PayloadArmModel
 from drake_arm.controllers.ocp import (
+    HOLD_PENALTY,
+    HOLD_VELOCITY_MARGIN,
     NmpcConfig,
     OcpBackend,
     OcpProblem,
@@ -59,10 +61,15 @@ class Multipliers:
 
     lam_x: np.ndarray
     lam_g: np.ndarray
+    # The terminal hold's own multipliers (of its extra variables and constraints,
+    # Transcription.hold_nlp), after a sample solved with it; None otherwise.
+    hold_x: np.ndarray | None = None
+    hold_g: np.ndarray | None = None
 
     def __post_init__(self):
-        for array in (self.lam_x, self.lam_g):
-            array.setflags(write=False)  # shared by value, never modified
+        for array in (self.lam_x, self.lam_g, self.hold_x, self.hold_g):
+            if array is not None:
+                array.setflags(write=False)  # shared by value, never modified
 
 
 class Transcription:
@@ -199,6 +206,9 @@ class Transcription:
         for array in (self.lower, self.upper):
             array.setflags(write=False)
         self.g_zero = ca.DM.zeros(self.num_g)
+        self._terminal_node = X[:, N]
+        self._disturbance = d
+        self._hold_nlp = None
 
     # --- The model ------------------------------------------------------------------------
 
@@ -263,6 +273,23 @@ class Transcription:
             self._defect_function = (function, list(zip(rows, columns, strict=True)))
         return self._defect_function
 
+    # --- The terminal hold ----------------------------------------------------------------
+
+    def hold_nlp(self) -> HoldNlp:
+        """The NLP with the terminal hold of ``config.terminal_hold`` (built on first call).
+
+        It extends the NLP: w' = [w; s_v; s_τ; u_h] (n each) and g' = [g; a(q_N, u_h + d);
+        v_N − s_v; −v_N − s_v; u_h − s_τ; −u_h − s_τ], with a the model's joint
+        accelerations at rest, so u_h is the torque that holds the terminal pose (less the
+        disturbance d), s_v, s_τ ≥ 0 the slacks of v_N = 0 and |u_h| ≤ β·τ_max, and the
+        cost f + HOLD_PENALTY·Σ(s_v + s_τ) (an exact penalty). The plan's velocity bounds
+        are scaled by HOLD_VELOCITY_MARGIN. w' and g' begin with w and g, so a plan and
+        its multipliers carry over between the two NLPs by truncation and zero padding.
+        """
+        if self._hold_nlp is None:
+            self._hold_nlp = _build_hold_nlp(self)
+        return self._hold_nlp
+
     # --- Packing --------------------------------------------------------------------------
 
     def parameters(self, problem: OcpProblem, out: np.ndarray | None = None) -> np.ndarray:
@@ -315,7 +342,8 @@ class Transcription:
         lam_U = _shift_rows(multipliers.lam_x[self.num_x :].reshape(N, NU))
         lam_g = _shift_rows(multipliers.lam_g.reshape(N + 1, NX))
         lam_x = np.concatenate([lam_X.ravel(), lam_U.ravel()])
-        return Multipliers(lam_x, lam_g.ravel())
+        # The hold's multipliers are of the terminal node's conditions: kept as they are.
+        return Multipliers(lam_x, lam_g.ravel(), multipliers.hold_x, multipliers.hold_g)
 
     def shift_warm_start(
         self, solution: OcpSolution, x0: np.ndarray | None = None, *, step=None
@@ -345,6 +373,63 @@ class Transcription:
         if linearize_about is None:
             return True
         return self.linearize_about == tuple(np.ravel(linearize_about).tolist())
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class HoldNlp:
+    """The terminal-hold NLP of :meth:`Transcription.hold_nlp` and its bounds (CasADi DM)."""
+
+    nlp: dict
+    lower: ca.DM
+    upper: ca.DM
+    lower_g: ca.DM
+    upper_g: ca.DM
+    num_extra_w: int  # the slacks and the holding torque, after w
+    num_extra_g: int  # the hold's constraints, after g
+
+
+def _build_hold_nlp(transcription: Transcription) -> HoldNlp:
+    config, nlp = transcription.config, transcription.nlp
+    n, N, NX = config.num_joints, config.horizon, config.nx
+    beta = config.terminal_hold
+    if beta is None:
+        raise ValueError("NmpcConfig.terminal_hold is None: this OCP has no terminal hold")
+    if transcription.linearization is not None:
+        raise ValueError("the terminal hold needs the nonlinear model (no linearize_about)")
+    extra = ca.SX.sym("hold", 3 * n)
+    s_v, s_tau, u_hold = extra[:n], extra[n : 2 * n], extra[2 * n :]
+    q_N, v_N = transcription._terminal_node[:n], transcription._terminal_node[n:]
+    d = transcription._disturbance
+    torque = u_hold if d is None else u_hold + d
+    rest = ca.vertcat(q_N, ca.SX.zeros(n))
+    accel = transcription._predict_model.forward_dynamics(rest, torque)[n:]
+    g_hold = ca.vertcat(accel, v_N - s_v, -v_N - s_v, u_hold - s_tau, -u_hold - s_tau)
+    cost = nlp["f"] + HOLD_PENALTY * ca.sum1(ca.vertcat(s_v, s_tau))
+    hold_nlp = {
+        "x": ca.vertcat(nlp["x"], extra),
+        "p": nlp["p"],
+        "f": cost,
+        "g": ca.vertcat(nlp["g"], g_hold),
+    }
+    lower, upper = transcription.lower.copy(), transcription.upper.copy()
+    velocities = np.zeros(transcription.num_w, dtype=bool)
+    for k in range(1, N + 1):  # x_1..x_N's velocities (x_0 is free)
+        velocities[k * NX + n : (k + 1) * NX] = True
+    lower[velocities] *= HOLD_VELOCITY_MARGIN
+    upper[velocities] *= HOLD_VELOCITY_MARGIN
+    limit = beta * np.asarray(config.torque_limit, dtype=float)
+    inf = np.full(n, np.inf)
+    return HoldNlp(
+        nlp=hold_nlp,
+        lower=ca.DM(np.concatenate([lower, np.zeros(2 * n), -inf])),
+        upper=ca.DM(np.concatenate([upper, inf, inf, inf])),
+        lower_g=ca.DM(np.concatenate([np.zeros(transcription.num_g + n), -inf, -inf, -inf, -inf])),
+        upper_g=ca.DM(
+            np.concatenate([np.zeros(transcription.num_g + n), np.zeros(2 * n), limit, limit])
+        ),
+        num_extra_w=3 * n,
+        num_extra_g=5 * n,
+    )
 
 
 def transcription_for(

@@ -12,11 +12,11 @@ settings) by one fault, for a run of ``duration`` seconds:
 - ``noise``: Gaussian measurement noise, std 0.005 rad on the angles and
   0.05 rad/s on the velocities, a fresh draw every control sample (seed 1);
 - ``sensor dropout``: the measurement is NaN for 0.1 s from 0.45·T;
-- ``reference 1.5 rad``: amplitudes of 1.5 rad, which the 20 N·m limit
-  cannot follow (a fault of the task rather than of the loop);
-- ``reference 1.5 rad, governed``: the same, the NMPC with a reference
-  governor (``reference_governor: 0.7``: the reference scaled towards its
-  centre where it needs more than 70 % of the torque limit).
+- ``reference 1.5 rad, unguarded``: amplitudes of 1.5 rad, which the 20 N·m
+  limit cannot follow (a fault of the task rather than of the loop), the NMPC
+  without its guards (``reference_governor`` and ``terminal_hold`` off);
+- ``reference 1.5 rad``: the same with the NMPC's defaults (the reference
+  governor at 0.9 and the terminal hold at 0.9, see NmpcConfig).
 
 :func:`run_fault_study` runs every case with both controllers and writes
 ``fault_study.md`` (the table), ``fault_study.json`` (the metrics records)
@@ -87,12 +87,13 @@ def _large_reference(duration: float) -> dict:
     )
 
 
-GOVERNOR = 0.7  # the governed NMPC's torque fraction (NmpcSpec.reference_governor)
+# The NMPC without its guards (NmpcSpec.reference_governor and terminal_hold, on by
+# default): as the paper's, it follows the reference into poses it cannot hold.
+UNGUARDED = {"reference_governor": None, "terminal_hold": None}
 
 
-def _governed_reference(duration: float) -> dict:
-    # The NMPC with a reference governor (the PID as in "reference 1.5 rad").
-    return {**_large_reference(duration), "nmpc": {"reference_governor": GOVERNOR}}
+def _unguarded_reference(duration: float) -> dict:
+    return {**_large_reference(duration), "nmpc": UNGUARDED}
 
 
 # name -> changes of the Scenario for a run of ``duration`` s ("nmpc": of the NMPC's spec).
@@ -102,8 +103,8 @@ FAULT_CASES: dict[str, Callable[[float], dict]] = {
     "torque pulses": _pulses,
     "noise": _noise,
     "sensor dropout": _dropout,
+    "reference 1.5 rad, unguarded": _unguarded_reference,
     "reference 1.5 rad": _large_reference,
-    "reference 1.5 rad, governed": _governed_reference,
 }
 
 
