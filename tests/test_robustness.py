@@ -27,6 +27,7 @@ from drake_arm.scenario import (
     PidSpec,
     Scenario,
     TorquePulseSpec,
+    check_scenario,
     load_scenario,
     save_scenario,
 )
@@ -300,3 +301,38 @@ def test_fault_study_script_writes_its_table_and_plot(tmp_path, capsys):
     ]
     assert all(math.isfinite(run["error"]["rms"][0]) for run in document["runs"])
     assert "sensor dropout" in capsys.readouterr().out
+
+
+# --- the fall study ---------------------------------------------------------------------
+
+
+def test_fall_study_script_writes_its_table_and_plot(tmp_path, capsys):
+    """Each case unguarded then guarded; the guarded run has the guards, the unguarded
+    none; the record of the guarded 1.5 rad run counts the samples beyond τ_max."""
+    from drake_arm.studies.fall_study import FALL_CASES, fall_study_scenarios
+
+    runs = fall_study_scenarios(0.1, 1.0)
+    assert [(case, guard) for case, guard, _ in runs] == [
+        (case, guard) for case in FALL_CASES for guard in ("unguarded", "guarded")
+    ]
+    for _, guard, scenario in runs:
+        config = scenario.controller_config()
+        expected = (None, None) if guard == "unguarded" else (0.9, 0.9)
+        assert (config.reference_governor, config.terminal_hold) == expected
+        check_scenario(scenario)
+    with pytest.raises(ValueError, match="unknown fall case"):
+        fall_study_scenarios(cases=["paper 2 rad"])
+
+    spec = importlib.util.spec_from_file_location("fall_study", ROOT / "diagrams/fall_study.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    out = tmp_path / "study"
+    argv = ["--duration", "0.8", "--dt", "0.1", "--cases", "paper 1.5 rad", "--out", str(out)]
+    assert script.main(argv) == 0
+    document = json.loads((out / "fall_study.json").read_text())
+    records = document["runs"]
+    assert [r["guard"] for r in records] == ["unguarded", "guarded"]
+    assert records[1]["faults"]["unfollowable_reference_samples"] > 0
+    assert (out / "fall_study_angles.png").stat().st_size > 0
+    assert "paper 1.5 rad | guarded" in (out / "fall_study.md").read_text()
+    assert "paper 1.5 rad" in capsys.readouterr().out

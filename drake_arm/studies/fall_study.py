@@ -64,9 +64,9 @@ def _three_link(dt: float, duration: float) -> Scenario:
     )
     reference = SinusoidSpec(
         offset=[0.0, 0.4, 0.6],
-        amplitude=[0.6, 1.0, 0.4],
+        amplitude=[0.6, 0.8, 0.4],
         frequency=[0.5, 0.7, 0.9],
-        phase=[math.pi / 2] * 3,
+        phase=[0.0, 0.0, 0.0],
     )
     return Scenario(
         name="three_link_nmpc",
@@ -156,6 +156,9 @@ def fall_angle_figure(rows: Sequence[tuple[str, str, object]]):
     for row, case in enumerate(cases):
         for joint in range(joints):
             ax = axes[row, joint]
+            if all(r.x.shape[1] // 2 <= joint for c, _, r in rows if c == case):
+                ax.set_visible(False)  # an arm with fewer joints than the widest
+                continue
             ax.set_title(f"{case}: joint {joint + 1}", fontsize=9)
             for result_case, guard, result in rows:
                 n = result.x.shape[1] // 2

@@ -31,8 +31,10 @@ torque pulses better (max error 0.12 / 0.021 against the NMPC's 0.12 / 0.32:
 the NMPC has no disturbance model or integral action). Noise doubles the NMPC's
 errors and leaves the PID's unchanged; the 0.1 s dropout is absorbed by both
 (NMPC: its shifted plan for 10 samples, PID: the held torque). Neither follows
-the 1.5 rad reference (the NMPC's arm swings just past θ1 = π between its
-prediction nodes at t = 3.78 s; the PID lags by up to 3.7 rad at the shoulder).
+the 1.5 rad reference: the unguarded NMPC's arm swings just past θ1 = π between
+its prediction nodes at t = 3.78 s, the PID lags by up to 3.7 rad at the
+shoulder; the NMPC with its default guards keeps the arm within its bounds
+(0.44 / 0.49 RMS; drake_arm/studies/fall_study.py has more such references).
 """
 
 from __future__ import annotations
