@@ -1,6 +1,7 @@
 """The extended Kalman filter: against the discrete Riccati equation on a linear model,
 and on the paper's arm against the true state."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -542,3 +543,43 @@ def test_adaptive_nmpc_uses_the_estimated_payload():
     rms = [np.sqrt(np.mean((r.x[late, :2] - r.x_ref[late, :2]) ** 2, axis=0)) for r in runs]
     assert np.all(rms[0] * 2 <= rms[1]), rms
     assert abs(runs[0].mass_hat[-1] - 0.3) < 0.03
+
+
+# --- the tracking floor (drake_arm/studies/tracking_bound.py) -----------------------------
+
+
+def test_the_tracking_floor_is_zero_on_a_followable_reference_and_below_the_nmpc():
+    """The floor (the least Σ|q − q_ref|² of any torque sequence within the limits, the
+    future known) is 0 where the reference starts at rest and can be followed, and no
+    more than an NMPC's own error on the same arm and discretisation."""
+    from drake_arm.arm_model import EquationsArmModel
+    from drake_arm.controllers.ocp import nmpc_preset
+    from drake_arm.params import ArmParams
+    from drake_arm.scenario import default_reference
+    from drake_arm.studies.tracking_bound import best_tracking
+
+    config = nmpc_preset("table2_dt0.01")
+    reference = default_reference().to_reference(2)
+    nominal = best_tracking(EquationsArmModel(), reference, config, duration=1.0)
+    assert nominal.status == "Solve_Succeeded"
+    assert max(nominal.rms) < 1e-6
+    heavy_model = EquationsArmModel(ArmParams(M2=1.5))
+    heavy = best_tracking(heavy_model, reference, config, duration=0.99)  # the run's nodes
+    assert heavy.status == "Solve_Succeeded" and min(heavy.rms) > 1e-3
+    assert np.all(np.abs(heavy.u) <= 20.0 + 1e-6)
+    # An NMPC that knows the heavier arm exactly is one such torque sequence (held for
+    # dt = h, the plant integrated to 1e-9): its summed squared error is at least the floor's.
+    from drake_arm.diagram import SimulateClosedLoop
+    from drake_arm.scenario import ArmSpec, NmpcSpec, Scenario
+
+    spec = dataclasses.replace(
+        NmpcSpec.from_preset("table2_dt0.01"), reference_governor=None, terminal_hold=None
+    )
+    scenario = Scenario(arm=ArmSpec(M2=1.5), plant="lagrange", controller=spec, duration=1.0)
+    run = SimulateClosedLoop(scenario)
+    assert run.completed and len(run.t) == 100
+    np.testing.assert_allclose(run.t, heavy.t, atol=1e-12)
+    nmpc_sum = float(np.sum((run.x[:, :2] - run.x_ref[:, :2]) ** 2))
+    floor_sum = float(np.sum((heavy.q - reference.evaluate_many(heavy.t)[:, :2]) ** 2))
+    assert floor_sum <= nmpc_sum + 1e-9
+    assert floor_sum > 0.1 * nmpc_sum  # the floor is not a trivial one
