@@ -16,6 +16,27 @@ from drake_arm.interrupts import CatchInterrupt
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _wait_for_cpu_time(process, seconds: float, timeout: float = 300.0) -> None:
+    """Until ``process`` and its children have used ``seconds`` of CPU: a point in the
+    run that does not move with the machine's load (wall-clock time does, and a loaded
+    machine was seen to deliver the interrupt during the imports)."""
+    import psutil
+
+    root = psutil.Process(process.pid)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and process.poll() is None:
+        try:
+            used = sum(
+                p.cpu_times().user + p.cpu_times().system
+                for p in [root, *root.children(recursive=True)]
+            )
+        except psutil.NoSuchProcess:
+            used = 0.0
+        if used >= seconds:
+            return
+        time.sleep(0.05)
+
+
 @pytest.mark.parametrize("after", [2.5, 4.0, 6.0])
 def test_ctrl_c_stops_compare_cleanly(tmp_path, after):
     out = tmp_path / "out"
@@ -27,7 +48,7 @@ def test_ctrl_c_stops_compare_cleanly(tmp_path, after):
         env=env,
         cwd=tmp_path,
     )
-    time.sleep(after)
+    _wait_for_cpu_time(process, after)
     assert process.poll() is None, "the 50 s study ended before the interrupt"
     sent = time.monotonic()
     process.send_signal(signal.SIGINT)
