@@ -55,7 +55,9 @@ def random_problem(rng, config, angle, speed):
     [
         ("mode", "fast"),
         ("hessian", "bfgs"),
-        ("qpsol", "hpipm"),
+        ("qpsol", "gurobi"),
+        ("oracle", "mx"),
+        ("mapped_min_horizon", 2.5),
         ("jit", True),
         ("jit_flags", "-O1"),
         ("jit_max_horizon", -1),
@@ -75,8 +77,13 @@ def test_make_backend_builds_the_fast_backend_and_rti_needs_warm_start():
     assert backend.options == SqpOptions()
     with pytest.raises(ValueError, match="warm_start"):
         SqpBackend(NmpcConfig(warm_start=False), options=SqpOptions(mode="rti"))
-    # "auto" compiles only short horizons (the build time grows with N, the gain does not).
-    assert not SqpBackend(NmpcConfig(horizon=11)).jit_enabled
+    # "auto" compiles the inline NLP only for short horizons (its build time grows with N),
+    # and maps the intervals from mapped_min_horizon on, compiled at any N.
+    assert not SqpBackend(NmpcConfig(horizon=11), options=SqpOptions(oracle="inline")).jit_enabled
+    assert SqpBackend(NmpcConfig(horizon=5)).oracle == "inline"
+    assert SqpBackend(NmpcConfig(horizon=SqpOptions().mapped_min_horizon)).oracle == "mapped"
+    with pytest.raises(ValueError, match="SqpOptions.oracle = 'inline' is not allowed with"):
+        SqpOptions(qpsol="hpipm", oracle="inline")
 
 
 # --- Same optimum as IPOPT --------------------------------------------------------------

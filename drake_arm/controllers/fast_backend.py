@@ -85,8 +85,15 @@ from drake_arm.controllers.transcription import Multipliers, TranscribedBackend,
 
 MODES = ("converged", "rti")
 HESSIANS = ("gauss-newton", "exact")
-QP_SOLVERS = ("qrqp", "daqp", "osqp", "qpoases")
+# "hpipm": HPIPM's Riccati-based interior-point QP on the OCP's stage structure (needs the
+# "mapped" oracle, whose variables and constraints come stage by stage).
+QP_SOLVERS = ("qrqp", "daqp", "osqp", "qpoases", "hpipm")
 JIT_CHOICES = ("auto", "on", "off")
+# How the NLP's functions are built: "inline", the Transcription's SX graph (every interval's
+# RK4 written out, so the JIT's C code grows with N); "mapped", one interval's defect as a
+# Function mapped over the N intervals (C code of one interval, whatever N); "auto": mapped
+# for N >= SqpOptions.mapped_min_horizon.
+ORACLES = ("auto", "inline", "mapped")
 
 # Status of an accepted real-time iteration (one SQP step; not a convergence claim).
 RTI_STATUS = "RTI_Step_Taken"
@@ -106,6 +113,11 @@ class SqpOptions:
     mode: str = "converged"  # "converged": SQP to config.tolerance; "rti": one step per sample
     hessian: str = "gauss-newton"  # "gauss-newton" (constant cost Hessian) or "exact"
     qpsol: str = "qrqp"  # QP solver inside the SQP, one of QP_SOLVERS
+    oracle: str = "auto"  # the NLP's functions: "auto", "inline" or "mapped" (see ORACLES)
+    # "auto" maps the intervals from this horizon on. Measured (benchmarks/horizons.py): the
+    # two are as fast where both are compiled (N <= 10); above, "inline" runs without JIT
+    # (its build time grows ~N²) and "mapped" compiled is 2-3x faster per solve.
+    mapped_min_horizon: int = 11
     jit: str = "auto"  # compile the NLP's functions to C: "auto", "on" or "off"
     jit_flags: tuple[str, ...] = ("-O1",)  # C compiler flags; -O1: 1 s to build, as fast as -O2
     jit_max_horizon: int = 10  # "auto" compiles only for N <= this (build time grows ~N²)
@@ -121,6 +133,12 @@ class SqpOptions:
         _check_choice("mode", self.mode, MODES)
         _check_choice("hessian", self.hessian, HESSIANS)
         _check_choice("qpsol", self.qpsol, QP_SOLVERS)
+        _check_choice("oracle", self.oracle, ORACLES)
+        if self.qpsol == "hpipm" and self.oracle == "inline":
+            raise ValueError(
+                "SqpOptions.oracle = 'inline' is not allowed with qpsol = 'hpipm': HPIPM "
+                "needs the stage-by-stage layout of oracle 'mapped' (or 'auto')"
+            )
         _check_choice("jit", self.jit, JIT_CHOICES)
         flags = self.jit_flags
         if isinstance(flags, str) or not all(isinstance(flag, str) for flag in flags):
@@ -132,7 +150,7 @@ class SqpOptions:
             raise ValueError(
                 f"SqpOptions.fallback = {self.fallback!r} is not allowed: give True or False"
             )
-        for name in ("jit_max_horizon", "jit_max_joints"):
+        for name in ("jit_max_horizon", "jit_max_joints", "mapped_min_horizon"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(
@@ -213,6 +231,160 @@ def _c_compiler() -> str | None:
     return None
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class MappedNlp:
+    """The Transcription's NLP rebuilt from one interval's defect, mapped over N intervals.
+
+    ``oracle`` is an MX Function (x, p) -> (f, g) with the same f and g as
+    ``transcription.oracle`` (the cost is the Transcription's own SX cost; the
+    defects d_k = defect(x_k, u_k, x_{k+1}) come from one SX Function of one
+    interval, called through ``Function.map``), so that the derivatives
+    sqpmethod builds from it, and the C code the JIT compiles, hold one
+    interval's RK4 whatever N. ``stagewise`` orders it for HPIPM: variables
+    z = [x_0; u_0; x_1; ...; u_{N-1}; x_N], constraints [d_0; x_0 − x̂; d_1;
+    ...; d_{N-1}] (x_0 = x̂ as stage 0's general constraint); then
+    z = w[w_order] and g_stagewise = g[g_order] (else both orders are None).
+    """
+
+    oracle: ca.Function
+    w_order: np.ndarray | None
+    g_order: np.ndarray | None
+
+
+def _stagewise_order(config: NmpcConfig, num_x: int) -> np.ndarray:
+    """order[i] = the index in w = [vec(X); vec(U)] of the i-th variable of
+    z = [x_0; u_0; x_1; ...; u_{N-1}; x_N]."""
+    N, NX, NU = config.horizon, config.nx, config.nu
+    order = []
+    for k in range(N + 1):
+        order += range(NX * k, NX * (k + 1))
+        if k < N:
+            order += range(num_x + NU * k, num_x + NU * (k + 1))
+    return np.array(order)
+
+
+def mapped_nlp(transcription: Transcription, *, stagewise: bool = False) -> MappedNlp:
+    """The :class:`MappedNlp` of ``transcription``, checked against its oracle.
+
+    The interval's defect is read off the Transcription's own constraint
+    expressions (d_0 as a function of x_0, u_0, x_1 and the parameters it
+    depends on: the disturbance and the payload's mass, the same at every
+    interval), and the mapped oracle is compared with the Transcription's at
+    a fixed point: a model whose intervals differ raises RuntimeError.
+    """
+    config = transcription.config
+    N, NX, NU = config.horizon, config.nx, config.nu
+    num_x, num_w, num_p = transcription.num_x, transcription.num_w, transcription.num_p
+    oracle = transcription.oracle
+
+    x, u, x_next = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("x_next", NX)
+    p = ca.SX.sym("p", num_p)
+    w = ca.SX.zeros(num_w)
+    w[0:NX], w[NX : 2 * NX], w[num_x : num_x + NU] = x, x_next, u
+    defect_0 = oracle(w, p)[1][NX : 2 * NX]
+    used = [i for i, flag in enumerate(ca.which_depends(defect_0, p, 1, True)) if flag]
+    inputs = [x, u, x_next]
+    if used:  # an empty input would make CasADi 3.8 generate invalid C for the map
+        p_used = ca.SX.sym("p_used", len(used))
+        defect_0 = ca.substitute(defect_0, ca.vertcat(*[p[i] for i in used]), p_used)
+        inputs.append(p_used)
+    defect = ca.Function("interval_defect", inputs, [defect_0])
+    defects = defect.map(N, "serial")
+
+    w_sx, p_sx = ca.SX.sym("w", num_w), ca.SX.sym("p", num_p)
+    cost = ca.Function("cost", [w_sx, p_sx], [oracle(w_sx, p_sx)[0]])
+    W, P = ca.MX.sym("w", num_w), ca.MX.sym("p", num_p)
+    if stagewise:
+        stages = ca.reshape(W[: N * (NX + NU)], NX + NU, N)
+        X = ca.horzcat(stages[:NX, :], W[N * (NX + NU) :])
+        U = stages[NX:, :]
+    else:
+        X = ca.reshape(W[:num_x], NX, N + 1)
+        U = ca.reshape(W[num_x:], NU, N)
+    arguments = [X[:, :N], U, X[:, 1:]]
+    if used:
+        arguments.append(ca.vertcat(*[P[i] for i in used]))  # broadcast to every interval
+    D = defects(*arguments)
+    x0_constraint = X[:, 0] - P[:NX]
+    w_order = g_order = None
+    if stagewise:
+        g = ca.vertcat(D[:, 0], x0_constraint, ca.vec(D[:, 1:]))
+        f = cost(ca.vertcat(ca.vec(X), ca.vec(U)), P)
+        w_order = _stagewise_order(config, num_x)
+        # g = [x_0 − x̂; d_0; d_1; ...] becomes [d_0; x_0 − x̂; d_1; ...].
+        g_order = np.r_[
+            np.arange(NX, 2 * NX), np.arange(NX), np.arange(2 * NX, transcription.num_g)
+        ]
+    else:
+        g = ca.vertcat(x0_constraint, ca.vec(D))
+        f = cost(W, P)
+    mapped = ca.Function("nlp", [W, P], [f, g], ["x", "p"], ["f", "g"])
+
+    # The same f and g as the Transcription's at a fixed, generic point (p >= 0: a
+    # payload's mass is one of the parameters).
+    generator = np.random.default_rng(0)
+    w_test = generator.uniform(-1.0, 1.0, num_w)
+    p_test = generator.uniform(0.0, 1.0, num_p)
+    expected = np.concatenate([np.asarray(v, dtype=float).ravel() for v in oracle(w_test, p_test)])
+    z_test = w_test if w_order is None else w_test[w_order]
+    got = np.concatenate([np.asarray(v, dtype=float).ravel() for v in mapped(z_test, p_test)])
+    if g_order is not None:
+        expected[1:] = expected[1:][g_order]
+    tolerance = 1e-12 * (1.0 + np.max(np.abs(expected)))
+    if not (np.all(np.isfinite(expected)) and np.max(np.abs(got - expected)) <= tolerance):
+        raise RuntimeError(
+            "mapped_nlp: the mapped NLP differs from the Transcription's (are its intervals "
+            "not all the same function?)"
+        )
+
+    return MappedNlp(mapped, w_order, g_order)
+
+
+def _oracle_and_jit(config: NmpcConfig, options: SqpOptions) -> tuple[str, str]:
+    """The oracle ("inline" or "mapped") and the JIT choice (``options.jit``, or "off")
+    that ``options`` pick for ``config``.
+
+    "auto" maps the intervals from ``mapped_min_horizon`` on when the JIT compiles (the
+    point of mapping: compiled code of one interval whatever N), and always for HPIPM
+    (its stage layout). The JIT's "auto" compiles an inline NLP up to ``jit_max_horizon``,
+    a mapped one at any N; either only for arms of at most ``jit_max_joints`` joints.
+    """
+    compiles = (
+        options.jit != "off"
+        and config.num_joints <= options.jit_max_joints
+        and _c_compiler() is not None
+    )
+    oracle = options.oracle
+    if oracle == "auto":
+        long_horizon = config.horizon >= options.mapped_min_horizon
+        oracle = "mapped" if options.qpsol == "hpipm" or (long_horizon and compiles) else "inline"
+    jit = options.jit  # "auto" stays "auto": a failed build then warns instead of raising
+    if jit == "auto" and not (
+        config.num_joints <= options.jit_max_joints
+        and (oracle == "mapped" or config.horizon <= options.jit_max_horizon)
+    ):
+        jit = "off"
+    return oracle, jit
+
+
+def _gauss_newton_hessian(transcription: Transcription, w_order: np.ndarray | None):
+    """The Transcription's constant Gauss-Newton ``hess_lag`` with its rows and columns in
+    the solver's variable order (w_order, or w's own if None)."""
+    hessian = transcription.gauss_newton_hessian()
+    if w_order is None:
+        return hessian
+    H = hessian(0, 0, 1, 0)[w_order.tolist(), w_order.tolist()]  # σ·∇²f at σ = 1
+    z, p = ca.SX.sym("x", transcription.num_w), ca.SX.sym("p", transcription.num_p)
+    lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", transcription.num_g)
+    return ca.Function(
+        "hess_gauss_newton",
+        [z, p, lam_f, lam_g],
+        [lam_f * H],
+        ["x", "p", "lam_f", "lam_g"],
+        ["hess_gamma_x_x"],
+    )
+
+
 class SqpBackend(TranscribedBackend):
     """The OCP solved by CasADi's ``sqpmethod`` with IPOPT as the safety net.
 
@@ -261,19 +433,20 @@ class SqpBackend(TranscribedBackend):
         self._active_tolerance = 1e-6  # how close to a bound a warm start counts as on it
         rest = transcription.linearize_about
         # Only the options that shape the solver; fallback and the checks do not.
-        jit = options.jit
-        if jit == "auto" and (
-            config.horizon > options.jit_max_horizon or config.num_joints > options.jit_max_joints
-        ):
-            jit = "off"
+        self._oracle_choice, jit = _oracle_and_jit(config, options)
         self._jit_choice = jit
-        solver_choice = (options.mode, options.hessian, options.qpsol, jit)
+        solver_choice = (options.mode, options.hessian, options.qpsol, self._oracle_choice, jit)
         key = (config, self._model.key, rest, solver_choice, options.jit_flags)
         if key not in _SOLVER_CACHE:
             if len(_SOLVER_CACHE) >= _SOLVER_CACHE_SIZE:
                 _SOLVER_CACHE.pop(next(iter(_SOLVER_CACHE)))
             _SOLVER_CACHE[key] = self._build_solver()
-        self._solver, self._jit_enabled = _SOLVER_CACHE[key]
+        self._solver, self._jit_enabled, w_order, g_order = _SOLVER_CACHE[key]
+        # The solver's layout: w's and g's own (orders None), or HPIPM's stage by stage,
+        # z = w[w_order], g_z = g[g_order]; the arrays are permuted on the way in and out.
+        self._w_order, self._g_order = w_order, g_order
+        if w_order is not None:
+            self._w_inverse, self._g_inverse = np.argsort(w_order), np.argsort(g_order)
 
         # Preallocated in/out arrays for Function.buffer(); every input that
         # changes is overwritten at each solve, so nothing carries over.
@@ -289,8 +462,14 @@ class SqpBackend(TranscribedBackend):
             self._buffer.set_arg(i, memoryview(self._inputs[name]))
         for i, name in enumerate(solver.name_out()):
             self._buffer.set_res(i, memoryview(self._outputs[name]))
-        self._inputs["lbx"][:] = self._lower
-        self._inputs["ubx"][:] = self._upper
+        if w_order is None:
+            self._inputs["lbx"][:] = self._lower
+            self._inputs["ubx"][:] = self._upper
+            self._guess = self._inputs["x0"]  # the guess is written in place
+        else:
+            self._inputs["lbx"][:] = self._lower[w_order]
+            self._inputs["ubx"][:] = self._upper[w_order]
+            self._guess = np.zeros(transcription.num_w)
         # lbg = ubg = 0: every constraint is an equality (x_0 = x̂, the defects).
 
         # The RK4 model for shifting warm starts, as a buffered CasADi Function:
@@ -338,13 +517,22 @@ class SqpBackend(TranscribedBackend):
         """True if the solver's functions run as compiled C code."""
         return self._jit_enabled
 
-    def _solver_options(self) -> dict:
+    @property
+    def oracle(self) -> str:
+        """How the solver's NLP functions are built: "inline" or "mapped" (see ORACLES)."""
+        return self._oracle_choice
+
+    def _solver_options(self, hessian: ca.Function | None) -> dict:
         config, options = self._config, self._options
+        N, NX, NU = config.horizon, config.nx, config.nu
         qpsol_options = {
             "qrqp": {"print_iter": False, "print_header": False, "print_info": False},
             "daqp": {},
             "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-10, "eps_rel": 1e-10}},
             "qpoases": {"printLevel": "none"},
+            # The stage structure of mapped_nlp(stagewise=True): N + 1 stages of 2n states,
+            # n inputs (none at the last), and x_0 = x̂ as stage 0's n general constraints.
+            "hpipm": {"N": N, "nx": [NX] * (N + 1), "nu": [NU] * N + [0], "ng": [NX] + [0] * N},
         }[options.qpsol]
         solver_options = {
             "qpsol": options.qpsol,
@@ -369,13 +557,23 @@ class SqpBackend(TranscribedBackend):
         # "regularize" stops SQP from converging within 100 iterations on this
         # OCP, and "eigen-clip" crashes CasADi 3.8's status report. An indefinite
         # QP that qrqp cannot solve is caught by the checks and the fallback.
-        if options.hessian == "gauss-newton":
-            solver_options["hess_lag"] = self._transcription.gauss_newton_hessian()
+        if hessian is not None:
+            solver_options["hess_lag"] = hessian
         return solver_options
 
-    def _build_solver(self) -> tuple[ca.Function, bool]:
-        oracle = self._transcription.oracle
-        solver_options = self._solver_options()
+    def _build_solver(self) -> tuple[ca.Function, bool, np.ndarray | None, np.ndarray | None]:
+        """(sqpmethod Function, JIT on, w_order, g_order) for this backend's choices."""
+        transcription = self._transcription
+        gauss_newton = self._options.hessian == "gauss-newton"
+        w_order = g_order = None
+        if self._oracle_choice == "inline":
+            oracle = transcription.oracle
+            hessian = transcription.gauss_newton_hessian() if gauss_newton else None
+        else:
+            mapped = mapped_nlp(transcription, stagewise=self._options.qpsol == "hpipm")
+            oracle, w_order, g_order = mapped.oracle, mapped.w_order, mapped.g_order
+            hessian = _gauss_newton_hessian(transcription, w_order) if gauss_newton else None
+        solver_options = self._solver_options(hessian)
         compiler = _c_compiler()
         jit = self._jit_choice
         if jit != "off" and compiler is not None:
@@ -396,7 +594,8 @@ class SqpBackend(TranscribedBackend):
             try:
                 os.chdir(directory)
                 options = {**solver_options, **jit_options}
-                return ca.nlpsol("nmpc_sqp", "sqpmethod", oracle, options), True
+                solver = ca.nlpsol("nmpc_sqp", "sqpmethod", oracle, options)
+                return solver, True, w_order, g_order
             except RuntimeError as error:
                 if jit == "on":
                     raise
@@ -410,7 +609,8 @@ class SqpBackend(TranscribedBackend):
                 os.chdir(working_folder)
         elif jit == "on":
             raise RuntimeError("SqpOptions.jit = 'on' but no C compiler (gcc, cc, clang) found")
-        return ca.nlpsol("nmpc_sqp", "sqpmethod", oracle, solver_options), False
+        solver = ca.nlpsol("nmpc_sqp", "sqpmethod", oracle, solver_options)
+        return solver, False, w_order, g_order
 
     def solve(self, problem: OcpProblem, warm_start: OcpSolution | None = None) -> OcpSolution:
         N, options = self._config.horizon, self._options
@@ -433,8 +633,9 @@ class SqpBackend(TranscribedBackend):
         inputs, outputs = self._inputs, self._outputs
         transcription = self._transcription
         num_x = transcription.num_x
-        inputs["x0"][:num_x] = X_guess.ravel()
-        inputs["x0"][num_x:] = U_guess.ravel()
+        guess = self._guess  # inputs["x0"] itself in w's layout
+        guess[:num_x] = X_guess.ravel()
+        guess[num_x:] = U_guess.ravel()
         transcription.parameters(problem, out=inputs["p"])
         if multipliers is None:
             inputs["lam_x0"][:] = 0.0
@@ -444,12 +645,17 @@ class SqpBackend(TranscribedBackend):
             # multipliers (after a cold start or a fallback) are nonzero at every
             # bound, which made one RTI step at N = 50 take 0.6 s: keep lam_x only
             # where the guess is at its bound.
-            guess = inputs["x0"]
             at_bound = (np.abs(guess - self._lower) <= self._active_tolerance) | (
                 np.abs(guess - self._upper) <= self._active_tolerance
             )
-            np.multiply(multipliers.lam_x, at_bound, out=inputs["lam_x0"])
-            inputs["lam_g0"][:] = multipliers.lam_g
+            if self._w_order is None:
+                np.multiply(multipliers.lam_x, at_bound, out=inputs["lam_x0"])
+                inputs["lam_g0"][:] = multipliers.lam_g
+            else:
+                inputs["lam_x0"][:] = (multipliers.lam_x * at_bound)[self._w_order]
+                inputs["lam_g0"][:] = multipliers.lam_g[self._g_order]
+        if self._w_order is not None:
+            inputs["x0"][:] = guess[self._w_order]
 
         start = time.perf_counter()
         self._evaluate()
@@ -463,9 +669,9 @@ class SqpBackend(TranscribedBackend):
                 stats = {"success": False, "iter_count": 0, "return_status": "Unknown_Status"}
             iterations = int(stats["iter_count"])
 
-        w = outputs["x"].copy()
+        w, lam_x, lam_g, g = self._solution_arrays()
         X, U = transcription.unpack(w)
-        status = self._reject_reason(stats, w)
+        status = self._reject_reason(stats, w, g)
         accepted = status is None
         if accepted:
             status = RTI_STATUS if stats is None else str(stats["return_status"])
@@ -482,11 +688,7 @@ class SqpBackend(TranscribedBackend):
                 status=status,
                 iterations=iterations,
                 solve_time=fast_time,
-                warm_start_data=(
-                    Multipliers(outputs["lam_x"].copy(), outputs["lam_g"].copy())
-                    if accepted
-                    else None
-                ),
+                warm_start_data=Multipliers(lam_x, lam_g) if accepted else None,
                 fast_status=status,
                 fast_iterations=iterations,
                 fast_solve_time=fast_time,
@@ -502,8 +704,27 @@ class SqpBackend(TranscribedBackend):
             solve_time=fast_time + reference.solve_time,
         )
 
-    def _reject_reason(self, stats: dict | None, w: np.ndarray) -> str | None:
-        """Why the fast plan w = [vec(X); vec(U)] must not be used, or None if it may."""
+    def _solution_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The solver's (x, lam_x, lam_g, g) in w's and g's layouts, as new arrays (g: a view
+        when the layouts are the same)."""
+        outputs = self._outputs
+        if self._w_order is None:
+            return (
+                outputs["x"].copy(),
+                outputs["lam_x"].copy(),
+                outputs["lam_g"].copy(),
+                outputs["g"],
+            )
+        w_inverse, g_inverse = self._w_inverse, self._g_inverse
+        return (
+            outputs["x"][w_inverse],
+            outputs["lam_x"][w_inverse],
+            outputs["lam_g"][g_inverse],
+            outputs["g"][g_inverse],
+        )
+
+    def _reject_reason(self, stats: dict | None, w: np.ndarray, g: np.ndarray) -> str | None:
+        """Why the fast plan w = [vec(X); vec(U)] (constraints g) must not be used, or None."""
         if stats is not None and not stats["success"]:
             return str(stats["return_status"])
         if not np.all((w >= self._w_min) & (w <= self._w_max)):
@@ -511,7 +732,6 @@ class SqpBackend(TranscribedBackend):
         if self._options.mode == "rti":
             # A solved QP meets its linear constraints exactly: x_0 = x̂ and the
             # linearised dynamics; the nonlinear defects are second order in the step.
-            g = self._outputs["g"]
             NX = self._config.nx
             if np.max(np.abs(g[:NX])) > self._options.bound_tolerance:
                 return "RTI_QP_Failed"
