@@ -77,13 +77,26 @@ def test_make_backend_builds_the_fast_backend_and_rti_needs_warm_start():
     assert backend.options == SqpOptions()
     with pytest.raises(ValueError, match="warm_start"):
         SqpBackend(NmpcConfig(warm_start=False), options=SqpOptions(mode="rti"))
-    # "auto" compiles the inline NLP only for short horizons (its build time grows with N),
-    # and maps the intervals from mapped_min_horizon on, compiled at any N.
+    # "auto" compiles the inline NLP only for short horizons (its build time grows with N).
     assert not SqpBackend(NmpcConfig(horizon=11), options=SqpOptions(oracle="inline")).jit_enabled
-    assert SqpBackend(NmpcConfig(horizon=5)).oracle == "inline"
-    assert SqpBackend(NmpcConfig(horizon=SqpOptions().mapped_min_horizon)).oracle == "mapped"
+    assert backend.oracle == "inline"  # N = 5
     with pytest.raises(ValueError, match="SqpOptions.oracle = 'inline' is not allowed with"):
         SqpOptions(qpsol="hpipm", oracle="inline")
+
+
+def test_auto_maps_long_horizons_where_the_jit_compiles():
+    from drake_arm.controllers.fast_backend import _c_compiler, _oracle_and_jit
+
+    auto, long = SqpOptions(), NmpcConfig(horizon=SqpOptions().mapped_min_horizon)
+    if _c_compiler() is not None:
+        assert _oracle_and_jit(long, auto) == ("mapped", "auto")
+    assert _oracle_and_jit(NmpcConfig(horizon=auto.mapped_min_horizon - 1), auto)[0] == "inline"
+    # No JIT, no point in mapping (the same NLP, evaluated by CasADi's virtual machine) ...
+    assert _oracle_and_jit(long, SqpOptions(jit="off")) == ("inline", "off")
+    # ... except for HPIPM, which needs the stage-wise layout; forced choices are kept.
+    assert _oracle_and_jit(long, SqpOptions(qpsol="hpipm", jit="off")) == ("mapped", "off")
+    assert _oracle_and_jit(long, SqpOptions(oracle="inline", jit="on")) == ("inline", "on")
+    assert _oracle_and_jit(NmpcConfig(), SqpOptions(oracle="mapped"))[0] == "mapped"
 
 
 # --- Same optimum as IPOPT --------------------------------------------------------------
@@ -160,6 +173,189 @@ def test_unconstrained_linear_ocp_reproduces_lqr(rng):
         # A linear model and quadratic cost: Gauss-Newton SQP solves the QP in one step.
         assert solution.iterations <= 2
         np.testing.assert_allclose(solution.u0, u_rest - K @ (x0 - x_rest), atol=1e-6)
+
+
+# --- Long horizons: the mapped NLP and the stage-wise QP -------------------------------
+
+
+def _payload_config():
+    from drake_arm.arm_model import PayloadArmModel
+    from drake_arm.resources import THREE_LINK_ARM_URL
+    from drake_arm.robot_model import LoadRobotModel, Payload
+
+    robot = LoadRobotModel(THREE_LINK_ARM_URL)
+    unit = robot.with_payloads([Payload("forearm", 1.0, (0.05, -0.02, 0.3))]).arm_model()
+    model = PayloadArmModel(robot.arm_model(), unit)
+    n = robot.num_joints
+    config = ocp.nmpc_config_for(
+        model, horizon=3, Q=(100.0,) * n + (1.0,) * n, R=(1e-3,) * n, payload_input=True
+    )
+    return config, model
+
+
+MAPPED_CASES = {
+    "rk4": lambda: (NmpcConfig(horizon=7), None, None),
+    "implicit midpoint": lambda: (
+        NmpcConfig(horizon=7, prediction_method="implicit_midpoint"),
+        None,
+        None,
+    ),
+    "linearised": lambda: (NmpcConfig(horizon=7), None, (0.4, -0.7)),
+    "disturbance": lambda: (NmpcConfig(horizon=7, disturbance_input=True), None, None),
+    "payload, 3 joints": lambda: (*_payload_config(), None),
+}
+
+
+@pytest.mark.parametrize("case", list(MAPPED_CASES))
+@pytest.mark.parametrize("stagewise", [False, True])
+def test_mapped_nlp_is_the_transcriptions_nlp(case, stagewise, rng):
+    # Oracle: the Transcription's own SX NLP. f, g and g's Jacobian at random points,
+    # in the mapped layout (z = w[w_order], rows g[g_order]); the same up to rounding.
+    import casadi as ca
+
+    from drake_arm.controllers.fast_backend import mapped_nlp
+    from drake_arm.controllers.transcription import Transcription
+
+    config, model, linearize_about = MAPPED_CASES[case]()
+    transcription = Transcription(config, model, linearize_about=linearize_about)
+    mapped = mapped_nlp(transcription, stagewise=stagewise)
+    w_order = np.arange(transcription.num_w) if mapped.w_order is None else mapped.w_order
+    g_order = np.arange(transcription.num_g) if mapped.g_order is None else mapped.g_order
+    assert sorted(w_order) == list(range(transcription.num_w))
+    assert sorted(g_order) == list(range(transcription.num_g))
+    if stagewise:  # x_k starts stage k: z = [x_0; u_0; x_1; ...; x_N]
+        k, NX, NU = 1, config.nx, config.nu
+        stage = w_order[k * (NX + NU) : k * (NX + NU) + NX + NU]
+        u_k = transcription.num_x + NU * k
+        np.testing.assert_array_equal(stage, [*range(NX * k, NX * (k + 1)), *range(u_k, u_k + NU)])
+    jacobian = {
+        name: function.factory("nlp_jacobian", ["x", "p"], ["f", "g", "jac:g:x"])
+        for name, function in (("reference", transcription.oracle), ("mapped", mapped.oracle))
+    }
+    for _ in range(3):
+        w = rng.uniform(-1.0, 1.0, transcription.num_w)
+        p = rng.uniform(0.0, 1.0, transcription.num_p)
+        f, g, J = (np.array(ca.densify(v)) for v in jacobian["reference"](w, p))
+        f_m, g_m, J_m = (np.array(ca.densify(v)) for v in jacobian["mapped"](w[w_order], p))
+        assert np.all(np.isfinite(J))
+        np.testing.assert_allclose(f_m, f, rtol=1e-13, atol=0)
+        np.testing.assert_allclose(g_m.ravel(), g.ravel()[g_order], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(J_m, J[np.ix_(g_order, w_order)], rtol=0, atol=1e-10)
+
+
+def test_long_horizon_sparse_qp_finds_the_qrqp_and_ipopt_optimum(rng):
+    # At a long horizon (N = 40) the stage-wise HPIPM SQP and the mapped qrqp SQP reach
+    # the inline qrqp SQP's optimum, and IPOPT's (no JIT: the build is what costs here).
+    config = NmpcConfig(horizon=40)
+    inline = SqpBackend(config, options=SqpOptions(oracle="inline", jit="off"))
+    transcription = inline.transcription
+    variants = {
+        "mapped qrqp": SqpOptions(oracle="mapped", jit="off"),
+        "mapped hpipm": SqpOptions(qpsol="hpipm", jit="off"),
+    }
+    backends = {
+        name: SqpBackend(config, options=options, transcription=transcription)
+        for name, options in variants.items()
+    }
+    assert all(backend.oracle == "mapped" for backend in backends.values())
+    ipopt = CasadiBackend(config, transcription=transcription)
+    for _ in range(3):
+        problem = random_problem(rng, config, angle=0.5, speed=1.0)
+        expected = inline.solve(problem)
+        reference = ipopt.solve(problem)
+        assert expected.success and not expected.fallback, expected.fast_status
+        assert reference.success, reference.status
+        np.testing.assert_allclose(expected.U, reference.U, rtol=0, atol=1e-5)
+        for name, backend in backends.items():
+            solution = backend.solve(problem)
+            assert solution.success and not solution.fallback, (name, solution.fast_status)
+            # Measured: mapped qrqp within 1e-13 N·m of inline qrqp (the same iterates up
+            # to rounding), HPIPM within 1.3e-7 (an interior-point QP, solved to ~1e-8).
+            tolerance = 1e-9 if name == "mapped qrqp" else 1e-6
+            np.testing.assert_allclose(solution.U, expected.U, rtol=0, atol=tolerance)
+            np.testing.assert_allclose(solution.X, expected.X, rtol=0, atol=tolerance)
+            assert abs(solution.cost - expected.cost) <= 1e-9 * (1.0 + expected.cost)
+            # The multipliers come back in w's and g's own layouts: warm-started with
+            # them, the inline SQP is at its optimum before taking a step.
+            again = inline.solve(problem, solution)
+            assert again.success and again.iterations == 0, (name, again.iterations)
+
+
+def test_stagewise_rti_step_from_the_optimum_stays_at_the_optimum(rng):
+    # The KKT fixed point (see the RTI test below) through HPIPM's permuted layout.
+    config = NmpcConfig(horizon=20)
+    converged = SqpBackend(config, options=SqpOptions(qpsol="hpipm", jit="off"))
+    rti = SqpBackend(
+        config,
+        options=SqpOptions(qpsol="hpipm", mode="rti", jit="off"),
+        transcription=converged.transcription,
+    )
+    for _ in range(3):
+        problem = random_problem(rng, config, angle=0.5, speed=1.0)
+        optimum = converged.solve(problem)
+        assert optimum.success and not optimum.fallback, optimum.fast_status
+        step = rti.solve(problem, optimum)
+        assert step.success and not step.fallback, step.fast_status
+        np.testing.assert_allclose(step.U, optimum.U, rtol=0, atol=1e-7)
+        np.testing.assert_allclose(step.X[0], problem.x0, rtol=0, atol=1e-9)
+
+
+def test_stagewise_failures_fall_back_to_ipopt_with_in_limit_torques():
+    config = NmpcConfig()
+    raw = SqpBackend(config, options=SqpOptions(qpsol="hpipm", jit="off", fallback=False))
+    safe = SqpBackend(
+        config, options=SqpOptions(qpsol="hpipm", jit="off"), transcription=raw.transcription
+    )
+    reference = CasadiBackend(config, transcription=raw.transcription)
+    fallbacks = 0
+    for problem in hard_problems(config, 8):
+        unchecked, solution = raw.solve(problem), safe.solve(problem)
+        for answer in (unchecked, solution):
+            assert np.all(np.isfinite(answer.u0))
+            assert np.all(np.abs(answer.u0) <= np.array(config.torque_limit))
+        assert solution.fallback == (not unchecked.success)
+        if solution.fallback:
+            fallbacks += 1
+            expected = reference.solve(problem)
+            assert solution.status == expected.status
+            if expected.success:
+                np.testing.assert_allclose(solution.U, expected.U, rtol=0, atol=1e-9)
+    # Measured: HPIPM's SQP fails on 5 of these 8 cold starts (12 of the first 30, where
+    # qrqp's fails on 12 too, see below).
+    assert fallbacks >= 1, fallbacks
+
+
+def plant_loop(backend, steps):
+    """The benchmarks' closed loop: x0 = 0, the default sinusoid, the plant being the
+    prediction model (one RK4 step per sample), the shifted warm start."""
+    config = backend.config
+    source = ReferenceSource(Sinusoid(), horizon_steps=config.horizon, step=config.h)
+    context = source.CreateDefaultContext()
+    x, plan, states, fallbacks = np.zeros(4), None, [np.zeros(4)], 0
+    for k in range(steps):
+        context.SetTime(k * config.dt)
+        preview = source.get_output_port_preview().Eval(context)
+        problem = ocp.make_problem(x, preview, config)
+        solution = backend.solve(problem, None if plan is None else backend.shift(plan, x))
+        assert solution.success, solution.status
+        fallbacks += int(solution.fallback)
+        plan = solution
+        x = np.asarray(backend.model.rk4_step(x, solution.u0, config.dt), dtype=float)
+        states.append(x)
+    return np.array(states), fallbacks
+
+
+@pytest.mark.slow
+def test_long_horizon_default_gives_the_ipopt_closed_loop():
+    # The benchmark's loop at N = 30 with the default options (mapped, compiled):
+    # IPOPT's closed loop to 1e-8 rad (benchmarks/horizons.py: 3e-10 up to N = 100).
+    config = NmpcConfig(horizon=30)
+    fast = SqpBackend(config)
+    assert fast.oracle == "mapped"
+    expected, _ = plant_loop(CasadiBackend(config, transcription=fast.transcription), 15)
+    states, fallbacks = plant_loop(fast, 15)
+    assert fallbacks == 0
+    np.testing.assert_allclose(states[:, :2], expected[:, :2], rtol=0, atol=1e-8)
 
 
 # --- Real-time iteration ----------------------------------------------------------------
@@ -338,6 +534,20 @@ def test_benchmark_script_smoke_run(capsys):
     assert "overhead = controller's share - solve" in out
     # do-mpc is never a dependency: without it the script says so and goes on.
     assert ("do-mpc" in out) and (module.do_mpc_available() or "[skip] do-mpc" in out)
+
+
+@pytest.mark.slow
+def test_horizons_benchmark_smoke_run(capsys):
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "horizons.py"
+    spec = importlib.util.spec_from_file_location("horizons_benchmark", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up there
+    spec.loader.exec_module(module)
+    assert module.main(["--smoke", "--solvers", "fast (auto)", "mapped hpipm", "ipopt"]) == 0
+    out = capsys.readouterr().out
+    assert "N = 12: per-step wall time" in out and "per-step CPU time p50" in out
+    assert "mapped hpipm faster than mapped qrqp" not in out  # mapped qrqp did not run
+    assert "fast (auto), converged: N = 12 at" in out
 
 
 def test_controller_counts_the_backends_fallbacks():

@@ -282,7 +282,7 @@ def mapped_nlp(transcription: Transcription, *, stagewise: bool = False) -> Mapp
     w = ca.SX.zeros(num_w)
     w[0:NX], w[NX : 2 * NX], w[num_x : num_x + NU] = x, x_next, u
     defect_0 = oracle(w, p)[1][NX : 2 * NX]
-    used = [i for i, flag in enumerate(ca.which_depends(defect_0, p, 1, True)) if flag]
+    used = [i for i, flag in enumerate(ca.which_depends(defect_0, p, 1, False)) if flag]
     inputs = [x, u, x_next]
     if used:  # an empty input would make CasADi 3.8 generate invalid C for the map
         p_used = ca.SX.sym("p_used", len(used))
