@@ -20,24 +20,35 @@ What makes it fast, each measured on the default OCP (N = 5, dt = h = 0.1 s,
   0.116 ms per solve; 2.6 vs 2.0 iterations), 1.8x faster without JIT, 3x
   quicker to build; the exact Hessian converges in fewer iterations on hard
   cold starts (6 vs 27) and is an option.
-- ``qrqp``, CasADi's own active-set QP solver: the fastest of the QP solvers
-  in the wheel on this 34-variable QP (daqp close, osqp and qpOASES about 3×
-  slower). hpipm's structure detection wants the variables stage by stage
-  and x_0 pinned by its bounds, while this transcription pins x_0 by an
-  equality constraint (so that a measurement outside the state bounds stays
-  feasible); :class:`FatropBackend` permutes the variables for fatrop, an
-  interior-point method (measured: about 5x slower than SQP here).
+- ``qrqp``, CasADi's own active-set QP solver on the QP's sparse KKT system
+  (no condensing, so its cost grows linearly with N): the fastest of the QP
+  solvers in the wheel on this 34-variable QP (daqp close, osqp and qpOASES
+  about 3× slower), and at every horizon measured up to N = 100, warm-started
+  by the previous iterate's active set (1-2 iterations per QP). Structure-
+  exploiting alternatives, measured by ``benchmarks/horizons.py``: HPIPM
+  (``qpsol="hpipm"``, a Riccati-based interior-point QP on the stage-wise
+  layout of :func:`mapped_nlp`, x_0 = x̂ as stage 0's general constraint)
+  stays 1.1-1.3x slower than qrqp per step from N = 5 to 100 (about 10
+  interior-point iterations per QP, with the wheel's generic-C BLASFEO);
+  daqp, a dense QP, grows ~N³ (2.5x qrqp at N = 10, 100x at N = 100);
+  :class:`FatropBackend`, an interior-point NLP solver on the same
+  permutation, is about 5x slower than SQP.
 - ``Function.buffer()``: the solver is called through preallocated numpy
   arrays, which removes the ~0.1 ms that a Python call into a CasADi
   Function costs (argument conversion, DM outputs).
 - JIT: the NLP's derivative functions are compiled to C by the system's C
   compiler (about 1 s per backend at -O1 and N = 5, cached per process),
-  which halves the solve time at N = 5. The build time grows quickly with N
-  (7 s at N = 20, 90 s at N = 100) while the gain shrinks (the QP dominates:
-  none at N = 50), and with the arm's size (at N = 10: 19 s for 2.7x at 3
-  DOF, 47 s for 1.4x on the 7-DOF iiwa), so ``jit="auto"`` compiles only for
-  N <= 10 and at most 2 joints, and only when a compiler works (else CasADi's
-  virtual machine, with a warning).
+  which halves the solve time at N = 5. Compiled from the Transcription's
+  inline SX graph, the build time grows quickly with N (7 s at N = 20, 90 s
+  at N = 100) and with the arm's size (at N = 10: 19 s for 2.7x at 3 DOF, 47
+  s for 1.4x on the 7-DOF iiwa), so ``jit="auto"`` compiles the inline NLP
+  only for N <= 10 and at most 2 joints, and only when a compiler works (else
+  CasADi's virtual machine, with a warning). From N = 11 on (``oracle="auto"``,
+  ``mapped_min_horizon``) the NLP is rebuilt by :func:`mapped_nlp` from one
+  interval's defect mapped over the N intervals: its compiled code is one
+  interval's RK4 and its derivatives whatever N (N = 100 builds in about 6 s),
+  and it solves about 2x faster than the uncompiled inline NLP from N = 15 to
+  100; N = 100 costs about 6x N = 5 per control step in CPU time.
 
 Two modes. ``"converged"`` iterates SQP to the config's tolerance (about 2.6
 Gauss-Newton iterations per sample from the shifted warm start; the closed
@@ -114,9 +125,10 @@ class SqpOptions:
     hessian: str = "gauss-newton"  # "gauss-newton" (constant cost Hessian) or "exact"
     qpsol: str = "qrqp"  # QP solver inside the SQP, one of QP_SOLVERS
     oracle: str = "auto"  # the NLP's functions: "auto", "inline" or "mapped" (see ORACLES)
-    # "auto" maps the intervals from this horizon on. Measured (benchmarks/horizons.py): the
-    # two are as fast where both are compiled (N <= 10); above, "inline" runs without JIT
-    # (its build time grows ~N²) and "mapped" compiled is 2-3x faster per solve.
+    # "auto" maps the intervals from this horizon on (when the JIT compiles). Measured
+    # (benchmarks/horizons.py): both are as fast per step where both are compiled (N <= 10,
+    # "mapped" builds 2-3x quicker); above, "inline" runs without JIT (its build grows ~N²)
+    # and "mapped", compiled, is about 2x faster.
     mapped_min_horizon: int = 11
     jit: str = "auto"  # compile the NLP's functions to C: "auto", "on" or "off"
     jit_flags: tuple[str, ...] = ("-O1",)  # C compiler flags; -O1: 1 s to build, as fast as -O2
@@ -509,7 +521,8 @@ class SqpBackend(TranscribedBackend):
 
     @property
     def solver(self):
-        """The CasADi ``sqpmethod`` Function (nlpsol inputs and outputs)."""
+        """The CasADi ``sqpmethod`` Function (nlpsol inputs and outputs; with
+        ``qpsol="hpipm"`` in the stage-wise order of :func:`mapped_nlp`)."""
         return self._solver
 
     @property
