@@ -15,7 +15,8 @@ where the structures cross:
                  (CasADi's active-set QP on the sparse KKT system)
   mapped hpipm   the same NLP stage by stage, HPIPM (Riccati-based interior point)
   mapped daqp    the same as mapped qrqp with daqp, a dense active-set QP (dense
-                 factorisations of the whole QP: the N³ growth of condensed QPs)
+                 factorisations of the whole QP: the N³ growth of condensed QPs;
+                 up to --dense-max-horizon, 50)
   fast (auto)    SqpBackend's defaults, what ``backend: fast`` gives: inline below
                  SqpOptions.mapped_min_horizon, mapped qrqp from it on
   fast rti       the same in RTI mode (one SQP step per sample)
@@ -58,6 +59,8 @@ SOLVERS = {
     "fast rti": SqpOptions(mode="rti"),
     REFERENCE: None,
 }
+# The dense QP's time grows ~N³ (0.9 s per step at N = 100): run only up to this N.
+DENSE = "mapped daqp"
 # Pairs (a, b): from which N on b is faster than a (p50 per step).
 CROSSINGS = (
     ("inline qrqp", "mapped qrqp"),
@@ -133,12 +136,16 @@ def describe(backend) -> str:
     return f"{backend.oracle} {options.qpsol} {options.mode}, {jit}"
 
 
-def run_horizon(N: int, names, steps: int, repeats: int) -> dict[str, tuple[Run, str]]:
+def run_horizon(
+    N: int, names, steps: int, repeats: int, dense_max_horizon: int
+) -> dict[str, tuple[Run, str]]:
     """Every solver in ``names`` at horizon N: pooled runs and a description."""
     config = dataclasses.replace(NmpcConfig(), horizon=N)
     all_previews = previews(config, Sinusoid(), steps)
     backends = {}
     for name in names:
+        if name == DENSE and N > dense_max_horizon:
+            continue
         start = time.perf_counter()
         backend = make(name, config)
         backends[name] = (backend, time.perf_counter() - start, describe(backend))
@@ -182,6 +189,9 @@ def print_scaling(all_results: dict[int, dict[str, tuple[Run, str]]]) -> None:
         cells = []
         first = summary(all_results[base][name][0].step)
         for N in horizons:
+            if name not in all_results[N]:
+                cells.append("-")
+                continue
             stats = summary(all_results[N][name][0].step)
             ratio = stats / first
             cells.append(f"{stats[1]:5.2f}/{stats[2]:5.2f} ({ratio[1]:4.1f}x/{ratio[2]:4.1f}x)")
@@ -193,6 +203,9 @@ def print_scaling(all_results: dict[int, dict[str, tuple[Run, str]]]) -> None:
         first = np.percentile(all_results[base][name][0].cpu, 50)
         cells = []
         for N in horizons:
+            if name not in all_results[N]:
+                cells.append("-")
+                continue
             p50 = np.percentile(all_results[N][name][0].cpu, 50)
             cells.append(f"{1e3 * p50:6.2f} ({p50 / first:4.1f}x)")
         print(f"  {name:13s} " + " ".join(f"{cell:>15s}" for cell in cells))
@@ -212,12 +225,13 @@ def print_scaling(all_results: dict[int, dict[str, tuple[Run, str]]]) -> None:
         p50 = {
             N: [np.percentile(all_results[N][name][0].step, 50) for name in (slower, faster)]
             for N in horizons
+            if slower in all_results[N] and faster in all_results[N]
         }
-        wins = [N for N in horizons if p50[N][1] < p50[N][0]]
-        ratios = ", ".join(f"N = {N}: {p50[N][1] / p50[N][0]:.2f}" for N in horizons)
+        wins = [N for N in p50 if p50[N][1] < p50[N][0]]
+        ratios = ", ".join(f"N = {N}: {p50[N][1] / p50[N][0]:.2f}" for N in p50)
         if not wins:
-            crossing = f"never for N <= {largest}"
-        elif all(p50[N][1] < p50[N][0] for N in horizons if N >= wins[0]):
+            crossing = f"never for N <= {max(p50)}"
+        elif all(p50[N][1] < p50[N][0] for N in p50 if N >= wins[0]):
             crossing = f"from N = {wins[0]} on"
         else:
             crossing = f"at N = {', '.join(map(str, wins))} (no clean crossing)"
@@ -234,6 +248,9 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--solvers", nargs="+", choices=list(SOLVERS), default=list(SOLVERS), help="a subset"
     )
+    parser.add_argument(
+        "--dense-max-horizon", type=int, default=50, help=f"run {DENSE!r} only up to this N"
+    )
     parser.add_argument("--smoke", action="store_true", help="a few steps at N = 3, 12 (tests)")
     args = parser.parse_args(argv)
     if args.smoke:
@@ -245,7 +262,9 @@ def main(argv=None) -> int:
     )
     all_results = {}
     for N in sorted(args.horizons):
-        all_results[N] = run_horizon(N, args.solvers, args.steps, args.repeats)
+        all_results[N] = run_horizon(
+            N, args.solvers, args.steps, args.repeats, args.dense_max_horizon
+        )
         print_horizon(N, all_results[N])
     print_scaling(all_results)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
