@@ -28,9 +28,9 @@ What makes it fast, each measured on the default OCP (N = 5, dt = h = 0.1 s,
   exploiting alternatives, measured by ``benchmarks/horizons.py``: HPIPM
   (``qpsol="hpipm"``, a Riccati-based interior-point QP on the stage-wise
   layout of :func:`mapped_nlp`, x_0 = x̂ as stage 0's general constraint)
-  stays 1.1-1.3x slower than qrqp per step from N = 5 to 100 (about 10
+  stays 1.2-1.5x slower than qrqp per step from N = 5 to 100 (about 10
   interior-point iterations per QP, with the wheel's generic-C BLASFEO);
-  daqp, a dense QP, grows ~N³ (2.5x qrqp at N = 10, 100x at N = 100);
+  daqp, a dense QP, grows ~N³ (1.7x qrqp at N = 10, 50x at N = 50);
   :class:`FatropBackend`, an interior-point NLP solver on the same
   permutation, is about 5x slower than SQP.
 - ``Function.buffer()``: the solver is called through preallocated numpy
@@ -46,9 +46,9 @@ What makes it fast, each measured on the default OCP (N = 5, dt = h = 0.1 s,
   CasADi's virtual machine, with a warning). From N = 11 on (``oracle="auto"``,
   ``mapped_min_horizon``) the NLP is rebuilt by :func:`mapped_nlp` from one
   interval's defect mapped over the N intervals: its compiled code is one
-  interval's RK4 and its derivatives whatever N (N = 100 builds in about 6 s),
-  and it solves about 2x faster than the uncompiled inline NLP from N = 15 to
-  100; N = 100 costs about 6x N = 5 per control step in CPU time.
+  interval's RK4 and its derivatives whatever N (N = 100 builds in about 8 s),
+  and a control step costs 2-4x less than with the uncompiled inline NLP from
+  N = 15 to 100; N = 100 costs about 6x N = 5 per control step in CPU time.
 
 Two modes. ``"converged"`` iterates SQP to the config's tolerance (about 2.6
 Gauss-Newton iterations per sample from the shifted warm start; the closed
@@ -127,8 +127,8 @@ class SqpOptions:
     oracle: str = "auto"  # the NLP's functions: "auto", "inline" or "mapped" (see ORACLES)
     # "auto" maps the intervals from this horizon on (when the JIT compiles). Measured
     # (benchmarks/horizons.py): both are as fast per step where both are compiled (N <= 10,
-    # "mapped" builds 2-3x quicker); above, "inline" runs without JIT (its build grows ~N²)
-    # and "mapped", compiled, is about 2x faster.
+    # "mapped" builds 2-4x quicker); above, "inline" runs without JIT (its build grows ~N²)
+    # and "mapped", compiled, is 2-4x faster per control step.
     mapped_min_horizon: int = 11
     jit: str = "auto"  # compile the NLP's functions to C: "auto", "on" or "off"
     jit_flags: tuple[str, ...] = ("-O1",)  # C compiler flags; -O1: 1 s to build, as fast as -O2
