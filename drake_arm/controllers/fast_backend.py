@@ -132,7 +132,9 @@ class SqpOptions:
     mapped_min_horizon: int = 11
     jit: str = "auto"  # compile the NLP's functions to C: "auto", "on" or "off"
     jit_flags: tuple[str, ...] = ("-O1",)  # C compiler flags; -O1: 1 s to build, as fast as -O2
-    jit_max_horizon: int = 10  # "auto" compiles only for N <= this (build time grows ~N²)
+    # "auto" compiles the inline NLP only for N <= this (its build grows ~N²), a mapped one
+    # at any N ...
+    jit_max_horizon: int = 10
     # ... and only for arms of at most this many joints. Measured at N = 10 (gcc -O1,
     # benchmarks/arm_nmpc.py): 3 DOF builds in 19 s for 2.7x faster solves, the 7-DOF iiwa
     # in 47 s for 1.4x; the paper's 2-DOF arm at N = 5 in about 1 s for 2x.
