@@ -862,6 +862,10 @@ class FatropBackend(TranscribedBackend):
             raise ValueError(
                 f"problem has horizon {problem.horizon}; this backend was built for {N}"
             )
+        if problem.hold:  # the terminal hold (NmpcConfig.terminal_hold) is IPOPT's NLP
+            if getattr(self, "_hold_ipopt", None) is None:
+                self._hold_ipopt = CasadiBackend(self._config, transcription=self._transcription)
+            return self._hold_ipopt.solve(problem, warm_start)
         transcription = self._transcription
         X_guess, U_guess = self.initial_guess(problem, warm_start)
         w_guess = transcription.pack(X_guess, U_guess)
