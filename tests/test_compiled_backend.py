@@ -63,6 +63,7 @@ def ipopt():
         ("mode", "fast"),
         ("qpsol", "hpipm"),
         ("stopping", "kkt"),
+        ("structure", "sparse"),
         ("flags", "-O3"),
         ("fallback", 1),
         ("bound_tolerance", 0.0),
@@ -77,8 +78,12 @@ def test_options_reject_bad_values_naming_field_and_value(field, value):
 
 def test_make_backend_builds_it_and_bad_configs_are_refused(converged):
     assert isinstance(ocp.make_backend(NmpcConfig(backend="compiled")), CompiledBackend)
+    # The implicit midpoint rule is the Riccati structure's; the condensed step is RK4's.
+    midpoint = NmpcConfig(prediction_method="implicit_midpoint")
+    assert converged.structure == "condensed"
+    assert compiled_backend.structure_for(midpoint, CompiledOptions()) == "riccati"
     with pytest.raises(ValueError, match="prediction_method = 'implicit_midpoint'"):
-        CompiledBackend(NmpcConfig(prediction_method="implicit_midpoint"))
+        CompiledBackend(midpoint, options=CompiledOptions(structure="condensed"))
     with pytest.raises(ValueError, match="needs NmpcConfig.warm_start = True"):
         CompiledBackend(NmpcConfig(warm_start=False), options=CompiledOptions(mode="rti"))
     # The library sits in the cache folder under the hash of its source.

@@ -76,6 +76,10 @@ from drake_arm.controllers.transcription import TranscribedBackend, Transcriptio
 
 COMPILED_MODES = ("converged", "rti")
 COMPILED_QP_SOLVERS = ("daqp", "qrqp")
+# How a step's QP is built and solved (see CompiledOptions.structure).
+STRUCTURES = ("auto", "condensed", "riccati")
+# "auto" condenses up to this many QP variables (nu·N; the paper's arm at N = 5 has 10).
+CONDENSED_MAX_VARIABLES = 10
 # How the converged mode decides it has converged (see control_step_function).
 STOPPING_RULES = ("contraction", "step")
 # Environment variable naming the folder of compiled libraries (default: the user's cache).
@@ -102,6 +106,12 @@ class CompiledOptions:
     # "contraction": stop when the estimated error left is <= tolerance; "step": when the
     # last step is (one more QP per solve; see control_step_function).
     stopping: str = "contraction"
+    # "condensed": the dense QP in Δu with every bound, solved by qpsol, the whole step
+    # written out (C code and build time grow fast with N and n); "riccati": stage by
+    # stage, the QP's bounds checked after a Riccati recursion (a step that would need
+    # them goes to the fallback); "auto": "condensed" for RK4 with at most
+    # CONDENSED_MAX_VARIABLES QP variables, else "riccati".
+    structure: str = "auto"
     flags: tuple[str, ...] = ("-O3",)  # C compiler flags
     fallback: bool = True  # a rejected fast plan is redone by IPOPT in the same call
     bound_tolerance: float = 1e-6  # N·m, rad, rad/s: allowed bound violation (and defect)
@@ -113,6 +123,7 @@ class CompiledOptions:
         _check_choice("mode", self.mode, COMPILED_MODES)
         _check_choice("qpsol", self.qpsol, COMPILED_QP_SOLVERS)
         _check_choice("stopping", self.stopping, STOPPING_RULES)
+        _check_choice("structure", self.structure, STRUCTURES)
         flags = self.flags
         if isinstance(flags, str) or not all(isinstance(flag, str) for flag in flags):
             raise ValueError(
@@ -138,6 +149,16 @@ class CompiledOptions:
                 f"CompiledOptions.cache_dir = {self.cache_dir!r} is not allowed: give a folder "
                 "path or None"
             )
+
+
+def structure_for(config: NmpcConfig, options: CompiledOptions) -> str:
+    """The step's structure for ``config``: ``options.structure``, with "auto" resolved
+    ("condensed" for the RK4 prediction with nu·N <= CONDENSED_MAX_VARIABLES, else
+    "riccati")."""
+    if options.structure != "auto":
+        return options.structure
+    small = config.nu * config.horizon <= CONDENSED_MAX_VARIABLES
+    return "condensed" if small and config.prediction_method == "rk4" else "riccati"
 
 
 def cache_folder(options: CompiledOptions = CompiledOptions()) -> Path:
@@ -269,6 +290,164 @@ def step_functions(
     return {"prep": prep, "qp": qp, "expand": expand, "check": check, "step": step}
 
 
+def _midpoint_linearisation(config: NmpcConfig, model: ArmModel) -> ca.Function:
+    """"linearise" (x_k, u_k, x_{k+1}) -> (A_k, B_k, r_k, d_k) of the implicit midpoint defect
+    d = x⁺ − x − h·f((x + x⁺)/2, u) (:func:`~drake_arm.controllers.ocp.prediction_defect`).
+
+    Its linearisation d + D_x Δx + D_u Δu + E Δx⁺ = 0 with E = I − (h/2)·f_x solved for
+    Δx⁺ = A Δx + B Δu + r: A = E⁻¹(I + (h/2)·f_x), B = E⁻¹·h·f_u, r = −E⁻¹·d. With
+    f = [v; a(q, v, u)], E = [[I, −(h/2)·I], [−(h/2)·a_q, I − (h/2)·a_v]] is solved through
+    its Schur complement S = I − (h/2)·a_v − (h²/4)·a_q (n × n): E [y₁; y₂] = [b₁; b₂] is
+    y₂ = S⁻¹(b₂ + (h/2)·a_q b₁), y₁ = b₁ + (h/2)·y₂. One evaluation of f and its
+    Jacobians per interval (CasADi's exact ones).
+    """
+    nx, nu, h = config.nx, config.nu, config.h
+    n = nx // 2
+    xm, um = ca.SX.sym("xm", nx), ca.SX.sym("um", nu)
+    f_m = model.forward_dynamics(xm, um)
+    at_midpoint = ca.Function(
+        "midpoint_dynamics", [xm, um], [f_m, ca.jacobian(f_m, xm), ca.jacobian(f_m, um)]
+    )
+    x, u, x_next = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("x_next", nx)
+    f, f_x, f_u = at_midpoint(0.5 * (x + x_next), u)
+    defect = x_next - x - h * f
+    a_q, a_v = f_x[n:, :n], f_x[n:, n:]
+    schur = ca.SX.eye(n) - (h / 2) * a_v - (h * h / 4) * a_q
+    rhs = ca.horzcat(ca.SX.eye(nx) + (h / 2) * f_x, h * f_u, -defect)
+    b1, b2 = rhs[:n, :], rhs[n:, :]
+    y2 = ca.solve(schur, b2 + (h / 2) * (a_q @ b1))
+    y = ca.vertcat(b1 + (h / 2) * y2, y2)
+    return ca.Function(
+        "linearise",
+        [x, u, x_next],
+        [y[:, :nx], y[:, nx : nx + nu], y[:, nx + nu], defect],
+        ["x", "u", "x_next"],
+        ["A", "B", "r", "d"],
+    )
+
+
+def _explicit_linearisation(step: ca.Function, nx: int, nu: int) -> ca.Function:
+    """"linearise" (x_k, u_k, x_{k+1}) -> (A_k, B_k, r_k, d_k) of an explicit model
+    x⁺ = F(x, u) (RK4, or the linear model): A = F_x, B = F_u, d = x⁺ − F, r = −d."""
+    x, u, x_next = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("x_next", nx)
+    F = step(x, u)
+    defect = x_next - F
+    return ca.Function(
+        "linearise",
+        [x, u, x_next],
+        [ca.jacobian(F, x), ca.jacobian(F, u), -defect, defect],
+        ["x", "u", "x_next"],
+        ["A", "B", "r", "d"],
+    )
+
+
+def stage_linearisation(transcription: Transcription) -> ca.Function:
+    """The interval's linearised dynamics as an SX Function "linearise"
+    (x_k, u_k, x_{k+1}) -> (A_k, B_k, r_k, d_k): the SQP's state step over the interval is
+    Δx_{k+1} = A_k Δx_k + B_k Δu_k + r_k (the NLP's defect d_k linearised and solved for
+    Δx_{k+1}; the same QP as the NLP's linearised constraints), d_k the defect itself."""
+    config = transcription.config
+    if transcription.linearization is None and config.prediction_method == "implicit_midpoint":
+        return _midpoint_linearisation(config, transcription.model)
+    return _explicit_linearisation(transcription.step_function, config.nx, config.nu)
+
+
+def riccati_step_functions(
+    transcription: Transcription, bound_tolerance: float = 1e-6
+) -> dict[str, ca.Function]:
+    """One Gauss-Newton SQP step on ``transcription``'s NLP, stage by stage (O(N) work, and
+    C code of a size independent of N: each stage Function is generated once and called
+    in a loop).
+
+    The QP of the step, in Δw with Δx_0 = x̂ − x_0 fixed,
+
+        min Σ_k |x_k + Δx_k − x_ref,k|²_Q + |u_k + Δu_k − u_ref,k|²_R + |x_N + Δx_N − x_ref,N|²_Q_N
+        s.t. Δx_{k+1} = A_k Δx_k + B_k Δu_k + r_k, the bounds on x_1..x_N and u,
+
+    is solved without its bounds by a Riccati recursion (backward: the cost-to-go
+    ½Δxᵀ P_k Δx + p_kᵀ Δx and the feedback Δu_k = K_k Δx_k + k_k; forward: the steps).
+    If that step keeps the new plan within the bounds (up to ``bound_tolerance``), it is
+    the bounded QP's solution too (a convex QP); else it is not, and ``inside`` is 0: the
+    iteration stops there, unconverged (the backend's IPOPT fallback then solves the
+    sample). "step" (w, p) -> (w⁺, max|Δw|, inside); "check" (w, p) -> (largest |defect|,
+    cost); "linearise" the stage Function (:func:`stage_linearisation`).
+    """
+    config = transcription.config
+    N, nx, nu = config.horizon, config.nx, config.nu
+    num_x, num_w, num_p = transcription.num_x, transcription.num_w, transcription.num_p
+    linearise = stage_linearisation(transcription)
+    Q2, R2 = ca.DM(np.diag(2.0 * np.asarray(config.Q))), ca.DM(np.diag(2.0 * np.asarray(config.R)))
+    Q_N2 = ca.DM(2.0 * np.asarray(transcription.terminal_weight))
+
+    # Backward: (P_{k+1}, p_{k+1}) and stage k's data -> (P_k, p_k, K_k, k_k).
+    P, pv = ca.SX.sym("P", nx, nx), ca.SX.sym("p", nx)
+    A, B, r = ca.SX.sym("A", nx, nx), ca.SX.sym("B", nx, nu), ca.SX.sym("r", nx)
+    e_x, e_u = ca.SX.sym("e_x", nx), ca.SX.sym("e_u", nu)  # x_k − x_ref,k and u_k − u_ref,k
+    PA, PB = P @ A, P @ B
+    Pr = P @ r + pv
+    H_u = R2 + B.T @ PB
+    H_ux = PB.T @ A
+    g_u = R2 @ e_u + B.T @ Pr
+    solution = ca.solve(H_u, ca.horzcat(H_ux, g_u))
+    K, k_ff = -solution[:, :nx], -solution[:, nx]
+    P_k = Q2 + A.T @ PA + H_ux.T @ K
+    P_k = 0.5 * (P_k + P_k.T)
+    p_k = Q2 @ e_x + A.T @ Pr + H_ux.T @ k_ff
+    riccati = ca.Function("riccati", [P, pv, A, B, r, e_x, e_u], [P_k, p_k, K, k_ff])
+    # Forward: Δx_k and stage k's feedback and model -> (Δx_{k+1}, Δu_k).
+    dx = ca.SX.sym("dx", nx)
+    K_in, k_in = ca.SX.sym("K", nu, nx), ca.SX.sym("k", nu)
+    du = K_in @ dx + k_in
+    forward = ca.Function("forward", [dx, K_in, k_in, A, B, r], [A @ dx + B @ du + r, du])
+    x, u, x_next = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("x_next", nx)
+    defect_only = ca.Function("defect", [x, u, x_next], [linearise(x, u, x_next)[3]])
+
+    backward_sweep = riccati.mapaccum("backward", N, 2, {})
+    forward_sweep = forward.mapaccum("forward_sweep", N, 1, {})
+    stages = linearise.map("stages", "serial", N, [], [])
+    defects = defect_only.map("defects", "serial", N, [], [])
+
+    w, p = ca.MX.sym("w", num_w), ca.MX.sym("p", num_p)
+    X = ca.reshape(w[:num_x], nx, N + 1)
+    U = ca.reshape(w[num_x:], nu, N)
+    x_hat = p[:nx]
+    X_ref = ca.reshape(p[nx : nx + num_x], nx, N + 1)
+    U_ref = ca.reshape(p[nx + num_x : nx + num_x + nu * N], nu, N)
+    reverse = list(range(N - 1, -1, -1))
+    A_all, B_all, r_all, _ = stages(X[:, :N], U, X[:, 1:])
+    # The backward sweep takes the stages last to first.
+    blocks = lambda M, width: ca.horzcat(*[M[:, k * width : (k + 1) * width] for k in reverse])  # noqa: E731
+    E_x = X[:, :N] - X_ref[:, :N]
+    E_u = U - U_ref
+    P_N = Q_N2
+    p_N = Q_N2 @ (X[:, N] - X_ref[:, N])
+    _, _, K_rev, k_rev = backward_sweep(
+        P_N, p_N, blocks(A_all, nx), blocks(B_all, nu), r_all[:, reverse],
+        E_x[:, reverse], E_u[:, reverse],
+    )  # fmt: skip
+    dx0 = x_hat - X[:, 0]
+    dX, dU = forward_sweep(dx0, blocks(K_rev, nx), k_rev[:, reverse], A_all, B_all, r_all)
+    w_next = ca.vertcat(x_hat, ca.vec(X[:, 1:] + dX), ca.vec(U + dU))
+    step_norm = ca.mmax(ca.fabs(ca.vertcat(dx0, ca.vec(dX), ca.vec(dU))))
+    lower = ca.DM(transcription.lower) - bound_tolerance
+    upper = ca.DM(transcription.upper) + bound_tolerance
+    outside = ca.sum1(ca.logic_not(w_next >= lower) + ca.logic_not(w_next <= upper))
+    inside = outside == 0
+    step = ca.Function("step", [w, p], [w_next, step_norm, inside])
+
+    max_defect = ca.mmax(ca.fabs(defects(X[:, :N], U, X[:, 1:])))
+    Q_col = ca.DM(np.asarray(config.Q, dtype=float))
+    R_col = ca.DM(np.asarray(config.R, dtype=float))
+    e_N = X[:, N] - X_ref[:, N]
+    cost = (
+        ca.sum1(ca.vec(Q_col.T @ (E_x * E_x)))
+        + ca.sum1(ca.vec(R_col.T @ (E_u * E_u)))
+        + ca.dot(e_N, ca.DM(transcription.terminal_weight) @ e_N)
+    )
+    check = ca.Function("check", [w, p], [max_defect, cost])
+    return {"linearise": linearise, "riccati": riccati, "step": step, "check": check}
+
+
 def control_step_function(
     transcription: Transcription,
     mode: str,
@@ -276,6 +455,7 @@ def control_step_function(
     bound_tolerance: float = 1e-6,
     name: str = "nmpc_step",
     stopping: str = "contraction",
+    structure: str = "condensed",
 ) -> ca.Function:
     """The whole control step (w_guess, p) -> (w, info) as one CasADi Function.
 
@@ -291,8 +471,12 @@ def control_step_function(
     """
     if stopping not in STOPPING_RULES:
         raise ValueError(f"stopping = {stopping!r}: choose one of {STOPPING_RULES}")
+    _check_choice("structure", structure, ("condensed", "riccati"))
     config = transcription.config
-    parts = step_functions(transcription, qpsol, bound_tolerance)
+    if structure == "riccati":
+        parts = riccati_step_functions(transcription, bound_tolerance)
+    else:
+        parts = step_functions(transcription, qpsol, bound_tolerance)
     step, check = parts["step"], parts["check"]
     num_w, num_p = transcription.num_w, transcription.num_p
     w, p = ca.MX.sym("w", num_w), ca.MX.sym("p", num_p)
@@ -420,6 +604,7 @@ class CompiledBackend(TranscribedBackend):
             )
         transcription = self._transcription
         self._options = options
+        self._structure = structure_for(config, options)
         self._ipopt = None
         if options.fallback or options.mode == "rti":
             self._ipopt = self._ipopt_backend()
@@ -432,6 +617,7 @@ class CompiledBackend(TranscribedBackend):
             options.stopping,
             options.flags,
             options.bound_tolerance,
+            self._structure,
             str(cache_folder(options)),
         )
         if key not in _LOADED:
@@ -443,6 +629,7 @@ class CompiledBackend(TranscribedBackend):
                 options.qpsol,
                 options.bound_tolerance,
                 stopping=options.stopping,
+                structure=self._structure,
             )
             _LOADED[key] = compiled_function(function, options)
         self._function, self._library = _LOADED[key]
@@ -472,6 +659,12 @@ class CompiledBackend(TranscribedBackend):
     @property
     def options(self) -> CompiledOptions:
         return self._options
+
+    @property
+    def structure(self) -> str:
+        """How the step's QP is built and solved: "condensed" or "riccati"
+        (:func:`structure_for`)."""
+        return self._structure
 
     @property
     def library(self) -> Path:
