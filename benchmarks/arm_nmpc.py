@@ -16,6 +16,14 @@ terminal weight are made before, once per arm, and timed apart as "model"):
   sqp no-jit       the same on CasADi's virtual machine
   sqp rti jit      SqpBackend in RTI mode (one SQP step per sample), JIT
   snopt (drake)    DrakeBackend: SNOPT on a MathematicalProgram, gradients="casadi"
+  compiled         CompiledBackend: one generated C function per control step (here the
+                   Riccati structure: stage Functions in loops, the unbounded QP by a
+                   Riccati recursion, daqp when a bound would be crossed), converged
+  compiled rti     the same, one SQP step per sample
+
+The compiled backends' libraries are cached on disk (by the hash of their C source):
+their build time is a load from the cache, or with ``--cold-cache`` (a new, empty cache
+folder for this run) the code generation and C compilation a first user pays.
 
 Each then runs the scenario's own closed loop (``SimulateClosedLoop`` with
 ``controller=`` an ``NmpcController`` on the prebuilt backend, so the build is
@@ -37,6 +45,7 @@ samples. The first sample of a run (a cold start) is left out of the times.
     .venv/bin/python benchmarks/arm_nmpc.py                  # both arms, 3 s each
     .venv/bin/python benchmarks/arm_nmpc.py --arms 7 --duration 5
     .venv/bin/python benchmarks/arm_nmpc.py --smoke          # 3 DOF, IPOPT, 0.25 s
+    .venv/bin/python benchmarks/arm_nmpc.py --backends ipopt compiled crti --cold-cache
 """
 
 from __future__ import annotations
@@ -56,7 +65,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from drake_arm.controllers import ocp  # noqa: E402
 from drake_arm.controllers.casadi_backend import CasadiBackend  # noqa: E402
-from drake_arm.controllers.compiled_backend import CompiledBackend, CompiledOptions  # noqa: E402
+from drake_arm.controllers.compiled_backend import (  # noqa: E402
+    CACHE_ENV,
+    CompiledBackend,
+    CompiledOptions,
+)
 from drake_arm.controllers.fast_backend import SqpBackend, SqpOptions  # noqa: E402
 from drake_arm.controllers.nmpc import STAT_INDEX, STATUSES, NmpcController  # noqa: E402
 from drake_arm.diagram import SimulateClosedLoop  # noqa: E402
@@ -265,17 +278,26 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--backends",
         nargs="+",
-        # The compiled backend only when asked: its first build at 7 DOF compiles a large
-        # C function (then cached).
-        default=[name for name in SHORT if name not in ("compiled", "crti")],
+        default=list(SHORT),
         choices=list(SHORT),
         help="which backends (ipopt is the reference of the agreement column)",
+    )
+    parser.add_argument(
+        "--cold-cache",
+        action="store_true",
+        help="compile the compiled backends into a new, empty cache folder (build = compile)",
     )
     parser.add_argument("--smoke", action="store_true", help="3 DOF, IPOPT only, 0.25 s (tests)")
     args = parser.parse_args(argv)
     if args.smoke:
         args.arms, args.backends, args.duration = [3], ["ipopt"], 0.25
     names = [SHORT[b] for b in args.backends]
+    if args.cold_cache:
+        import os
+        import tempfile
+
+        os.environ[CACHE_ENV] = tempfile.mkdtemp(prefix="drake_arm_cold_cache_")
+        print(f"compiled backends: cold cache {os.environ[CACHE_ENV]}")
     print(f"python {sys.version.split()[0]}; arms {args.arms}; {args.duration:g} s per loop")
     for dof in args.arms:
         arm = run_arm(dof, names, args.duration)

@@ -37,6 +37,7 @@ from tests.conftest import UNCONSTRAINED, preview_at
 from tests.test_fast_backend import hard_problems, random_problem, run_closed_loop
 
 INFO = {name: i for i, name in enumerate(INFO_NAMES)}
+SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 
 
 @pytest.fixture(scope="module")
@@ -350,3 +351,188 @@ def test_an_unusable_cache_folder_is_a_clear_error_before_anything_runs(tmp_path
     options = CompiledOptions(cache_dir=str(blocker / "cache"))
     with pytest.raises(ValueError, match=r"cache folder .*a_file/cache' is not a writable"):
         CompiledBackend(NmpcConfig(), options=options)
+
+
+# --- The Riccati structure: n-DOF arms, the implicit midpoint rule ----------------------
+
+
+@pytest.fixture(scope="module")
+def three_dof():
+    """The 3-DOF arm's OCP (RK4, N = 5: 15 QP variables, so "auto" is the Riccati step)."""
+    from tests.test_arm_nmpc import _config
+
+    config, model, pose = _config(3)
+    return config, model, pose
+
+
+def _midpoint_3dof(three_dof):
+    config, model, pose = three_dof
+    return dataclasses.replace(config, prediction_method="implicit_midpoint"), model, pose
+
+
+def test_midpoint_linearisation_solves_the_linearised_defect(three_dof, rng):
+    # Oracle: the defect's own Jacobians (CasADi, on ocp.prediction_defect) and numpy's solve:
+    # d + D_x Δx + D_u Δu + D_x⁺ Δx⁺ = 0 gives Δx⁺ = A Δx + B Δu + r.
+    config, model, _ = _midpoint_3dof(three_dof)
+    linearise = compiled_backend.stage_linearisation(
+        compiled_backend.Transcription(config, model)
+    )
+    nx, nu = config.nx, config.nu
+    x, u, x_next = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("x_next", nx)
+    d = ocp.prediction_defect(config, model, x, u, x_next)
+    jacobians = ca.Function(
+        "j", [x, u, x_next],
+        [d, ca.jacobian(d, x), ca.jacobian(d, u), ca.jacobian(d, x_next)],
+    )  # fmt: skip
+    for _ in range(3):
+        point = (rng.normal(size=nx), rng.normal(size=nu) * 5, rng.normal(size=nx))
+        d0, D_x, D_u, E = (np.asarray(v) for v in jacobians(*point))
+        A, B, r, defect = (np.asarray(v) for v in linearise(*point))
+        np.testing.assert_allclose(A, -np.linalg.solve(E, D_x), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(B, -np.linalg.solve(E, D_u), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(r, -np.linalg.solve(E, d0), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(defect, d0, rtol=0, atol=1e-13)
+
+
+def test_compiled_midpoint_model_step_is_the_nlps(three_dof, rng):
+    config, model, _ = _midpoint_3dof(three_dof)
+    backend = CompiledBackend(config, model)
+    transcription = backend.transcription
+    assert backend.structure == "riccati"
+    for _ in range(3):
+        x, u = rng.normal(size=config.nx) * 0.5, rng.normal(size=config.nu) * 3
+        x_next = backend.model_step(x, u)
+        # The interpreted rootfinder of the NLP's step_function, and the defect itself.
+        np.testing.assert_allclose(x_next, transcription.model_step(x, u), rtol=0, atol=1e-12)
+        defect = ocp.prediction_defect(config, model, x, u, x_next)
+        assert np.max(np.abs(np.asarray(defect, dtype=float))) <= 1e-12
+
+
+@pytest.mark.parametrize("method", ["rk4", "implicit_midpoint"])
+def test_riccati_step_finds_the_ipopt_optimum_at_3_dof(three_dof, method, rng):
+    from tests.test_arm_nmpc import _random_problems
+
+    config, model, pose = three_dof
+    config = dataclasses.replace(config, prediction_method=method)
+    backend = CompiledBackend(config, model)
+    assert backend.structure == "riccati"
+    ipopt = CasadiBackend(config, model)
+    for problem in _random_problems(config, model, pose, rng, 5):
+        expected = ipopt.solve(problem)
+        solution = backend.solve(problem)
+        assert expected.success, expected.status
+        assert solution.success and not solution.fallback, solution.fast_status
+        np.testing.assert_allclose(solution.U, expected.U, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(solution.X, expected.X, rtol=0, atol=1e-8)
+        assert solution.cost == pytest.approx(expected.cost, rel=1e-8)
+        for k in range(config.horizon):
+            defect = ocp.prediction_defect(
+                config, model, solution.X[k], solution.U[k], solution.X[k + 1]
+            )
+            assert np.max(np.abs(np.asarray(defect, dtype=float))) <= 1e-8
+
+
+def test_riccati_step_with_active_torque_bounds_is_the_condensed_one(three_dof, rng):
+    # Torque limits at 5 % of the arm's: most inputs of the optimum sit on a bound, so the
+    # unbounded Riccati step leaves them and the step is the bounded (daqp) QP. Oracles:
+    # the condensed step (every bound in its QP from the first iteration) and IPOPT.
+    from tests.test_arm_nmpc import _random_problems
+
+    config, model, pose = three_dof
+    config = dataclasses.replace(config, torque_limit=tuple(0.05 * np.array(config.torque_limit)))
+    raw = CompiledOptions(fallback=False)
+    riccati = CompiledBackend(config, model, options=dataclasses.replace(raw, structure="riccati"))
+    condensed = CompiledBackend(
+        config, model, options=dataclasses.replace(raw, structure="condensed")
+    )
+    ipopt = CasadiBackend(config, model)
+    u_min, u_max = config.torque_bounds()
+    active = 0
+    for problem in _random_problems(config, model, pose, rng, 5):
+        expected = ipopt.solve(problem)
+        solution, other = riccati.solve(problem), condensed.solve(problem)
+        assert expected.success and solution.success and other.success, solution.fast_status
+        active += np.sum((solution.U <= u_min + 1e-9) | (solution.U >= u_max - 1e-9))
+        np.testing.assert_allclose(solution.U, other.U, rtol=0, atol=1e-7)
+        # IPOPT stops ~1e-6 N·m inside the active bounds.
+        np.testing.assert_allclose(solution.U, expected.U, rtol=0, atol=1e-5)
+        np.testing.assert_allclose(solution.X, expected.X, rtol=0, atol=1e-6)
+        assert np.all(solution.U >= u_min - 1e-9) and np.all(solution.U <= u_max + 1e-9)
+    assert active >= 20, active
+
+
+@pytest.mark.parametrize("structure", ["condensed", "riccati"])
+def test_infeasible_problem_fails_in_limit_with_either_structure(structure):
+    config = NmpcConfig(velocity_limit=0.5)
+    problem = ocp.make_problem(
+        np.array([0.0, 0.0, 5.0, 5.0]), preview_at(Sinusoid(), 0.0, config), config
+    )
+    options = CompiledOptions(structure=structure, fallback=False)
+    solution = CompiledBackend(config, options=options).solve(problem)
+    assert not solution.success and not solution.fallback
+    assert np.all(np.isfinite(solution.u0))
+    assert np.all(np.abs(solution.u0) <= np.array(config.torque_limit))
+
+
+def test_riccati_c_code_does_not_grow_with_the_horizon(three_dof):
+    # Every stage Function is generated once and called in a loop: 8x the horizon, less
+    # than 3x the C source (what grows is the bounded QP's condensing, O(N²) calls of
+    # small products, and its sparsity data; the condensed step, written out, grows as N²
+    # in inlined arithmetic).
+    config, model, _ = _midpoint_3dof(three_dof)
+    sizes = {}
+    for horizon in (5, 40):
+        transcription = compiled_backend.Transcription(
+            dataclasses.replace(config, horizon=horizon), model
+        )
+        function = control_step_function(transcription, "converged", structure="riccati")
+        generator = ca.CodeGenerator("size.c", {"with_header": False})
+        generator.add(function)
+        sizes[horizon] = len(generator.dump())
+    assert sizes[40] < 3 * sizes[5], sizes
+
+
+def test_riccati_closed_loop_is_ipopts_at_3_dof(three_dof):
+    from drake_arm.controllers.nmpc import NmpcController
+    from drake_arm.diagram import SimulateClosedLoop
+    from drake_arm.scenario import load_scenario
+
+    scenario = load_scenario(SCENARIOS / "three_link_arm.yaml")
+    scenario = dataclasses.replace(scenario, duration=1.0)
+    config, model = scenario.controller_config(), scenario.controller_model()
+    compiled = CompiledBackend(config, model)
+    assert compiled.structure == "riccati"
+    runs = {}
+    for name, backend in (("ipopt", CasadiBackend(config, model)), ("compiled", compiled)):
+        controller = NmpcController(config, model, backend=backend)
+        runs[name] = SimulateClosedLoop(scenario, controller=controller)
+    compiled_run = runs["compiled"]
+    assert compiled_run.completed
+    last = compiled_run.stats[-1]
+    assert last[STAT_INDEX["failures"]] == 0 and last[STAT_INDEX["backend_fallbacks"]] == 0
+    np.testing.assert_allclose(compiled_run.x, runs["ipopt"].x, rtol=0, atol=1e-8)
+
+
+@pytest.mark.slow
+def test_iiwa_closed_loop_is_ipopts():
+    # The scenario of issue 13's 7-DOF target (implicit midpoint, N = 10), 1 s; IPOPT with
+    # the Gauss-Newton Hessian (the same KKT point as the exact one, 5x faster here).
+    from drake_arm.controllers.nmpc import NmpcController
+    from drake_arm.diagram import SimulateClosedLoop
+    from drake_arm.scenario import load_scenario
+
+    scenario = load_scenario(SCENARIOS / "iiwa14.yaml")
+    scenario = dataclasses.replace(scenario, duration=1.0)
+    config, model = scenario.controller_config(), scenario.controller_model()
+    ipopt = CasadiBackend(dataclasses.replace(config, ipopt_hessian="gauss-newton"), model)
+    compiled = CompiledBackend(config, model)
+    assert compiled.structure == "riccati"
+    runs = {}
+    for name, backend in (("ipopt", ipopt), ("compiled", compiled)):
+        controller = NmpcController(config, model, backend=backend)
+        runs[name] = SimulateClosedLoop(scenario, controller=controller)
+    compiled_run = runs["compiled"]
+    assert compiled_run.completed
+    last = compiled_run.stats[-1]
+    assert last[STAT_INDEX["failures"]] == 0 and last[STAT_INDEX["backend_fallbacks"]] == 0
+    np.testing.assert_allclose(compiled_run.x, runs["ipopt"].x, rtol=0, atol=1e-8)

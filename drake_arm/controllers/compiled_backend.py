@@ -37,11 +37,25 @@ against acados' 46.5 and 19.0 µs (SQP and SQP_RTI, full condensing + qpOASES) i
 same run, with IPOPT's closed loop to 3e-10 rad. Building: about 3 s of C
 compilation per problem at N = 5 (0.6 MB of C), then about 0.1 s to load from the
 cache; at N = 10, 1.3 MB, 136 s to compile and 57 µs per solve: the dense condensing
-is for short horizons. It needs ``prediction_method = "rk4"``.
+is for short horizons (it needs ``prediction_method = "rk4"``).
+
+``CompiledOptions.structure = "riccati"`` (the default, "auto", picks it for more than
+CONDENSED_MAX_VARIABLES QP variables or the implicit midpoint rule) writes the same
+Gauss-Newton step stage by stage, for n-DOF arms and long horizons
+(:func:`riccati_step_functions`): one SX Function per interval linearises the NLP's own
+defect (RK4, or the implicit midpoint rule with its Jacobians solved through a Schur
+complement, :func:`stage_linearisation`), a Riccati recursion (backward) and the
+feedback (forward) solve the QP without its bounds, each ``map``/``mapaccum``-ed over
+the N intervals, so the C code is a loop over one generated stage and does not grow with
+N. A step that would cross a bound is redone in the same call as the bounded QP,
+condensed in Δu and solved by daqp (:func:`bounded_qp_step`), so the steps are those of
+the condensed structure. On the KUKA iiwa (7 DOF, implicit midpoint, N = 10; see
+README, "The NMPC at 3 and 7 DOF"): about 0.5 ms per converged solve (3 steps), 1.3 MB
+of C compiled in about 40 s (then cached); the 3-DOF arm at N = 10: 0.12 ms.
 
 Safety, as in :mod:`~drake_arm.controllers.fast_backend`: a fast plan is used
 only if it converged (``"converged"``), is finite, within the bounds up to
-``bound_tolerance``, and its largest RK4 defect is below ``bound_tolerance``
+``bound_tolerance``, and its largest defect is below ``bound_tolerance``
 (``"converged"``) or ``rti_defect_limit`` (``"rti"``). Else the same problem is
 solved by IPOPT on the same Transcription in the same call (``fallback``), and
 the :class:`~drake_arm.controllers.fast_backend.SqpSolution` says why. The
@@ -64,6 +78,7 @@ import casadi as ca
 import numpy as np
 
 from drake_arm.arm_model import ArmModel
+from drake_arm.controllers import ocp
 from drake_arm.controllers.casadi_backend import CasadiBackend
 from drake_arm.controllers.fast_backend import (
     RTI_STATUS,
@@ -291,8 +306,9 @@ def step_functions(
 
 
 def _midpoint_linearisation(config: NmpcConfig, model: ArmModel) -> ca.Function:
-    """"linearise" (x_k, u_k, x_{k+1}) -> (A_k, B_k, r_k, d_k) of the implicit midpoint defect
-    d = x⁺ − x − h·f((x + x⁺)/2, u) (:func:`~drake_arm.controllers.ocp.prediction_defect`).
+    """The Function "linearise" (x_k, u_k, x_{k+1}) -> (A_k, B_k, r_k, d_k) of the implicit
+    midpoint defect d = x⁺ − x − h·f((x + x⁺)/2, u)
+    (:func:`~drake_arm.controllers.ocp.prediction_defect`).
 
     Its linearisation d + D_x Δx + D_u Δu + E Δx⁺ = 0 with E = I − (h/2)·f_x solved for
     Δx⁺ = A Δx + B Δu + r: A = E⁻¹(I + (h/2)·f_x), B = E⁻¹·h·f_u, r = −E⁻¹·d. With
@@ -327,7 +343,7 @@ def _midpoint_linearisation(config: NmpcConfig, model: ArmModel) -> ca.Function:
 
 
 def _explicit_linearisation(step: ca.Function, nx: int, nu: int) -> ca.Function:
-    """"linearise" (x_k, u_k, x_{k+1}) -> (A_k, B_k, r_k, d_k) of an explicit model
+    """The Function "linearise" (x_k, u_k, x_{k+1}) -> (A_k, B_k, r_k, d_k) of an explicit model
     x⁺ = F(x, u) (RK4, or the linear model): A = F_x, B = F_u, d = x⁺ − F, r = −d."""
     x, u, x_next = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("x_next", nx)
     F = step(x, u)
@@ -350,6 +366,118 @@ def stage_linearisation(transcription: Transcription) -> ca.Function:
     if transcription.linearization is None and config.prediction_method == "implicit_midpoint":
         return _midpoint_linearisation(config, transcription.model)
     return _explicit_linearisation(transcription.step_function, config.nx, config.nu)
+
+
+def _symmetric_product(A, B):
+    """AᵀB for a product known to be symmetric (e.g. AᵀPA with PA = B): the upper
+    triangle computed, the lower one mirrored (SX)."""
+    n = A.size2()
+    C = ca.SX.zeros(n, n)
+    for i in range(n):
+        for j in range(i, n):
+            C[i, j] = ca.dot(A[:, i], B[:, j])
+            C[j, i] = C[i, j]
+    return C
+
+
+def _cholesky(H):
+    """The lower-triangular L with LLᵀ = H (SX, symmetric positive definite H)."""
+    n = H.size1()
+    L = ca.SX.zeros(n, n)
+    for j in range(n):
+        diagonal = H[j, j] - sum((L[j, k] * L[j, k] for k in range(j)), ca.SX(0))
+        L[j, j] = ca.sqrt(diagonal)
+        for i in range(j + 1, n):
+            row = H[i, j] - sum((L[i, k] * L[j, k] for k in range(j)), ca.SX(0))
+            L[i, j] = row / L[j, j]
+    return L
+
+
+def _forward_substitution(L, B):
+    """L⁻¹B for lower-triangular L (SX)."""
+    n = L.size1()
+    rows = []
+    for i in range(n):
+        row = B[i, :]
+        for k in range(i):
+            row = row - L[i, k] * rows[k]
+        rows.append(row / L[i, i])
+    return ca.vertcat(*rows)
+
+
+def _backward_substitution(L, B):
+    """L⁻ᵀB for lower-triangular L (SX)."""
+    n = L.size1()
+    rows = [None] * n
+    for i in reversed(range(n)):
+        row = B[i, :]
+        for k in range(i + 1, n):
+            row = row - L[k, i] * rows[k]
+        rows[i] = row / L[i, i]
+    return ca.vertcat(*rows)
+
+
+def bounded_qp_step(transcription: Transcription, names, sparsities) -> ca.Function:
+    """The SQP step's QP with its bounds, from the stage data of
+    :func:`riccati_step_functions` ("bounded" (w, p, A, B, r, w_free) -> w⁺; w_free unused).
+
+    Condensed as in :func:`step_functions`: with Δx_0 = x̂ − x_0 fixed, the state steps
+    of nodes 1..N are c + G·Δu (c_{k+1} = A_k c_k + r_k from c_0 = Δx_0; G's block (k, i)
+    = A_k···A_{i+1}·B_i for i <= k, built column by column, a structurally
+    lower-triangular MX), the dense QP in Δu (nu·N variables) has the torque bounds as
+    simple bounds and the state bounds of nodes 1..N as rows G·Δu, and daqp solves it.
+    """
+    config = transcription.config
+    N, nx, nu = config.horizon, config.nx, config.nu
+    num_x = transcription.num_x
+    w, p, A_all, B_all, r_all, w_free = (
+        ca.MX.sym(name, sparsity) for name, sparsity in zip(names, sparsities, strict=True)
+    )
+    X = ca.reshape(w[:num_x], nx, N + 1)
+    U = ca.reshape(w[num_x:], nu, N)
+    x_hat = p[:nx]
+    X_ref = ca.reshape(p[nx : nx + num_x], nx, N + 1)
+    U_ref = ca.reshape(p[nx + num_x : nx + num_x + nu * N], nu, N)
+    # G block by block (O(N²) MX products, but no inlined arithmetic): measured 1.6x
+    # faster than sweeping G's dense block rows with mapaccum, which multiplies its zeros.
+    A = [A_all[:, k * nx : (k + 1) * nx] for k in range(N)]
+    B = [B_all[:, k * nu : (k + 1) * nu] for k in range(N)]
+    c, offsets = x_hat - X[:, 0], []
+    for k in range(N):
+        c = A[k] @ c + r_all[:, k]
+        offsets.append(c)
+    c = ca.vertcat(*offsets)
+    columns = []
+    for i in range(N):
+        block, blocks = B[i], [ca.MX(nx * i, nu)]
+        for k in range(i, N):
+            if k > i:
+                block = A[k] @ block
+            blocks.append(block)
+        columns.append(ca.vertcat(*blocks))
+    G = ca.horzcat(*columns)  # structurally block lower triangular
+    Q_N = ca.DM(transcription.terminal_weight)
+    Q_bar = ca.diagcat(*([ca.diag(ca.DM(config.Q))] * (N - 1)), Q_N)
+    R_bar = ca.diag(ca.DM(np.tile(config.R, N)))
+    X_next = ca.vec(X[:, 1:])
+    e_x = X_next + c - ca.vec(X_ref[:, 1:])
+    QG = Q_bar @ G
+    H = ca.densify(2 * (G.T @ QG) + 2 * R_bar)
+    H = 0.5 * (H + H.T)
+    g = 2 * (QG.T @ e_x) + 2 * (R_bar @ (ca.vec(U) - ca.vec(U_ref)))
+    x_min, x_max = config.state_bounds()
+    u_min, u_max = config.torque_bounds()
+    qp = ca.conic(
+        "bounded_qp", "daqp", {"h": H.sparsity(), "a": G.sparsity()},
+        {"error_on_fail": False, "daqp": {"primal_tol": 1e-9}},
+    )  # fmt: skip
+    du = qp(
+        h=H, g=g, a=G,
+        lba=ca.DM(np.tile(x_min, N)) - (X_next + c), uba=ca.DM(np.tile(x_max, N)) - (X_next + c),
+        lbx=ca.DM(np.tile(u_min, N)) - ca.vec(U), ubx=ca.DM(np.tile(u_max, N)) - ca.vec(U),
+    )["x"]  # fmt: skip
+    w_next = ca.vertcat(x_hat, X_next + c + G @ du, ca.vec(U) + du)
+    return ca.Function("bounded", [w, p, A_all, B_all, r_all, w_free], [w_next], names, ["w_next"])
 
 
 def riccati_step_functions(
@@ -385,14 +513,18 @@ def riccati_step_functions(
     e_x, e_u = ca.SX.sym("e_x", nx), ca.SX.sym("e_u", nu)  # x_k − x_ref,k and u_k − u_ref,k
     PA, PB = P @ A, P @ B
     Pr = P @ r + pv
-    H_u = R2 + B.T @ PB
+    H_u = R2 + _symmetric_product(B, PB)  # Bᵀ P B
     H_ux = PB.T @ A
     g_u = R2 @ e_u + B.T @ Pr
-    solution = ca.solve(H_u, ca.horzcat(H_ux, g_u))
-    K, k_ff = -solution[:, :nx], -solution[:, nx]
-    P_k = Q2 + A.T @ PA + H_ux.T @ K
-    P_k = 0.5 * (P_k + P_k.T)
-    p_k = Q2 @ e_x + A.T @ Pr + H_ux.T @ k_ff
+    # H_u = LLᵀ; M = L⁻¹[H_ux, g_u]: K = −L⁻ᵀM_x, k = −L⁻ᵀm_g, and
+    # P_k = 2Q + AᵀPA − M_xᵀM_x, p_k = 2Q e_x + Aᵀ(P r + p) − M_xᵀm_g.
+    L = _cholesky(H_u)
+    M = _forward_substitution(L, ca.horzcat(H_ux, g_u))
+    solution = -_backward_substitution(L, M)
+    K, k_ff = solution[:, :nx], solution[:, nx]
+    M_x, m_g = M[:, :nx], M[:, nx]
+    P_k = Q2 + _symmetric_product(A, PA) - _symmetric_product(M_x, M_x)
+    p_k = Q2 @ e_x + A.T @ Pr - M_x.T @ m_g
     riccati = ca.Function("riccati", [P, pv, A, B, r, e_x, e_u], [P_k, p_k, K, k_ff])
     # Forward: Δx_k and stage k's feedback and model -> (Δx_{k+1}, Δu_k).
     dx = ca.SX.sym("dx", nx)
@@ -427,13 +559,25 @@ def riccati_step_functions(
     )  # fmt: skip
     dx0 = x_hat - X[:, 0]
     dX, dU = forward_sweep(dx0, blocks(K_rev, nx), k_rev[:, reverse], A_all, B_all, r_all)
-    w_next = ca.vertcat(x_hat, ca.vec(X[:, 1:] + dX), ca.vec(U + dU))
-    step_norm = ca.mmax(ca.fabs(ca.vertcat(dx0, ca.vec(dX), ca.vec(dU))))
+    w_free = ca.vertcat(x_hat, ca.vec(X[:, 1:] + dX), ca.vec(U + dU))
     lower = ca.DM(transcription.lower) - bound_tolerance
     upper = ca.DM(transcription.upper) + bound_tolerance
-    outside = ca.sum1(ca.logic_not(w_next >= lower) + ca.logic_not(w_next <= upper))
-    inside = outside == 0
-    step = ca.Function("step", [w, p], [w_next, step_norm, inside])
+
+    def within_bounds(w_new):
+        # Comparisons, not fmax, which would skip a NaN (every comparison with NaN is false).
+        return ca.sum1(ca.logic_not(w_new >= lower) + ca.logic_not(w_new <= upper)) == 0
+
+    # A step that would leave the bounds is redone as the bounded QP, condensed in Δu and
+    # solved by daqp (bounded_qp_step), in the same call; only then.
+    data = [w, p, A_all, B_all, r_all, w_free]
+    names = ["w", "p", "A", "B", "r", "w_free"]
+    symbols = [ca.MX.sym(name, d.sparsity()) for name, d in zip(names, data, strict=True)]
+    keep = ca.Function("unbounded", symbols, [symbols[-1]], names, ["w_next"])
+    bounded = bounded_qp_step(transcription, names, [d.sparsity() for d in data])
+    choose = ca.Function.conditional("bounded_if_needed", [keep], bounded)
+    w_next = choose(ca.logic_not(within_bounds(w_free)), *data)
+    step_norm = ca.mmax(ca.fabs(w_next - w))
+    step = ca.Function("step", [w, p], [w_next, step_norm, within_bounds(w_next)])
 
     max_defect = ca.mmax(ca.fabs(defects(X[:, :N], U, X[:, 1:])))
     Q_col = ca.DM(np.asarray(config.Q, dtype=float))
@@ -567,6 +711,27 @@ def compiled_function(function: ca.Function, options: CompiledOptions) -> tuple[
     return ca.external(function.name(), str(library)), library
 
 
+def model_step_function(transcription: Transcription) -> ca.Function:
+    """x⁺ = F(x, u) of the NLP's model as a Function "model_step" that generates C: the
+    transcription's own ``step_function`` when it is explicit (RK4, the linear model);
+    for the implicit midpoint rule, Newton's method on its defect from x⁺ = x, as
+    :func:`~drake_arm.controllers.ocp.prediction_function` (CasADi's codegen-able
+    ``fast_newton``, the same absolute tolerance 1e-12 and at most 50 iterations)."""
+    config = transcription.config
+    if transcription.linearization is not None or config.prediction_method != "implicit_midpoint":
+        return transcription.step_function
+    nx, nu = config.nx, config.nu
+    x, u, x_next = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("x_next", nx)
+    residual = ca.Function(
+        "defect",
+        [x_next, ca.vertcat(x, u)],
+        [ocp.prediction_defect(config, transcription.model, x, u, x_next)],
+    )
+    solver = ca.rootfinder("midpoint", "fast_newton", residual, {"abstol": 1e-12, "max_iter": 50})
+    xm, um = ca.MX.sym("x", config.nx), ca.MX.sym("u", config.nu)
+    return ca.Function("model_step", [xm, um], [solver(xm, ca.vertcat(xm, um))])
+
+
 # Loaded functions by (config, model key, linearize_about, options' solver choice, folder):
 # building the graph and hashing its source costs about as much as a cache look-up.
 _LOADED: dict[tuple, tuple[ca.Function, Path]] = {}
@@ -646,7 +811,13 @@ class CompiledBackend(TranscribedBackend):
         self._u_min, self._u_max = config.torque_bounds()
         self._w_min = transcription.lower - options.bound_tolerance
         self._w_max = transcription.upper + options.bound_tolerance
-        self._step = _BufferedStep(transcription.step_function, config.nx, config.nu)
+        step = model_step_function(transcription)
+        if step is not transcription.step_function:  # the implicit rule's Newton solve, in C
+            step_key = ("model_step", config, self._model.key, options.flags, key[-1])
+            if step_key not in _LOADED:
+                _LOADED[step_key] = compiled_function(step, options)
+            step = _LOADED[step_key][0]
+        self._step = _BufferedStep(step, config.nx, config.nu)
 
     def _ipopt_backend(self) -> CasadiBackend:
         if self._ipopt is None:
@@ -693,6 +864,8 @@ class CompiledBackend(TranscribedBackend):
         X_next, U_next = np.empty_like(X), np.empty_like(U)
         X_next[:-1] = X[1:]
         X_next[-1] = self._step(X[-1], U[-1])
+        if not np.isfinite(X_next[-1]).all():  # a failed Newton solve: hold the last node
+            X_next[-1] = X[-1]
         U_next[:-1] = U[1:]
         U_next[-1] = U[-1]
         if x0 is not None:
