@@ -46,6 +46,7 @@ samples. The first sample of a run (a cold start) is left out of the times.
     .venv/bin/python benchmarks/arm_nmpc.py --arms 7 --duration 5
     .venv/bin/python benchmarks/arm_nmpc.py --smoke          # 3 DOF, IPOPT, 0.25 s
     .venv/bin/python benchmarks/arm_nmpc.py --backends ipopt compiled crti --cold-cache
+    .venv/bin/python benchmarks/arm_nmpc.py --arms 3 --horizon 40 --backends ipopt compiled
 """
 
 from __future__ import annotations
@@ -137,10 +138,14 @@ class Arm:
     runs: list[Run] = dataclasses.field(default_factory=list)
 
 
-def prepare_arm(dof: int) -> Arm:
-    """The scenario, its NMPC config and prediction model, with the model's own set-up done."""
+def prepare_arm(dof: int, horizon: int | None = None) -> Arm:
+    """The scenario (with ``horizon`` N if given), its NMPC config and prediction model,
+    with the model's own set-up done."""
     start = time.perf_counter()
     scenario = load_scenario(ARMS[dof])
+    if horizon is not None:
+        controller = dataclasses.replace(scenario.controller, horizon=horizon)
+        scenario = dataclasses.replace(scenario, controller=controller)
     config = scenario.controller_config()
     model = scenario.controller_model()  # = LoadRobotModel(scenario.model).arm_model()
     # What every backend would otherwise pay first: the LQR terminal weight and the
@@ -181,8 +186,8 @@ def closed_loop(arm: Arm, name: str, backend, build_time: float, duration: float
     )
 
 
-def run_arm(dof: int, names: list[str], duration: float) -> Arm:
-    arm = prepare_arm(dof)
+def run_arm(dof: int, names: list[str], duration: float, horizon: int | None = None) -> Arm:
+    arm = prepare_arm(dof, horizon)
     for name in names:
         start = time.perf_counter()
         try:
@@ -287,6 +292,9 @@ def main(argv=None) -> int:
         action="store_true",
         help="compile the compiled backends into a new, empty cache folder (build = compile)",
     )
+    parser.add_argument(
+        "--horizon", type=int, default=None, help="N instead of the scenario's (10)"
+    )
     parser.add_argument("--smoke", action="store_true", help="3 DOF, IPOPT only, 0.25 s (tests)")
     args = parser.parse_args(argv)
     if args.smoke:
@@ -300,7 +308,7 @@ def main(argv=None) -> int:
         print(f"compiled backends: cold cache {os.environ[CACHE_ENV]}")
     print(f"python {sys.version.split()[0]}; arms {args.arms}; {args.duration:g} s per loop")
     for dof in args.arms:
-        arm = run_arm(dof, names, args.duration)
+        arm = run_arm(dof, names, args.duration, args.horizon)
         print_arm(arm, args.duration)
     return 0
 

@@ -536,3 +536,22 @@ def test_iiwa_closed_loop_is_ipopts():
     last = compiled_run.stats[-1]
     assert last[STAT_INDEX["failures"]] == 0 and last[STAT_INDEX["backend_fallbacks"]] == 0
     np.testing.assert_allclose(compiled_run.x, runs["ipopt"].x, rtol=0, atol=1e-8)
+
+
+@pytest.mark.parametrize("qpsol", ["daqp", "qrqp"])
+def test_riccati_step_on_the_paper_arm_is_the_condensed_one(converged, qpsol, rng):
+    # The paper's OCP (N = 5), where "auto" condenses: the Riccati structure with either QP
+    # solver for its bounded steps reaches the condensed step's optimum.
+    options = CompiledOptions(structure="riccati", qpsol=qpsol, fallback=False)
+    riccati = CompiledBackend(NmpcConfig(), options=options)
+    limit = np.array(NmpcConfig().torque_limit)
+    saturated = 0
+    for _ in range(10):
+        problem = random_problem(rng, converged.config, angle=1.0, speed=3.0)
+        expected, solution = converged.solve(problem), riccati.solve(problem)
+        assert expected.success and not expected.fallback
+        assert solution.success, solution.fast_status
+        saturated += np.sum(np.abs(solution.U) >= limit - 1e-9)
+        np.testing.assert_allclose(solution.U, expected.U, rtol=0, atol=1e-7)
+        np.testing.assert_allclose(solution.X, expected.X, rtol=0, atol=1e-8)
+    assert saturated >= 1, saturated

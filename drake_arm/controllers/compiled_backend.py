@@ -202,6 +202,17 @@ def _casadi_folder() -> Path:
 # --- The step as CasADi Functions -------------------------------------------------------
 
 
+def _qp_options(qpsol: str) -> dict:
+    """The options of the dense QP solver ``qpsol`` inside the C function."""
+    options = {"error_on_fail": False}
+    if qpsol == "daqp":
+        # DAQP's default primal tolerance (1e-6) is the bound check's own: well inside it.
+        options["daqp"] = {"primal_tol": 1e-9}
+    else:
+        options.update(print_iter=False, print_header=False, print_info=False)
+    return options
+
+
 def step_functions(
     transcription: Transcription, qpsol: str = "daqp", bound_tolerance: float = 1e-6
 ) -> dict[str, ca.Function]:
@@ -287,13 +298,7 @@ def step_functions(
     max_defect = ca.mmax(ca.fabs(ca.vertcat(*defects)))
     check = ca.Function("check", [w, p], [max_defect, cost])
 
-    qp_options = {"error_on_fail": False}
-    if qpsol == "daqp":
-        # DAQP's default primal tolerance (1e-6) is the bound check's own: well inside it.
-        qp_options["daqp"] = {"primal_tol": 1e-9}
-    else:
-        qp_options.update(print_iter=False, print_header=False, print_info=False)
-    qp = ca.conic("step_qp", qpsol, {"h": H.sparsity(), "a": G.sparsity()}, qp_options)
+    qp = ca.conic("step_qp", qpsol, {"h": H.sparsity(), "a": G.sparsity()}, _qp_options(qpsol))
     wm, pm = ca.MX.sym("w", num_w), ca.MX.sym("p", num_p)
     data = prep(w=wm, p=pm)
     solution = qp(
@@ -417,7 +422,9 @@ def _backward_substitution(L, B):
     return ca.vertcat(*rows)
 
 
-def bounded_qp_step(transcription: Transcription, names, sparsities) -> ca.Function:
+def bounded_qp_step(
+    transcription: Transcription, names, sparsities, qpsol: str = "daqp"
+) -> ca.Function:
     """The SQP step's QP with its bounds, from the stage data of
     :func:`riccati_step_functions` ("bounded" (w, p, A, B, r, w_free) -> w⁺; w_free unused).
 
@@ -425,7 +432,7 @@ def bounded_qp_step(transcription: Transcription, names, sparsities) -> ca.Funct
     of nodes 1..N are c + G·Δu (c_{k+1} = A_k c_k + r_k from c_0 = Δx_0; G's block (k, i)
     = A_k···A_{i+1}·B_i for i <= k, built column by column, a structurally
     lower-triangular MX), the dense QP in Δu (nu·N variables) has the torque bounds as
-    simple bounds and the state bounds of nodes 1..N as rows G·Δu, and daqp solves it.
+    simple bounds and the state bounds of nodes 1..N as rows G·Δu, and ``qpsol`` solves it.
     """
     config = transcription.config
     N, nx, nu = config.horizon, config.nx, config.nu
@@ -467,10 +474,7 @@ def bounded_qp_step(transcription: Transcription, names, sparsities) -> ca.Funct
     g = 2 * (QG.T @ e_x) + 2 * (R_bar @ (ca.vec(U) - ca.vec(U_ref)))
     x_min, x_max = config.state_bounds()
     u_min, u_max = config.torque_bounds()
-    qp = ca.conic(
-        "bounded_qp", "daqp", {"h": H.sparsity(), "a": G.sparsity()},
-        {"error_on_fail": False, "daqp": {"primal_tol": 1e-9}},
-    )  # fmt: skip
+    qp = ca.conic("bounded_qp", qpsol, {"h": H.sparsity(), "a": G.sparsity()}, _qp_options(qpsol))
     du = qp(
         h=H, g=g, a=G,
         lba=ca.DM(np.tile(x_min, N)) - (X_next + c), uba=ca.DM(np.tile(x_max, N)) - (X_next + c),
@@ -481,7 +485,7 @@ def bounded_qp_step(transcription: Transcription, names, sparsities) -> ca.Funct
 
 
 def riccati_step_functions(
-    transcription: Transcription, bound_tolerance: float = 1e-6
+    transcription: Transcription, bound_tolerance: float = 1e-6, qpsol: str = "daqp"
 ) -> dict[str, ca.Function]:
     """One Gauss-Newton SQP step on ``transcription``'s NLP, stage by stage (O(N) work, and
     C code of a size independent of N: each stage Function is generated once and called
@@ -495,10 +499,12 @@ def riccati_step_functions(
     is solved without its bounds by a Riccati recursion (backward: the cost-to-go
     ½Δxᵀ P_k Δx + p_kᵀ Δx and the feedback Δu_k = K_k Δx_k + k_k; forward: the steps).
     If that step keeps the new plan within the bounds (up to ``bound_tolerance``), it is
-    the bounded QP's solution too (a convex QP); else it is not, and ``inside`` is 0: the
-    iteration stops there, unconverged (the backend's IPOPT fallback then solves the
-    sample). "step" (w, p) -> (w⁺, max|Δw|, inside); "check" (w, p) -> (largest |defect|,
-    cost); "linearise" the stage Function (:func:`stage_linearisation`).
+    the bounded QP's solution too (a convex QP); else the bounded QP is condensed from the
+    same stage data and solved by ``qpsol`` in the same call (:func:`bounded_qp_step`),
+    so every step is the QP's solution, as in :func:`step_functions`. "step" (w, p) ->
+    (w⁺, max|Δw|, 1 if w⁺ is within the bounds up to ``bound_tolerance`` else 0: a failed
+    QP); "check" (w, p) -> (largest |defect|, cost); "linearise" and "riccati" the stage
+    Functions (:func:`stage_linearisation`).
     """
     config = transcription.config
     N, nx, nu = config.horizon, config.nx, config.nu
@@ -573,7 +579,7 @@ def riccati_step_functions(
     names = ["w", "p", "A", "B", "r", "w_free"]
     symbols = [ca.MX.sym(name, d.sparsity()) for name, d in zip(names, data, strict=True)]
     keep = ca.Function("unbounded", symbols, [symbols[-1]], names, ["w_next"])
-    bounded = bounded_qp_step(transcription, names, [d.sparsity() for d in data])
+    bounded = bounded_qp_step(transcription, names, [d.sparsity() for d in data], qpsol)
     choose = ca.Function.conditional("bounded_if_needed", [keep], bounded)
     w_next = choose(ca.logic_not(within_bounds(w_free)), *data)
     step_norm = ca.mmax(ca.fabs(w_next - w))
@@ -618,7 +624,7 @@ def control_step_function(
     _check_choice("structure", structure, ("condensed", "riccati"))
     config = transcription.config
     if structure == "riccati":
-        parts = riccati_step_functions(transcription, bound_tolerance)
+        parts = riccati_step_functions(transcription, bound_tolerance, qpsol)
     else:
         parts = step_functions(transcription, qpsol, bound_tolerance)
     step, check = parts["step"], parts["check"]
