@@ -555,3 +555,34 @@ def test_riccati_step_on_the_paper_arm_is_the_condensed_one(converged, qpsol, rn
         np.testing.assert_allclose(solution.U, expected.U, rtol=0, atol=1e-7)
         np.testing.assert_allclose(solution.X, expected.X, rtol=0, atol=1e-8)
     assert saturated >= 1, saturated
+
+
+def test_bounded_qp_blockwise_and_by_sweep_are_the_same_step(three_dof, rng):
+    # The two ways of condensing the bounded QP (block by block for short horizons, one
+    # sweep beyond BLOCKWISE_MAX_HORIZON) on the same stage data, uncompiled (CasADi's
+    # virtual machine): the same QP, the same step, with saturated torques.
+    from tests.test_arm_nmpc import _random_problems
+
+    config, model, pose = three_dof
+    config = dataclasses.replace(config, torque_limit=tuple(0.05 * np.array(config.torque_limit)))
+    transcription = compiled_backend.Transcription(config, model)
+    N, nx, nu = config.horizon, config.nx, config.nu
+    stages = compiled_backend.stage_linearisation(transcription).map(N)
+    names = ["w", "p", "A", "B", "r", "w_free"]
+    sizes = [(transcription.num_w, 1), (transcription.num_p, 1), (nx, nx * N), (nx, nu * N),
+             (nx, N), (transcription.num_w, 1)]  # fmt: skip
+    sparsities = [ca.Sparsity.dense(*size) for size in sizes]
+    steps = [
+        compiled_backend.bounded_qp_step(transcription, names, sparsities, blockwise=blockwise)
+        for blockwise in (True, False)
+    ]
+    saturated = 0
+    for problem in _random_problems(config, model, pose, rng, 3):
+        X, U = CasadiBackend(config, model).initial_guess(problem, None)
+        w, p = transcription.pack(X, U), transcription.parameters(problem)
+        A, B, r, _ = stages(X[:-1].T, U.T, X[1:].T)
+        blockwise, swept = (np.asarray(step(w, p, A, B, r, w)).ravel() for step in steps)
+        np.testing.assert_allclose(swept, blockwise, rtol=0, atol=1e-9)
+        U_next = transcription.unpack(blockwise)[1]
+        saturated += np.sum(np.abs(U_next) >= np.array(config.torque_limit) - 1e-9)
+    assert saturated >= 5, saturated

@@ -422,17 +422,68 @@ def _backward_substitution(L, B):
     return ca.vertcat(*rows)
 
 
+# The bounded QP's G is built block by block up to this horizon, by a sweep beyond it.
+BLOCKWISE_MAX_HORIZON = 20
+
+
+def _condensed_blockwise(A_all, B_all, r_all, dx0, N: int, nx: int, nu: int):
+    """(G, c) of the condensed state steps c + G·Δu, block by block: G's block (k, i) =
+    A_k···A_{i+1}·B_i for i <= k, a structurally block lower-triangular MX whose products
+    skip the zeros (O(N²) MX products in the C code, no inlined arithmetic; measured
+    1.6x faster than the sweep at the iiwa's N = 10)."""
+    A = [A_all[:, k * nx : (k + 1) * nx] for k in range(N)]
+    B = [B_all[:, k * nu : (k + 1) * nu] for k in range(N)]
+    c, offsets = dx0, []
+    for k in range(N):
+        c = A[k] @ c + r_all[:, k]
+        offsets.append(c)
+    columns = []
+    for i in range(N):
+        block, blocks = B[i], [ca.MX(nx * i, nu)]
+        for k in range(i, N):
+            if k > i:
+                block = A[k] @ block
+            blocks.append(block)
+        columns.append(ca.vertcat(*blocks))
+    return ca.horzcat(*columns), ca.vertcat(*offsets)
+
+
+def _condensed_sweep(A_all, B_all, r_all, dx0, N: int, nx: int, nu: int):
+    """(G, c) as :func:`_condensed_blockwise`, by one forward sweep over the stages (a
+    ``mapaccum``: C code independent of N) of G's block rows G_{k+1} = A_k G_k + B_k S_k,
+    S_k = [0 .. I .. 0] selecting Δu_k, and c_{k+1} = A_k c_k + r_k, c_0 = Δx_0. Dense:
+    the zeros above the diagonal are multiplied too."""
+    G_row, A_k, B_k = ca.MX.sym("G", nx, nu * N), ca.MX.sym("A", nx, nx), ca.MX.sym("B", nx, nu)
+    S_k, c_k, r_k = ca.MX.sym("S", nu, nu * N), ca.MX.sym("c", nx), ca.MX.sym("r", nx)
+    condense = ca.Function(
+        "condense", [G_row, c_k, A_k, B_k, r_k, S_k],
+        [A_k @ G_row + B_k @ S_k, A_k @ c_k + r_k],
+    )  # fmt: skip
+    selectors = ca.horzcat(
+        *[ca.sparsify(ca.DM(np.eye(nu * N)[k * nu : (k + 1) * nu, :])) for k in range(N)]
+    )
+    rows, offsets = condense.mapaccum("condense_sweep", N, 2, {})(
+        ca.MX(nx, nu * N), dx0, A_all, B_all, r_all, selectors
+    )
+    return ca.vertcat(*ca.horzsplit(rows, nu * N)), ca.vec(offsets)
+
+
 def bounded_qp_step(
-    transcription: Transcription, names, sparsities, qpsol: str = "daqp"
+    transcription: Transcription,
+    names,
+    sparsities,
+    qpsol: str = "daqp",
+    blockwise: bool | None = None,
 ) -> ca.Function:
     """The SQP step's QP with its bounds, from the stage data of
     :func:`riccati_step_functions` ("bounded" (w, p, A, B, r, w_free) -> w⁺; w_free unused).
 
     Condensed as in :func:`step_functions`: with Δx_0 = x̂ − x_0 fixed, the state steps
     of nodes 1..N are c + G·Δu (c_{k+1} = A_k c_k + r_k from c_0 = Δx_0; G's block (k, i)
-    = A_k···A_{i+1}·B_i for i <= k, built column by column, a structurally
-    lower-triangular MX), the dense QP in Δu (nu·N variables) has the torque bounds as
-    simple bounds and the state bounds of nodes 1..N as rows G·Δu, and ``qpsol`` solves it.
+    = A_k···A_{i+1}·B_i for i <= k; ``blockwise``: built block by block, else by a sweep;
+    None: blockwise up to N = BLOCKWISE_MAX_HORIZON), the dense QP in Δu (nu·N variables)
+    has the torque bounds as simple bounds and the state bounds of nodes 1..N as rows
+    G·Δu, and ``qpsol`` solves it.
     """
     config = transcription.config
     N, nx, nu = config.horizon, config.nx, config.nu
@@ -445,24 +496,13 @@ def bounded_qp_step(
     x_hat = p[:nx]
     X_ref = ca.reshape(p[nx : nx + num_x], nx, N + 1)
     U_ref = ca.reshape(p[nx + num_x : nx + num_x + nu * N], nu, N)
-    # G block by block (O(N²) MX products, but no inlined arithmetic): measured 1.6x
-    # faster than sweeping G's dense block rows with mapaccum, which multiplies its zeros.
-    A = [A_all[:, k * nx : (k + 1) * nx] for k in range(N)]
-    B = [B_all[:, k * nu : (k + 1) * nu] for k in range(N)]
-    c, offsets = x_hat - X[:, 0], []
-    for k in range(N):
-        c = A[k] @ c + r_all[:, k]
-        offsets.append(c)
-    c = ca.vertcat(*offsets)
-    columns = []
-    for i in range(N):
-        block, blocks = B[i], [ca.MX(nx * i, nu)]
-        for k in range(i, N):
-            if k > i:
-                block = A[k] @ block
-            blocks.append(block)
-        columns.append(ca.vertcat(*blocks))
-    G = ca.horzcat(*columns)  # structurally block lower triangular
+    dx0 = x_hat - X[:, 0]
+    if blockwise is None:
+        blockwise = N <= BLOCKWISE_MAX_HORIZON
+    if blockwise:
+        G, c = _condensed_blockwise(A_all, B_all, r_all, dx0, N, nx, nu)
+    else:
+        G, c = _condensed_sweep(A_all, B_all, r_all, dx0, N, nx, nu)
     Q_N = ca.DM(transcription.terminal_weight)
     Q_bar = ca.diagcat(*([ca.diag(ca.DM(config.Q))] * (N - 1)), Q_N)
     R_bar = ca.diag(ca.DM(np.tile(config.R, N)))
