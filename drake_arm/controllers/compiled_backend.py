@@ -46,12 +46,13 @@ Gauss-Newton step stage by stage, for n-DOF arms and long horizons
 defect (RK4, or the implicit midpoint rule with its Jacobians solved through a Schur
 complement, :func:`stage_linearisation`), a Riccati recursion (backward) and the
 feedback (forward) solve the QP without its bounds, each ``map``/``mapaccum``-ed over
-the N intervals, so the C code is a loop over one generated stage and does not grow with
-N. A step that would cross a bound is redone in the same call as the bounded QP,
-condensed in Δu and solved by daqp (:func:`bounded_qp_step`), so the steps are those of
-the condensed structure. On the KUKA iiwa (7 DOF, implicit midpoint, N = 10; see
-README, "The NMPC at 3 and 7 DOF"): about 0.5 ms per converged solve (3 steps), 1.3 MB
-of C compiled in about 40 s (then cached); the 3-DOF arm at N = 10: 0.12 ms.
+the N intervals, so the C code is a loop over one generated stage and its arithmetic
+does not grow with N. A step that would cross a bound is redone in the same call as the
+bounded QP, condensed in Δu and solved by ``qpsol`` (:func:`bounded_qp_step`), so the
+steps are those of the condensed structure. On the KUKA iiwa (7 DOF, implicit midpoint,
+N = 10; see README, "The NMPC at 3 and 7 DOF"): about 0.5 ms per converged solve (3
+steps) on an unloaded core, 1.3 MB of C compiled in 40-75 s (then cached); the 3-DOF
+arm at N = 10: 0.08-0.12 ms.
 
 Safety, as in :mod:`~drake_arm.controllers.fast_backend`: a fast plan is used
 only if it converged (``"converged"``), is finite, within the bounds up to
@@ -228,7 +229,8 @@ def step_functions(
     if transcription.linearization is None and config.prediction_method != "rk4":
         raise ValueError(
             f"NmpcConfig.prediction_method = {config.prediction_method!r} is not allowed with "
-            "the compiled backend: its step is written for the explicit 'rk4' prediction"
+            "the compiled backend's condensed step (written for the explicit 'rk4' "
+            "prediction): use CompiledOptions.structure = 'riccati' or 'auto'"
         )
     N, nx, nu = config.horizon, config.nx, config.nu
     num_x, num_w, num_p = transcription.num_x, transcription.num_w, transcription.num_p
