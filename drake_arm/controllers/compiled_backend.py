@@ -37,11 +37,26 @@ against acados' 46.5 and 19.0 µs (SQP and SQP_RTI, full condensing + qpOASES) i
 same run, with IPOPT's closed loop to 3e-10 rad. Building: about 3 s of C
 compilation per problem at N = 5 (0.6 MB of C), then about 0.1 s to load from the
 cache; at N = 10, 1.3 MB, 136 s to compile and 57 µs per solve: the dense condensing
-is for short horizons. It needs ``prediction_method = "rk4"``.
+is for short horizons (it needs ``prediction_method = "rk4"``).
+
+``CompiledOptions.structure = "riccati"`` (the default, "auto", picks it for more than
+CONDENSED_MAX_VARIABLES QP variables or the implicit midpoint rule) writes the same
+Gauss-Newton step stage by stage, for n-DOF arms and long horizons
+(:func:`riccati_step_functions`): one SX Function per interval linearises the NLP's own
+defect (RK4, or the implicit midpoint rule with its Jacobians solved through a Schur
+complement, :func:`stage_linearisation`), a Riccati recursion (backward) and the
+feedback (forward) solve the QP without its bounds, each ``map``/``mapaccum``-ed over
+the N intervals, so the C code is a loop over one generated stage and its arithmetic
+does not grow with N. A step that would cross a bound is redone in the same call as the
+bounded QP, condensed in Δu and solved by ``qpsol`` (:func:`bounded_qp_step`), so the
+steps are those of the condensed structure. On the KUKA iiwa (7 DOF, implicit midpoint,
+N = 10; see README, "The NMPC at 3 and 7 DOF"): about 0.5 ms per converged solve (3
+steps) on an unloaded core, 1.3 MB of C compiled in 40-75 s (then cached); the 3-DOF
+arm at N = 10: 0.08-0.12 ms.
 
 Safety, as in :mod:`~drake_arm.controllers.fast_backend`: a fast plan is used
 only if it converged (``"converged"``), is finite, within the bounds up to
-``bound_tolerance``, and its largest RK4 defect is below ``bound_tolerance``
+``bound_tolerance``, and its largest defect is below ``bound_tolerance``
 (``"converged"``) or ``rti_defect_limit`` (``"rti"``). Else the same problem is
 solved by IPOPT on the same Transcription in the same call (``fallback``), and
 the :class:`~drake_arm.controllers.fast_backend.SqpSolution` says why. The
@@ -64,6 +79,7 @@ import casadi as ca
 import numpy as np
 
 from drake_arm.arm_model import ArmModel
+from drake_arm.controllers import ocp
 from drake_arm.controllers.casadi_backend import CasadiBackend
 from drake_arm.controllers.fast_backend import (
     RTI_STATUS,
@@ -76,6 +92,10 @@ from drake_arm.controllers.transcription import TranscribedBackend, Transcriptio
 
 COMPILED_MODES = ("converged", "rti")
 COMPILED_QP_SOLVERS = ("daqp", "qrqp")
+# How a step's QP is built and solved (see CompiledOptions.structure).
+STRUCTURES = ("auto", "condensed", "riccati")
+# "auto" condenses up to this many QP variables (nu·N; the paper's arm at N = 5 has 10).
+CONDENSED_MAX_VARIABLES = 10
 # How the converged mode decides it has converged (see control_step_function).
 STOPPING_RULES = ("contraction", "step")
 # Environment variable naming the folder of compiled libraries (default: the user's cache).
@@ -102,6 +122,12 @@ class CompiledOptions:
     # "contraction": stop when the estimated error left is <= tolerance; "step": when the
     # last step is (one more QP per solve; see control_step_function).
     stopping: str = "contraction"
+    # "condensed": the dense QP in Δu with every bound, solved by qpsol, the whole step
+    # written out (C code and build time grow fast with N and n); "riccati": stage by
+    # stage, the QP's bounds checked after a Riccati recursion (a step that would need
+    # them goes to the fallback); "auto": "condensed" for RK4 with at most
+    # CONDENSED_MAX_VARIABLES QP variables, else "riccati".
+    structure: str = "auto"
     flags: tuple[str, ...] = ("-O3",)  # C compiler flags
     fallback: bool = True  # a rejected fast plan is redone by IPOPT in the same call
     bound_tolerance: float = 1e-6  # N·m, rad, rad/s: allowed bound violation (and defect)
@@ -113,6 +139,7 @@ class CompiledOptions:
         _check_choice("mode", self.mode, COMPILED_MODES)
         _check_choice("qpsol", self.qpsol, COMPILED_QP_SOLVERS)
         _check_choice("stopping", self.stopping, STOPPING_RULES)
+        _check_choice("structure", self.structure, STRUCTURES)
         flags = self.flags
         if isinstance(flags, str) or not all(isinstance(flag, str) for flag in flags):
             raise ValueError(
@@ -138,6 +165,16 @@ class CompiledOptions:
                 f"CompiledOptions.cache_dir = {self.cache_dir!r} is not allowed: give a folder "
                 "path or None"
             )
+
+
+def structure_for(config: NmpcConfig, options: CompiledOptions) -> str:
+    """The step's structure for ``config``: ``options.structure``, with "auto" resolved
+    ("condensed" for the RK4 prediction with nu·N <= CONDENSED_MAX_VARIABLES, else
+    "riccati")."""
+    if options.structure != "auto":
+        return options.structure
+    small = config.nu * config.horizon <= CONDENSED_MAX_VARIABLES
+    return "condensed" if small and config.prediction_method == "rk4" else "riccati"
 
 
 def cache_folder(options: CompiledOptions = CompiledOptions()) -> Path:
@@ -166,6 +203,17 @@ def _casadi_folder() -> Path:
 # --- The step as CasADi Functions -------------------------------------------------------
 
 
+def _qp_options(qpsol: str) -> dict:
+    """The options of the dense QP solver ``qpsol`` inside the C function."""
+    options = {"error_on_fail": False}
+    if qpsol == "daqp":
+        # DAQP's default primal tolerance (1e-6) is the bound check's own: well inside it.
+        options["daqp"] = {"primal_tol": 1e-9}
+    else:
+        options.update(print_iter=False, print_header=False, print_info=False)
+    return options
+
+
 def step_functions(
     transcription: Transcription, qpsol: str = "daqp", bound_tolerance: float = 1e-6
 ) -> dict[str, ca.Function]:
@@ -181,7 +229,8 @@ def step_functions(
     if transcription.linearization is None and config.prediction_method != "rk4":
         raise ValueError(
             f"NmpcConfig.prediction_method = {config.prediction_method!r} is not allowed with "
-            "the compiled backend: its step is written for the explicit 'rk4' prediction"
+            "the compiled backend's condensed step (written for the explicit 'rk4' "
+            "prediction): use CompiledOptions.structure = 'riccati' or 'auto'"
         )
     N, nx, nu = config.horizon, config.nx, config.nu
     num_x, num_w, num_p = transcription.num_x, transcription.num_w, transcription.num_p
@@ -251,13 +300,7 @@ def step_functions(
     max_defect = ca.mmax(ca.fabs(ca.vertcat(*defects)))
     check = ca.Function("check", [w, p], [max_defect, cost])
 
-    qp_options = {"error_on_fail": False}
-    if qpsol == "daqp":
-        # DAQP's default primal tolerance (1e-6) is the bound check's own: well inside it.
-        qp_options["daqp"] = {"primal_tol": 1e-9}
-    else:
-        qp_options.update(print_iter=False, print_header=False, print_info=False)
-    qp = ca.conic("step_qp", qpsol, {"h": H.sparsity(), "a": G.sparsity()}, qp_options)
+    qp = ca.conic("step_qp", qpsol, {"h": H.sparsity(), "a": G.sparsity()}, _qp_options(qpsol))
     wm, pm = ca.MX.sym("w", num_w), ca.MX.sym("p", num_p)
     data = prep(w=wm, p=pm)
     solution = qp(
@@ -269,6 +312,334 @@ def step_functions(
     return {"prep": prep, "qp": qp, "expand": expand, "check": check, "step": step}
 
 
+def _midpoint_linearisation(config: NmpcConfig, model: ArmModel) -> ca.Function:
+    """The Function "linearise" (x_k, u_k, x_{k+1}) -> (A_k, B_k, r_k, d_k) of the implicit
+    midpoint defect d = x⁺ − x − h·f((x + x⁺)/2, u)
+    (:func:`~drake_arm.controllers.ocp.prediction_defect`).
+
+    Its linearisation d + D_x Δx + D_u Δu + E Δx⁺ = 0 with E = I − (h/2)·f_x solved for
+    Δx⁺ = A Δx + B Δu + r: A = E⁻¹(I + (h/2)·f_x), B = E⁻¹·h·f_u, r = −E⁻¹·d. With
+    f = [v; a(q, v, u)], E = [[I, −(h/2)·I], [−(h/2)·a_q, I − (h/2)·a_v]] is solved through
+    its Schur complement S = I − (h/2)·a_v − (h²/4)·a_q (n × n): E [y₁; y₂] = [b₁; b₂] is
+    y₂ = S⁻¹(b₂ + (h/2)·a_q b₁), y₁ = b₁ + (h/2)·y₂. One evaluation of f and its
+    Jacobians per interval (CasADi's exact ones).
+    """
+    nx, nu, h = config.nx, config.nu, config.h
+    n = nx // 2
+    xm, um = ca.SX.sym("xm", nx), ca.SX.sym("um", nu)
+    f_m = model.forward_dynamics(xm, um)
+    at_midpoint = ca.Function(
+        "midpoint_dynamics", [xm, um], [f_m, ca.jacobian(f_m, xm), ca.jacobian(f_m, um)]
+    )
+    x, u, x_next = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("x_next", nx)
+    f, f_x, f_u = at_midpoint(0.5 * (x + x_next), u)
+    defect = x_next - x - h * f
+    a_q, a_v = f_x[n:, :n], f_x[n:, n:]
+    schur = ca.SX.eye(n) - (h / 2) * a_v - (h * h / 4) * a_q
+    rhs = ca.horzcat(ca.SX.eye(nx) + (h / 2) * f_x, h * f_u, -defect)
+    b1, b2 = rhs[:n, :], rhs[n:, :]
+    y2 = ca.solve(schur, b2 + (h / 2) * (a_q @ b1))
+    y = ca.vertcat(b1 + (h / 2) * y2, y2)
+    return ca.Function(
+        "linearise",
+        [x, u, x_next],
+        [y[:, :nx], y[:, nx : nx + nu], y[:, nx + nu], defect],
+        ["x", "u", "x_next"],
+        ["A", "B", "r", "d"],
+    )
+
+
+def _explicit_linearisation(step: ca.Function, nx: int, nu: int) -> ca.Function:
+    """The Function "linearise" (x_k, u_k, x_{k+1}) -> (A_k, B_k, r_k, d_k) of an explicit model
+    x⁺ = F(x, u) (RK4, or the linear model): A = F_x, B = F_u, d = x⁺ − F, r = −d."""
+    x, u, x_next = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("x_next", nx)
+    F = step(x, u)
+    defect = x_next - F
+    return ca.Function(
+        "linearise",
+        [x, u, x_next],
+        [ca.jacobian(F, x), ca.jacobian(F, u), -defect, defect],
+        ["x", "u", "x_next"],
+        ["A", "B", "r", "d"],
+    )
+
+
+def stage_linearisation(transcription: Transcription) -> ca.Function:
+    """The interval's linearised dynamics as an SX Function "linearise"
+    (x_k, u_k, x_{k+1}) -> (A_k, B_k, r_k, d_k): the SQP's state step over the interval is
+    Δx_{k+1} = A_k Δx_k + B_k Δu_k + r_k (the NLP's defect d_k linearised and solved for
+    Δx_{k+1}; the same QP as the NLP's linearised constraints), d_k the defect itself."""
+    config = transcription.config
+    if transcription.linearization is None and config.prediction_method == "implicit_midpoint":
+        return _midpoint_linearisation(config, transcription.model)
+    return _explicit_linearisation(transcription.step_function, config.nx, config.nu)
+
+
+def _symmetric_product(A, B):
+    """AᵀB for a product known to be symmetric (e.g. AᵀPA with PA = B): the upper
+    triangle computed, the lower one mirrored (SX)."""
+    n = A.size2()
+    C = ca.SX.zeros(n, n)
+    for i in range(n):
+        for j in range(i, n):
+            C[i, j] = ca.dot(A[:, i], B[:, j])
+            C[j, i] = C[i, j]
+    return C
+
+
+def _cholesky(H):
+    """The lower-triangular L with LLᵀ = H (SX, symmetric positive definite H)."""
+    n = H.size1()
+    L = ca.SX.zeros(n, n)
+    for j in range(n):
+        diagonal = H[j, j] - sum((L[j, k] * L[j, k] for k in range(j)), ca.SX(0))
+        L[j, j] = ca.sqrt(diagonal)
+        for i in range(j + 1, n):
+            row = H[i, j] - sum((L[i, k] * L[j, k] for k in range(j)), ca.SX(0))
+            L[i, j] = row / L[j, j]
+    return L
+
+
+def _forward_substitution(L, B):
+    """L⁻¹B for lower-triangular L (SX)."""
+    n = L.size1()
+    rows = []
+    for i in range(n):
+        row = B[i, :]
+        for k in range(i):
+            row = row - L[i, k] * rows[k]
+        rows.append(row / L[i, i])
+    return ca.vertcat(*rows)
+
+
+def _backward_substitution(L, B):
+    """L⁻ᵀB for lower-triangular L (SX)."""
+    n = L.size1()
+    rows = [None] * n
+    for i in reversed(range(n)):
+        row = B[i, :]
+        for k in range(i + 1, n):
+            row = row - L[k, i] * rows[k]
+        rows[i] = row / L[i, i]
+    return ca.vertcat(*rows)
+
+
+# The bounded QP's G is built block by block up to this horizon, by a sweep beyond it.
+BLOCKWISE_MAX_HORIZON = 20
+
+
+def _condensed_blockwise(A_all, B_all, r_all, dx0, N: int, nx: int, nu: int):
+    """(G, c) of the condensed state steps c + G·Δu, block by block: G's block (k, i) =
+    A_k···A_{i+1}·B_i for i <= k, a structurally block lower-triangular MX whose products
+    skip the zeros (O(N²) MX products in the C code, no inlined arithmetic; measured
+    1.6x faster than the sweep at the iiwa's N = 10)."""
+    A = [A_all[:, k * nx : (k + 1) * nx] for k in range(N)]
+    B = [B_all[:, k * nu : (k + 1) * nu] for k in range(N)]
+    c, offsets = dx0, []
+    for k in range(N):
+        c = A[k] @ c + r_all[:, k]
+        offsets.append(c)
+    columns = []
+    for i in range(N):
+        block, blocks = B[i], [ca.MX(nx * i, nu)]
+        for k in range(i, N):
+            if k > i:
+                block = A[k] @ block
+            blocks.append(block)
+        columns.append(ca.vertcat(*blocks))
+    return ca.horzcat(*columns), ca.vertcat(*offsets)
+
+
+def _condensed_sweep(A_all, B_all, r_all, dx0, N: int, nx: int, nu: int):
+    """(G, c) as :func:`_condensed_blockwise`, by one forward sweep over the stages (a
+    ``mapaccum``: C code independent of N) of G's block rows G_{k+1} = A_k G_k + B_k S_k,
+    S_k = [0 .. I .. 0] selecting Δu_k, and c_{k+1} = A_k c_k + r_k, c_0 = Δx_0. Dense:
+    the zeros above the diagonal are multiplied too."""
+    G_row, A_k, B_k = ca.MX.sym("G", nx, nu * N), ca.MX.sym("A", nx, nx), ca.MX.sym("B", nx, nu)
+    S_k, c_k, r_k = ca.MX.sym("S", nu, nu * N), ca.MX.sym("c", nx), ca.MX.sym("r", nx)
+    condense = ca.Function(
+        "condense", [G_row, c_k, A_k, B_k, r_k, S_k],
+        [A_k @ G_row + B_k @ S_k, A_k @ c_k + r_k],
+    )  # fmt: skip
+    selectors = ca.horzcat(
+        *[ca.sparsify(ca.DM(np.eye(nu * N)[k * nu : (k + 1) * nu, :])) for k in range(N)]
+    )
+    rows, offsets = condense.mapaccum("condense_sweep", N, 2, {})(
+        ca.MX(nx, nu * N), dx0, A_all, B_all, r_all, selectors
+    )
+    return ca.vertcat(*ca.horzsplit(rows, nu * N)), ca.vec(offsets)
+
+
+def bounded_qp_step(
+    transcription: Transcription,
+    names,
+    sparsities,
+    qpsol: str = "daqp",
+    blockwise: bool | None = None,
+) -> ca.Function:
+    """The SQP step's QP with its bounds, from the stage data of
+    :func:`riccati_step_functions` ("bounded" (w, p, A, B, r, w_free) -> w⁺; w_free unused).
+
+    Condensed as in :func:`step_functions`: with Δx_0 = x̂ − x_0 fixed, the state steps
+    of nodes 1..N are c + G·Δu (c_{k+1} = A_k c_k + r_k from c_0 = Δx_0; G's block (k, i)
+    = A_k···A_{i+1}·B_i for i <= k; ``blockwise``: built block by block, else by a sweep;
+    None: blockwise up to N = BLOCKWISE_MAX_HORIZON), the dense QP in Δu (nu·N variables)
+    has the torque bounds as simple bounds and the state bounds of nodes 1..N as rows
+    G·Δu, and ``qpsol`` solves it.
+    """
+    config = transcription.config
+    N, nx, nu = config.horizon, config.nx, config.nu
+    num_x = transcription.num_x
+    w, p, A_all, B_all, r_all, w_free = (
+        ca.MX.sym(name, sparsity) for name, sparsity in zip(names, sparsities, strict=True)
+    )
+    X = ca.reshape(w[:num_x], nx, N + 1)
+    U = ca.reshape(w[num_x:], nu, N)
+    x_hat = p[:nx]
+    X_ref = ca.reshape(p[nx : nx + num_x], nx, N + 1)
+    U_ref = ca.reshape(p[nx + num_x : nx + num_x + nu * N], nu, N)
+    dx0 = x_hat - X[:, 0]
+    if blockwise is None:
+        blockwise = N <= BLOCKWISE_MAX_HORIZON
+    if blockwise:
+        G, c = _condensed_blockwise(A_all, B_all, r_all, dx0, N, nx, nu)
+    else:
+        G, c = _condensed_sweep(A_all, B_all, r_all, dx0, N, nx, nu)
+    Q_N = ca.DM(transcription.terminal_weight)
+    Q_bar = ca.diagcat(*([ca.diag(ca.DM(config.Q))] * (N - 1)), Q_N)
+    R_bar = ca.diag(ca.DM(np.tile(config.R, N)))
+    X_next = ca.vec(X[:, 1:])
+    e_x = X_next + c - ca.vec(X_ref[:, 1:])
+    QG = Q_bar @ G
+    H = ca.densify(2 * (G.T @ QG) + 2 * R_bar)
+    H = 0.5 * (H + H.T)
+    g = 2 * (QG.T @ e_x) + 2 * (R_bar @ (ca.vec(U) - ca.vec(U_ref)))
+    x_min, x_max = config.state_bounds()
+    u_min, u_max = config.torque_bounds()
+    qp = ca.conic("bounded_qp", qpsol, {"h": H.sparsity(), "a": G.sparsity()}, _qp_options(qpsol))
+    du = qp(
+        h=H, g=g, a=G,
+        lba=ca.DM(np.tile(x_min, N)) - (X_next + c), uba=ca.DM(np.tile(x_max, N)) - (X_next + c),
+        lbx=ca.DM(np.tile(u_min, N)) - ca.vec(U), ubx=ca.DM(np.tile(u_max, N)) - ca.vec(U),
+    )["x"]  # fmt: skip
+    w_next = ca.vertcat(x_hat, X_next + c + G @ du, ca.vec(U) + du)
+    return ca.Function("bounded", [w, p, A_all, B_all, r_all, w_free], [w_next], names, ["w_next"])
+
+
+def riccati_step_functions(
+    transcription: Transcription, bound_tolerance: float = 1e-6, qpsol: str = "daqp"
+) -> dict[str, ca.Function]:
+    """One Gauss-Newton SQP step on ``transcription``'s NLP, stage by stage (O(N) work, and
+    C code of a size independent of N: each stage Function is generated once and called
+    in a loop).
+
+    The QP of the step, in Δw with Δx_0 = x̂ − x_0 fixed,
+
+        min Σ_k |x_k + Δx_k − x_ref,k|²_Q + |u_k + Δu_k − u_ref,k|²_R + |x_N + Δx_N − x_ref,N|²_Q_N
+        s.t. Δx_{k+1} = A_k Δx_k + B_k Δu_k + r_k, the bounds on x_1..x_N and u,
+
+    is solved without its bounds by a Riccati recursion (backward: the cost-to-go
+    ½Δxᵀ P_k Δx + p_kᵀ Δx and the feedback Δu_k = K_k Δx_k + k_k; forward: the steps).
+    If that step keeps the new plan within the bounds (up to ``bound_tolerance``), it is
+    the bounded QP's solution too (a convex QP); else the bounded QP is condensed from the
+    same stage data and solved by ``qpsol`` in the same call (:func:`bounded_qp_step`),
+    so every step is the QP's solution, as in :func:`step_functions`. "step" (w, p) ->
+    (w⁺, max|Δw|, 1 if w⁺ is within the bounds up to ``bound_tolerance`` else 0: a failed
+    QP); "check" (w, p) -> (largest |defect|, cost); "linearise" and "riccati" the stage
+    Functions (:func:`stage_linearisation`).
+    """
+    config = transcription.config
+    N, nx, nu = config.horizon, config.nx, config.nu
+    num_x, num_w, num_p = transcription.num_x, transcription.num_w, transcription.num_p
+    linearise = stage_linearisation(transcription)
+    Q2, R2 = ca.DM(np.diag(2.0 * np.asarray(config.Q))), ca.DM(np.diag(2.0 * np.asarray(config.R)))
+    Q_N2 = ca.DM(2.0 * np.asarray(transcription.terminal_weight))
+
+    # Backward: (P_{k+1}, p_{k+1}) and stage k's data -> (P_k, p_k, K_k, k_k).
+    P, pv = ca.SX.sym("P", nx, nx), ca.SX.sym("p", nx)
+    A, B, r = ca.SX.sym("A", nx, nx), ca.SX.sym("B", nx, nu), ca.SX.sym("r", nx)
+    e_x, e_u = ca.SX.sym("e_x", nx), ca.SX.sym("e_u", nu)  # x_k − x_ref,k and u_k − u_ref,k
+    PA, PB = P @ A, P @ B
+    Pr = P @ r + pv
+    H_u = R2 + _symmetric_product(B, PB)  # Bᵀ P B
+    H_ux = PB.T @ A
+    g_u = R2 @ e_u + B.T @ Pr
+    # H_u = LLᵀ; M = L⁻¹[H_ux, g_u]: K = −L⁻ᵀM_x, k = −L⁻ᵀm_g, and
+    # P_k = 2Q + AᵀPA − M_xᵀM_x, p_k = 2Q e_x + Aᵀ(P r + p) − M_xᵀm_g.
+    L = _cholesky(H_u)
+    M = _forward_substitution(L, ca.horzcat(H_ux, g_u))
+    solution = -_backward_substitution(L, M)
+    K, k_ff = solution[:, :nx], solution[:, nx]
+    M_x, m_g = M[:, :nx], M[:, nx]
+    P_k = Q2 + _symmetric_product(A, PA) - _symmetric_product(M_x, M_x)
+    p_k = Q2 @ e_x + A.T @ Pr - M_x.T @ m_g
+    riccati = ca.Function("riccati", [P, pv, A, B, r, e_x, e_u], [P_k, p_k, K, k_ff])
+    # Forward: Δx_k and stage k's feedback and model -> (Δx_{k+1}, Δu_k).
+    dx = ca.SX.sym("dx", nx)
+    K_in, k_in = ca.SX.sym("K", nu, nx), ca.SX.sym("k", nu)
+    du = K_in @ dx + k_in
+    forward = ca.Function("forward", [dx, K_in, k_in, A, B, r], [A @ dx + B @ du + r, du])
+    x, u, x_next = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("x_next", nx)
+    defect_only = ca.Function("defect", [x, u, x_next], [linearise(x, u, x_next)[3]])
+
+    backward_sweep = riccati.mapaccum("backward", N, 2, {})
+    forward_sweep = forward.mapaccum("forward_sweep", N, 1, {})
+    stages = linearise.map("stages", "serial", N, [], [])
+    defects = defect_only.map("defects", "serial", N, [], [])
+
+    w, p = ca.MX.sym("w", num_w), ca.MX.sym("p", num_p)
+    X = ca.reshape(w[:num_x], nx, N + 1)
+    U = ca.reshape(w[num_x:], nu, N)
+    x_hat = p[:nx]
+    X_ref = ca.reshape(p[nx : nx + num_x], nx, N + 1)
+    U_ref = ca.reshape(p[nx + num_x : nx + num_x + nu * N], nu, N)
+    reverse = list(range(N - 1, -1, -1))
+    A_all, B_all, r_all, _ = stages(X[:, :N], U, X[:, 1:])
+    # The backward sweep takes the stages last to first.
+    blocks = lambda M, width: ca.horzcat(*[M[:, k * width : (k + 1) * width] for k in reverse])  # noqa: E731
+    E_x = X[:, :N] - X_ref[:, :N]
+    E_u = U - U_ref
+    P_N = Q_N2
+    p_N = Q_N2 @ (X[:, N] - X_ref[:, N])
+    _, _, K_rev, k_rev = backward_sweep(
+        P_N, p_N, blocks(A_all, nx), blocks(B_all, nu), r_all[:, reverse],
+        E_x[:, reverse], E_u[:, reverse],
+    )  # fmt: skip
+    dx0 = x_hat - X[:, 0]
+    dX, dU = forward_sweep(dx0, blocks(K_rev, nx), k_rev[:, reverse], A_all, B_all, r_all)
+    w_free = ca.vertcat(x_hat, ca.vec(X[:, 1:] + dX), ca.vec(U + dU))
+    lower = ca.DM(transcription.lower) - bound_tolerance
+    upper = ca.DM(transcription.upper) + bound_tolerance
+
+    def within_bounds(w_new):
+        # Comparisons, not fmax, which would skip a NaN (every comparison with NaN is false).
+        return ca.sum1(ca.logic_not(w_new >= lower) + ca.logic_not(w_new <= upper)) == 0
+
+    # A step that would leave the bounds is redone as the bounded QP, condensed in Δu and
+    # solved by daqp (bounded_qp_step), in the same call; only then.
+    data = [w, p, A_all, B_all, r_all, w_free]
+    names = ["w", "p", "A", "B", "r", "w_free"]
+    symbols = [ca.MX.sym(name, d.sparsity()) for name, d in zip(names, data, strict=True)]
+    keep = ca.Function("unbounded", symbols, [symbols[-1]], names, ["w_next"])
+    bounded = bounded_qp_step(transcription, names, [d.sparsity() for d in data], qpsol)
+    choose = ca.Function.conditional("bounded_if_needed", [keep], bounded)
+    w_next = choose(ca.logic_not(within_bounds(w_free)), *data)
+    step_norm = ca.mmax(ca.fabs(w_next - w))
+    step = ca.Function("step", [w, p], [w_next, step_norm, within_bounds(w_next)])
+
+    max_defect = ca.mmax(ca.fabs(defects(X[:, :N], U, X[:, 1:])))
+    Q_col = ca.DM(np.asarray(config.Q, dtype=float))
+    R_col = ca.DM(np.asarray(config.R, dtype=float))
+    e_N = X[:, N] - X_ref[:, N]
+    cost = (
+        ca.sum1(ca.vec(Q_col.T @ (E_x * E_x)))
+        + ca.sum1(ca.vec(R_col.T @ (E_u * E_u)))
+        + ca.dot(e_N, ca.DM(transcription.terminal_weight) @ e_N)
+    )
+    check = ca.Function("check", [w, p], [max_defect, cost])
+    return {"linearise": linearise, "riccati": riccati, "step": step, "check": check}
+
+
 def control_step_function(
     transcription: Transcription,
     mode: str,
@@ -276,6 +647,7 @@ def control_step_function(
     bound_tolerance: float = 1e-6,
     name: str = "nmpc_step",
     stopping: str = "contraction",
+    structure: str = "condensed",
 ) -> ca.Function:
     """The whole control step (w_guess, p) -> (w, info) as one CasADi Function.
 
@@ -291,8 +663,12 @@ def control_step_function(
     """
     if stopping not in STOPPING_RULES:
         raise ValueError(f"stopping = {stopping!r}: choose one of {STOPPING_RULES}")
+    _check_choice("structure", structure, ("condensed", "riccati"))
     config = transcription.config
-    parts = step_functions(transcription, qpsol, bound_tolerance)
+    if structure == "riccati":
+        parts = riccati_step_functions(transcription, bound_tolerance, qpsol)
+    else:
+        parts = step_functions(transcription, qpsol, bound_tolerance)
     step, check = parts["step"], parts["check"]
     num_w, num_p = transcription.num_w, transcription.num_p
     w, p = ca.MX.sym("w", num_w), ca.MX.sym("p", num_p)
@@ -383,6 +759,27 @@ def compiled_function(function: ca.Function, options: CompiledOptions) -> tuple[
     return ca.external(function.name(), str(library)), library
 
 
+def model_step_function(transcription: Transcription) -> ca.Function:
+    """x⁺ = F(x, u) of the NLP's model as a Function "model_step" that generates C: the
+    transcription's own ``step_function`` when it is explicit (RK4, the linear model);
+    for the implicit midpoint rule, Newton's method on its defect from x⁺ = x, as
+    :func:`~drake_arm.controllers.ocp.prediction_function` (CasADi's codegen-able
+    ``fast_newton``, the same absolute tolerance 1e-12 and at most 50 iterations)."""
+    config = transcription.config
+    if transcription.linearization is not None or config.prediction_method != "implicit_midpoint":
+        return transcription.step_function
+    nx, nu = config.nx, config.nu
+    x, u, x_next = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("x_next", nx)
+    residual = ca.Function(
+        "defect",
+        [x_next, ca.vertcat(x, u)],
+        [ocp.prediction_defect(config, transcription.model, x, u, x_next)],
+    )
+    solver = ca.rootfinder("midpoint", "fast_newton", residual, {"abstol": 1e-12, "max_iter": 50})
+    xm, um = ca.MX.sym("x", config.nx), ca.MX.sym("u", config.nu)
+    return ca.Function("model_step", [xm, um], [solver(xm, ca.vertcat(xm, um))])
+
+
 # Loaded functions by (config, model key, linearize_about, options' solver choice, folder):
 # building the graph and hashing its source costs about as much as a cache look-up.
 _LOADED: dict[tuple, tuple[ca.Function, Path]] = {}
@@ -420,6 +817,7 @@ class CompiledBackend(TranscribedBackend):
             )
         transcription = self._transcription
         self._options = options
+        self._structure = structure_for(config, options)
         self._ipopt = None
         if options.fallback or options.mode == "rti":
             self._ipopt = self._ipopt_backend()
@@ -432,6 +830,7 @@ class CompiledBackend(TranscribedBackend):
             options.stopping,
             options.flags,
             options.bound_tolerance,
+            self._structure,
             str(cache_folder(options)),
         )
         if key not in _LOADED:
@@ -443,6 +842,7 @@ class CompiledBackend(TranscribedBackend):
                 options.qpsol,
                 options.bound_tolerance,
                 stopping=options.stopping,
+                structure=self._structure,
             )
             _LOADED[key] = compiled_function(function, options)
         self._function, self._library = _LOADED[key]
@@ -459,7 +859,13 @@ class CompiledBackend(TranscribedBackend):
         self._u_min, self._u_max = config.torque_bounds()
         self._w_min = transcription.lower - options.bound_tolerance
         self._w_max = transcription.upper + options.bound_tolerance
-        self._step = _BufferedStep(transcription.step_function, config.nx, config.nu)
+        step = model_step_function(transcription)
+        if step is not transcription.step_function:  # the implicit rule's Newton solve, in C
+            step_key = ("model_step", config, self._model.key, options.flags, key[-1])
+            if step_key not in _LOADED:
+                _LOADED[step_key] = compiled_function(step, options)
+            step = _LOADED[step_key][0]
+        self._step = _BufferedStep(step, config.nx, config.nu)
 
     def _ipopt_backend(self) -> CasadiBackend:
         if self._ipopt is None:
@@ -472,6 +878,12 @@ class CompiledBackend(TranscribedBackend):
     @property
     def options(self) -> CompiledOptions:
         return self._options
+
+    @property
+    def structure(self) -> str:
+        """How the step's QP is built and solved: "condensed" or "riccati"
+        (:func:`structure_for`)."""
+        return self._structure
 
     @property
     def library(self) -> Path:
@@ -500,6 +912,8 @@ class CompiledBackend(TranscribedBackend):
         X_next, U_next = np.empty_like(X), np.empty_like(U)
         X_next[:-1] = X[1:]
         X_next[-1] = self._step(X[-1], U[-1])
+        if not np.isfinite(X_next[-1]).all():  # a failed Newton solve: hold the last node
+            X_next[-1] = X[-1]
         U_next[:-1] = U[1:]
         U_next[-1] = U[-1]
         if x0 is not None:
