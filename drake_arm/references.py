@@ -90,6 +90,18 @@ class JointReference:
         rows = [np.concatenate(self.evaluate(float(t))) for t in times]
         return np.array(rows).reshape(len(rows), preview_width(self.num_joints))
 
+    def evaluate_into(self, times: np.ndarray, out: np.ndarray) -> None:
+        """``evaluate_many(times)`` written into ``out``, a (len(times), 3n) array (or a
+        view of one): what :class:`ReferenceSource` calls for its preview every sample."""
+        out[...] = self.evaluate_many(times)
+
+    def desired_state_into(self, t: float, out: np.ndarray) -> None:
+        """[q_ref(t); v_ref(t)] (2n) written into ``out``."""
+        q, v, _ = self.evaluate(t)
+        n = self.num_joints
+        out[:n] = q
+        out[n:] = v
+
     def check_within(
         self, limit=None, t_end=None, samples: int = 2001, *, lower=None, upper=None
     ) -> None:
@@ -179,21 +191,47 @@ class Sinusoid(JointReference):
         checked = _per_joint_fields("Sinusoid", {name: getattr(self, name) for name in names})
         for name, value in checked.items():
             object.__setattr__(self, name, value)
+        # The fields as arrays, and the derivatives' factors A·ω and −A·ω², made once: the
+        # same numbers (and products in the same order) as evaluate made per call.
+        a, A = np.array(self.offset), np.array(self.amplitude)
+        w, phi = np.array(self.frequency), np.array(self.phase)
+        object.__setattr__(self, "_arrays", (a, A, w, phi, A * w, -A * w**2))
 
     @property
     def num_joints(self) -> int:
         return len(self.offset)
 
     def evaluate(self, t: float):
-        a, A = np.array(self.offset), np.array(self.amplitude)
-        w, phi = np.array(self.frequency), np.array(self.phase)
+        a, A, w, phi, Aw, mAw2 = self._arrays
         s, c = np.sin(w * t + phi), np.cos(w * t + phi)
-        return a + A * s, A * w * c, -A * w**2 * s
+        return a + A * s, Aw * c, mAw2 * s
 
     def evaluate_many(self, times: np.ndarray) -> np.ndarray:
         # Vectorised over the times: the NMPC's preview asks for N + 1 of them per sample.
         q, v, vdot = self.evaluate(np.asarray(times, dtype=float)[:, np.newaxis])
         return np.hstack([q, v, vdot])
+
+    def evaluate_into(self, times: np.ndarray, out: np.ndarray) -> None:
+        # evaluate's arithmetic, written into out's column blocks (no temporaries stacked).
+        a, A, w, phi, Aw, mAw2 = self._arrays
+        n = a.size
+        angle = w * times[:, np.newaxis]
+        angle += phi
+        s = np.sin(angle)
+        q = out[:, :n]
+        np.multiply(A, s, out=q)
+        np.add(a, q, out=q)
+        np.multiply(Aw, np.cos(angle, out=angle), out=out[:, n : 2 * n])
+        np.multiply(mAw2, s, out=out[:, 2 * n :])
+
+    def desired_state_into(self, t: float, out: np.ndarray) -> None:
+        a, A, w, phi, Aw, _ = self._arrays
+        n = a.size
+        angle = w * t + phi
+        q = out[:n]
+        np.multiply(A, np.sin(angle), out=q)
+        np.add(a, q, out=q)
+        np.multiply(Aw, np.cos(angle, out=angle), out=out[n:])
 
     def max_angle(self) -> float:
         """max_i (|a_i| + |A_i|) over the joints, rad: a bound on |q_ref,i(t)|."""
@@ -331,6 +369,8 @@ class ReferenceSource(LeafSystem):
         self._horizon_steps = horizon_steps
         self._step = step
         n = reference.num_joints
+        self._offsets = step * np.arange(horizon_steps + 1)
+        self._shape = (horizon_steps + 1, preview_width(n))
         self._desired_state = self.DeclareVectorOutputPort(
             "desired_state", 2 * n, self._calc_desired_state, {self.time_ticket()}
         )
@@ -357,12 +397,13 @@ class ReferenceSource(LeafSystem):
         return self._preview
 
     def _calc_desired_state(self, context, output):
-        q, v, _ = self._reference.evaluate(context.get_time())
-        output.SetFromVector(np.concatenate([q, v]))
+        self._reference.desired_state_into(context.get_time(), output.get_mutable_value())
 
     def _calc_preview(self, context, output):
-        times = context.get_time() + self._step * np.arange(self._horizon_steps + 1)
-        output.SetFromVector(self._reference.evaluate_many(times).ravel())
+        # The node times t + k·h as before (the offsets k·h made once, the same numbers),
+        # evaluated into the output vector in place.
+        times = context.get_time() + self._offsets
+        self._reference.evaluate_into(times, output.get_mutable_value().reshape(self._shape))
 
 
 def unpack_preview(
