@@ -503,6 +503,12 @@ class GeneratedArmModel(ArmModel):
         M = np.array(self._dynamics.mass_matrix_function(np.asarray(q, dtype=float)))
         return float(np.max(np.abs(np.linalg.eigvals(np.linalg.solve(M, np.diag(damping))))))
 
+    @property
+    def inverse_dynamics_function(self):
+        """τ = ID(q, v, v̇) (n each) as the CasADi Function that ``inverse_dynamics`` maps
+        over its rows (the NMPC's control step calls it inside its own Function)."""
+        return self._inverse
+
     def inverse_dynamics(self, q, v, vdot) -> np.ndarray:
         q, v, vdot = (np.atleast_2d(np.asarray(a, dtype=float)) for a in (q, v, vdot))
         count = q.shape[0]

@@ -946,19 +946,30 @@ class CheckedProblemMaker:
         self._governor = config.reference_governor is not None
         self._feedforward_reference = config.torque_reference == "feedforward"
         self._zero_reference = config.torque_reference == "zero"
+        # One buffered CasADi call for the clip, the feed-forward, its excess and the clip
+        # flag where the model's inverse dynamics is a CasADi Function (a parsed arm) and
+        # nothing else enters the torque reference (no governor, no disturbance).
+        inverse = getattr(self._model, "inverse_dynamics_function", None)
+        self._fused = (
+            _FusedReference(config, inverse)
+            if inverse is not None and not self._governor and not config.disturbance_input
+            else None
+        )
 
     def __call__(self, x0, preview, disturbance=None, *, model: ArmModel | None = None):
         """(problem, report) as make_checked_problem's; ``model`` (None: the maker's) for
         this sample's feed-forward, e.g. the adaptive NMPC's arm carrying m̂."""
         config = self._config
-        model = self._model if model is None else model
         n, N, nx = self._n, self._N, self._nx
         preview = np.asarray(preview, dtype=float).ravel()
         if preview.size != self._preview_size:
             _preview_nodes(preview, config)  # raises its ValueError
-        nodes = preview.reshape(N + 1, -1)
-        if not np.isfinite(nodes).all():
+        if not np.isfinite(preview).all():
             return None, _NON_FINITE
+        if self._fused is not None and (model is None or model is self._model):
+            return self._fused_problem(x0, preview)
+        model = self._model if model is None else model
+        nodes = preview.reshape(N + 1, -1)
         checked = nodes.copy()
         # ndarray methods: what np.clip and np.max call, without their wrappers.
         checked[:, :nx] = nodes[:, :nx].clip(self._x_min, self._x_max)
@@ -989,6 +1000,65 @@ class CheckedProblemMaker:
                 feedforward = feedforward - d
             u_ref = feedforward.clip(self._minus_limit, self._limit)
         return OcpProblem._owning(x0, x_ref, u_ref, d), report
+
+    def _fused_problem(self, x0, preview: np.ndarray):
+        """``__call__``'s answer for a finite preview through :class:`_FusedReference`: the
+        same numbers, bit for bit (tests/test_control_step.py)."""
+        fused = self._fused
+        x_ref, feedforward, u_ref, excess, clipped = fused(preview)
+        finite = bool(np.isfinite(feedforward).all())
+        # With a non-finite torque numpy's max is NaN or inf (then inf); CasADi's would
+        # skip a NaN: the excess of a finite torque only.
+        excess = max(excess, 0.0) if finite else math.inf
+        report = ReferenceReport(finite=True, clipped=clipped != 0.0, torque_excess=excess)
+        if self._zero_reference:
+            u_ref = np.zeros((self._N, self._config.nu))
+        elif not finite:
+            return None, dataclasses.replace(report, finite=False)
+        return OcpProblem._owning(x0, x_ref, u_ref, None), report
+
+
+class _FusedReference:
+    """The reference check and feed-forward of :class:`CheckedProblemMaker` as one CasADi
+    Function called through ``Function.buffer()``: from the preview nodes (column k the
+    node k, i.e. the preview vector as it is), the state reference clipped into the
+    bounds, the inverse-dynamics torque of the clipped nodes (the model's own Function,
+    mapped over the nodes as ``GeneratedArmModel.inverse_dynamics`` maps it), that torque
+    clipped to the limit, max(|τ| − limit) and whether the clip changed the reference.
+    The same operations on the same numbers as the numpy path (clip is max then min, max
+    is exact), so the same bits for a finite preview."""
+
+    def __init__(self, config: NmpcConfig, inverse):
+        import casadi as ca
+
+        n, N, nx = config.num_joints, config.horizon, config.nx
+        nodes = ca.MX.sym("nodes", preview_width(n), N + 1)
+        x_min, x_max = config.state_bounds()
+        x = nodes[:nx, :]
+        checked = ca.fmin(
+            ca.fmax(x, ca.repmat(ca.DM(x_min), 1, N + 1)), ca.repmat(ca.DM(x_max), 1, N + 1)
+        )
+        torque = inverse.map(N)(checked[:n, :N], checked[n:nx, :N], nodes[nx:, :N])
+        limit = ca.repmat(ca.DM(np.array(config.torque_limit)), 1, N)
+        u_ref = ca.fmin(ca.fmax(torque, -limit), limit)
+        flags = ca.vertcat(ca.mmax(ca.fabs(torque) - limit), ca.mmax(checked != x))
+        self._function = ca.Function("checked_reference", [nodes], [checked, torque, u_ref, flags])
+        self._input = np.zeros(preview_width(n) * (N + 1))
+        self._outputs = (np.zeros((N + 1, nx)), np.zeros((N, n)), np.zeros((N, n)), np.zeros(2))
+        self._buffer, self._evaluate = self._function.buffer()
+        self._buffer.set_arg(0, memoryview(self._input))
+        for i, array in enumerate(self._outputs):
+            self._buffer.set_res(i, memoryview(array))
+
+    def __call__(self, preview: np.ndarray):
+        """(x_ref (N + 1, 2n), τ (N, n), u_ref (N, n), excess, clipped) of a finite preview;
+        x_ref and u_ref new arrays, τ the buffer's (read it before the next call)."""
+        self._input[:] = preview
+        self._evaluate()
+        if self._buffer.ret() != 0:  # never seen for these SX maps; never read a stale answer
+            raise RuntimeError("checked_reference failed to evaluate")
+        x_ref, torque, u_ref, flags = self._outputs
+        return x_ref.copy(), torque, u_ref.copy(), float(flags[0]), float(flags[1])
 
 
 def plan_cost(problem: OcpProblem, X, U, Q, R, Q_N) -> float:
