@@ -354,9 +354,10 @@ class NmpcController(LeafSystem):
         start = time.perf_counter()
         config = self._config
         memory = context.get_abstract_state(self._memory_index).get_value()
-        held = context.get_discrete_state(self._torque_index).get_value()
-        stats = np.array(context.get_discrete_state(self._stats_index).get_value())
-        x_hat = np.array(self._estimated_state.Eval(context), dtype=float)
+        # The update's state starts as a copy of the context's: the statistics are
+        # updated in place there (the held torque is read only for a fallback).
+        stats = state.get_mutable_discrete_state(self._stats_index).get_mutable_value()
+        x_hat = self._estimated_state.Eval(context)  # a new float array
         preview = self._reference_preview.Eval(context)
 
         measurement_ok = bool(np.isfinite(x_hat).all())
@@ -410,6 +411,7 @@ class NmpcController(LeafSystem):
             torque = solution.u0
             new_memory = _Memory(plan=solution, age=0, last_solution=solution)
         else:
+            held = context.get_discrete_state(self._torque_index).get_value()
             torque = self._fallback_torque(memory, held, problem)
             new_memory = _Memory(plan=memory.plan, age=memory.age + 1, last_solution=solution)
         torque = np.asarray(torque, dtype=float)
@@ -439,6 +441,5 @@ class NmpcController(LeafSystem):
         stats[_BACKEND_FALLBACKS] += float(solution is not None and solution.fallback)
         state.get_mutable_discrete_state(self._torque_index).SetFromVector(torque)
         state.get_mutable_abstract_state(self._memory_index).set_value(new_memory)
-        state.get_mutable_discrete_state(self._stats_index).SetFromVector(stats)
         solve_time = solution.solve_time if solution is not None else 0.0
         self._timing.append(context.get_time(), solve_time, time.perf_counter() - start)
