@@ -146,3 +146,102 @@ def test_with_p_ref_is_dataclasses_replace(rng):
         problem.with_p_ref(np.zeros((2, 3)))
     with pytest.raises(ValueError, match="p_ref has non-finite entries"):
         problem.with_p_ref(np.full((config.horizon + 1, 3), np.nan))
+
+
+def _sinusoid_rows_as_before(reference: Sinusoid, times) -> np.ndarray:
+    """Sinusoid.evaluate_many as it was written before the preview's fast path: the
+    fields made arrays per call, the products in the expression's order."""
+    a, A = np.array(reference.offset), np.array(reference.amplitude)
+    w, phi = np.array(reference.frequency), np.array(reference.phase)
+    t = np.asarray(times, dtype=float)[:, np.newaxis]
+    s, c = np.sin(w * t + phi), np.cos(w * t + phi)
+    return np.hstack([a + A * s, A * w * c, -A * w**2 * s])
+
+
+@pytest.mark.parametrize("joints", [2, 3, 7])
+def test_reference_source_ports_are_the_old_arithmetic_bit_for_bit(rng, joints):
+    from pydrake.trajectories import PiecewisePolynomial
+
+    from drake_arm.references import ReferenceSource, TrajectoryReference
+
+    sinusoid = Sinusoid(
+        offset=tuple(rng.uniform(-0.5, 0.5, joints)), amplitude=tuple(rng.uniform(0, 2, joints)),
+        frequency=tuple(rng.uniform(0, 4, joints)), phase=tuple(rng.uniform(-3, 3, joints)),
+    )  # fmt: skip
+    knots = np.linspace(0.0, 5.0, 6)
+    spline = TrajectoryReference(
+        PiecewisePolynomial.CubicShapePreserving(knots, rng.uniform(-1, 1, (joints, 6)), True)
+    )
+    for reference in (sinusoid, spline):
+        for steps, step in ((5, 0.1), (0, 0.1), (8, 0.037)):
+            source = ReferenceSource(reference, horizon_steps=steps, step=step)
+            context = source.CreateDefaultContext()
+            for t in (0.0, *rng.uniform(0, 60, 5)):
+                context.SetTime(t)
+                times = t + step * np.arange(steps + 1)
+                if isinstance(reference, Sinusoid):
+                    rows = _sinusoid_rows_as_before(reference, times)
+                else:
+                    rows = reference.evaluate_many(times)
+                preview = source.get_output_port_preview().Eval(context)
+                assert preview.tobytes() == rows.ravel().tobytes()
+                desired = source.get_output_port_desired_state().Eval(context)
+                if isinstance(reference, Sinusoid):
+                    q, v, _ = np.split(_sinusoid_rows_as_before(reference, [t])[0], 3)
+                else:
+                    q, v, _ = reference.evaluate(t)
+                assert desired.tobytes() == np.concatenate([q, v]).tobytes()
+    # evaluate and evaluate_many are the old arithmetic too.
+    times = rng.uniform(0, 60, 7)
+    assert sinusoid.evaluate_many(times).tobytes() == _sinusoid_rows_as_before(
+        sinusoid, times
+    ).tobytes()
+
+
+@pytest.fixture(scope="module")
+def parsed_arm():
+    """The paper's arm generated from its URDF: a CasADi inverse dynamics (the fused path)."""
+    from drake_arm.studies.paper_2020 import paper_scenarios
+
+    return paper_scenarios()[0].controller_model()
+
+
+@pytest.mark.parametrize("fields", CONFIGS.values(), ids=CONFIGS.keys())
+def test_checked_problem_maker_of_a_parsed_arm_is_the_general_path_bit_for_bit(
+    rng, fields, parsed_arm
+):
+    config = ocp.NmpcConfig(dt=0.01, prediction_step=0.1, **fields)
+    maker = ocp.CheckedProblemMaker(config, parsed_arm)
+    fused = config.reference_governor is None and not config.disturbance_input
+    assert (maker._fused is not None) == fused
+    clipped = 0
+    for t in rng.uniform(0, 20, size=25):
+        reference = Sinusoid(amplitude=rng.uniform(0.2, 3.5, 2), frequency=rng.uniform(0.5, 5, 2))
+        preview = preview_at(reference, t, config)
+        x0 = rng.uniform(-1, 1, 4)
+        d = rng.uniform(-2, 2, 2) if config.disturbance_input else None
+        problem, report = maker(x0, preview, d)
+        expected, expected_report = _reference_problem(x0, preview, config, parsed_arm, d)
+        assert report == expected_report
+        clipped += report.clipped
+        for name in ("x0", "x_ref", "u_ref", "disturbance"):
+            value, want = getattr(problem, name), getattr(expected, name)
+            if want is None:
+                assert value is None
+                continue
+            assert value.tobytes() == want.tobytes() and value.shape == want.shape, name
+            assert not value.flags.writeable, name
+    assert clipped > 0  # some references left the bounds: the clip and its flag are tested
+    # Overflowing torques (finite accelerations): the report and the problem as before.
+    huge = preview_at(Sinusoid(), 1.0, config).reshape(config.horizon + 1, -1)
+    huge[:, 4:] = 1e308
+    huge[2, 5] = -1e308
+    problem, report = maker(np.zeros(4), huge.ravel())
+    expected, expected_report = _reference_problem(np.zeros(4), huge.ravel(), config, parsed_arm)
+    assert report == expected_report and (problem is None) == (expected is None)
+    # A different model for one sample (the adaptive NMPC's) takes the general path.
+    other = ocp.EquationsArmModel()
+    preview = preview_at(Sinusoid(), 2.0, config)
+    problem, report = maker(np.zeros(4), preview, model=other)
+    expected, _ = _reference_problem(np.zeros(4), preview, config, other)
+    assert problem.u_ref.tobytes() == expected.u_ref.tobytes()
