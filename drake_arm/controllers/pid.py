@@ -62,6 +62,10 @@ FAULT_NAMES = (
     "numerical_fault",  # 1.0 if finite inputs still gave a non-finite torque (overflow): held
 )
 FAULT_INDEX = {name: i for i, name in enumerate(FAULT_NAMES)}
+(
+    _MEASUREMENT_FAULT, _REFERENCE_FAULT, _REFERENCE_CLIPPED, _HELD_SAMPLES, _SAMPLES,
+    _NUMERICAL_FAULT,
+) = range(len(FAULT_NAMES))  # fmt: skip
 
 # The per-joint fields, in the order in which the first sequence among them fixes n.
 _PER_JOINT_FIELDS = (
@@ -279,6 +283,16 @@ class PidController(LeafSystem):
         velocity_limit = np.array(config.velocity_limit)
         self._reference_lower = np.concatenate([config.position_lower, -velocity_limit])
         self._reference_upper = np.concatenate([config.position_upper, velocity_limit])
+        # The same numbers as Python floats, for _update.
+        self._lower = self._reference_lower.tolist()
+        self._upper = self._reference_upper.tolist()
+        self._gains = list(
+            zip(
+                np.broadcast_to(self._kp, n).tolist(), np.broadcast_to(self._ki, n).tolist(),
+                np.broadcast_to(self._kd, n).tolist(),
+                np.broadcast_to(self._torque_limit, n).tolist(), strict=True,
+            )
+        )  # fmt: skip
         self.DeclarePeriodicDiscreteUpdateEvent(config.dt, 0.0, self._update)
 
     @property
@@ -327,49 +341,61 @@ class PidController(LeafSystem):
         context.SetDiscreteState(self._integral_index, integral)
 
     def _update(self, context, discrete_state):
+        # Per joint in Python floats: the same IEEE operations, in the same order, as the
+        # numpy expressions of the class docstring (np.clip's max-then-min written as its
+        # comparisons), without a numpy call per term (tests/test_pid.py holds them equal).
         n = self._num_joints
-        x = self._estimated_state.Eval(context)
-        x_ref = self._desired_state.Eval(context)
-        fault = np.array(context.get_discrete_state(self._fault_index).get_value())
-        fault[FAULT_INDEX["samples"]] += 1.0
-        fault[FAULT_INDEX["measurement_fault"]] = float(not np.all(np.isfinite(x)))
-        fault[FAULT_INDEX["reference_fault"]] = float(not np.all(np.isfinite(x_ref)))
-        fault[FAULT_INDEX["reference_clipped"]] = 0.0
-        fault[FAULT_INDEX["numerical_fault"]] = 0.0
-        if fault[FAULT_INDEX["measurement_fault"]] or fault[FAULT_INDEX["reference_fault"]]:
+        x = self._estimated_state.Eval(context).tolist()
+        x_ref = self._desired_state.Eval(context).tolist()
+        fault = context.get_discrete_state(self._fault_index).get_value().tolist()
+        fault[_SAMPLES] += 1.0
+        measurement_fault = not all(map(math.isfinite, x))
+        reference_fault = not all(map(math.isfinite, x_ref))
+        fault[_MEASUREMENT_FAULT] = float(measurement_fault)
+        fault[_REFERENCE_FAULT] = float(reference_fault)
+        fault[_REFERENCE_CLIPPED] = 0.0
+        fault[_NUMERICAL_FAULT] = 0.0
+        if measurement_fault or reference_fault:
             # Hold the torque of the last good sample (within the limit by construction)
             # and the integrator: a NaN must reach neither the torque nor the memory.
-            fault[FAULT_INDEX["held_samples"]] += 1.0
-            discrete_state.set_value(self._fault_index, fault)
+            fault[_HELD_SAMPLES] += 1.0
+            discrete_state.set_value(self._fault_index, np.array(fault))
             discrete_state.set_value(self._saturated_index, np.zeros(n))  # none clipped
             return
-        clipped = np.clip(x_ref, self._reference_lower, self._reference_upper)
-        if np.any(clipped != x_ref):
-            fault[FAULT_INDEX["reference_clipped"]] = 1.0
+        clipped = []
+        for value, lower, upper in zip(x_ref, self._lower, self._upper, strict=True):
+            value = value if value > lower else lower
+            clipped.append(value if value < upper else upper)
+        if clipped != x_ref:
+            fault[_REFERENCE_CLIPPED] = 1.0
             x_ref = clipped
-        integral = context.get_discrete_state(self._integral_index).get_value()
-        error = x_ref[:n] - x[:n]
-        error_rate = x_ref[n:] - x[n:]
-        unsaturated = self._kp * error + self._ki * integral + self._kd * error_rate
-        torque = np.clip(unsaturated, -self._torque_limit, self._torque_limit)
-        saturated = np.abs(unsaturated) > self._torque_limit
-        integrate = np.ones(n, dtype=bool)
-        if self._clamp:
-            # Ki >= 0, so integrating e moves u towards sign(e): skip it when
+        integral = context.get_discrete_state(self._integral_index).get_value().tolist()
+        dt = self._config.dt
+        torque, saturated, new_integral = [0.0] * n, [0.0] * n, [0.0] * n
+        finite = True
+        for i, (kp, ki, kd, limit) in enumerate(self._gains):
+            error = x_ref[i] - x[i]
+            unsaturated = kp * error + ki * integral[i] + kd * (x_ref[n + i] - x[n + i])
+            held = unsaturated if unsaturated > -limit else -limit
+            torque[i] = held if held < limit else limit
+            is_saturated = abs(unsaturated) > limit
+            saturated[i] = float(is_saturated)
+            # Ki >= 0, so integrating e moves u towards sign(e): with "clamp" skip it when
             # that deepens a saturation, and only then (conditional integration).
-            integrate = ~(saturated & (error * unsaturated > 0))
-        new_integral = integral + np.where(integrate, error * self._config.dt, 0.0)
-        if not (np.all(np.isfinite(unsaturated)) and np.all(np.isfinite(new_integral))):
+            integrate = not (self._clamp and is_saturated and error * unsaturated > 0)
+            new_integral[i] = integral[i] + (error * dt if integrate else 0.0)
+            finite = finite and math.isfinite(unsaturated) and math.isfinite(new_integral[i])
+        if not finite:
             # Finite but absurd inputs (e.g. 1e308 rad) overflow: hold, as for a NaN.
-            fault[FAULT_INDEX["numerical_fault"]] = 1.0
-            fault[FAULT_INDEX["held_samples"]] += 1.0
-            discrete_state.set_value(self._fault_index, fault)
+            fault[_NUMERICAL_FAULT] = 1.0
+            fault[_HELD_SAMPLES] += 1.0
+            discrete_state.set_value(self._fault_index, np.array(fault))
             discrete_state.set_value(self._saturated_index, np.zeros(n))
             return
-        discrete_state.set_value(self._fault_index, fault)
-        discrete_state.set_value(self._integral_index, new_integral)
-        discrete_state.set_value(self._control_index, torque)
-        discrete_state.set_value(self._saturated_index, saturated.astype(float))
+        discrete_state.set_value(self._fault_index, np.array(fault))
+        discrete_state.set_value(self._integral_index, np.array(new_integral))
+        discrete_state.set_value(self._control_index, np.array(torque))
+        discrete_state.set_value(self._saturated_index, np.array(saturated))
 
 
 _PRESETS = {
