@@ -619,6 +619,20 @@ def _make_monitor(closed_loop: ClosedLoop, diagram, outcome: dict, progress, dur
     port = closed_loop.state_output_port
     next_report = [0.0]
     t_now = [0.0]
+    # The bounds of _bounds_exit as (lower, upper) per entry of x, for the common step
+    # (finite, inside them); inside them the abort angle is not reached either when it
+    # is at least every angle bound.
+    bounds = list(
+        zip(
+            (*limits.position_lower, *(-v for v in limits.velocity)),
+            (*limits.position_upper, *limits.velocity),
+            strict=True,
+        )
+    )
+    abort_implied = abort_angle >= max(
+        max(abs(v) for v in limits.position_lower), max(abs(v) for v in limits.position_upper)
+    )
+    succeeded = EventStatus.Succeeded()
 
     def stop_run(reason: str, cause: str):
         outcome["stopped_by"] = cause
@@ -642,6 +656,17 @@ def _make_monitor(closed_loop: ClosedLoop, diagram, outcome: dict, progress, dur
                 "wall_time",
             )
         x = port.Eval(plant.GetMyContextFromRoot(root_context))
+        # The common step first: every entry inside its bounds (NaN is not): then the checks
+        # below find nothing, and only the progress report is left.
+        for value, (lower, upper) in zip(x.tolist(), bounds):  # noqa: B905 - sizes agree
+            if not lower <= value <= upper:
+                break
+        else:
+            if abort_implied or float(np.max(np.abs(x[:n]))) <= abort_angle:
+                if progress is not None and t >= next_report[0]:
+                    progress(t, duration)
+                    next_report[0] = t + 0.01 * duration
+                return succeeded
         if not np.all(np.isfinite(x)):
             return stop_run(f"the state is not finite at t = {t:.4g} s: {x}", "not_finite")
         if outcome["left_bounds"] is None:
