@@ -245,3 +245,90 @@ def test_checked_problem_maker_of_a_parsed_arm_is_the_general_path_bit_for_bit(
     problem, report = maker(np.zeros(4), preview, model=other)
     expected, _ = _reference_problem(np.zeros(4), preview, config, other)
     assert problem.u_ref.tobytes() == expected.u_ref.tobytes()
+
+
+def _pid_update_as_before(controller, x, x_ref, fault, integral):
+    """PidController's update as it was written before its scalar fast path (numpy): the
+    new (fault, integral or None, torque or None, saturated) of one sample."""
+    from drake_arm.controllers.pid import FAULT_INDEX
+
+    n = controller.num_joints
+    config = controller.config
+    kp, ki, kd = (np.array(getattr(config, name)) for name in ("kp", "ki", "kd"))
+    limit = np.array(config.torque_limit)
+    velocity = np.array(config.velocity_limit)
+    lower = np.concatenate([config.position_lower, -velocity])
+    upper = np.concatenate([config.position_upper, velocity])
+    fault = np.array(fault)
+    fault[FAULT_INDEX["samples"]] += 1.0
+    fault[FAULT_INDEX["measurement_fault"]] = float(not np.all(np.isfinite(x)))
+    fault[FAULT_INDEX["reference_fault"]] = float(not np.all(np.isfinite(x_ref)))
+    fault[FAULT_INDEX["reference_clipped"]] = 0.0
+    fault[FAULT_INDEX["numerical_fault"]] = 0.0
+    if fault[FAULT_INDEX["measurement_fault"]] or fault[FAULT_INDEX["reference_fault"]]:
+        fault[FAULT_INDEX["held_samples"]] += 1.0
+        return fault, None, None, np.zeros(n)
+    clipped = np.clip(x_ref, lower, upper)
+    if np.any(clipped != x_ref):
+        fault[FAULT_INDEX["reference_clipped"]] = 1.0
+        x_ref = clipped
+    error = x_ref[:n] - x[:n]
+    error_rate = x_ref[n:] - x[n:]
+    unsaturated = kp * error + ki * integral + kd * error_rate
+    torque = np.clip(unsaturated, -limit, limit)
+    saturated = np.abs(unsaturated) > limit
+    integrate = np.ones(n, dtype=bool)
+    if config.anti_windup == "clamp":
+        integrate = ~(saturated & (error * unsaturated > 0))
+    new_integral = integral + np.where(integrate, error * config.dt, 0.0)
+    if not (np.all(np.isfinite(unsaturated)) and np.all(np.isfinite(new_integral))):
+        fault[FAULT_INDEX["numerical_fault"]] = 1.0
+        fault[FAULT_INDEX["held_samples"]] += 1.0
+        return fault, None, None, np.zeros(n)
+    return fault, new_integral, torque, saturated.astype(float)
+
+
+@pytest.mark.parametrize("anti_windup", ["clamp", "none"])
+@pytest.mark.parametrize("joints", [2, 7])
+def test_pid_update_is_the_numpy_law_bit_for_bit(rng, anti_windup, joints):
+    from drake_arm.controllers.pid import PidConfig, PidController
+
+    config = PidConfig(
+        kp=tuple(rng.uniform(0, 500, joints)), ki=tuple(rng.uniform(0, 100, joints)),
+        kd=tuple(rng.uniform(0, 30, joints)), dt=0.01, anti_windup=anti_windup,
+        torque_limit=tuple(rng.uniform(1, 30, joints)), position_lower=0.0,
+        position_upper=tuple(rng.uniform(0.5, 3, joints)), velocity_limit=2.0,
+    )  # fmt: skip
+    controller = PidController(config)
+    context = controller.CreateDefaultContext()
+    cases = [rng.uniform(-3, 3, (3, 2 * joints)) for _ in range(60)]
+    cases[0][0, 0] = np.nan  # a NaN measurement
+    cases[1][1, -1] = np.inf  # an infinite reference
+    cases[2][1, :joints] = 0.0  # on the lower bound (0 rad): signed zeros
+    cases[2][1, 0] = -0.0
+    cases[3][0, 0] = 1e308  # finite, but the law overflows
+    cases[3][1, 0] = -1e308
+    seen = set()
+    for x, x_ref, integral in cases:
+        integral = integral[:joints] * rng.choice([0.0, 1.0, 100.0])
+        fault = np.array(rng.integers(0, 5, 6), dtype=float)
+        controller.GetInputPort("estimated_state").FixValue(context, x)
+        controller.GetInputPort("desired_state").FixValue(context, x_ref)
+        context.SetDiscreteState(controller._fault_index, fault)
+        controller.set_integral(context, integral)
+        values = context.get_discrete_state().Clone()
+        controller._update(context, values)
+        with np.errstate(over="ignore", invalid="ignore"):  # the overflow case
+            want = _pid_update_as_before(controller, x, x_ref, fault, integral)
+        indices = (controller._fault_index, controller._integral_index,
+                   controller._control_index, controller._saturated_index)  # fmt: skip
+        for index, expected in zip(indices, want, strict=True):
+            value = values.get_vector(index).get_value()
+            if expected is None:  # held: unchanged
+                expected = context.get_discrete_state(index).get_value()
+            assert value.tobytes() == np.asarray(expected, dtype=float).tobytes(), index
+        seen.add(tuple(want[0][:3]) + (want[0][5], bool(want[3].any())))
+    # Every branch was met: measurement / reference faults, clipping, overflow, saturation.
+    assert {s[0] for s in seen} == {0.0, 1.0} and {s[1] for s in seen} == {0.0, 1.0}
+    assert {s[2] for s in seen} == {0.0, 1.0} and {s[3] for s in seen} == {0.0, 1.0}
+    assert True in {s[4] for s in seen}
