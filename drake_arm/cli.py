@@ -1,6 +1,7 @@
 """drake-arm: run the paper's NMPC-vs-PID comparison, or one scenario, and write the results.
 
     drake-arm compare [--duration S] [--dt 0.01 0.1] [--backend casadi|fast|drake] [--out DIR]
+                      [--jobs J]
     drake-arm run --scenario FILE.yaml [--out DIR] [--meshcat [--realtime-rate R]]
     drake-arm sweep SWEEP.yaml --out DIR [--address tcp://HOST:PORT] [--workers K] [--restart]
     drake-arm tune TUNE.yaml --out DIR [--address tcp://HOST:PORT] [--workers K] [--restart]
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import math
 import sys
 import time
@@ -84,6 +86,56 @@ class ProgressBar:
         line = f"{self._label} done in {elapsed:.1f} s{(': ' + message) if message else ''}"
         self._stream.write(("\r\033[K" if self._interactive else "") + line + "\n")
         self._stream.flush()
+
+
+def _simulate_in_worker(scenario: Scenario, graphviz: bool, stop):
+    """One run in a worker process: its result without the Diagram (which stays in the
+    worker), and with ``graphviz`` the Diagram's Graphviz text in its place."""
+    from drake_arm.diagram import SimulateClosedLoop
+
+    result = SimulateClosedLoop(scenario, stop=stop)
+    text = result.diagram.GetGraphvizString() if graphviz else None
+    return dataclasses.replace(result, diagram=text)
+
+
+def _prepare_workers(backend: str) -> None:
+    """What the forked workers must share: the fast backend's JIT folder, made (and
+    removed at exit) by this process rather than by each worker."""
+    if backend == "fast":
+        from drake_arm.controllers import fast_backend
+
+        fast_backend._jit_directory_path()
+
+
+def _run_all_in_workers(
+    scenarios: Sequence[Scenario], *, progress: bool, jobs: int, graphviz: int = 0
+):
+    """:func:`_run_all` with the runs in ``jobs`` worker processes (the same results, in
+    the same order); a line per finished run. Result ``graphviz``'s ``diagram`` is its
+    Diagram's Graphviz text, the others' None."""
+    from drake_arm.parallel import run_in_workers
+
+    start = time.perf_counter()
+
+    def report(index, result):
+        if progress:
+            reason = result.stopped_reason
+            sys.stderr.write(
+                f"[{index + 1}/{len(scenarios)}] {result.name} done in "
+                f"{time.perf_counter() - start:.1f} s (simulated in {result.wall_time:.1f} s)"
+                f"{': stopped early: ' + reason if reason else ''}\n"
+            )
+
+    tasks = [
+        functools.partial(_simulate_in_worker, scenario, index == graphviz)
+        for index, scenario in enumerate(scenarios)
+    ]
+    results = run_in_workers(
+        tasks, jobs, names=[s.name for s in scenarios], on_value=report
+    )
+    if any(result.stopped_by == "interrupted" for result in results):
+        raise KeyboardInterrupt
+    return results
 
 
 def _run_all(
@@ -171,9 +223,14 @@ def _replay_runs(results):
     return by_dt[dt]
 
 
-def write_outputs(out_dir: Path, results, *, title: str) -> tuple[list[dict], list[Path]]:
-    """Write metrics.json, table.md, plots, replay.html and diagram picture of ``results``."""
-    from drake_arm.plotting import write_comparison_plots
+def write_outputs(
+    out_dir: Path, results, *, title: str, jobs: int = 1
+) -> tuple[list[dict], list[Path]]:
+    """Write metrics.json, table.md, plots, replay.html and diagram picture of ``results``;
+    the figures and the replay in ``jobs`` worker processes (the same files). The first
+    result's ``diagram`` is its Diagram or that Diagram's Graphviz text."""
+    from drake_arm.parallel import run_in_workers
+    from drake_arm.plotting import comparison_plot_writers
     from drake_arm.replay import WriteDiagramPicture
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -209,20 +266,28 @@ def write_outputs(out_dir: Path, results, *, title: str) -> tuple[list[dict], li
     # figures of every run go into stopped_runs/.
     plotted = [r for r in results if len(r.t) > 1]
     completed = [r for r in plotted if r.completed]
+    writers = []  # each writes one file and returns its path (the replay: or None)
     if completed:
-        files += write_comparison_plots(
+        writers += comparison_plot_writers(
             out_dir, [_trace(r) for r in completed], robot, target=_target(completed),
             **end_effector,
         )  # fmt: skip
     if len(completed) < len(plotted):
-        files += write_comparison_plots(
+        writers += comparison_plot_writers(
             out_dir / "stopped_runs", [_trace(r) for r in plotted], robot,
             target=_target(plotted), **end_effector,
         )  # fmt: skip
-    replay = _write_replay(out_dir / "replay.html", _replay_runs(results), robot)
-    if replay is not None:
-        files.append(replay)
-    files.append(WriteDiagramPicture(results[0].diagram, out_dir / "diagram.svg"))
+    writers.append(
+        functools.partial(_write_replay, out_dir / "replay.html", _replay_runs(results), robot)
+    )
+    writers.append(
+        functools.partial(WriteDiagramPicture, results[0].diagram, out_dir / "diagram.svg")
+    )
+    # The replay takes longest: first, so that the figures share the other workers.
+    order = [len(writers) - 2, *range(len(writers) - 2), len(writers) - 1]
+    written = run_in_workers([lambda stop, write=writers[i]: write() for i in order], jobs)
+    paths = dict(zip(order, written, strict=True))
+    files += [paths[i] for i in range(len(writers)) if paths[i] is not None]
     return records, files
 
 
@@ -234,9 +299,12 @@ def run_comparison(
     backend: str = "casadi",
     plant: str = "multibody",
     progress: bool = True,
+    jobs: int = 1,
 ) -> tuple[list[dict], list[Path]]:
     """The paper's comparison: NMPC and PID at each dt; writes every output into out_dir
-    (checked before anything runs; marked incomplete until every file is written)."""
+    (checked before anything runs; marked incomplete until every file is written).
+    ``jobs`` > 1: the runs, then the figures and the replay, in that many worker processes
+    (the same results and files as ``jobs`` = 1, which runs everything in this process)."""
     try:  # the options' bounds (e.g. --dt 1e-9), before the output folder is made
         scenarios = paper_scenarios(dt_values, duration, backend=backend, plant=plant)
     except ValueError as error:
@@ -244,9 +312,24 @@ def run_comparison(
         raise CliError(f"{options}: {error}") from None
     out_dir = _checked_out(out_dir)
     start = time.perf_counter()
-    results = _run_all(scenarios, progress=progress)
+    if jobs > 1:
+        _prepare_workers(backend)
+        # The longest runs first (the NMPC's, then the small dt): they share the workers.
+        order = sorted(
+            range(len(scenarios)),
+            key=lambda i: (scenarios[i].controller.kind != "nmpc", scenarios[i].dt),
+        )
+        ordered = _run_all_in_workers(
+            [scenarios[i] for i in order], progress=progress, jobs=jobs,
+            graphviz=order.index(0),
+        )  # fmt: skip
+        results = [ordered[order.index(i)] for i in range(len(scenarios))]
+    else:
+        results = _run_all(scenarios, progress=progress)
     with OutputFolder(out_dir):
-        records, files = write_outputs(out_dir, results, title="NMPC vs PID (paper's Table 2)")
+        records, files = write_outputs(
+            out_dir, results, title="NMPC vs PID (paper's Table 2)", jobs=jobs
+        )
     if progress:
         sys.stderr.write(f"compare: total wall time {time.perf_counter() - start:.1f} s\n")
     return records, files
@@ -364,6 +447,11 @@ def _parser() -> argparse.ArgumentParser:
     compare.add_argument(
         "--quiet", action="store_true", help="no progress or table on the terminal"
     )
+    compare.add_argument(
+        "--jobs", type=_positive_int, metavar="J",
+        help="worker processes for the runs and the figures (default: the CPUs; 1: all in "
+        "this process); the results are the same",
+    )  # fmt: skip
     run = commands.add_parser(
         "run", help="one closed loop from a YAML scenario", description=__doc__
     )
@@ -402,6 +490,12 @@ def _parser() -> argparse.ArgumentParser:
     tune.add_argument("--restart", action="store_true", help="start a new study")
     tune.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     return parser
+
+
+def _default_jobs() -> int:
+    from drake_arm.parallel import default_jobs
+
+    return default_jobs()
 
 
 def _positive_int(text: str) -> int:
@@ -483,6 +577,7 @@ def _main(argv) -> int:
             backend=args.backend,
             plant=args.plant,
             progress=progress,
+            jobs=_default_jobs() if args.jobs is None else args.jobs,
         )
     else:
         scenario = load_scenario(args.scenario)

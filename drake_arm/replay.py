@@ -572,7 +572,8 @@ def WriteTraceReplayHtml(
 
 
 def WriteDiagramPicture(diagram, path, *, max_depth: int | None = None) -> Path:
-    """Draw ``diagram.GetGraphvizString(max_depth)`` into ``path``, return the file written.
+    """Draw ``diagram.GetGraphvizString(max_depth)`` into ``path``, return the file written
+    (``diagram`` may also be that Graphviz text, e.g. from a worker process).
 
     With Graphviz's ``dot`` on the PATH, ``path``'s suffix picks the format
     (``.svg`` or ``.png``; anything else gets ``.svg``) and that file is
@@ -582,7 +583,7 @@ def WriteDiagramPicture(diagram, path, *, max_depth: int | None = None) -> Path:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    text = diagram.GetGraphvizString(max_depth=max_depth)
+    text = diagram if isinstance(diagram, str) else diagram.GetGraphvizString(max_depth=max_depth)
     dot = shutil.which("dot")
     if dot is not None:
         if path.suffix not in (".svg", ".png"):
