@@ -13,16 +13,19 @@ record gives, per control sample:
 
 It prints mean, p50, p99 and max of each (µs), the ratio step / solve (p50 and mean),
 and the wall time of each run's simulation. With ``--compare`` it also times the CLI
-end to end, ``drake-arm compare --backend B`` (simulation, plots, replay, metrics),
-in a subprocess per backend, after a first untimed call that fills the compiled
-backend's cache.
+end to end, ``drake-arm compare --backend B --jobs J`` (simulation, plots, replay,
+metrics) in a subprocess per call, after a first untimed call that fills the compiled
+backend's cache: ``--rounds`` rounds, each J of ``--jobs`` in turn (round robin), with
+the machine's load average before each round (the machine may be shared).
 
     python benchmarks/control_step.py [--duration 50] [--backends compiled fast] [--compare]
+        [--jobs 1 2] [--rounds 2]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 import tempfile
@@ -62,13 +65,23 @@ def measure(backend: str, duration: float) -> None:
               f"fallbacks {fallbacks}")  # fmt: skip
 
 
-def time_compare(backend: str) -> float:
+def time_compare(backend: str, jobs: list[int], rounds: int) -> dict[int, list[float]]:
+    """Wall times (s) of ``drake-arm compare --backend backend --jobs J``, per J."""
     command = [sys.executable, "-m", "drake_arm.cli", "compare", "--backend", backend, "--quiet"]
+    times: dict[int, list[float]] = {j: [] for j in jobs}
     with tempfile.TemporaryDirectory() as folder:
         subprocess.run([*command, "--out", folder], check=True, capture_output=True)  # cache
-        start = time.perf_counter()
-        subprocess.run([*command, "--out", folder], check=True, capture_output=True)
-        return time.perf_counter() - start
+        for _ in range(rounds):
+            load = os.getloadavg()[0]
+            for j in jobs:
+                start = time.perf_counter()
+                subprocess.run(
+                    [*command, "--jobs", str(j), "--out", folder], check=True, capture_output=True
+                )
+                times[j].append(time.perf_counter() - start)
+                took = times[j][-1]
+                print(f"  --backend {backend:9s} --jobs {j}: {took:6.2f} s (load {load:.1f})")
+    return times
 
 
 def main(argv=None) -> int:
@@ -78,17 +91,27 @@ def main(argv=None) -> int:
         "--backends", nargs="+", default=["compiled", "fast", "casadi"], choices=BACKENDS
     )
     parser.add_argument("--compare", action="store_true", help="also time drake-arm compare")
+    parser.add_argument("--jobs", type=int, nargs="+", default=[1, 2], help="with --compare")
+    parser.add_argument("--rounds", type=int, default=2, help="with --compare")
+    parser.add_argument("--no-steps", action="store_true", help="only --compare")
     args = parser.parse_args(argv)
-    if not args.duration > 0:
-        print("control_step.py: --duration must be > 0", file=sys.stderr)
+    if not args.duration > 0 or args.rounds < 1 or min(args.jobs) < 1:
+        print("control_step.py: --duration must be > 0, --rounds and --jobs >= 1", file=sys.stderr)
         return 2
-    print("per control sample, µs: mean p50 p99 max (first sample of each run dropped)")
-    for backend in args.backends:
-        measure(backend, args.duration)
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
+    if not args.no_steps:
+        print("per control sample, µs: mean p50 p99 max (first sample of each run dropped)")
+        for backend in args.backends:
+            measure(backend, args.duration)
     if args.compare:
         print("\ndrake-arm compare (4 runs of 50 s, every output), wall time of the CLI:")
         for backend in args.backends:
-            print(f"  --backend {backend:9s} {time_compare(backend):6.2f} s")
+            times = time_compare(backend, args.jobs, args.rounds)
+            summary = ", ".join(
+                f"--jobs {j}: mean {np.mean(t):.2f} s, min {np.min(t):.2f} s"
+                for j, t in times.items()
+            )
+            print(f"  --backend {backend:9s} {summary}")
     return 0
 
 
