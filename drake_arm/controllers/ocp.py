@@ -848,6 +848,7 @@ def _checked_nodes(nodes: np.ndarray, config: NmpcConfig, model: ArmModel):
 
 
 _NON_FINITE = ReferenceReport(finite=False, clipped=False, torque_excess=0.0)
+_FOLLOWABLE = ReferenceReport(finite=True, clipped=False, torque_excess=0.0)
 
 
 def check_reference(
@@ -1009,8 +1010,11 @@ class CheckedProblemMaker:
         finite = bool(np.isfinite(feedforward).all())
         # With a non-finite torque numpy's max is NaN or inf (then inf); CasADi's would
         # skip a NaN: the excess of a finite torque only.
-        excess = max(excess, 0.0) if finite else math.inf
-        report = ReferenceReport(finite=True, clipped=clipped != 0.0, torque_excess=excess)
+        if finite and excess < 0.0 and clipped == 0.0:
+            report = _FOLLOWABLE  # the usual sample's report (a value: shared)
+        else:
+            excess = max(excess, 0.0) if finite else math.inf
+            report = ReferenceReport(finite=True, clipped=clipped != 0.0, torque_excess=excess)
         if self._zero_reference:
             u_ref = np.zeros((self._N, self._config.nu))
         elif not finite:
