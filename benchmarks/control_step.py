@@ -25,6 +25,7 @@ the machine's load average before each round (the machine may be shared).
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import subprocess
 import sys
@@ -34,7 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
 from drake_arm.controllers.ocp import BACKENDS  # noqa: E402
 from drake_arm.diagram import SimulateClosedLoop  # noqa: E402
@@ -69,15 +71,15 @@ def time_compare(backend: str, jobs: list[int], rounds: int) -> dict[int, list[f
     """Wall times (s) of ``drake-arm compare --backend backend --jobs J``, per J."""
     command = [sys.executable, "-m", "drake_arm.cli", "compare", "--backend", backend, "--quiet"]
     times: dict[int, list[float]] = {j: [] for j in jobs}
+    # Run from this checkout (python -m puts the working folder first on the path).
+    run = functools.partial(subprocess.run, check=True, capture_output=True, cwd=ROOT)
     with tempfile.TemporaryDirectory() as folder:
-        subprocess.run([*command, "--out", folder], check=True, capture_output=True)  # cache
+        run([*command, "--out", folder])  # fills the compiled backend's cache
         for _ in range(rounds):
             load = os.getloadavg()[0]
             for j in jobs:
                 start = time.perf_counter()
-                subprocess.run(
-                    [*command, "--jobs", str(j), "--out", folder], check=True, capture_output=True
-                )
+                run([*command, "--jobs", str(j), "--out", folder])
                 times[j].append(time.perf_counter() - start)
                 took = times[j][-1]
                 print(f"  --backend {backend:9s} --jobs {j}: {took:6.2f} s (load {load:.1f})")
