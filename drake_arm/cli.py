@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import importlib
 import math
 import sys
 import time
@@ -116,8 +117,11 @@ def _run_all_in_workers(
     from drake_arm.parallel import run_in_workers
 
     start = time.perf_counter()
+    imported = []
 
     def report(index, result):
+        if not imported:  # a worker is free: meanwhile, this process imports the plotting
+            imported.append(importlib.import_module("drake_arm.plotting"))
         if progress:
             reason = result.stopped_reason
             sys.stderr.write(
@@ -223,14 +227,14 @@ def _replay_runs(results):
     return by_dt[dt]
 
 
-def write_outputs(
-    out_dir: Path, results, *, title: str, jobs: int = 1
-) -> tuple[list[dict], list[Path]]:
-    """Write metrics.json, table.md, plots, replay.html and diagram picture of ``results``;
-    the figures and the replay in ``jobs`` worker processes (the same files). The first
-    result's ``diagram`` is its Diagram or that Diagram's Graphviz text."""
-    from drake_arm.parallel import run_in_workers
-    from drake_arm.plotting import comparison_plot_writers
+def write_outputs(out_dir: Path, results, *, title: str) -> tuple[list[dict], list[Path]]:
+    """Write metrics.json, table.md, plots, replay.html and diagram picture of ``results``.
+    The first result's ``diagram`` is its Diagram or that Diagram's Graphviz text.
+
+    In this process: drawn in forked workers (drake_arm.parallel), two figures at a time
+    took longer than one after the other on this project's 2-core machine (measured,
+    README "Against acados")."""
+    from drake_arm.plotting import write_comparison_plots
     from drake_arm.replay import WriteDiagramPicture
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -266,28 +270,20 @@ def write_outputs(
     # figures of every run go into stopped_runs/.
     plotted = [r for r in results if len(r.t) > 1]
     completed = [r for r in plotted if r.completed]
-    writers = []  # each writes one file and returns its path (the replay: or None)
     if completed:
-        writers += comparison_plot_writers(
+        files += write_comparison_plots(
             out_dir, [_trace(r) for r in completed], robot, target=_target(completed),
             **end_effector,
         )  # fmt: skip
     if len(completed) < len(plotted):
-        writers += comparison_plot_writers(
+        files += write_comparison_plots(
             out_dir / "stopped_runs", [_trace(r) for r in plotted], robot,
             target=_target(plotted), **end_effector,
         )  # fmt: skip
-    writers.append(
-        functools.partial(_write_replay, out_dir / "replay.html", _replay_runs(results), robot)
-    )
-    writers.append(
-        functools.partial(WriteDiagramPicture, results[0].diagram, out_dir / "diagram.svg")
-    )
-    # The replay takes longest: first, so that the figures share the other workers.
-    order = [len(writers) - 2, *range(len(writers) - 2), len(writers) - 1]
-    written = run_in_workers([lambda stop, write=writers[i]: write() for i in order], jobs)
-    paths = dict(zip(order, written, strict=True))
-    files += [paths[i] for i in range(len(writers)) if paths[i] is not None]
+    replay = _write_replay(out_dir / "replay.html", _replay_runs(results), robot)
+    if replay is not None:
+        files.append(replay)
+    files.append(WriteDiagramPicture(results[0].diagram, out_dir / "diagram.svg"))
     return records, files
 
 
@@ -303,8 +299,8 @@ def run_comparison(
 ) -> tuple[list[dict], list[Path]]:
     """The paper's comparison: NMPC and PID at each dt; writes every output into out_dir
     (checked before anything runs; marked incomplete until every file is written).
-    ``jobs`` > 1: the runs, then the figures and the replay, in that many worker processes
-    (the same results and files as ``jobs`` = 1, which runs everything in this process)."""
+    ``jobs`` > 1: the runs in that many worker processes (the same results and files as
+    ``jobs`` = 1, which runs everything in this process)."""
     try:  # the options' bounds (e.g. --dt 1e-9), before the output folder is made
         scenarios = paper_scenarios(dt_values, duration, backend=backend, plant=plant)
     except ValueError as error:
@@ -327,9 +323,7 @@ def run_comparison(
     else:
         results = _run_all(scenarios, progress=progress)
     with OutputFolder(out_dir):
-        records, files = write_outputs(
-            out_dir, results, title="NMPC vs PID (paper's Table 2)", jobs=jobs
-        )
+        records, files = write_outputs(out_dir, results, title="NMPC vs PID (paper's Table 2)")
     if progress:
         sys.stderr.write(f"compare: total wall time {time.perf_counter() - start:.1f} s\n")
     return records, files
@@ -449,8 +443,8 @@ def _parser() -> argparse.ArgumentParser:
     )
     compare.add_argument(
         "--jobs", type=_positive_int, metavar="J",
-        help="worker processes for the runs and the figures (default: the CPUs; 1: all in "
-        "this process); the results are the same",
+        help="worker processes for the runs (default: the CPUs; 1: all in this process); "
+        "the results are the same",
     )  # fmt: skip
     run = commands.add_parser(
         "run", help="one closed loop from a YAML scenario", description=__doc__

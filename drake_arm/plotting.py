@@ -31,7 +31,6 @@ under the traces.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -786,40 +785,17 @@ def write_comparison_plots(
     rows' titles (None: the traces'). Returns the paths in the order end
     effector, joint angles, tracking errors, torques, solve times.
     """
-    writers = comparison_plot_writers(
-        out_dir, traces, robot, body=body, offset=offset, joint_names=joint_names, target=target
-    )
-    return [write() for write in writers]
-
-
-def comparison_plot_writers(
-    out_dir,
-    traces: Sequence[Trace],
-    robot: RobotModel | None = None,
-    *,
-    body: str | None = None,
-    offset=None,
-    joint_names=None,
-    target=None,
-) -> list:
-    """:func:`write_comparison_plots` as one function per figure (each takes no argument,
-    writes its PNG and returns its path), in the same order: to draw them in parallel
-    (the figures are independent)."""
     out_dir = Path(out_dir)
     traces = _check_traces(traces)
     return [
-        functools.partial(
-            plot_end_effector_paths, out_dir / FIGURE_FILES["end_effector"], traces, robot,
-            body=body, offset=offset, target=target,
+        plot_end_effector_paths(
+            out_dir / FIGURE_FILES["end_effector"], traces, robot, body=body, offset=offset,
+            target=target,
         ),  # fmt: skip
-        functools.partial(
-            plot_joint_angles, out_dir / FIGURE_FILES["joint_angles"], traces, joint_names
-        ),
-        functools.partial(
-            plot_tracking_errors, out_dir / FIGURE_FILES["tracking_errors"], traces, joint_names
-        ),
-        functools.partial(plot_torques, out_dir / FIGURE_FILES["torques"], traces, joint_names),
-        functools.partial(plot_solve_times, out_dir / FIGURE_FILES["solve_times"], traces),
+        plot_joint_angles(out_dir / FIGURE_FILES["joint_angles"], traces, joint_names),
+        plot_tracking_errors(out_dir / FIGURE_FILES["tracking_errors"], traces, joint_names),
+        plot_torques(out_dir / FIGURE_FILES["torques"], traces, joint_names),
+        plot_solve_times(out_dir / FIGURE_FILES["solve_times"], traces),
     ]
 
 
@@ -831,7 +807,6 @@ __all__ = [
     "Trace",
     "arm_origin",
     "arm_reach",
-    "comparison_plot_writers",
     "end_effector_figure",
     "end_effector_path",
     "is_planar_path",
