@@ -120,7 +120,8 @@ def _run_all_in_workers(
     imported = []
 
     def report(index, result):
-        if not imported:  # a worker is free: meanwhile, this process imports the plotting
+        if not imported and result.stopped_by != "interrupted":
+            # A worker is free: meanwhile, this process imports the plotting.
             imported.append(importlib.import_module("drake_arm.plotting"))
         if progress:
             reason = result.stopped_reason
@@ -442,9 +443,9 @@ def _parser() -> argparse.ArgumentParser:
         "--quiet", action="store_true", help="no progress or table on the terminal"
     )
     compare.add_argument(
-        "--jobs", type=_positive_int, metavar="J",
-        help="worker processes for the runs (default: the CPUs; 1: all in this process); "
-        "the results are the same",
+        "--jobs", type=_positive_int, metavar="J", default=1,
+        help="worker processes for the runs (default 1: all in this process); the results "
+        "are the same",
     )  # fmt: skip
     run = commands.add_parser(
         "run", help="one closed loop from a YAML scenario", description=__doc__
@@ -484,12 +485,6 @@ def _parser() -> argparse.ArgumentParser:
     tune.add_argument("--restart", action="store_true", help="start a new study")
     tune.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     return parser
-
-
-def _default_jobs() -> int:
-    from drake_arm.parallel import default_jobs
-
-    return default_jobs()
 
 
 def _positive_int(text: str) -> int:
@@ -571,7 +566,7 @@ def _main(argv) -> int:
             backend=args.backend,
             plant=args.plant,
             progress=progress,
-            jobs=_default_jobs() if args.jobs is None else args.jobs,
+            jobs=args.jobs,
         )
     else:
         scenario = load_scenario(args.scenario)

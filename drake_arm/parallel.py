@@ -23,7 +23,6 @@ in this process (:func:`run_serially`).
 from __future__ import annotations
 
 import multiprocessing
-import os
 import queue as queue_module
 import signal
 import traceback
@@ -168,11 +167,3 @@ def run_in_workers(
             f"{', '.join(missing)}: a worker process ended without a result (exit codes {codes})"
         )
     return [values[i] for i in range(len(tasks))]
-
-
-def default_jobs() -> int:
-    """The worker processes to use by default: the CPUs this process may run on."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):
-        return max(1, os.cpu_count() or 1)

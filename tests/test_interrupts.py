@@ -16,12 +16,13 @@ from drake_arm.interrupts import CatchInterrupt
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.parametrize("after", [2.5, 4.0, 6.0])
-def test_ctrl_c_stops_compare_cleanly(tmp_path, after):
+@pytest.mark.parametrize(("after", "jobs"), [(2.5, 1), (4.0, 1), (6.0, 1), (8.0, 2)])
+def test_ctrl_c_stops_compare_cleanly(tmp_path, after, jobs):
     out = tmp_path / "out"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    command = ["compare", "--out", str(out), "--quiet", "--jobs", str(jobs)]
     process = subprocess.Popen(
-        [sys.executable, "-m", "drake_arm.cli", "compare", "--out", str(out), "--quiet"],
+        [sys.executable, "-m", "drake_arm.cli", *command],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         env=env,
