@@ -40,6 +40,7 @@ CONFIGS = {
         torque_reference="zero", position_lower=-0.5, position_upper=0.5
     ),
     "governor": dict(reference_governor=0.8, torque_limit=3.0),
+    "the guards (governor and hold)": dict(reference_governor=0.9, terminal_hold=0.9),
     "disturbance": dict(disturbance_input=True, velocity_limit=1.0),
     "disturbance and governor": dict(
         disturbance_input=True, reference_governor=0.9, torque_limit=4.0
@@ -212,9 +213,8 @@ def test_checked_problem_maker_of_a_parsed_arm_is_the_general_path_bit_for_bit(
 ):
     config = ocp.NmpcConfig(dt=0.01, prediction_step=0.1, **fields)
     maker = ocp.CheckedProblemMaker(config, parsed_arm)
-    fused = config.reference_governor is None and not config.disturbance_input
-    assert (maker._fused is not None) == fused
-    clipped = 0
+    assert (maker._fused is not None) == (not config.disturbance_input)
+    clipped = governed = holds = 0
     for t in rng.uniform(0, 20, size=25):
         reference = Sinusoid(amplitude=rng.uniform(0.2, 3.5, 2), frequency=rng.uniform(0.5, 5, 2))
         preview = preview_at(reference, t, config)
@@ -224,6 +224,15 @@ def test_checked_problem_maker_of_a_parsed_arm_is_the_general_path_bit_for_bit(
         expected, expected_report = _reference_problem(x0, preview, config, parsed_arm, d)
         assert report == expected_report
         clipped += report.clipped
+        # The terminal hold where the reference is unfollowable (no disturbance here).
+        hold = config.terminal_hold is not None and report.torque_excess > 0.0
+        assert problem.hold == hold
+        holds += hold
+        if config.reference_governor is not None:  # the samples the governor scaled
+            plain, _ = _reference_problem(
+                x0, preview, dataclasses.replace(config, reference_governor=None), parsed_arm, d
+            )
+            governed += plain.x_ref.tobytes() != expected.x_ref.tobytes()
         for name in ("x0", "x_ref", "u_ref", "disturbance"):
             value, want = getattr(problem, name), getattr(expected, name)
             if want is None:
@@ -232,6 +241,10 @@ def test_checked_problem_maker_of_a_parsed_arm_is_the_general_path_bit_for_bit(
             assert value.tobytes() == want.tobytes() and value.shape == want.shape, name
             assert not value.flags.writeable, name
     assert clipped > 0  # some references left the bounds: the clip and its flag are tested
+    if config.reference_governor is not None:
+        assert governed > 0
+    if config.terminal_hold is not None:  # both paths of the fused maker with its guards ran
+        assert 0 < governed < 25 and 0 < holds < 25
     # Overflowing torques (finite accelerations): the report and the problem as before.
     huge = preview_at(Sinusoid(), 1.0, config).reshape(config.horizon + 1, -1)
     huge[:, 4:] = 1e308
