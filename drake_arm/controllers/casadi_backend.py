@@ -93,7 +93,7 @@ class CasadiBackend(TranscribedBackend):
             "nmpc_warm", "ipopt", nlp, {**common, "ipopt": {**ipopt, **_WARM_START_OPTIONS}}
         )
         self._ipopt_options = ipopt
-        self._hold_solvers = None  # (cold, warm) on the hold NLP, built on first need
+        self._hold_solvers = None  # (HoldNlp, cold, warm) of the hold, built on first need
 
     def _hold(self):
         """(HoldNlp, cold solver, warm solver) of the terminal hold (built once)."""
@@ -173,8 +173,8 @@ class CasadiBackend(TranscribedBackend):
             status=str(stats["return_status"]),
             iterations=int(stats["iter_count"]),
             solve_time=float(stats["t_wall_total"]),
-            # In the NLP's layout (a hold's own multipliers dropped): the next sample's
-            # warm start, whichever NLP it solves.
+            # In the NLP's layout, a hold's own multipliers apart (Multipliers.hold_x,
+            # hold_g): the next sample's warm start, whichever NLP it solves.
             warm_start_data=_multipliers(result, num_w, num_g, problem.hold),
         )
         if solution.success and not solution.is_finite():

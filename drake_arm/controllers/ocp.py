@@ -1079,7 +1079,8 @@ class _FusedReference:
     node k, i.e. the preview vector as it is), the state reference clipped into the
     bounds, the inverse-dynamics torque of the clipped nodes (the model's own Function,
     mapped over the nodes as ``GeneratedArmModel.inverse_dynamics`` maps it), that torque
-    clipped to the limit, max(|τ| − limit) and whether the clip changed the reference.
+    clipped to the limit, max(|τ| − limit), whether the clip changed the reference and
+    the governor's test max(|τ| − reference_governor·limit).
     The same operations on the same numbers as the numpy path (clip is max then min, max
     is exact), so the same bits for a finite preview."""
 
@@ -1110,7 +1111,8 @@ class _FusedReference:
             self._buffer.set_res(i, memoryview(array))
 
     def __call__(self, preview: np.ndarray):
-        """(x_ref (N + 1, 2n), τ (N, n), u_ref (N, n), excess, clipped) of a finite preview;
+        """(x_ref (N + 1, 2n), τ (N, n), u_ref (N, n), excess, clipped, governed) of a finite
+        preview (governed: max(|τ| − reference_governor·limit), > 0 where the governor acts);
         x_ref and u_ref new arrays, τ the buffer's (read it before the next call)."""
         self._input[:] = preview
         self._evaluate()
