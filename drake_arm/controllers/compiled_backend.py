@@ -818,9 +818,8 @@ class CompiledBackend(TranscribedBackend):
         transcription = self._transcription
         self._options = options
         self._structure = structure_for(config, options)
-        self._ipopt = None
         if options.fallback or options.mode == "rti":
-            self._ipopt = self._ipopt_backend()
+            self._ipopt_backend()
         key = (
             config,
             self._model.key,
@@ -866,14 +865,6 @@ class CompiledBackend(TranscribedBackend):
                 _LOADED[step_key] = compiled_function(step, options)
             step = _LOADED[step_key][0]
         self._step = _BufferedStep(step, config.nx, config.nu)
-
-    def _ipopt_backend(self) -> CasadiBackend:
-        if self._ipopt is None:
-            transcription = self._transcription
-            self._ipopt = CasadiBackend(
-                transcription.config, transcription.model, transcription=transcription
-            )
-        return self._ipopt
 
     @property
     def options(self) -> CompiledOptions:

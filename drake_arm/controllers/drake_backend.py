@@ -104,7 +104,11 @@ from pydrake.solvers import (
 
 from drake_arm.arm_model import ArmModel
 from drake_arm.controllers.ocp import NmpcConfig, OcpBackend, OcpProblem, OcpSolution
-from drake_arm.controllers.transcription import Transcription, transcription_for
+from drake_arm.controllers.transcription import (
+    TranscribedBackend,
+    Transcription,
+    transcription_for,
+)
 
 SOLVERS = ("snopt", "ipopt")
 GRADIENTS = ("casadi", "autodiff", "symbolic")
@@ -215,7 +219,7 @@ class DrakeBackend(OcpBackend):
             raise ValueError("DrakeBackend takes a transcription without linearize_about")
         # The shared NLP: its terminal weight and, for "casadi", its defects' Function.
         self._transcription = transcription_for(config, self._model, transcription=transcription)
-        self._hold = None  # the terminal hold's IPOPT backend (NmpcConfig.terminal_hold)
+        self._ipopt = None  # _ipopt_backend's: the terminal hold's IPOPT, on first need
         N = config.horizon
         NX, NU = config.nx, config.nu
         self._Q_N = self._transcription.terminal_weight
@@ -349,13 +353,9 @@ class DrakeBackend(OcpBackend):
                 2.0 * W, -2.0 * W_reference, reference @ W_reference, is_convex=True
             )
 
-    def _hold_backend(self):
-        """IPOPT on this backend's transcription, for the terminal hold (built once)."""
-        if self._hold is None:
-            from drake_arm.controllers.casadi_backend import CasadiBackend
-
-            self._hold = CasadiBackend(self._config, transcription=self._transcription)
-        return self._hold
+    # IPOPT on this backend's transcription, built on first need (the transcribed
+    # backends' own: it reads only self._transcription and self._ipopt).
+    _ipopt_backend = TranscribedBackend._ipopt_backend
 
     def solve(self, problem: OcpProblem, warm_start: OcpSolution | None = None) -> OcpSolution:
         N = self._config.horizon
@@ -364,7 +364,7 @@ class DrakeBackend(OcpBackend):
                 f"problem has horizon {problem.horizon}; this backend was built for {N}"
             )
         if problem.hold:  # NmpcConfig.terminal_hold: IPOPT's own NLP, not this program
-            return self._hold_backend().solve(problem, warm_start)
+            return self._ipopt_backend().solve(problem, warm_start)
         self._update_costs(problem)
         self._x0_bounds.set_bounds(problem.x0, problem.x0)
 

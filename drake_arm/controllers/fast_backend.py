@@ -436,9 +436,8 @@ class SqpBackend(TranscribedBackend):
         # IPOPT on the same NLP, built now when a run can need it (the fallback, and
         # RTI's cold first sample): building it inside a control step would stall
         # that step (about 40 ms at N = 5, 1 s at N = 100). Else built on first use.
-        self._ipopt = None
         if options.fallback or options.mode == "rti":
-            self._ipopt = self._ipopt_backend()
+            self._ipopt_backend()
         # The NLP's bounds on w as numpy vectors.
         self._lower, self._upper = transcription.lower, transcription.upper
         # w_min <= w <= w_max is every bound at once (x_0 free); NaN fails it too.
@@ -489,14 +488,6 @@ class SqpBackend(TranscribedBackend):
         # The RK4 model for shifting warm starts, as a buffered CasADi Function:
         # ~3 µs a call against ~30 µs for the numpy evaluation of dynamics.py.
         self._step = _BufferedStep(transcription.step_function, config.nx, config.nu)
-
-    def _ipopt_backend(self) -> CasadiBackend:
-        if self._ipopt is None:
-            transcription = self._transcription
-            self._ipopt = CasadiBackend(
-                transcription.config, transcription.model, transcription=transcription
-            )
-        return self._ipopt
 
     def model_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """x_{k+1} = RK4(x_k, u_k, h) (or the linear model), from the compiled expression."""
@@ -863,9 +854,7 @@ class FatropBackend(TranscribedBackend):
                 f"problem has horizon {problem.horizon}; this backend was built for {N}"
             )
         if problem.hold:  # the terminal hold (NmpcConfig.terminal_hold) is IPOPT's NLP
-            if getattr(self, "_hold_ipopt", None) is None:
-                self._hold_ipopt = CasadiBackend(self._config, transcription=self._transcription)
-            return self._hold_ipopt.solve(problem, warm_start)
+            return self._ipopt_backend().solve(problem, warm_start)
         transcription = self._transcription
         X_guess, U_guess = self.initial_guess(problem, warm_start)
         w_guess = transcription.pack(X_guess, U_guess)

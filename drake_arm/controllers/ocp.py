@@ -186,24 +186,14 @@ class NmpcConfig:
     def __post_init__(self):
         self._check_end_effector()
         _check_int("horizon", self.horizon, 1)
-        governor = self.reference_governor
-        if governor is not None and not (
-            isinstance(governor, int | float)
-            and not isinstance(governor, bool)
-            and 0.0 < governor <= 1.0
-        ):
-            raise ValueError(
-                f"NmpcConfig.reference_governor = {governor!r} is not allowed: a fraction of "
-                "the torque limit in (0, 1], or None"
-            )
-        hold = self.terminal_hold
-        if hold is not None and not (
-            isinstance(hold, int | float) and not isinstance(hold, bool) and 0.0 < hold <= 1.0
-        ):
-            raise ValueError(
-                f"NmpcConfig.terminal_hold = {hold!r} is not allowed: a fraction of the "
-                "torque limit in (0, 1], or None"
-            )
+        for name in ("reference_governor", "terminal_hold"):  # the guards' fractions
+            value = getattr(self, name)
+            number = isinstance(value, int | float) and not isinstance(value, bool)
+            if value is not None and not (number and 0.0 < value <= 1.0):
+                raise ValueError(
+                    f"NmpcConfig.{name} = {value!r} is not allowed: a fraction of the torque "
+                    "limit in (0, 1], or None"
+                )
         if not isinstance(self.disturbance_input, bool):
             raise ValueError(
                 f"NmpcConfig.disturbance_input = {self.disturbance_input!r} is not allowed: "

@@ -473,6 +473,19 @@ class TranscribedBackend(OcpBackend):
         super().__init__(config, transcription.model)
         self._transcription = transcription
         self._Q_N = transcription.terminal_weight
+        self._ipopt = None  # _ipopt_backend's, built on first need
+
+    def _ipopt_backend(self):
+        """IPOPT (a CasadiBackend) on this backend's transcription, built once on first need:
+        the fast backends' fallback and the solver of NmpcConfig.terminal_hold's samples."""
+        if self._ipopt is None:
+            from drake_arm.controllers.casadi_backend import CasadiBackend
+
+            transcription = self._transcription
+            self._ipopt = CasadiBackend(
+                transcription.config, transcription.model, transcription=transcription
+            )
+        return self._ipopt
 
     @property
     def transcription(self) -> Transcription:

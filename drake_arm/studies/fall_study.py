@@ -40,9 +40,9 @@ import numpy as np
 from drake_arm import metrics
 from drake_arm.outputs import write_text_atomic
 from drake_arm.scenario import NmpcSpec, Scenario, SinusoidSpec, default_reference
+from drake_arm.studies.fault_study import UNGUARDED, _cell
 from drake_arm.studies.paper_2020 import paper_scenarios
 
-UNGUARDED = {"reference_governor": None, "terminal_hold": None}
 GUARDS = {"unguarded": UNGUARDED, "guarded": {}}
 
 
@@ -106,12 +106,6 @@ def fall_study_scenarios(
     return runs
 
 
-def _cell(value, digits=3) -> str:
-    if value is None or (isinstance(value, float) and not math.isfinite(value)):
-        return "–"
-    return f"{value:.{digits}f}"
-
-
 def fall_table_markdown(records: Sequence[dict]) -> str:
     """One row per (case, guard) metrics record."""
     lines = [
@@ -132,7 +126,7 @@ def fall_table_markdown(records: Sequence[dict]) -> str:
         cells = [
             record["fall_case"],
             record["guard"],
-            ", ".join(_cell(v) for v in record["error"]["rms"]),
+            ", ".join(_cell(v, 3) for v in record["error"]["rms"]),
             ", ".join(_cell(v, 2) for v in record["angle_abs_max"]),
             str(faults["unfollowable_reference_samples"]),
             str(record["solver_failures"]),
