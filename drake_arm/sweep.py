@@ -56,7 +56,8 @@ What is written into the output folder:
   (run_id, index, params, status ``ok`` / ``error`` / ``crashed``, metrics as in
   ``metrics.json``, error, traceback, worker, elapsed, version). ``ok`` means the
   run was simulated: an arm that fell is ``ok`` with ``metrics.completed`` false.
-  ``error``: the run raised; ``crashed``: the worker running it died;
+  ``error``: the run raised; ``crashed``: the worker running it died while it ran
+  alone (a dead worker fails all its tasks: their runs are run again, one at a time);
 - ``failed/<run_id>.yaml``: the scenario of every run that raised or crashed
   (``drake-arm run --scenario`` reproduces it);
 - at the end, ``results.csv`` (one row per run of the sweep, flat columns such
@@ -763,16 +764,21 @@ def _drive(sweep, todo, out: Path, *, address, workers, progress) -> None:
     from drake_arm.scenario import save_scenario
 
     token = uuid.uuid4().hex[:8]
-    queue, singles = deque(todo), deque()
+    # A dead worker fails every task it held, not only the killer's: the runs of a dead
+    # task become suspects, and each suspect runs alone on the cluster (nothing else in
+    # flight), so that a death then is its own.
+    queue, suspects = deque(todo), deque()
     pending: dict = {}  # future -> the runs of its task
     elapsed: deque = deque(maxlen=50)  # s, the last runs' times (batch sizes)
     counts = dict.fromkeys(STATUSES, 0)
-    retried: set[str] = set()  # runs whose worker died once
+    alone: set = set()  # the futures of suspects running alone
 
     def submit(client, runs):
         payload = pickle.dumps(PickledCall(run_batch, [(r.run_id, r.scenario) for r in runs]))
         key = f"drake-arm-sweep-{token}-{runs[0].run_id}-{len(runs)}"
-        pending[client.submit(pickle.loads, payload, key=key, pure=False)] = runs
+        future = client.submit(pickle.loads, payload, key=key, pure=False)
+        pending[future] = runs
+        return future
 
     def record(stream, run, entry):
         if entry["status"] != "ok":  # its scenario first: a line in results.jsonl has its file
@@ -795,13 +801,14 @@ def _drive(sweep, todo, out: Path, *, address, workers, progress) -> None:
     ):  # fmt: skip
         client = engine.client
         threads = sum(client.nthreads().values()) or 1
-        while (queue or singles or pending) and not stop.requested:
-            while len(pending) < TASKS_PER_WORKER * threads and (queue or singles):
-                if singles:
-                    submit(client, [singles.popleft()])
-                    continue
-                size = _batch_size(elapsed)
-                submit(client, [queue.popleft() for _ in range(min(size, len(queue)))])
+        while (queue or suspects or pending) and not stop.requested:
+            if suspects:
+                if not pending:
+                    alone.add(submit(client, [suspects.popleft()]))
+            else:
+                while len(pending) < TASKS_PER_WORKER * threads and queue:
+                    size = _batch_size(elapsed)
+                    submit(client, [queue.popleft() for _ in range(min(size, len(queue)))])
             ready = [future for future in pending if future.done()]
             if not ready:
                 time.sleep(0.02)
@@ -814,12 +821,8 @@ def _drive(sweep, todo, out: Path, *, address, workers, progress) -> None:
                     if stop.requested:
                         break
                     died = isinstance(error, KilledWorker)
-                    if len(runs) > 1:  # which run killed it? each again, alone
-                        singles.extend(runs)
-                        continue
-                    if died and runs[0].run_id not in retried:  # once more, on another worker
-                        retried.add(runs[0].run_id)
-                        singles.append(runs[0])
+                    if len(runs) > 1 or (died and future not in alone):  # each, alone
+                        suspects.extend(runs)
                         continue
                     entries = [
                         {
@@ -833,6 +836,7 @@ def _drive(sweep, todo, out: Path, *, address, workers, progress) -> None:
                         }
                     ]
                 finally:
+                    alone.discard(future)
                     future.release()
                 if stop.requested:
                     break
