@@ -19,7 +19,7 @@ from pydrake.systems.primitives import VectorLogSink
 
 from drake_arm import dynamics
 from drake_arm.arm_model import EquationsArmModel
-from drake_arm.controllers import ocp
+from drake_arm.controllers import fast_backend, ocp
 from drake_arm.controllers.casadi_backend import CasadiBackend
 from drake_arm.controllers.fast_backend import (
     RTI_STATUS,
@@ -572,3 +572,38 @@ def test_controller_counts_the_backends_fallbacks():
         if seen == {True, False}:
             break
     assert seen == {True, False}
+
+
+def test_a_jit_solver_is_saved_on_disk_and_the_next_build_loads_it_bit_for_bit(
+    tmp_path, monkeypatch, rng
+):
+    # A process of its own would find only the file: this one forgets its in-memory cache.
+    monkeypatch.setenv("DRAKE_ARM_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(fast_backend, "_SOLVER_CACHE", {})
+    config = NmpcConfig(dt=0.05)
+    built = SqpBackend(config, options=SqpOptions(jit="on", fallback=False))
+    assert built.jit_enabled and not built.jit_loaded
+    saved = sorted(tmp_path.glob("nmpc_sqp_*.casadi"))
+    assert len(saved) == 1
+    monkeypatch.setattr(fast_backend, "_SOLVER_CACHE", {})
+    loaded = SqpBackend(config, options=SqpOptions(jit="on", fallback=False))
+    assert loaded.jit_enabled and loaded.jit_loaded
+    assert sorted(tmp_path.glob("nmpc_sqp_*.casadi")) == saved
+    for _ in range(5):
+        problem = random_problem(rng, config, angle=1.0, speed=3.0)
+        a, b = built.solve(problem), loaded.solve(problem)
+        assert a.success and not a.fallback, a.fast_status
+        assert np.array_equal(a.U, b.U) and np.array_equal(a.X, b.X)
+        assert a.iterations == b.iterations
+    # Another NLP (other weights) is another file; a damaged file is built again.
+    other = SqpBackend(
+        dataclasses.replace(config, Q=(100.0, 10.0, 1.0, 1.0)),
+        options=SqpOptions(jit="on", fallback=False),
+    )
+    assert not other.jit_loaded and len(list(tmp_path.glob("nmpc_sqp_*.casadi"))) == 2
+    saved[0].write_bytes(saved[0].read_bytes()[:1000])
+    monkeypatch.setattr(fast_backend, "_SOLVER_CACHE", {})
+    rebuilt = SqpBackend(config, options=SqpOptions(jit="on", fallback=False))
+    assert rebuilt.jit_enabled and not rebuilt.jit_loaded
+    problem = random_problem(rng, config, angle=1.0, speed=3.0)
+    assert np.array_equal(rebuilt.solve(problem).U, built.solve(problem).U)

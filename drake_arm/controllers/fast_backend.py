@@ -74,12 +74,14 @@ from __future__ import annotations
 
 import atexit
 import dataclasses
+import hashlib
 import math
 import os
 import shutil
 import tempfile
 import time
 import warnings
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -213,8 +215,10 @@ class SqpSolution(OcpSolution):
 
 
 # Compiled solvers by (config, model key, linearize_about, options): JIT costs about
-# a second, and a process (tests, benchmarks) builds many backends for one config.
-_SOLVER_CACHE: dict[tuple, tuple[ca.Function, bool]] = {}
+# a second, and a process (tests, benchmarks) builds many backends for one config. A
+# JIT-compiled solver is also saved on disk with its binary (_cached_solver_path), so the
+# next process loads it in ~0.1 s instead of compiling it again.
+_SOLVER_CACHE: dict[tuple, tuple] = {}
 _SOLVER_CACHE_SIZE = 32
 
 
@@ -235,6 +239,58 @@ def _jit_directory_path() -> str:
         _jit_directory = tempfile.mkdtemp(prefix="drake_arm_jit_")
         atexit.register(shutil.rmtree, _jit_directory, ignore_errors=True)
     return _jit_directory
+
+
+def _cached_solver_path(oracle: ca.Function, hessian, options: dict) -> Path | None:
+    """Where the JIT-compiled solver of this NLP and these options is kept on disk (the
+    compiled backend's cache folder, :func:`~drake_arm.controllers.compiled_backend.
+    cache_folder`), or None when there is no usable folder. The name is a hash of the
+    NLP's and the Hessian's serialized graphs, the options, the compiler and the CasADi
+    version: a changed problem or flag gives a new file, never a stale solver."""
+    from drake_arm.controllers.compiled_backend import cache_folder
+
+    try:
+        folder = cache_folder()
+    except (OSError, RuntimeError):  # no home folder
+        return None
+    parts = [oracle.serialize(), "" if hessian is None else hessian.serialize()]
+    # The options but the Hessian (serialized above) and the JIT's temporary folder.
+    keyed = {name: value for name, value in options.items() if name != "hess_lag"}
+    if "jit_options" in keyed:
+        keyed["jit_options"] = {
+            name: value for name, value in keyed["jit_options"].items() if name != "directory"
+        }
+    parts += [repr(sorted(keyed.items())), ca.__version__]
+    key = hashlib.sha256("\n".join(parts).encode()).hexdigest()[:24]
+    return folder / f"nmpc_sqp_{key}.casadi"
+
+
+def _load_cached_solver(path: Path | None) -> ca.Function | None:
+    """The solver saved at ``path``, or None (no file, or one that does not load)."""
+    if path is None or not path.is_file():
+        return None
+    try:
+        return ca.Function.load(str(path))
+    except RuntimeError:  # truncated or from an incompatible build: built again
+        return None
+
+
+def _save_cached_solver(solver: ca.Function, path: Path | None) -> None:
+    """Save ``solver`` (with its binary) at ``path``, atomically; a folder that cannot be
+    written only costs the next process the build."""
+    if path is None:
+        return
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path.parent, prefix=".sqp_", delete=False) as f:
+            temporary = Path(f.name)
+        try:
+            solver.save(str(temporary))
+            os.replace(temporary, path)
+        finally:
+            temporary.unlink(missing_ok=True)
+    except (OSError, RuntimeError):
+        pass
 
 
 def _c_compiler() -> str | None:
@@ -454,7 +510,7 @@ class SqpBackend(TranscribedBackend):
             if len(_SOLVER_CACHE) >= _SOLVER_CACHE_SIZE:
                 _SOLVER_CACHE.pop(next(iter(_SOLVER_CACHE)))
             _SOLVER_CACHE[key] = self._build_solver()
-        self._solver, self._jit_enabled, w_order, g_order = _SOLVER_CACHE[key]
+        self._solver, self._jit_enabled, w_order, g_order, self._jit_loaded = _SOLVER_CACHE[key]
         # The solver's layout: w's and g's own (orders None), or HPIPM's stage by stage,
         # z = w[w_order], g_z = g[g_order]; the arrays are permuted on the way in and out.
         self._w_order, self._g_order = w_order, g_order
@@ -519,6 +575,12 @@ class SqpBackend(TranscribedBackend):
         return self._solver
 
     @property
+    def jit_loaded(self) -> bool:
+        """Whether the compiled solver was loaded from the on-disk cache (a process that
+        built it before saved it there) rather than compiled now."""
+        return self._jit_loaded
+
+    @property
     def jit_enabled(self) -> bool:
         """True if the solver's functions run as compiled C code."""
         return self._jit_enabled
@@ -567,8 +629,9 @@ class SqpBackend(TranscribedBackend):
             solver_options["hess_lag"] = hessian
         return solver_options
 
-    def _build_solver(self) -> tuple[ca.Function, bool, np.ndarray | None, np.ndarray | None]:
-        """(sqpmethod Function, JIT on, w_order, g_order) for this backend's choices."""
+    def _build_solver(self) -> tuple[ca.Function, bool, np.ndarray | None, np.ndarray | None, bool]:
+        """(sqpmethod Function, JIT on, w_order, g_order, loaded from the disk cache) for
+        this backend's choices."""
         transcription = self._transcription
         gauss_newton = self._options.hessian == "gauss-newton"
         w_order = g_order = None
@@ -588,6 +651,8 @@ class SqpBackend(TranscribedBackend):
                 "jit": True,
                 "jit_cleanup": False,
                 "compiler": "shell",
+                # A saved solver carries its compiled binary (the on-disk cache).
+                "jit_serialize": "embed",
                 "jit_options": {
                     "compiler": compiler,
                     "flags": list(self._options.jit_flags),
@@ -596,12 +661,17 @@ class SqpBackend(TranscribedBackend):
                     "cleanup": False,
                 },
             }
+            options = {**solver_options, **jit_options}
+            cached = _cached_solver_path(oracle, hessian, options)
+            solver = _load_cached_solver(cached)
+            if solver is not None:
+                return solver, True, w_order, g_order, True
             working_folder = os.getcwd()
             try:
                 os.chdir(directory)
-                options = {**solver_options, **jit_options}
                 solver = ca.nlpsol("nmpc_sqp", "sqpmethod", oracle, options)
-                return solver, True, w_order, g_order
+                _save_cached_solver(solver, cached)
+                return solver, True, w_order, g_order, False
             except RuntimeError as error:
                 if jit == "on":
                     raise
@@ -616,7 +686,7 @@ class SqpBackend(TranscribedBackend):
         elif jit == "on":
             raise RuntimeError("SqpOptions.jit = 'on' but no C compiler (gcc, cc, clang) found")
         solver = ca.nlpsol("nmpc_sqp", "sqpmethod", oracle, solver_options)
-        return solver, False, w_order, g_order
+        return solver, False, w_order, g_order, False
 
     def solve(self, problem: OcpProblem, warm_start: OcpSolution | None = None) -> OcpSolution:
         N, options = self._config.horizon, self._options
