@@ -415,16 +415,44 @@ def _reference_label(reference: Trace, references: Sequence[Trace]) -> str:
     return "reference" if len(references) == 1 else f"reference ({reference.name})"
 
 
-def _new_figure(nrows: int, ncols: int = 1, *, size=(10.0, 6.0), sharex=True):
-    figure = Figure(figsize=size, dpi=_DPI, layout="constrained")
+def _new_figure(nrows: int, ncols: int = 1, *, size=(10.0, 6.0), sharex=True, layout="constrained"):
+    figure = Figure(figsize=size, dpi=_DPI, layout=layout)
     FigureCanvasAgg(figure)
     axes = figure.subplots(nrows, ncols, sharex=sharex, squeeze=False)
     return figure, axes[:, 0] if ncols == 1 else axes
 
 
+# The margins (in) of the figures of one column of time axes, which have the same parts
+# whatever the arm: a title, a title over each row, tick labels of a few characters, a
+# y label, the x label and a figure legend below. Laid out once, by these numbers, instead
+# of by the constrained layout, which measured every text at every save: a third of the
+# paper comparison's drawing time.
+_MARGINS = {"left": 1.0, "right": 0.3, "top": 0.8, "bottom": 0.95, "between": 0.55}
+
+
+def _fixed_layout(figure: Figure, *, top: float | None = None, bottom: float | None = None):
+    """Place the axes of ``figure`` (one column) by :data:`_MARGINS` (in)."""
+    width, height = figure.get_size_inches()
+    axes = figure.axes
+    top = _MARGINS["top"] if top is None else top
+    bottom = _MARGINS["bottom"] if bottom is None else bottom
+    rows = len(axes)
+    axes_height = (height - top - bottom - (rows - 1) * _MARGINS["between"]) / rows
+    figure.subplots_adjust(
+        left=_MARGINS["left"] / width,
+        right=1.0 - _MARGINS["right"] / width,
+        top=1.0 - top / height,
+        bottom=bottom / height,
+        hspace=_MARGINS["between"] / axes_height,
+    )
+
+
 def _joint_rows(n: int):
-    """A figure with one row of axes per joint: 10 × 6 in for the paper's 2, taller for more."""
-    return _new_figure(n, size=(10.0, max(6.0, 1.9 * n + 2.2)))
+    """A figure with one row of axes per joint: 10 × 6 in for the paper's 2, taller for more
+    (laid out by :func:`_fixed_layout`)."""
+    figure, axes = _new_figure(n, size=(10.0, max(6.0, 1.9 * n + 2.2)), layout=None)
+    _fixed_layout(figure)
+    return figure, axes
 
 
 def _save(figure: Figure, path) -> Path:
@@ -452,10 +480,11 @@ def _figure_legend(figure: Figure, axes) -> None:
         handles, labels = ax.get_legend_handles_labels()
         for label, handle in zip(labels, handles, strict=True):
             unique.setdefault(label, handle)
+    fixed = figure.get_layout_engine() is None  # _fixed_layout's bottom margin holds it
     figure.legend(
         unique.values(),
         unique.keys(),
-        loc="outside lower center",
+        loc="lower center" if fixed else "outside lower center",
         ncols=min(len(unique), 5),
         frameon=False,
     )
@@ -688,7 +717,8 @@ def solve_times_figure(traces: Sequence[Trace]) -> Figure:
     """
     traces = _check_traces(traces)
     timed = [trace for trace in traces if trace.solve_time is not None and trace.solve_time.size]
-    figure, (ax,) = _new_figure(1, size=(10.0, 4.5))
+    figure, (ax,) = _new_figure(1, size=(10.0, 4.5), layout=None)
+    _fixed_layout(figure, top=0.45, bottom=0.6)
     styles = dict(zip((tr.name for tr in traces), _styles(traces), strict=True))
     periods = sorted({trace.control_period for trace in timed})
     for trace in timed:
@@ -742,9 +772,7 @@ def plot_end_effector_paths(
     target=None,
 ) -> Path:
     """Write Fig. 3 (end-effector paths, :func:`end_effector_figure`) to the PNG ``path``."""
-    return _save(
-        end_effector_figure(traces, robot, body=body, offset=offset, target=target), path
-    )
+    return _save(end_effector_figure(traces, robot, body=body, offset=offset, target=target), path)
 
 
 def plot_joint_angles(path, traces: Sequence[Trace], joint_names=None) -> Path:
@@ -789,7 +817,11 @@ def write_comparison_plots(
     traces = _check_traces(traces)
     return [
         plot_end_effector_paths(
-            out_dir / FIGURE_FILES["end_effector"], traces, robot, body=body, offset=offset,
+            out_dir / FIGURE_FILES["end_effector"],
+            traces,
+            robot,
+            body=body,
+            offset=offset,
             target=target,
         ),  # fmt: skip
         plot_joint_angles(out_dir / FIGURE_FILES["joint_angles"], traces, joint_names),
