@@ -228,14 +228,17 @@ def _replay_runs(results):
     return by_dt[dt]
 
 
-def write_outputs(out_dir: Path, results, *, title: str) -> tuple[list[dict], list[Path]]:
+def write_outputs(
+    out_dir: Path, results, *, title: str, jobs: int = 1
+) -> tuple[list[dict], list[Path]]:
     """Write metrics.json, table.md, plots, replay.html and diagram picture of ``results``.
     The first result's ``diagram`` is its Diagram or that Diagram's Graphviz text.
 
-    In this process: drawn in forked workers (drake_arm.parallel), two figures at a time
-    took longer than one after the other on this project's 2-core machine (measured,
-    README "Against acados")."""
-    from drake_arm.plotting import write_comparison_plots
+    ``jobs`` > 1: the figures and the replay, independent of each other, are drawn in that
+    many forked worker processes (drake_arm.parallel); the same files, in the same order.
+    """
+    from drake_arm.parallel import run_in_workers
+    from drake_arm.plotting import comparison_figure_writers
     from drake_arm.replay import WriteDiagramPicture
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -271,21 +274,29 @@ def write_outputs(out_dir: Path, results, *, title: str) -> tuple[list[dict], li
     # figures of every run go into stopped_runs/.
     plotted = [r for r in results if len(r.t) > 1]
     completed = [r for r in plotted if r.completed]
+    writers = []
     if completed:
-        files += write_comparison_plots(
+        writers += comparison_figure_writers(
             out_dir, [_trace(r) for r in completed], robot, target=_target(completed),
             **end_effector,
         )  # fmt: skip
     if len(completed) < len(plotted):
-        files += write_comparison_plots(
+        writers += comparison_figure_writers(
             out_dir / "stopped_runs", [_trace(r) for r in plotted], robot,
             target=_target(plotted), **end_effector,
         )  # fmt: skip
-    replay = _write_replay(out_dir / "replay.html", _replay_runs(results), robot)
-    if replay is not None:
-        files.append(replay)
+    writers.append(functools.partial(_write_replay, out_dir / "replay.html",
+                                     _replay_runs(results), robot))  # fmt: skip
+    drawn = run_in_workers([_ignore_stop(write) for write in writers], jobs)
+    files += [path for path in drawn if path is not None]  # no replay without a trace
     files.append(WriteDiagramPicture(results[0].diagram, out_dir / "diagram.svg"))
     return records, files
+
+
+def _ignore_stop(write):
+    """A task of drake_arm.parallel (it takes the stop request) from a writer that doesn't:
+    a figure takes a fraction of a second."""
+    return lambda stop: write()
 
 
 def run_comparison(
@@ -324,7 +335,9 @@ def run_comparison(
     else:
         results = _run_all(scenarios, progress=progress)
     with OutputFolder(out_dir):
-        records, files = write_outputs(out_dir, results, title="NMPC vs PID (paper's Table 2)")
+        records, files = write_outputs(
+            out_dir, results, title="NMPC vs PID (paper's Table 2)", jobs=jobs
+        )
     if progress:
         sys.stderr.write(f"compare: total wall time {time.perf_counter() - start:.1f} s\n")
     return records, files

@@ -31,7 +31,8 @@ under the traces.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping, Sequence
+import functools
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -813,10 +814,30 @@ def write_comparison_plots(
     rows' titles (None: the traces'). Returns the paths in the order end
     effector, joint angles, tracking errors, torques, solve times.
     """
+    return [write() for write in comparison_figure_writers(
+        out_dir, traces, robot, body=body, offset=offset, joint_names=joint_names,
+        target=target,
+    )]  # fmt: skip
+
+
+def comparison_figure_writers(
+    out_dir,
+    traces: Sequence[Trace],
+    robot: RobotModel | None = None,
+    *,
+    body: str | None = None,
+    offset=None,
+    joint_names=None,
+    target=None,
+) -> list[Callable[[], Path]]:
+    """:func:`write_comparison_plots`'s figures as one function each (no argument, returns
+    the PNG's path), in its order: independent pieces of work, e.g. for worker processes
+    (:mod:`drake_arm.parallel`). The traces are checked now."""
     out_dir = Path(out_dir)
     traces = _check_traces(traces)
     return [
-        plot_end_effector_paths(
+        functools.partial(
+            plot_end_effector_paths,
             out_dir / FIGURE_FILES["end_effector"],
             traces,
             robot,
@@ -824,10 +845,14 @@ def write_comparison_plots(
             offset=offset,
             target=target,
         ),  # fmt: skip
-        plot_joint_angles(out_dir / FIGURE_FILES["joint_angles"], traces, joint_names),
-        plot_tracking_errors(out_dir / FIGURE_FILES["tracking_errors"], traces, joint_names),
-        plot_torques(out_dir / FIGURE_FILES["torques"], traces, joint_names),
-        plot_solve_times(out_dir / FIGURE_FILES["solve_times"], traces),
+        functools.partial(
+            plot_joint_angles, out_dir / FIGURE_FILES["joint_angles"], traces, joint_names
+        ),
+        functools.partial(
+            plot_tracking_errors, out_dir / FIGURE_FILES["tracking_errors"], traces, joint_names
+        ),
+        functools.partial(plot_torques, out_dir / FIGURE_FILES["torques"], traces, joint_names),
+        functools.partial(plot_solve_times, out_dir / FIGURE_FILES["solve_times"], traces),
     ]
 
 

@@ -571,6 +571,37 @@ def WriteTraceReplayHtml(
     )
 
 
+# A system's id in Drake's Graphviz text: "digraph _7", "cluster7diagram", "s2 [", "s2:y0".
+_SYSTEM_ID = re.compile(r"(?<![A-Za-z0-9])(digraph _|cluster|s)(\d+)")
+
+
+def _canonical_graphviz(text: str) -> str:
+    """Graphviz text that depends on the diagram only. Drake names each system by its id,
+    a count of the systems made so far in the process, and lists the connections in the
+    order of the systems' addresses in memory: both differ between processes (a worker's
+    picture and this process's, one run and the next). Here the ids are renumbered from 0
+    in the order they first appear (outside the HTML labels, whose lines start with "<"),
+    and each block of consecutive edge lines ("a -> b") is sorted."""
+    ids: dict[str, str] = {}
+
+    def renumber(match):
+        return match.group(1) + ids.setdefault(match.group(2), str(len(ids)))
+
+    lines = [
+        line if line.lstrip().startswith("<") else _SYSTEM_ID.sub(renumber, line)
+        for line in text.splitlines(keepends=True)
+    ]
+    out, block = [], []
+    for line in [*lines, ""]:
+        if " -> " in line:
+            block.append(line)
+            continue
+        out += sorted(block)
+        block = []
+        out.append(line)
+    return "".join(out)
+
+
 def WriteDiagramPicture(diagram, path, *, max_depth: int | None = None) -> Path:
     """Draw ``diagram.GetGraphvizString(max_depth)`` into ``path``, return the file written
     (``diagram`` may also be that Graphviz text, e.g. from a worker process).
@@ -584,6 +615,7 @@ def WriteDiagramPicture(diagram, path, *, max_depth: int | None = None) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     text = diagram if isinstance(diagram, str) else diagram.GetGraphvizString(max_depth=max_depth)
+    text = _canonical_graphviz(text)
     dot = shutil.which("dot")
     if dot is not None:
         if path.suffix not in (".svg", ".png"):

@@ -71,4 +71,8 @@ def test_compare_in_workers_writes_the_same_results_and_figures(tmp_path):
         assert (outputs[1] / name).read_bytes() == (outputs[2] / name).read_bytes(), name
     files = sorted(p.name for p in outputs[2].iterdir())
     assert files == sorted(p.name for p in outputs[1].iterdir())
-    assert np.any([name.startswith("diagram.") for name in files])
+    pictures = [name for name in files if name.startswith("diagram.")]
+    assert len(pictures) == 1  # drawn from a worker's Graphviz text: the same bytes
+    assert (outputs[1] / pictures[0]).read_bytes() == (outputs[2] / pictures[0]).read_bytes()
+    assert not (outputs[1] / "stopped_runs").exists()  # 1 s: every run completes
+    assert not (outputs[2] / "stopped_runs").exists()

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from matplotlib.colors import rgb_to_hsv
 from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import ConstantVectorSource
+from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
 
 from drake_arm import replay
 from drake_arm.params import ArmParams
@@ -581,6 +581,17 @@ def _small_diagram():
     return builder.Build()
 
 
+def _wired_diagram():
+    """_small_diagram's arm and torque with loggers on both: four connections."""
+    builder = DiagramBuilder()
+    arm = builder.AddSystem(TwoLinkArm())
+    torque = builder.AddSystem(ConstantVectorSource(np.zeros(2)))
+    builder.Connect(torque.get_output_port(), arm.get_input_port_torque())
+    for port in (arm.get_output_port(0), arm.get_output_port(0), torque.get_output_port()):
+        LogVectorOutput(port, builder)
+    return builder.Build()
+
+
 def test_diagram_picture_is_an_svg_with_dot(tmp_path):
     if shutil.which("dot") is None:
         pytest.skip("graphviz dot is not installed; the .dot fallback is tested separately")
@@ -592,9 +603,34 @@ def test_diagram_picture_is_an_svg_with_dot(tmp_path):
 
 def test_diagram_picture_falls_back_to_dot_text(tmp_path, monkeypatch):
     monkeypatch.setattr(replay.shutil, "which", lambda name: None)
-    diagram = _small_diagram()
+    diagram = _wired_diagram()
     path = WriteDiagramPicture(diagram, tmp_path / "diagram.svg")
     assert path == tmp_path / "diagram.dot"
-    assert path.read_text() == diagram.GetGraphvizString()
     assert not (tmp_path / "diagram.svg").exists()
-    assert math.isfinite(path.stat().st_size)
+    text, written = diagram.GetGraphvizString(), path.read_text()
+    # Drake's text, with the systems' ids renumbered from 0 and the edges sorted.
+    renumbered = re.sub(r"\d+", "#", text).splitlines()
+    assert sorted(re.sub(r"\d+", "#", written).splitlines()) == sorted(renumbered)
+    assert written.startswith("digraph _0 {") and "cluster0diagram" in written
+    edges = [line for line in written.splitlines() if " -> " in line]
+    assert len(edges) == 4 and edges == sorted(edges)
+
+
+def test_diagram_picture_depends_on_the_diagram_only(tmp_path, monkeypatch):
+    # Each build gets new system ids, and the edges come in memory-address order; here
+    # also the edges reversed: the same file every time.
+    monkeypatch.setattr(replay.shutil, "which", lambda name: None)
+    texts = [_wired_diagram().GetGraphvizString() for _ in range(2)]
+    assert texts[0] != texts[1]  # the ids differ
+    lines = texts[1].splitlines(keepends=True)
+    edges = [i for i, line in enumerate(lines) if " -> " in line]
+    shuffled = list(lines)
+    for i, j in zip(edges, reversed(edges), strict=True):
+        shuffled[i] = lines[j]
+    written = [
+        WriteDiagramPicture(text, tmp_path / f"{k}.svg").read_text()
+        for k, text in enumerate([*texts, "".join(shuffled)])
+    ]
+    assert written[0] == written[1] == written[2]
+    other = WriteDiagramPicture(_small_diagram(), tmp_path / "small.svg").read_text()
+    assert other != written[0]
