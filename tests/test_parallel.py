@@ -4,7 +4,6 @@ values and files as in one process, in order; a task that raises is an error nam
 import json
 import os
 
-import numpy as np
 import pytest
 
 from drake_arm import parallel

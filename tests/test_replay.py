@@ -8,7 +8,6 @@ with SwiftShader WebGL) showing the arms' colours and moving them between two sc
 """
 
 import base64
-import math
 import re
 import shutil
 import struct
