@@ -456,14 +456,20 @@ def _joint_rows(n: int):
     return figure, axes
 
 
-def _save(figure: Figure, path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+def save_png(figure: Figure, path, *, dpi: float = _DPI) -> Path:
+    """Write ``figure`` (a matplotlib Figure, drawn with Agg) as the PNG ``path``,
+    atomically (never a truncated PNG under its own name), its folder made; the path."""
     from drake_arm.outputs import atomic_path
 
-    with atomic_path(path) as temporary:  # never a truncated PNG under its own name
-        figure.savefig(temporary, format="png", dpi=_DPI)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    FigureCanvasAgg(figure)
+    with atomic_path(path) as temporary:
+        figure.savefig(temporary, format="png", dpi=dpi)
     return path
+
+
+_save = save_png
 
 
 def _finish_time_axes(axes, title: str) -> None:

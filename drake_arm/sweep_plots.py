@@ -24,7 +24,6 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import LogNorm
 from matplotlib.figure import Figure
 
@@ -65,12 +64,9 @@ def _values(records: Sequence[dict], path: str) -> list:
 
 
 def _save(figure: Figure, path: Path) -> Path:
-    from drake_arm.outputs import atomic_path
+    from drake_arm.plotting import save_png
 
-    FigureCanvasAgg(figure)
-    with atomic_path(path) as temporary:  # never a truncated PNG under its own name
-        figure.savefig(temporary, format="png", dpi=_DPI)
-    return path
+    return save_png(figure, path, dpi=_DPI)
 
 
 def _not_plotted(records: Sequence[dict]) -> str:

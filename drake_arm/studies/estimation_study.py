@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from drake_arm import metrics
-from drake_arm.outputs import atomic_path, write_text_atomic
+from drake_arm.outputs import write_text_atomic
 from drake_arm.scenario import (
     ArmSpec,
     EstimatorSpec,
@@ -276,13 +276,10 @@ def run_estimation_study(
 
 
 def save_png(figure, path) -> Path:
-    """Write ``figure`` (a matplotlib Figure) as a PNG, atomically; the path."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    """Write ``figure`` as a PNG at this study's 100 dpi (:func:`drake_arm.plotting.save_png`)."""
+    from drake_arm.plotting import save_png as save
 
-    FigureCanvasAgg(figure)
-    with atomic_path(path) as temporary:
-        figure.savefig(temporary, format="png", dpi=100)
-    return Path(path)
+    return save(figure, path, dpi=100)
 
 
 __all__ = [

@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from drake_arm import metrics
-from drake_arm.outputs import atomic_path, write_text_atomic
+from drake_arm.outputs import write_text_atomic
 from drake_arm.scenario import (
     ArmSpec,
     FaultSpec,
@@ -242,9 +242,9 @@ def run_fault_study(
     progress: Callable[[str], None] | None = None,
 ) -> tuple[list[dict], list[Path]]:
     """Run every fault case with NMPC and PID; write the table, records and the plot."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
 
     from drake_arm.diagram import SimulateClosedLoop
+    from drake_arm.plotting import save_png
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -275,8 +275,5 @@ def run_fault_study(
     ]
     write_text_atomic(files[0], header + table + footer)
     metrics.write_metrics_json(files[1], [record for _, record in rows], dt=dt, duration=duration)
-    figure = fault_error_figure(results)
-    FigureCanvasAgg(figure)
-    with atomic_path(files[2]) as temporary:
-        figure.savefig(temporary, format="png", dpi=110)
+    save_png(fault_error_figure(results), files[2], dpi=110)
     return [record for _, record in rows], files
