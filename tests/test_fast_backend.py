@@ -62,6 +62,7 @@ def random_problem(rng, config, angle, speed):
         ("jit_flags", "-O1"),
         ("jit_max_horizon", -1),
         ("fallback", 1),
+        ("hold_solver", "snopt"),
         ("bound_tolerance", 0.0),
         ("rti_defect_limit", float("nan")),
     ],

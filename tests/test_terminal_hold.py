@@ -8,7 +8,7 @@ import pytest
 
 from drake_arm.arm_model import EquationsArmModel
 from drake_arm.controllers.casadi_backend import CasadiBackend
-from drake_arm.controllers.fast_backend import SqpBackend
+from drake_arm.controllers.fast_backend import SqpBackend, SqpOptions
 from drake_arm.controllers.ocp import HOLD_VELOCITY_MARGIN, NmpcConfig, make_checked_problem
 from drake_arm.params import ArmParams
 from drake_arm.references import Sinusoid
@@ -103,13 +103,79 @@ def test_a_followable_sample_is_solved_as_without_the_hold_bit_for_bit():
     assert first.cost == second.cost
 
 
-def test_the_fast_backend_hands_hold_samples_to_its_ipopt():
+def test_the_fast_backend_can_hand_hold_samples_to_its_ipopt():
     config = NmpcConfig(terminal_hold=BETA, backend="fast")
     problem, _ = _large_problem(config)
-    fast = SqpBackend(config, MODEL).solve(problem)
+    fast = SqpBackend(config, MODEL, options=SqpOptions(hold_solver="ipopt")).solve(problem)
     ipopt = CasadiBackend(config, MODEL).solve(problem)
     assert fast.fast_status == "Terminal_Hold" and not fast.fallback
     np.testing.assert_array_equal(fast.U, ipopt.U)
+
+
+@pytest.mark.parametrize("t", [0.6, 0.8, 1.0])
+def test_the_fast_backends_hold_sqp_reaches_ipopts_hold_optimum(t):
+    config = NmpcConfig(terminal_hold=BETA, backend="fast")
+    problem, _ = _large_problem(config, t=t)
+    fast = SqpBackend(config, MODEL).solve(problem)
+    ipopt = CasadiBackend(config, MODEL).solve(problem)
+    assert ipopt.success and fast.success and not fast.fallback, fast.fast_status
+    assert fast.status == "Solve_Succeeded"
+    # Both to 1e-8 in their own KKT measures; IPOPT stops inside the bounds (as in
+    # test_fast_backend's comparison): 1e-5 N·m.
+    np.testing.assert_allclose(fast.U, ipopt.U, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(fast.X, ipopt.X, rtol=0, atol=1e-6)
+    # The plan ends at rest where the limits hold it (the model's own gravity torque).
+    n = config.nu
+    assert np.max(np.abs(fast.X[-1, n:])) <= 1e-6
+    assert np.all(np.abs(MODEL.gravity_torque(fast.X[-1, :n])) <= BETA * 20.0 + 1e-6)
+    # Its multipliers are the hold's, apart, as IPOPT's.
+    data, expected = fast.warm_start_data, ipopt.warm_start_data
+    assert data.hold_x.shape == expected.hold_x.shape
+    assert data.hold_g.shape == expected.hold_g.shape
+
+
+def test_the_hold_sqp_warm_starts_from_the_shifted_hold():
+    config = NmpcConfig(terminal_hold=BETA, backend="fast")
+    backend = SqpBackend(config, MODEL)
+    problem, _ = _large_problem(config)
+    solution = backend.solve(problem)
+    later, _ = _large_problem(config, t=0.6 + config.h, x0=solution.X[1])
+    warm = backend.solve(later, backend.shift(solution, later.x0))
+    cold = backend.solve(later)
+    assert warm.success and cold.success and not (warm.fallback or cold.fallback)
+    assert warm.iterations < cold.iterations
+    np.testing.assert_allclose(warm.U, cold.U, rtol=0, atol=1e-6)
+
+
+def test_a_failed_hold_sqp_is_redone_by_ipopt_and_counted():
+    # One SQP iteration cannot converge: IPOPT's hold (its own limit is the same
+    # max_iter, so it fails too) answers, flagged as the fallback, within the limits.
+    config = NmpcConfig(terminal_hold=BETA, backend="fast", max_iter=1)
+    problem, _ = _large_problem(config)
+    fast = SqpBackend(config, MODEL).solve(problem)
+    ipopt = CasadiBackend(config, MODEL).solve(problem)
+    assert fast.fallback and fast.fast_status == "Maximum_Iterations_Exceeded"
+    assert (fast.success, fast.status) == (ipopt.success, ipopt.status)
+    np.testing.assert_array_equal(fast.U, ipopt.U)
+    assert np.all(np.abs(fast.u0) <= 20.0)
+
+
+@pytest.mark.slow
+def test_the_fast_guarded_closed_loop_is_ipopts():
+    from drake_arm.diagram import SimulateClosedLoop
+    from drake_arm.studies.fall_study import fall_study_scenarios
+
+    (_, _, scenario), = [run for run in fall_study_scenarios(0.01, 2.0, cases=["paper 1.5 rad"])
+                         if run[1] == "guarded"]  # fmt: skip
+    runs = {}
+    for backend in ("casadi", "fast"):
+        controller = dataclasses.replace(scenario.controller, backend=backend)
+        runs[backend] = SimulateClosedLoop(dataclasses.replace(scenario, controller=controller))
+    assert all(run.completed for run in runs.values())
+    assert runs["fast"].stat("failures")[-1] == 0
+    holds = runs["fast"].stat("torque_reference_excess") > 0
+    assert holds.sum() > 50  # the hold acted
+    np.testing.assert_allclose(runs["fast"].x, runs["casadi"].x, rtol=0, atol=1e-5)
 
 
 def test_hold_multipliers_carry_over_and_shift():

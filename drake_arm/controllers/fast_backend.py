@@ -89,6 +89,7 @@ import numpy as np
 from drake_arm.arm_model import ArmModel
 from drake_arm.controllers.casadi_backend import CasadiBackend
 from drake_arm.controllers.ocp import (
+    HOLD_PENALTY,
     NmpcConfig,
     OcpProblem,
     OcpSolution,
@@ -107,6 +108,13 @@ JIT_CHOICES = ("auto", "on", "off")
 # Function mapped over the N intervals (C code of one interval, whatever N); "auto": mapped
 # for N >= SqpOptions.mapped_min_horizon.
 ORACLES = ("auto", "inline", "mapped")
+HOLD_SOLVERS = ("sqp", "ipopt")  # SqpOptions.hold_solver
+# Curvature (per unit of the cost) given to the hold's extra variables (slacks, holding
+# torque) in its Gauss-Newton Hessian, whose cost is linear in them: it keeps each QP's
+# KKT system regular and does not move the SQP's fixed point (the NLP's KKT point).
+HOLD_REGULARIZATION = 1e-3
+HOLD_MAX_ITER = 40  # SQP iterations of a hold solve (then IPOPT's hold, counted)
+HOLD_QP_MAX_ITER = 200  # qrqp iterations per QP of a hold solve
 
 # Status of an accepted real-time iteration (one SQP step; not a convergence claim).
 RTI_STATUS = "RTI_Step_Taken"
@@ -142,6 +150,9 @@ class SqpOptions:
     # in 47 s for 1.4x; the paper's 2-DOF arm at N = 5 in about 1 s for 2x.
     jit_max_joints: int = 2
     fallback: bool = True  # a failed fast solve is redone by IPOPT in the same call
+    # The terminal hold's samples (NmpcConfig.terminal_hold): "sqp", this SQP on the hold's
+    # NLP (Gauss-Newton, qrqp, the same checks and IPOPT fallback), or "ipopt" for all.
+    hold_solver: str = "sqp"
     bound_tolerance: float = 1e-6  # N·m, rad, rad/s: allowed bound violation of a fast plan
     rti_defect_limit: float = 0.05  # rad, rad/s: largest dynamics defect an RTI plan may have
 
@@ -156,6 +167,7 @@ class SqpOptions:
                 "needs the stage-by-stage layout of oracle 'mapped' (or 'auto')"
             )
         _check_choice("jit", self.jit, JIT_CHOICES)
+        _check_choice("hold_solver", self.hold_solver, HOLD_SOLVERS)
         flags = self.jit_flags
         if isinstance(flags, str) or not all(isinstance(flag, str) for flag in flags):
             raise ValueError(
@@ -544,6 +556,7 @@ class SqpBackend(TranscribedBackend):
         # The RK4 model for shifting warm starts, as a buffered CasADi Function:
         # ~3 µs a call against ~30 µs for the numpy evaluation of dynamics.py.
         self._step = _BufferedStep(transcription.step_function, config.nx, config.nu)
+        self._hold: _HoldSqp | None = None  # the terminal hold's SQP, built on first need
 
     def model_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """x_{k+1} = RK4(x_k, u_k, h) (or the linear model), from the compiled expression."""
@@ -590,8 +603,11 @@ class SqpBackend(TranscribedBackend):
         """How the solver's NLP functions are built: "inline" or "mapped" (see ORACLES)."""
         return self._oracle_choice
 
-    def _solver_options(self, hessian: ca.Function | None) -> dict:
-        config, options = self._config, self._options
+    def _solver_options(
+        self, hessian: ca.Function | None, options: SqpOptions | None = None
+    ) -> dict:
+        config = self._config
+        options = self._options if options is None else options
         N, NX, NU = config.horizon, config.nx, config.nu
         qpsol_options = {
             "qrqp": {"print_iter": False, "print_header": False, "print_info": False},
@@ -642,9 +658,14 @@ class SqpBackend(TranscribedBackend):
             mapped = mapped_nlp(transcription, stagewise=self._options.qpsol == "hpipm")
             oracle, w_order, g_order = mapped.oracle, mapped.w_order, mapped.g_order
             hessian = _gauss_newton_hessian(transcription, w_order) if gauss_newton else None
-        solver_options = self._solver_options(hessian)
+        solver, jit_enabled, loaded = self._nlpsol(
+            "nmpc_sqp", oracle, hessian, self._solver_options(hessian), self._jit_choice
+        )
+        return solver, jit_enabled, w_order, g_order, loaded
+
+    def _nlpsol(self, name: str, oracle: ca.Function, hessian, solver_options: dict, jit: str):
+        """(sqpmethod ``name`` of ``oracle``, JIT on, loaded from the disk cache)."""
         compiler = _c_compiler()
-        jit = self._jit_choice
         if jit != "off" and compiler is not None:
             directory = _jit_directory_path()
             jit_options = {
@@ -665,13 +686,13 @@ class SqpBackend(TranscribedBackend):
             cached = _cached_solver_path(oracle, hessian, options)
             solver = _load_cached_solver(cached)
             if solver is not None:
-                return solver, True, w_order, g_order, True
+                return solver, True, True
             working_folder = os.getcwd()
             try:
                 os.chdir(directory)
-                solver = ca.nlpsol("nmpc_sqp", "sqpmethod", oracle, options)
+                solver = ca.nlpsol(name, "sqpmethod", oracle, options)
                 _save_cached_solver(solver, cached)
-                return solver, True, w_order, g_order, False
+                return solver, True, False
             except RuntimeError as error:
                 if jit == "on":
                     raise
@@ -685,8 +706,7 @@ class SqpBackend(TranscribedBackend):
                 os.chdir(working_folder)
         elif jit == "on":
             raise RuntimeError("SqpOptions.jit = 'on' but no C compiler (gcc, cc, clang) found")
-        solver = ca.nlpsol("nmpc_sqp", "sqpmethod", oracle, solver_options)
-        return solver, False, w_order, g_order, False
+        return ca.nlpsol(name, "sqpmethod", oracle, solver_options), False, False
 
     def solve(self, problem: OcpProblem, warm_start: OcpSolution | None = None) -> OcpSolution:
         N, options = self._config.horizon, self._options
@@ -696,7 +716,9 @@ class SqpBackend(TranscribedBackend):
             )
         cold = warm_start is None or not self._config.warm_start
         if problem.hold:
-            # The terminal hold (NmpcConfig.terminal_hold) is IPOPT's: its own NLP.
+            # The terminal hold (NmpcConfig.terminal_hold): its own NLP.
+            if options.hold_solver == "sqp":
+                return self._solve_hold(problem, warm_start)
             return _as_sqp_solution(
                 self._ipopt_backend().solve(problem, warm_start),
                 fallback=False,
@@ -787,6 +809,57 @@ class SqpBackend(TranscribedBackend):
             solve_time=fast_time + reference.solve_time,
         )
 
+    def _hold_sqp(self) -> _HoldSqp:
+        """The SQP on the terminal hold's NLP (built on first need, like IPOPT's)."""
+        if self._hold is None:
+            self._hold = _HoldSqp(self)
+        return self._hold
+
+    def _solve_hold(self, problem: OcpProblem, warm_start: OcpSolution | None) -> SqpSolution:
+        """A hold sample by :class:`_HoldSqp`, checked; IPOPT's hold if rejected."""
+        hold = self._hold_sqp()
+        cold = warm_start is None or not self._config.warm_start
+        X_guess, U_guess = self.initial_guess(problem, warm_start)
+        data = None if cold else warm_start.warm_start_data
+        multipliers = data if isinstance(data, Multipliers) else None
+        fast_time, stats, w, lam_x, lam_g = hold.solve(problem, X_guess, U_guess, multipliers)
+        status = hold.reject_reason(stats, w)
+        accepted = status is None
+        iterations = int(stats["iter_count"])
+        if accepted:
+            status = str(stats["return_status"])
+        if accepted or not self._options.fallback:
+            X, U = self._transcription.unpack(w[: self._transcription.num_w])
+            num_w, num_g = self._transcription.num_w, self._transcription.num_g
+            return SqpSolution(
+                u0=np.clip(np.nan_to_num(U[0], nan=0.0), *self._config.torque_bounds()),
+                U=U,
+                X=X,
+                cost=float(hold.outputs["f"][0]),
+                success=accepted,
+                status=status,
+                iterations=iterations,
+                solve_time=fast_time,
+                # The plan's multipliers, and the hold's own apart (as IPOPT's hold).
+                warm_start_data=Multipliers(
+                    lam_x[:num_w], lam_g[:num_g], lam_x[num_w:], lam_g[num_g:]
+                )
+                if accepted
+                else None,
+                fast_status=status,
+                fast_iterations=iterations,
+                fast_solve_time=fast_time,
+            )
+        reference = self._ipopt_backend().solve(problem, warm_start)
+        return _as_sqp_solution(
+            reference,
+            fallback=True,
+            fast_status=status,
+            fast_iterations=iterations,
+            fast_solve_time=fast_time,
+            solve_time=fast_time + reference.solve_time,
+        )
+
     def _solution_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The solver's (x, lam_x, lam_g, g) in w's and g's layouts, as new arrays (g: a view
         when the layouts are the same)."""
@@ -820,6 +893,140 @@ class SqpBackend(TranscribedBackend):
                 return "RTI_QP_Failed"
             if np.max(np.abs(g[NX:])) > self._options.rti_defect_limit:
                 return "RTI_Defect"
+        return None
+
+
+class _HoldSqp:
+    """The SQP of an :class:`SqpBackend` on its transcription's terminal-hold NLP
+    (:meth:`~drake_arm.controllers.transcription.Transcription.hold_nlp`), called through
+    ``Function.buffer()``.
+
+    Always converged (an RTI backend too: the hold is the guard that keeps the arm
+    up) and always Gauss-Newton: the cost's constant Hessian, with
+    :data:`HOLD_REGULARIZATION` on the extra variables, in which the cost is linear. The
+    exact Hessian of the hold's Lagrangian is indefinite (the holding-torque condition's
+    curvature times multipliers of ~400): measured, its SQP did not converge in 100
+    iterations where Gauss-Newton converges in 14-19 from a cold start. qrqp solves the
+    QPs (HPIPM's stage-wise layout has no place for the extra variables). The JIT as the
+    backend's, for the inline NLP only (above ``mapped_min_horizon`` it runs uncompiled).
+    """
+
+    def __init__(self, backend: SqpBackend):
+        transcription = backend.transcription
+        self.hold = hold = transcription.hold_nlp()
+        self.num_w = transcription.num_w
+        nlp = hold.nlp
+        oracle = ca.Function("nlp_hold", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]],
+                             ["x", "p"], ["f", "g"])  # fmt: skip
+        w = ca.SX.sym("w", oracle.size1_in(0))
+        p = ca.SX.sym("p", oracle.size1_in(1))
+        lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", oracle.size1_out(1))
+        H = ca.DM(ca.evalf(ca.hessian(oracle(w, p)[0], w)[0]))
+        extra = np.concatenate([np.zeros(self.num_w), np.full(hold.num_extra_w, 1.0)])
+        H = H + ca.diag(ca.DM(HOLD_REGULARIZATION * extra))
+        hessian = ca.Function("hess_hold_gauss_newton", [w, p, lam_f, lam_g], [lam_f * H],
+                              ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])  # fmt: skip
+        options = dataclasses.replace(
+            backend.options,
+            mode="converged",
+            qpsol="qrqp" if backend.options.qpsol == "hpipm" else backend.options.qpsol,
+        )
+        jit = "off" if backend.oracle == "mapped" else backend._jit_choice
+        solver_options = backend._solver_options(hessian, options)
+        # Bounded work before IPOPT takes over (measured in the fall study's closed loops:
+        # 99 % of the accepted hold solves take at most 33 SQP iterations).
+        solver_options["max_iter"] = min(solver_options["max_iter"], HOLD_MAX_ITER)
+        # The hold's multipliers are of the order of its penalty (1e3: ~430 measured), and
+        # sqpmethod's dual test is absolute: the tolerance scaled alike (IPOPT scales its
+        # own by the multipliers' size). Unscaled, converged plans (primal 1e-14, dual 1e-6
+        # at a cost of 1.7e3) stopped as Search_Direction_Becomes_Too_Small.
+        solver_options["tol_du"] = solver_options["tol_du"] * HOLD_PENALTY
+        if options.qpsol == "qrqp":
+            solver_options["qpsol_options"] = {
+                **solver_options["qpsol_options"], "max_iter": HOLD_QP_MAX_ITER
+            }
+        self.solver, self.jit_enabled, _ = backend._nlpsol(
+            "nmpc_hold_sqp", oracle, hessian, solver_options, jit
+        )
+        solver = self.solver
+        self.inputs = {
+            name: np.zeros(solver.size1_in(i)) for i, name in enumerate(solver.name_in())
+        }
+        self.outputs = {
+            name: np.zeros(solver.size1_out(i)) for i, name in enumerate(solver.name_out())
+        }
+        self._buffer, self._evaluate = solver.buffer()
+        for i, name in enumerate(solver.name_in()):
+            self._buffer.set_arg(i, memoryview(self.inputs[name]))
+        for i, name in enumerate(solver.name_out()):
+            self._buffer.set_res(i, memoryview(self.outputs[name]))
+        self.lower = np.asarray(hold.lower).ravel()
+        self.upper = np.asarray(hold.upper).ravel()
+        self.inputs["lbx"][:] = self.lower
+        self.inputs["ubx"][:] = self.upper
+        self.inputs["lbg"][:] = np.asarray(hold.lower_g).ravel()
+        self.inputs["ubg"][:] = np.asarray(hold.upper_g).ravel()
+        tolerance = backend.options.bound_tolerance
+        self._w_min, self._w_max = self.lower - tolerance, self.upper + tolerance
+        self._g_min = self.inputs["lbg"] - tolerance
+        self._g_max = self.inputs["ubg"] + tolerance
+        self._active_tolerance = backend._active_tolerance
+        self._transcription = transcription
+
+    def solve(self, problem, X_guess, U_guess, multipliers: Multipliers | None):
+        """(wall time, stats, w', lam_x', lam_g') of the hold from the guess: the slacks at
+        0, the holding torque at the plan's last input (as IPOPT's hold)."""
+        inputs, num_w = self.inputs, self.num_w
+        guess = inputs["x0"]
+        nu = U_guess.shape[1]
+        num_x = self._transcription.num_x
+        guess[:num_x] = X_guess.ravel()
+        guess[num_x:num_w] = U_guess.ravel()
+        guess[num_w : num_w + 2 * nu] = 0.0
+        guess[num_w + 2 * nu :] = U_guess[-1]
+        self._transcription.parameters(problem, out=inputs["p"])
+        if multipliers is None:
+            inputs["lam_x0"][:] = 0.0
+            inputs["lam_g0"][:] = 0.0
+        else:  # as the plan's solve: lam_x kept only where the guess is at its bound
+            at_bound = (np.abs(guess[:num_w] - self.lower[:num_w]) <= self._active_tolerance) | (
+                np.abs(guess[:num_w] - self.upper[:num_w]) <= self._active_tolerance
+            )
+            np.multiply(multipliers.lam_x, at_bound, out=inputs["lam_x0"][:num_w])
+            num_g = multipliers.lam_g.size
+            inputs["lam_g0"][:num_g] = multipliers.lam_g
+            if multipliers.hold_x is None:  # the previous sample had no hold
+                inputs["lam_x0"][num_w:] = 0.0
+                inputs["lam_g0"][num_g:] = 0.0
+            else:
+                inputs["lam_x0"][num_w:] = multipliers.hold_x
+                inputs["lam_g0"][num_g:] = multipliers.hold_g
+        start = time.perf_counter()
+        self._evaluate()
+        elapsed = time.perf_counter() - start
+        try:
+            stats = self._buffer.stats()
+        except RuntimeError:  # as the plan's solve
+            stats = {"success": False, "iter_count": 0, "return_status": "Unknown_Status"}
+        outputs = self.outputs
+        return (
+            elapsed,
+            stats,
+            outputs["x"].copy(),
+            outputs["lam_x"].copy(),
+            outputs["lam_g"].copy(),
+        )
+
+    def reject_reason(self, stats: dict, w: np.ndarray) -> str | None:
+        """Why the hold's answer w' must not be used, or None (as the plan's checks: the
+        solver's success, every bound, and here the hold's inequalities too)."""
+        if not stats["success"]:
+            return str(stats["return_status"])
+        if not np.all((w >= self._w_min) & (w <= self._w_max)):
+            return "NonFinite_Solution" if not np.all(np.isfinite(w)) else "Out_Of_Bounds"
+        g = self.outputs["g"]
+        if not np.all((g >= self._g_min) & (g <= self._g_max)):
+            return "Hold_Infeasible"
         return None
 
 
