@@ -220,3 +220,19 @@ def test_the_guards_are_on_by_default_and_the_paper_presets_get_them():
         assert s.reference_governor == SAFE_GOVERNOR
         assert s.terminal_hold == SAFE_HOLD
     assert NmpcConfig().terminal_hold is None  # the Python API: the paper's OCP
+
+
+def test_the_hold_benchmark_runs_and_prints_its_table(capsys):
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "hold_solves.py"
+    spec = importlib.util.spec_from_file_location("hold_solves_benchmark", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    module.main(["--duration", "0.3", "--cases", "paper 1.5 rad"])
+    out = capsys.readouterr().out
+    assert "paper 1.5 rad (guarded)" in out and "ratio p50 / p99" in out
+    assert "every run completed within its bounds: True" in out
