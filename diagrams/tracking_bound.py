@@ -25,12 +25,15 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     config = nmpc_preset("table2_dt0.01")
     reference = default_reference().to_reference(2)
+    models = []
+    for m2 in args.m2:  # every value checked before the first solve, by ArmParams' bounds
+        try:
+            models.append(EquationsArmModel(ArmParams(M2=m2)))
+        except ValueError as error:
+            parser.error(f"--m2 {m2!r}: {error}")
     print("| M2 (kg) | floor RMS θ1 / θ2 (mrad) | max θ1 / θ2 (mrad) | IPOPT | solve (s) |")
     print("| --- | --- | --- | --- | --- |")
-    for m2 in args.m2:
-        if not 0.0 < m2 <= 100.0:
-            parser.error(f"--m2 {m2!r} is not allowed: a mass in (0, 100] kg")
-        model = EquationsArmModel(ArmParams(M2=m2))
+    for m2, model in zip(args.m2, models, strict=True):
         bound = best_tracking(model, reference, config, duration=args.duration, h=args.h)
         rms = " / ".join(f"{1e3 * v:.2f}" for v in bound.rms)
         peak = " / ".join(f"{1e3 * v:.2f}" for v in bound.max)
