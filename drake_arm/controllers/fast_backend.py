@@ -776,29 +776,38 @@ class SqpBackend(TranscribedBackend):
 
         w, lam_x, lam_g, g = self._solution_arrays()
         X, U = transcription.unpack(w)
-        status = self._reject_reason(stats, w, g)
-        accepted = status is None
-        if accepted:
-            status = RTI_STATUS if stats is None else str(stats["return_status"])
-        if accepted or not options.fallback:
-            limit = np.array(self._config.torque_limit)
+        reject = self._reject_reason(stats, w, g)
+        status = RTI_STATUS if stats is None else str(stats["return_status"])
+        cost = float(outputs["f"][0])
+        return self._answer(problem, warm_start, reject, status, iterations, fast_time, X, U,
+                            cost, lambda: Multipliers(lam_x, lam_g))  # fmt: skip
+
+    def _answer(self, problem, warm_start, reject, status, iterations, fast_time, X, U, cost,
+                multipliers) -> SqpSolution:  # fmt: skip
+        """The fast plan (X, U) as the solution when accepted (``reject`` None) or kept
+        because the fallback is off (then ``reject`` is its status); else IPOPT's answer to
+        the same problem from the same warm start (the previous good plan), flagged.
+        ``multipliers()`` gives the accepted plan's warm start."""
+        accepted = reject is None
+        if not accepted:
+            status = reject
+        if accepted or not self._options.fallback:
             # An accepted plan is finite and within the bounds; a rejected one (kept
             # because the fallback is off) may not be, hence nan_to_num before the clip.
             return SqpSolution(
-                u0=np.clip(np.nan_to_num(U[0], nan=0.0), -limit, limit),
+                u0=np.clip(np.nan_to_num(U[0], nan=0.0), *self._config.torque_bounds()),
                 U=U,
                 X=X,
-                cost=float(outputs["f"][0]),
+                cost=cost,
                 success=accepted,
                 status=status,
                 iterations=iterations,
                 solve_time=fast_time,
-                warm_start_data=Multipliers(lam_x, lam_g) if accepted else None,
+                warm_start_data=multipliers() if accepted else None,
                 fast_status=status,
                 fast_iterations=iterations,
                 fast_solve_time=fast_time,
             )
-        # The same problem from the same warm start (the previous good plan), by IPOPT.
         reference = self._ipopt_backend().solve(problem, warm_start)
         return _as_sqp_solution(
             reference,
@@ -823,42 +832,15 @@ class SqpBackend(TranscribedBackend):
         data = None if cold else warm_start.warm_start_data
         multipliers = data if isinstance(data, Multipliers) else None
         fast_time, stats, w, lam_x, lam_g = hold.solve(problem, X_guess, U_guess, multipliers)
-        status = hold.reject_reason(stats, w)
-        accepted = status is None
-        iterations = int(stats["iter_count"])
-        if accepted:
-            status = str(stats["return_status"])
-        if accepted or not self._options.fallback:
-            X, U = self._transcription.unpack(w[: self._transcription.num_w])
-            num_w, num_g = self._transcription.num_w, self._transcription.num_g
-            return SqpSolution(
-                u0=np.clip(np.nan_to_num(U[0], nan=0.0), *self._config.torque_bounds()),
-                U=U,
-                X=X,
-                cost=float(hold.outputs["f"][0]),
-                success=accepted,
-                status=status,
-                iterations=iterations,
-                solve_time=fast_time,
-                # The plan's multipliers, and the hold's own apart (as IPOPT's hold).
-                warm_start_data=Multipliers(
-                    lam_x[:num_w], lam_g[:num_g], lam_x[num_w:], lam_g[num_g:]
-                )
-                if accepted
-                else None,
-                fast_status=status,
-                fast_iterations=iterations,
-                fast_solve_time=fast_time,
-            )
-        reference = self._ipopt_backend().solve(problem, warm_start)
-        return _as_sqp_solution(
-            reference,
-            fallback=True,
-            fast_status=status,
-            fast_iterations=iterations,
-            fast_solve_time=fast_time,
-            solve_time=fast_time + reference.solve_time,
-        )
+        transcription = self._transcription
+        num_w, num_g = transcription.num_w, transcription.num_g
+        X, U = transcription.unpack(w[:num_w])
+        return self._answer(
+            problem, warm_start, hold.reject_reason(stats, w), str(stats["return_status"]),
+            int(stats["iter_count"]), fast_time, X, U, float(hold.outputs["f"][0]),
+            # The plan's multipliers, and the hold's own apart (as IPOPT's hold).
+            lambda: Multipliers(lam_x[:num_w], lam_g[:num_g], lam_x[num_w:], lam_g[num_g:]),
+        )  # fmt: skip
 
     def _solution_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The solver's (x, lam_x, lam_g, g) in w's and g's layouts, as new arrays (g: a view
