@@ -7,12 +7,14 @@ with each solver, round robin over ``--repeats``:
   ipopt      the casadi backend (IPOPT on the hold's NLP): the reference
   fast       the fast backend with its defaults (SqpOptions.hold_solver = "sqp": the
              Gauss-Newton SQP on the hold's NLP, IPOPT only for a rejected answer)
+  compiled   the compiled backend with its defaults (the same hold SQP on hold samples,
+             its compiled step on the others)
 
 For the hold samples (those whose reference needs more than the limit: the statistics'
 ``torque_reference_excess`` > 0) and for all samples, it prints the solve time's mean,
-p50, p99 and max (ms), the ratio of fast's to IPOPT's (same run), fast's fallbacks to
-IPOPT, the failures, the run's wall time and the largest |x_fast − x_ipopt| (rad, rad/s)
-over the run.
+p50, p99 and max (ms), the ratio of each to IPOPT's (same run), the fallbacks to
+IPOPT, the failures, the run's wall time and the largest |x − x_ipopt| (rad, rad/s) of
+each over the run.
 
     .venv/bin/python benchmarks/hold_solves.py [--duration 10] [--dt 0.01] [--repeats 1]
         [--cases "paper 1.5 rad" ...]
@@ -34,8 +36,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from drake_arm.diagram import SimulateClosedLoop  # noqa: E402
 from drake_arm.studies.fall_study import FALL_CASES, fall_study_scenarios  # noqa: E402
 
-SOLVERS = ("ipopt", "fast")
-BACKENDS = {"ipopt": "casadi", "fast": "fast"}
+SOLVERS = ("ipopt", "fast", "compiled")
+BACKENDS = {"ipopt": "casadi", "fast": "fast", "compiled": "compiled"}
 
 
 def summary_ms(times) -> np.ndarray:
@@ -91,10 +93,13 @@ def main(argv=None) -> None:
                 print(f"  {solver:6} {label:5}{int(mask.sum()):>4}  "
                       + " ".join(f"{v:8.3f}" for v in row)
                       + f"   {ratio:>15}   {fallbacks:>9}  {failures:>8}  {wall:8.2f}")  # fmt: skip
-        x_fast, x_ipopt = runs["fast"][0][0].x, runs["ipopt"][0][0].x
+        x_ipopt = runs["ipopt"][0][0].x
+        gaps = ", ".join(
+            f"{solver} {np.max(np.abs(runs[solver][0][0].x - x_ipopt)):.3g}"
+            for solver in SOLVERS[1:]
+        )
         completed = all(r.completed for solver in SOLVERS for r, _ in runs[solver])
-        print(f"  max |x_fast - x_ipopt| = {np.max(np.abs(x_fast - x_ipopt)):.3g}; "
-              f"every run completed within its bounds: {completed}")  # fmt: skip
+        print(f"  max |x - x_ipopt|: {gaps}; every run completed within its bounds: {completed}")
 
 
 if __name__ == "__main__":

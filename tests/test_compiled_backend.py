@@ -70,6 +70,7 @@ def ipopt():
         ("bound_tolerance", 0.0),
         ("rti_defect_limit", float("nan")),
         ("cache_dir", " "),
+        ("hold_solver", "snopt"),
     ],
 )
 def test_options_reject_bad_values_naming_field_and_value(field, value):

@@ -134,6 +134,23 @@ def test_the_fast_backends_hold_sqp_reaches_ipopts_hold_optimum(t):
     assert data.hold_g.shape == expected.hold_g.shape
 
 
+def test_the_compiled_backend_solves_hold_samples_with_the_hold_sqp():
+    from drake_arm.controllers.compiled_backend import CompiledBackend, CompiledOptions
+
+    config = NmpcConfig(terminal_hold=BETA, backend="compiled")
+    problem, _ = _large_problem(config)
+    ipopt = CasadiBackend(config, MODEL).solve(problem)
+    compiled = CompiledBackend(config, MODEL).solve(problem)
+    fast = SqpBackend(dataclasses.replace(config, backend="fast"), MODEL).solve(problem)
+    assert compiled.success and not compiled.fallback, compiled.fast_status
+    np.testing.assert_allclose(compiled.U, ipopt.U, rtol=0, atol=1e-5)
+    np.testing.assert_array_equal(compiled.U, fast.U)  # the same SQP from the same guess
+    by_ipopt = CompiledBackend(config, MODEL, options=CompiledOptions(hold_solver="ipopt"))
+    answer = by_ipopt.solve(problem)
+    assert answer.fast_status == "Terminal_Hold"
+    np.testing.assert_array_equal(answer.U, ipopt.U)
+
+
 def test_the_hold_sqp_warm_starts_from_the_shifted_hold():
     config = NmpcConfig(terminal_hold=BETA, backend="fast")
     backend = SqpBackend(config, MODEL)

@@ -82,13 +82,17 @@ from drake_arm.arm_model import ArmModel
 from drake_arm.controllers import ocp
 from drake_arm.controllers.casadi_backend import CasadiBackend
 from drake_arm.controllers.fast_backend import (
+    HOLD_SOLVERS,
     RTI_STATUS,
+    SqpOptions,
     SqpSolution,
     _as_sqp_solution,
     _BufferedStep,
+    _HoldSqp,
+    solve_hold,
 )
 from drake_arm.controllers.ocp import NmpcConfig, OcpProblem, OcpSolution, replace_plan
-from drake_arm.controllers.transcription import TranscribedBackend, Transcription
+from drake_arm.controllers.transcription import Multipliers, TranscribedBackend, Transcription
 
 COMPILED_MODES = ("converged", "rti")
 COMPILED_QP_SOLVERS = ("daqp", "qrqp")
@@ -134,12 +138,16 @@ class CompiledOptions:
     rti_defect_limit: float = 0.05  # rad, rad/s: largest dynamics defect an RTI plan may have
     # The folder of cached libraries; None: $DRAKE_ARM_CACHE_DIR, else ~/.cache/drake_arm.
     cache_dir: str | None = None
+    # The terminal hold's samples (NmpcConfig.terminal_hold): "sqp", the fast backend's
+    # hold SQP (fast_backend._HoldSqp, with the same checks and IPOPT fallback), or "ipopt".
+    hold_solver: str = "sqp"
 
     def __post_init__(self):
         _check_choice("mode", self.mode, COMPILED_MODES)
         _check_choice("qpsol", self.qpsol, COMPILED_QP_SOLVERS)
         _check_choice("stopping", self.stopping, STOPPING_RULES)
         _check_choice("structure", self.structure, STRUCTURES)
+        _check_choice("hold_solver", self.hold_solver, HOLD_SOLVERS)
         flags = self.flags
         if isinstance(flags, str) or not all(isinstance(flag, str) for flag in flags):
             raise ValueError(
@@ -818,6 +826,7 @@ class CompiledBackend(TranscribedBackend):
         transcription = self._transcription
         self._options = options
         self._structure = structure_for(config, options)
+        self._hold: _HoldSqp | None = None  # the terminal hold's SQP, built on first need
         if options.fallback or options.mode == "rti":
             self._ipopt_backend()
         key = (
@@ -896,7 +905,8 @@ class CompiledBackend(TranscribedBackend):
         return self._step(x, u)
 
     def shift(self, solution: OcpSolution, x0: np.ndarray | None = None) -> OcpSolution:
-        """The primal plan shifted by one node (the compiled step takes no multipliers):
+        """The primal plan shifted by one node (the compiled step takes no multipliers; a
+        hold sample's are shifted for the next hold sample):
         :func:`~drake_arm.controllers.ocp.shift_solution` with the NLP's model, written
         with slices instead of stacking."""
         X, U = solution.X, solution.U
@@ -909,9 +919,14 @@ class CompiledBackend(TranscribedBackend):
         U_next[-1] = U[-1]
         if x0 is not None:
             X_next[0] = x0
-        return replace_plan(
-            solution, u0=U_next[0].copy(), U=U_next, X=X_next, warm_start_data=None
-        )
+        # A terminal-hold sample's multipliers go on, shifted, to the next one (the hold
+        # SQP's warm start: 4-5 iterations instead of 9-17 from zero on the 3-DOF arm).
+        data = solution.warm_start_data
+        if isinstance(data, Multipliers) and data.hold_x is not None:
+            data = self._transcription.shift_multipliers(data)
+        else:
+            data = None
+        return replace_plan(solution, u0=U_next[0].copy(), U=U_next, X=X_next, warm_start_data=data)
 
     def evaluate(self, w_guess: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
         """One call of the compiled step: (w, info, return code) for the guess w and
@@ -946,7 +961,13 @@ class CompiledBackend(TranscribedBackend):
             )
         cold = warm_start is None or not config.warm_start
         if problem.hold:
-            # The terminal hold (NmpcConfig.terminal_hold) is IPOPT's: its own NLP.
+            # The terminal hold (NmpcConfig.terminal_hold): its own NLP, by the fast
+            # backend's hold SQP (CompiledOptions.hold_solver "sqp") or by IPOPT.
+            if options.hold_solver == "sqp":
+                if self._hold is None:  # built on first need, as IPOPT's
+                    sqp_options = SqpOptions(bound_tolerance=options.bound_tolerance)
+                    self._hold = _HoldSqp(self._transcription, sqp_options)
+                return solve_hold(self, self._hold, problem, warm_start, options.fallback)
             return _as_sqp_solution(
                 self._ipopt_backend().solve(problem, warm_start),
                 fallback=False,

@@ -109,6 +109,7 @@ JIT_CHOICES = ("auto", "on", "off")
 # for N >= SqpOptions.mapped_min_horizon.
 ORACLES = ("auto", "inline", "mapped")
 HOLD_SOLVERS = ("sqp", "ipopt")  # SqpOptions.hold_solver
+ACTIVE_TOLERANCE = 1e-6  # how close to a bound a warm start counts as on it (lam_x kept)
 # Curvature (per unit of the cost) given to the hold's extra variables (slacks, holding
 # torque) in its Gauss-Newton Hessian, whose cost is linear in them: it keeps each QP's
 # KKT system regular and does not move the SQP's fixed point (the NLP's KKT point).
@@ -422,6 +423,94 @@ def mapped_nlp(transcription: Transcription, *, stagewise: bool = False) -> Mapp
     return MappedNlp(mapped, w_order, g_order)
 
 
+def _sqp_solver_options(config: NmpcConfig, options: SqpOptions, hessian) -> dict:
+    """``nlpsol("sqpmethod")``'s options for ``config`` and ``options`` (``hessian``: the
+    ``hess_lag`` Function, or None for the exact Hessian)."""
+    N, NX, NU = config.horizon, config.nx, config.nu
+    qpsol_options = {
+        "qrqp": {"print_iter": False, "print_header": False, "print_info": False},
+        "daqp": {},
+        "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-10, "eps_rel": 1e-10}},
+        "qpoases": {"printLevel": "none"},
+        # The stage structure of mapped_nlp(stagewise=True): N + 1 stages of 2n states,
+        # n inputs (none at the last), and x_0 = x̂ as stage 0's n general constraints.
+        "hpipm": {"N": N, "nx": [NX] * (N + 1), "nu": [NU] * N + [0], "ng": [NX] + [0] * N},
+    }[options.qpsol]
+    solver_options = {
+        "qpsol": options.qpsol,
+        "qpsol_options": {**qpsol_options, "error_on_fail": False},
+        "print_time": False,
+        "print_header": False,
+        "print_iteration": False,
+        "print_status": False,
+        "record_time": True,
+        "error_on_fail": False,
+        # NaNs met far from the optimum are failures the checks handle; not stderr noise.
+        "show_eval_warnings": False,
+        "tol_pr": config.tolerance,
+        "tol_du": config.tolerance,
+        "max_iter": config.max_iter,
+    }
+    if options.mode == "rti":
+        # One full step: no line search, which could shorten the step and
+        # leave x_0 ≠ x̂ (the QP satisfies the linear constraint x_0 = x̂).
+        solver_options.update(max_iter=1, max_iter_ls=0)
+    # The exact Hessian goes to the QP without convexification: measured,
+    # "regularize" stops SQP from converging within 100 iterations on this
+    # OCP, and "eigen-clip" crashes CasADi 3.8's status report. An indefinite
+    # QP that qrqp cannot solve is caught by the checks and the fallback.
+    if hessian is not None:
+        solver_options["hess_lag"] = hessian
+    return solver_options
+
+
+def _sqp_nlpsol(name: str, oracle: ca.Function, hessian, solver_options: dict, jit: str, flags):
+    """(sqpmethod ``name`` of ``oracle``, JIT on, loaded from the disk cache); ``jit``
+    "auto", "on" or "off", ``flags`` the C compiler's."""
+    compiler = _c_compiler()
+    if jit != "off" and compiler is not None:
+        directory = _jit_directory_path()
+        jit_options = {
+            "jit": True,
+            "jit_cleanup": False,
+            "compiler": "shell",
+            # A saved solver carries its compiled binary (the on-disk cache).
+            "jit_serialize": "embed",
+            "jit_options": {
+                "compiler": compiler,
+                "flags": list(flags),
+                "verbose": False,
+                "directory": directory + os.sep,
+                "cleanup": False,
+            },
+        }
+        options = {**solver_options, **jit_options}
+        cached = _cached_solver_path(oracle, hessian, options)
+        solver = _load_cached_solver(cached)
+        if solver is not None:
+            return solver, True, True
+        working_folder = os.getcwd()
+        try:
+            os.chdir(directory)
+            solver = ca.nlpsol(name, "sqpmethod", oracle, options)
+            _save_cached_solver(solver, cached)
+            return solver, True, False
+        except RuntimeError as error:
+            if jit == "on":
+                raise
+            warnings.warn(
+                f"SqpBackend: JIT compilation failed ({str(error).splitlines()[-1]}); "
+                "running without JIT, about 2x slower",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+        finally:
+            os.chdir(working_folder)
+    elif jit == "on":
+        raise RuntimeError("SqpOptions.jit = 'on' but no C compiler (gcc, cc, clang) found")
+    return ca.nlpsol(name, "sqpmethod", oracle, solver_options), False, False
+
+
 def _oracle_and_jit(config: NmpcConfig, options: SqpOptions) -> tuple[str, str]:
     """The oracle ("inline" or "mapped") and the JIT choice (``options.jit``, or "off")
     that ``options`` pick for ``config``.
@@ -511,7 +600,7 @@ class SqpBackend(TranscribedBackend):
         # w_min <= w <= w_max is every bound at once (x_0 free); NaN fails it too.
         self._w_min = self._lower - options.bound_tolerance
         self._w_max = self._upper + options.bound_tolerance
-        self._active_tolerance = 1e-6  # how close to a bound a warm start counts as on it
+        self._active_tolerance = ACTIVE_TOLERANCE
         rest = transcription.linearize_about
         # Only the options that shape the solver; fallback and the checks do not.
         self._oracle_choice, jit = _oracle_and_jit(config, options)
@@ -603,48 +692,6 @@ class SqpBackend(TranscribedBackend):
         """How the solver's NLP functions are built: "inline" or "mapped" (see ORACLES)."""
         return self._oracle_choice
 
-    def _solver_options(
-        self, hessian: ca.Function | None, options: SqpOptions | None = None
-    ) -> dict:
-        config = self._config
-        options = self._options if options is None else options
-        N, NX, NU = config.horizon, config.nx, config.nu
-        qpsol_options = {
-            "qrqp": {"print_iter": False, "print_header": False, "print_info": False},
-            "daqp": {},
-            "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-10, "eps_rel": 1e-10}},
-            "qpoases": {"printLevel": "none"},
-            # The stage structure of mapped_nlp(stagewise=True): N + 1 stages of 2n states,
-            # n inputs (none at the last), and x_0 = x̂ as stage 0's n general constraints.
-            "hpipm": {"N": N, "nx": [NX] * (N + 1), "nu": [NU] * N + [0], "ng": [NX] + [0] * N},
-        }[options.qpsol]
-        solver_options = {
-            "qpsol": options.qpsol,
-            "qpsol_options": {**qpsol_options, "error_on_fail": False},
-            "print_time": False,
-            "print_header": False,
-            "print_iteration": False,
-            "print_status": False,
-            "record_time": True,
-            "error_on_fail": False,
-            # NaNs met far from the optimum are failures the checks handle; not stderr noise.
-            "show_eval_warnings": False,
-            "tol_pr": config.tolerance,
-            "tol_du": config.tolerance,
-            "max_iter": config.max_iter,
-        }
-        if options.mode == "rti":
-            # One full step: no line search, which could shorten the step and
-            # leave x_0 ≠ x̂ (the QP satisfies the linear constraint x_0 = x̂).
-            solver_options.update(max_iter=1, max_iter_ls=0)
-        # The exact Hessian goes to the QP without convexification: measured,
-        # "regularize" stops SQP from converging within 100 iterations on this
-        # OCP, and "eigen-clip" crashes CasADi 3.8's status report. An indefinite
-        # QP that qrqp cannot solve is caught by the checks and the fallback.
-        if hessian is not None:
-            solver_options["hess_lag"] = hessian
-        return solver_options
-
     def _build_solver(self) -> tuple[ca.Function, bool, np.ndarray | None, np.ndarray | None, bool]:
         """(sqpmethod Function, JIT on, w_order, g_order, loaded from the disk cache) for
         this backend's choices."""
@@ -658,55 +705,11 @@ class SqpBackend(TranscribedBackend):
             mapped = mapped_nlp(transcription, stagewise=self._options.qpsol == "hpipm")
             oracle, w_order, g_order = mapped.oracle, mapped.w_order, mapped.g_order
             hessian = _gauss_newton_hessian(transcription, w_order) if gauss_newton else None
-        solver, jit_enabled, loaded = self._nlpsol(
-            "nmpc_sqp", oracle, hessian, self._solver_options(hessian), self._jit_choice
+        solver_options = _sqp_solver_options(self._config, self._options, hessian)
+        solver, jit_enabled, loaded = _sqp_nlpsol(
+            "nmpc_sqp", oracle, hessian, solver_options, self._jit_choice, self._options.jit_flags
         )
         return solver, jit_enabled, w_order, g_order, loaded
-
-    def _nlpsol(self, name: str, oracle: ca.Function, hessian, solver_options: dict, jit: str):
-        """(sqpmethod ``name`` of ``oracle``, JIT on, loaded from the disk cache)."""
-        compiler = _c_compiler()
-        if jit != "off" and compiler is not None:
-            directory = _jit_directory_path()
-            jit_options = {
-                "jit": True,
-                "jit_cleanup": False,
-                "compiler": "shell",
-                # A saved solver carries its compiled binary (the on-disk cache).
-                "jit_serialize": "embed",
-                "jit_options": {
-                    "compiler": compiler,
-                    "flags": list(self._options.jit_flags),
-                    "verbose": False,
-                    "directory": directory + os.sep,
-                    "cleanup": False,
-                },
-            }
-            options = {**solver_options, **jit_options}
-            cached = _cached_solver_path(oracle, hessian, options)
-            solver = _load_cached_solver(cached)
-            if solver is not None:
-                return solver, True, True
-            working_folder = os.getcwd()
-            try:
-                os.chdir(directory)
-                solver = ca.nlpsol(name, "sqpmethod", oracle, options)
-                _save_cached_solver(solver, cached)
-                return solver, True, False
-            except RuntimeError as error:
-                if jit == "on":
-                    raise
-                warnings.warn(
-                    f"SqpBackend: JIT compilation failed ({str(error).splitlines()[-1]}); "
-                    "running without JIT, about 2x slower",
-                    RuntimeWarning,
-                    stacklevel=3,
-                )
-            finally:
-                os.chdir(working_folder)
-        elif jit == "on":
-            raise RuntimeError("SqpOptions.jit = 'on' but no C compiler (gcc, cc, clang) found")
-        return ca.nlpsol(name, "sqpmethod", oracle, solver_options), False, False
 
     def solve(self, problem: OcpProblem, warm_start: OcpSolution | None = None) -> OcpSolution:
         N, options = self._config.horizon, self._options
@@ -779,68 +782,18 @@ class SqpBackend(TranscribedBackend):
         reject = self._reject_reason(stats, w, g)
         status = RTI_STATUS if stats is None else str(stats["return_status"])
         cost = float(outputs["f"][0])
-        return self._answer(problem, warm_start, reject, status, iterations, fast_time, X, U,
-                            cost, lambda: Multipliers(lam_x, lam_g))  # fmt: skip
-
-    def _answer(self, problem, warm_start, reject, status, iterations, fast_time, X, U, cost,
-                multipliers) -> SqpSolution:  # fmt: skip
-        """The fast plan (X, U) as the solution when accepted (``reject`` None) or kept
-        because the fallback is off (then ``reject`` is its status); else IPOPT's answer to
-        the same problem from the same warm start (the previous good plan), flagged.
-        ``multipliers()`` gives the accepted plan's warm start."""
-        accepted = reject is None
-        if not accepted:
-            status = reject
-        if accepted or not self._options.fallback:
-            # An accepted plan is finite and within the bounds; a rejected one (kept
-            # because the fallback is off) may not be, hence nan_to_num before the clip.
-            return SqpSolution(
-                u0=np.clip(np.nan_to_num(U[0], nan=0.0), *self._config.torque_bounds()),
-                U=U,
-                X=X,
-                cost=cost,
-                success=accepted,
-                status=status,
-                iterations=iterations,
-                solve_time=fast_time,
-                warm_start_data=multipliers() if accepted else None,
-                fast_status=status,
-                fast_iterations=iterations,
-                fast_solve_time=fast_time,
-            )
-        reference = self._ipopt_backend().solve(problem, warm_start)
-        return _as_sqp_solution(
-            reference,
-            fallback=True,
-            fast_status=status,
-            fast_iterations=iterations,
-            fast_solve_time=fast_time,
-            solve_time=fast_time + reference.solve_time,
-        )
+        return fast_answer(self, self._options.fallback, problem, warm_start, reject, status,
+                           iterations, fast_time, X, U, cost,
+                           lambda: Multipliers(lam_x, lam_g))  # fmt: skip
 
     def _hold_sqp(self) -> _HoldSqp:
         """The SQP on the terminal hold's NLP (built on first need, like IPOPT's)."""
         if self._hold is None:
-            self._hold = _HoldSqp(self)
+            self._hold = _HoldSqp(self._transcription, self._options)
         return self._hold
 
     def _solve_hold(self, problem: OcpProblem, warm_start: OcpSolution | None) -> SqpSolution:
-        """A hold sample by :class:`_HoldSqp`, checked; IPOPT's hold if rejected."""
-        hold = self._hold_sqp()
-        cold = warm_start is None or not self._config.warm_start
-        X_guess, U_guess = self.initial_guess(problem, warm_start)
-        data = None if cold else warm_start.warm_start_data
-        multipliers = data if isinstance(data, Multipliers) else None
-        fast_time, stats, w, lam_x, lam_g = hold.solve(problem, X_guess, U_guess, multipliers)
-        transcription = self._transcription
-        num_w, num_g = transcription.num_w, transcription.num_g
-        X, U = transcription.unpack(w[:num_w])
-        return self._answer(
-            problem, warm_start, hold.reject_reason(stats, w), str(stats["return_status"]),
-            int(stats["iter_count"]), fast_time, X, U, float(hold.outputs["f"][0]),
-            # The plan's multipliers, and the hold's own apart (as IPOPT's hold).
-            lambda: Multipliers(lam_x[:num_w], lam_g[:num_g], lam_x[num_w:], lam_g[num_g:]),
-        )  # fmt: skip
+        return solve_hold(self, self._hold_sqp(), problem, warm_start, self._options.fallback)
 
     def _solution_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The solver's (x, lam_x, lam_g, g) in w's and g's layouts, as new arrays (g: a view
@@ -893,8 +846,8 @@ class _HoldSqp:
     backend's, for the inline NLP only (above ``mapped_min_horizon`` it runs uncompiled).
     """
 
-    def __init__(self, backend: SqpBackend):
-        transcription = backend.transcription
+    def __init__(self, transcription: Transcription, options: SqpOptions = SqpOptions()):
+        config = transcription.config
         self.hold = hold = transcription.hold_nlp()
         self.num_w = transcription.num_w
         nlp = hold.nlp
@@ -908,13 +861,15 @@ class _HoldSqp:
         H = H + ca.diag(ca.DM(HOLD_REGULARIZATION * extra))
         hessian = ca.Function("hess_hold_gauss_newton", [w, p, lam_f, lam_g], [lam_f * H],
                               ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])  # fmt: skip
+        oracle_choice, jit = _oracle_and_jit(config, options)
+        if oracle_choice == "mapped":  # the inline hold NLP's build grows ~N²
+            jit = "off"
         options = dataclasses.replace(
-            backend.options,
+            options,
             mode="converged",
-            qpsol="qrqp" if backend.options.qpsol == "hpipm" else backend.options.qpsol,
+            qpsol="qrqp" if options.qpsol == "hpipm" else options.qpsol,
         )
-        jit = "off" if backend.oracle == "mapped" else backend._jit_choice
-        solver_options = backend._solver_options(hessian, options)
+        solver_options = _sqp_solver_options(config, options, hessian)
         # Bounded work before IPOPT takes over (measured in the fall study's closed loops:
         # 99 % of the accepted hold solves take at most 33 SQP iterations).
         solver_options["max_iter"] = min(solver_options["max_iter"], HOLD_MAX_ITER)
@@ -925,10 +880,11 @@ class _HoldSqp:
         solver_options["tol_du"] = solver_options["tol_du"] * HOLD_PENALTY
         if options.qpsol == "qrqp":
             solver_options["qpsol_options"] = {
-                **solver_options["qpsol_options"], "max_iter": HOLD_QP_MAX_ITER
+                **solver_options["qpsol_options"],
+                "max_iter": HOLD_QP_MAX_ITER,
             }
-        self.solver, self.jit_enabled, _ = backend._nlpsol(
-            "nmpc_hold_sqp", oracle, hessian, solver_options, jit
+        self.solver, self.jit_enabled, _ = _sqp_nlpsol(
+            "nmpc_hold_sqp", oracle, hessian, solver_options, jit, options.jit_flags
         )
         solver = self.solver
         self.inputs = {
@@ -948,11 +904,11 @@ class _HoldSqp:
         self.inputs["ubx"][:] = self.upper
         self.inputs["lbg"][:] = np.asarray(hold.lower_g).ravel()
         self.inputs["ubg"][:] = np.asarray(hold.upper_g).ravel()
-        tolerance = backend.options.bound_tolerance
+        tolerance = options.bound_tolerance
         self._w_min, self._w_max = self.lower - tolerance, self.upper + tolerance
         self._g_min = self.inputs["lbg"] - tolerance
         self._g_max = self.inputs["ubg"] + tolerance
-        self._active_tolerance = backend._active_tolerance
+        self._active_tolerance = ACTIVE_TOLERANCE
         self._transcription = transcription
 
     def solve(self, problem, X_guess, U_guess, multipliers: Multipliers | None):
@@ -1010,6 +966,66 @@ class _HoldSqp:
         if not np.all((g >= self._g_min) & (g <= self._g_max)):
             return "Hold_Infeasible"
         return None
+
+
+def fast_answer(
+    backend, fallback: bool, problem, warm_start, reject, status, iterations, fast_time, X, U,
+    cost, multipliers,
+) -> SqpSolution:  # fmt: skip
+    """A fast solver's plan (X, U) as the solution when accepted (``reject`` None) or kept
+    because ``fallback`` is off (then ``reject`` is its status); else the IPOPT answer of
+    ``backend`` (a TranscribedBackend) to the same problem from the same warm start (the
+    previous good plan), flagged. ``multipliers()`` gives the accepted plan's warm start."""
+    accepted = reject is None
+    if not accepted:
+        status = reject
+    if accepted or not fallback:
+        # An accepted plan is finite and within the bounds; a rejected one (kept because
+        # the fallback is off) may not be, hence nan_to_num before the clip.
+        return SqpSolution(
+            u0=np.clip(np.nan_to_num(U[0], nan=0.0), *backend.config.torque_bounds()),
+            U=U,
+            X=X,
+            cost=cost,
+            success=accepted,
+            status=status,
+            iterations=iterations,
+            solve_time=fast_time,
+            warm_start_data=multipliers() if accepted else None,
+            fast_status=status,
+            fast_iterations=iterations,
+            fast_solve_time=fast_time,
+        )
+    reference = backend._ipopt_backend().solve(problem, warm_start)
+    return _as_sqp_solution(
+        reference,
+        fallback=True,
+        fast_status=status,
+        fast_iterations=iterations,
+        fast_solve_time=fast_time,
+        solve_time=fast_time + reference.solve_time,
+    )
+
+
+def solve_hold(backend, hold: _HoldSqp, problem, warm_start, fallback: bool) -> SqpSolution:
+    """A terminal-hold sample of ``backend`` (a TranscribedBackend) by ``hold``, from the
+    backend's initial guess and the warm start's multipliers, checked; IPOPT's hold if
+    rejected and ``fallback``."""
+    cold = warm_start is None or not backend.config.warm_start
+    X_guess, U_guess = backend.initial_guess(problem, warm_start)
+    data = None if cold else warm_start.warm_start_data
+    multipliers = data if isinstance(data, Multipliers) else None
+    fast_time, stats, w, lam_x, lam_g = hold.solve(problem, X_guess, U_guess, multipliers)
+    transcription = backend.transcription
+    num_w, num_g = transcription.num_w, transcription.num_g
+    X, U = transcription.unpack(w[:num_w])
+    return fast_answer(
+        backend, fallback, problem, warm_start, hold.reject_reason(stats, w),
+        str(stats["return_status"]), int(stats["iter_count"]), fast_time, X, U,
+        float(hold.outputs["f"][0]),
+        # The plan's multipliers, and the hold's own apart (as IPOPT's hold).
+        lambda: Multipliers(lam_x[:num_w], lam_g[:num_g], lam_x[num_w:], lam_g[num_g:]),
+    )  # fmt: skip
 
 
 class _BufferedStep:
