@@ -345,3 +345,158 @@ def test_pid_update_is_the_numpy_law_bit_for_bit(rng, anti_windup, joints):
     assert {s[0] for s in seen} == {0.0, 1.0} and {s[1] for s in seen} == {0.0, 1.0}
     assert {s[2] for s in seen} == {0.0, 1.0} and {s[3] for s in seen} == {0.0, 1.0}
     assert True in {s[4] for s in seen}
+
+
+# --- The lean path (NmpcController's usual compiled sample in one C call) ----------------
+
+_PLAN_FIELDS = ("u0", "U", "X", "cost", "success", "status", "iterations", "fallback",
+                "fast_status", "fast_iterations")  # fmt: skip
+
+
+def _recording_controller(*args, **kwargs):
+    """An NmpcController that keeps, after every update, its solver's last answer (the
+    plan as get_last_solution returns it), the memory's age and plan (both paths'
+    methods wrapped on the instance: the diagram takes NmpcController itself only)."""
+    from drake_arm.controllers.nmpc import NmpcController
+
+    controller = NmpcController(*args, **kwargs)
+    controller.answers = []
+
+    def recorded(method):
+        def update(context, state, *rest):
+            finished = method(context, state, *rest)
+            if finished is not False:  # the lean path's False: the general path follows
+                memory = state.get_abstract_state(controller._memory_index).get_value()
+                controller.answers.append((memory.last_solution, memory.age, memory.plan))
+            return finished
+
+        return update
+
+    controller._lean_update = recorded(controller._lean_update)
+    controller._general_update = recorded(controller._general_update)
+    return controller
+
+
+def _lean_and_general_runs(config, options, scenario, reference, parsed_arm):
+    from drake_arm.controllers.compiled_backend import CompiledBackend
+    from drake_arm.diagram import SimulateClosedLoop
+
+    runs = {}
+    for lean in (True, False):
+        backend = CompiledBackend(config, parsed_arm, options=options)
+        controller = _recording_controller(config, parsed_arm, backend=backend, lean=lean)
+        assert controller.uses_lean_path == lean
+        result = SimulateClosedLoop(scenario, controller=controller, reference=reference)
+        assert result.stopped_reason is None
+        runs[lean] = (controller, result)
+    (lean, lean_run), (general, general_run) = runs[True], runs[False]
+    # The logs: state, torque, statistics (the Context's discrete state), bit for bit.
+    for name in ("x", "u", "stats"):
+        assert getattr(lean_run, name).tobytes() == getattr(general_run, name).tobytes(), name
+    # The abstract state after every update: the same plans, statuses and ages.
+    assert len(lean.answers) == len(general.answers) > 0
+    for (a, age_a, plan_a), (b, age_b, plan_b) in zip(lean.answers, general.answers, strict=True):
+        assert age_a == age_b
+        for x, y in ((a, b), (plan_a, plan_b)):
+            assert (x is None) == (y is None)
+            if x is None:
+                continue
+            assert type(x) is type(y)
+            for field in _PLAN_FIELDS:
+                u, v = getattr(x, field), getattr(y, field)
+                if isinstance(v, np.ndarray):
+                    assert u.tobytes() == v.tobytes() and u.shape == v.shape, field
+                    assert not u.flags.writeable, field
+                else:
+                    assert u == v and type(u) is type(v), field
+    assert general.lean_samples == 0
+    return lean, general_run
+
+
+def _lean_eligible(answers) -> int:
+    """The samples the lean path should finish without a governor: after an accepted
+    plan (age 0), the compiled step's own plan accepted (no hold, no fallback, no
+    failure)."""
+    count = 0
+    for (answer, _, _), (_, age, plan) in zip(answers[1:], answers[:-1], strict=True):
+        count += (
+            age == 0 and plan is not None and answer is not None and answer.success
+            and not answer.fallback and answer.fast_status in ("Solve_Succeeded", "RTI_Step_Taken")
+        )  # fmt: skip
+    return count
+
+
+@pytest.fixture(scope="module")
+def paper_dt001():
+    from drake_arm.scenario import FaultSpec
+    from drake_arm.studies.paper_2020 import paper_scenarios
+
+    scenario = paper_scenarios(duration=3.0, backend="compiled")[0]
+    assert scenario.name == "nmpc_dt0.01"
+    # A sensor that stops answering for three samples: NaN measurements.
+    return dataclasses.replace(scenario, faults=FaultSpec(sensor_dropouts=[[1.0, 0.03]]))
+
+
+def test_lean_path_is_the_general_path_bit_for_bit(paper_dt001, parsed_arm):
+    from drake_arm.controllers.compiled_backend import CompiledOptions
+    from drake_arm.controllers.nmpc import STAT_INDEX
+
+    # dt = 0.01 s, h = 0.1 s (no shift per sample), tight velocity and torque bounds and the
+    # terminal hold: samples with a clipped reference, an active torque bound, a hold
+    # (IPOPT's), a NaN measurement, and the lean path's usual ones in between. Without
+    # the governor, so that the lean path must finish every sample the compiled step did.
+    config = dataclasses.replace(
+        paper_dt001.controller_config(), terminal_hold=0.9, torque_limit=(20.0, 7.0),
+        velocity_limit=(0.95, 0.95), reference_governor=None,
+    )  # fmt: skip
+    reference = Sinusoid(amplitude=(0.6, 0.4), frequency=(1.5, 2.5))
+    lean, run = _lean_and_general_runs(
+        config, CompiledOptions(), paper_dt001, reference, parsed_arm
+    )
+    stats = run.stats
+    samples = int(stats[-1, STAT_INDEX["samples"]])
+    assert samples == 300
+    holds = sum(a is not None and a.fast_status == "Terminal_Hold" for a, _, _ in lean.answers)
+    assert stats[:, STAT_INDEX["measurement_fault"]].sum() == 3
+    assert stats[:, STAT_INDEX["reference_clipped"]].sum() > 0
+    assert (np.abs(run.u) >= np.array(config.torque_limit) - 1e-9).any()  # the torque bound
+    assert 0 < holds < samples
+    assert lean.lean_samples == _lean_eligible(lean.answers) > 0
+
+
+def test_lean_rti_path_is_the_general_path_bit_for_bit(paper_dt001, parsed_arm):
+    from drake_arm.controllers.compiled_backend import CompiledOptions
+    from drake_arm.controllers.nmpc import STAT_INDEX
+
+    # dt = h = 0.1 s (one shift per sample), RTI with a defect limit that rejects some
+    # steps: those are IPOPT's (the backend's fallback), the others the lean path's; the
+    # paper's governor and hold, whose samples the general path takes.
+    scenario = dataclasses.replace(
+        paper_dt001, controller=dataclasses.replace(paper_dt001.controller, dt=0.1)
+    )
+    config = scenario.controller_config()
+    reference = Sinusoid(amplitude=(0.6, 0.4), frequency=(1.5, 2.5))
+    options = CompiledOptions(mode="rti", rti_defect_limit=1e-3)
+    lean, run = _lean_and_general_runs(config, options, scenario, reference, parsed_arm)
+    stats = run.stats
+    assert stats[-1, STAT_INDEX["backend_fallbacks"]] > 0  # rejected RTI steps
+    assert stats[:, STAT_INDEX["measurement_fault"]].sum() == 1
+    assert config.reference_governor is not None and config.terminal_hold is not None
+    assert 0 < lean.lean_samples <= _lean_eligible(lean.answers) < stats[-1, STAT_INDEX["samples"]]
+
+
+def test_lean_path_only_where_it_is_the_general_path(parsed_arm):
+    from drake_arm.controllers.compiled_backend import CompiledBackend
+    from drake_arm.controllers.nmpc import NmpcController
+
+    config = ocp.NmpcConfig(dt=0.01, prediction_step=0.1, backend="compiled")
+    backend = CompiledBackend(config, parsed_arm)
+    assert NmpcController(config, parsed_arm, backend=backend).uses_lean_path
+    assert not NmpcController(config, parsed_arm, backend=backend, lean=False).uses_lean_path
+    # The paper's equations (a numpy feed-forward), a solve-time cap: the general path.
+    assert not NmpcController(config).uses_lean_path
+    capped = dataclasses.replace(config, max_solve_time=1.0)
+    backend = CompiledBackend(capped, parsed_arm)
+    assert not NmpcController(capped, parsed_arm, backend=backend).uses_lean_path
+    with pytest.raises(ValueError, match="lean = 1 is not allowed"):
+        NmpcController(config, parsed_arm, backend=backend, lean=1)

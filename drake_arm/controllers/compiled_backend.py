@@ -707,8 +707,11 @@ def control_step_function(
 # --- Compilation and the on-disk cache --------------------------------------------------
 
 
-def _compile(source: str, library: Path, flags: tuple[str, ...], qpsol: str) -> None:
-    """Compile C ``source`` into the shared library ``library`` (written atomically)."""
+def _compile(
+    source: str, library: Path, flags: tuple[str, ...], qpsol: str, link: tuple[Path, ...] = ()
+) -> None:
+    """Compile C ``source`` into the shared library ``library`` (written atomically), linked
+    against the shared libraries ``link`` (by absolute path)."""
     library.parent.mkdir(parents=True, exist_ok=True)
     casadi_folder = _casadi_folder()
     with tempfile.TemporaryDirectory(prefix="build_", dir=library.parent) as build:
@@ -719,6 +722,7 @@ def _compile(source: str, library: Path, flags: tuple[str, ...], qpsol: str) -> 
         command += ["-I", str(casadi_folder / "include")]
         if qpsol == "daqp":
             command.append(str(casadi_folder / "libdaqpstat.a"))
+        command += [str(Path(path).resolve()) for path in link]
         command.append("-lm")
         result = subprocess.run(command, capture_output=True, text=True, check=False)
         if result.returncode != 0:
@@ -729,18 +733,24 @@ def _compile(source: str, library: Path, flags: tuple[str, ...], qpsol: str) -> 
         os.replace(target, library)  # atomic: a reader sees no library or a whole one
 
 
-def compiled_function(function: ca.Function, options: CompiledOptions) -> tuple[ca.Function, Path]:
+def compiled_function(
+    function: ca.Function, options: CompiledOptions, link: tuple[Path, ...] = ()
+) -> tuple[ca.Function, Path]:
     """``function`` generated to C, compiled (or found in the cache) and loaded.
 
-    The library's name is the hash of its C source, the compiler and the flags, so a
-    changed problem, CasADi version or flag gives a new library and never a stale one.
+    The library's name is the hash of its C source, the compiler, the flags and the
+    libraries it links (``link``: those of the ``ca.external`` Functions it calls, by
+    path), so a changed problem, CasADi version or flag gives a new library and never a
+    stale one.
     """
     generator = ca.CodeGenerator(function.name() + ".c", {"with_header": False})
     generator.add(function)
     source = generator.dump()
     compiler = _c_compiler()
+    linked = [str(Path(path).resolve()) for path in link]
     key = hashlib.sha256(
-        "\n".join([source, compiler, *options.flags, options.qpsol, ca.__version__]).encode()
+        "\n".join([source, compiler, *options.flags, options.qpsol, ca.__version__, *linked])
+        .encode()
     ).hexdigest()[:24]
     folder = cache_folder(options)
     library = folder / f"{function.name()}_{key}.so"
@@ -755,7 +765,7 @@ def compiled_function(function: ca.Function, options: CompiledOptions) -> tuple[
                 f"${CACHE_ENV} to one"
             ) from None
         probe.close()
-        _compile(source, library, options.flags, options.qpsol)
+        _compile(source, library, options.flags, options.qpsol, link)
     return ca.external(function.name(), str(library)), library
 
 
@@ -778,6 +788,131 @@ def model_step_function(transcription: Transcription) -> ca.Function:
     solver = ca.rootfinder("midpoint", "fast_newton", residual, {"abstol": 1e-12, "max_iter": 50})
     xm, um = ca.MX.sym("x", config.nx), ca.MX.sym("u", config.nu)
     return ca.Function("model_step", [xm, um], [solver(xm, ca.vertcat(xm, um))])
+
+
+# The layout of the lean step's "info" output (lean_step_function).
+LEAN_INFO_NAMES = ("accepted", "iterations", "cost", "clipped", "excess")
+LEAN_INFO = {name: i for i, name in enumerate(LEAN_INFO_NAMES)}
+
+
+def _all_finite(x):
+    """1 if every entry of the MX x is finite, else 0 (NaN and ±inf fail |x| < inf)."""
+    return ca.sum1(ca.logic_not(ca.fabs(ca.vec(x)) < ca.inf)) == 0
+
+
+def lean_step_function(
+    transcription: Transcription,
+    step: ca.Function,
+    reference: ca.Function,
+    options: CompiledOptions,
+    shifts: int,
+) -> ca.Function:
+    """The NmpcController's usual sample as one Function "lean_step"
+    (x̂, preview, w_prev) -> (w, u_0, info), ``info`` laid out by :data:`LEAN_INFO_NAMES`.
+
+    What the controller's general path does on such a sample, the same operations on the
+    same numbers: ``reference`` (the :class:`~drake_arm.controllers.ocp._FusedReference`
+    Function: the preview nodes clipped into the state bounds, their inverse-dynamics
+    torque, its clip to the limit, the report's excess and clip flag, the governor's test),
+    the parameters p = [x̂; vec(X_ref); vec(U_ref)] (``Transcription.parameters``), the
+    previous plan w_prev shifted ``shifts`` nodes with the NLP's model and X_0 = x̂
+    (``CompiledBackend.shift``, the controller's warm start), ``step`` (the backend's
+    compiled control step) and ``CompiledBackend._reject_reason``'s checks, u_0 = U_0
+    clipped to the torque bounds.
+
+    ``accepted`` is 1 only when the general path would take this plan without a
+    fallback: x̂ and the preview finite, the torque reference finite, the governor
+    (``reference_governor``) leaving the preview alone, no terminal hold
+    (``terminal_hold`` with a positive excess), every shifted tail node finite and the
+    step's plan accepted by the bound, convergence, defect and cost checks. When a test
+    before the solve fails, the solve is skipped (a conditional) and the outputs are 0.
+    """
+    config = transcription.config
+    N, nx, nu = config.horizon, config.nx, config.nu
+    num_x, num_w = transcription.num_x, transcription.num_w
+    width = config.preview_size // (N + 1)
+    x_hat = ca.MX.sym("x_hat", nx)
+    preview = ca.MX.sym("preview", config.preview_size)
+    w_prev = ca.MX.sym("w_prev", num_w)
+    checked, torque, u_ref, flags = reference(ca.reshape(preview, width, N + 1))
+    excess, clipped, governed = flags[0], flags[1], flags[2]
+    ready = ca.logic_and(_all_finite(x_hat), _all_finite(preview))
+    ready = ca.logic_and(ready, _all_finite(torque))
+    if config.reference_governor is not None:  # the governor scales this preview: general
+        ready = ca.logic_and(ready, governed <= 0)
+    if config.terminal_hold is not None:  # an unfollowable reference: IPOPT's hold
+        ready = ca.logic_and(ready, ca.logic_not(excess > 0))
+    if config.torque_reference == "zero":
+        u_ref = ca.MX.zeros(nu, N)
+    p = ca.vertcat(x_hat, ca.vec(checked), ca.vec(u_ref))
+    # The warm start: the plan shifted node by node (the tail by the model), X_0 = x̂.
+    model_step = model_step_function(transcription)
+    X = ca.reshape(w_prev[:num_x], nx, N + 1)
+    U = ca.reshape(w_prev[num_x:], nu, N)
+    for _ in range(shifts):
+        tail = model_step(X[:, N], U[:, N - 1])
+        ready = ca.logic_and(ready, _all_finite(tail))  # else the shift holds X_N: general
+        X = ca.horzcat(X[:, 1:], tail)
+        U = ca.horzcat(U[:, 1:], U[:, N - 1])
+    w_guess = ca.vertcat(x_hat, ca.vec(X[:, 1:]), ca.vec(U))
+
+    # The solve and its checks, run only when the tests above passed.
+    w_in, p_in = ca.MX.sym("w_guess", num_w), ca.MX.sym("p", p.numel())
+    w, info = step(w_in, p_in)
+    lower = ca.DM(transcription.lower - options.bound_tolerance)  # the backend's _w_min
+    upper = ca.DM(transcription.upper + options.bound_tolerance)
+    inside = ca.sum1(ca.logic_not(w >= lower) + ca.logic_not(w <= upper)) == 0
+    if options.mode == "converged":
+        good = ca.logic_and(info[_INFO["converged"]] == 1, info[_INFO["max_defect"]]
+                            <= options.bound_tolerance)  # fmt: skip
+    else:
+        good = info[_INFO["max_defect"]] <= options.rti_defect_limit
+    cost = info[_INFO["cost"]]
+    accepted = ca.logic_and(ca.logic_and(inside, good), ca.fabs(cost) < ca.inf)
+    u_min, u_max = config.torque_bounds()
+    u0 = ca.fmin(ca.fmax(w[num_x : num_x + nu], ca.DM(u_min)), ca.DM(u_max))
+    solve = ca.Function(
+        "lean_solve", [w_in, p_in], [w, u0, accepted, info[_INFO["iterations"]], cost]
+    )
+    zeros = [ca.MX.zeros(num_w), ca.MX.zeros(nu), ca.MX(0), ca.MX(0), ca.MX(0)]
+    skip = ca.Function("lean_skip", [w_in, p_in], zeros)
+    w_out, u0_out, accepted, iterations, cost = ca.Function.conditional(
+        "lean_solve_if_ready", [skip], solve
+    )(ready, w_guess, p)
+    info_out = ca.vertcat(accepted, iterations, cost, clipped != 0, excess)
+    return ca.Function(
+        "lean_step", [x_hat, preview, w_prev], [w_out, u0_out, info_out],
+        ["x_hat", "preview", "w_prev"], ["w", "u0", "info"],
+    )  # fmt: skip
+
+
+class LeanStep:
+    """:func:`lean_step_function`, compiled, behind preallocated buffers: write ``x_hat``,
+    ``preview`` and ``w_prev``, :meth:`__call__`, read ``w``, ``u0`` and ``info``."""
+
+    def __init__(self, function: ca.Function, library: Path, config: NmpcConfig, num_w: int):
+        self.function, self.library = function, library
+        self.x_hat = np.zeros(config.nx)
+        self.preview = np.zeros(config.preview_size)
+        self.w_prev = np.zeros(num_w)
+        self.w = np.zeros(num_w)
+        self.u0 = np.zeros(config.nu)
+        self.info = np.zeros(len(LEAN_INFO_NAMES))
+        self._buffer, self._evaluate = function.buffer()
+        for i, array in enumerate((self.x_hat, self.preview, self.w_prev)):
+            self._buffer.set_arg(i, memoryview(array))
+        for i, array in enumerate((self.w, self.u0, self.info)):
+            self._buffer.set_res(i, memoryview(array))
+
+    def __call__(self) -> tuple[bool, float]:
+        """Run the function on the buffers: (True if it ran to the end and accepted its
+        plan, the wall time of the call, s). ``info`` is zeroed first: a C function that
+        stops early (a failed QP set-up) writes nothing, and that reads as not accepted."""
+        self.info.fill(0.0)
+        start = time.perf_counter()
+        self._evaluate()
+        elapsed = time.perf_counter() - start
+        return self._buffer.ret() == 0 and self.info[0] == 1.0, elapsed
 
 
 # Loaded functions by (config, model key, linearize_about, options' solver choice, folder):
@@ -845,6 +980,7 @@ class CompiledBackend(TranscribedBackend):
             )
             _LOADED[key] = compiled_function(function, options)
         self._function, self._library = _LOADED[key]
+        self._key = key
 
         self._w = np.zeros(transcription.num_w)
         self._p = np.zeros(transcription.num_p)
@@ -865,6 +1001,22 @@ class CompiledBackend(TranscribedBackend):
                 _LOADED[step_key] = compiled_function(step, options)
             step = _LOADED[step_key][0]
         self._step = _BufferedStep(step, config.nx, config.nu)
+
+    def lean_step(self, reference: ca.Function, shifts: int) -> LeanStep:
+        """The NmpcController's usual sample as one compiled call (:func:`lean_step_function`,
+        ``reference`` the controller's :class:`~drake_arm.controllers.ocp._FusedReference`
+        Function for this config and model), linked against this backend's library and
+        cached like it."""
+        key = ("lean", shifts, *self._key)
+        if key not in _LOADED:
+            if len(_LOADED) >= _LOADED_SIZE:
+                _LOADED.pop(next(iter(_LOADED)))
+            function = lean_step_function(
+                self._transcription, self._function, reference, self._options, shifts
+            )
+            _LOADED[key] = compiled_function(function, self._options, link=(self._library,))
+        function, library = _LOADED[key]
+        return LeanStep(function, library, self._config, self._transcription.num_w)
 
     @property
     def options(self) -> CompiledOptions:

@@ -147,10 +147,46 @@ class _Memory:
     age: int = 0  # samples since ``plan`` was computed
     last_solution: OcpSolution | None = None  # what the solver returned last (may have failed)
 
+    # The plan packed as the compiled step's w = [vec(X); vec(U)] (read-only), or None.
+    packed = None
+
     def __deepcopy__(self, memo):
         # Drake clones abstract state by deepcopy; this value is immutable (frozen
         # dataclasses of read-only arrays, never modified in place), so sharing it is a
         # correct copy and saves ~0.1 ms per clone.
+        return self
+
+
+class _LeanMemory:
+    """A :class:`_Memory` made by the lean path (NmpcController's compiled sample): the
+    accepted plan kept packed, as the C function gave it, its OcpSolution (the
+    CompiledBackend's SqpSolution, field for field) built only when asked for (the
+    general path's warm start or fallback, ``get_last_solution``). Immutable as _Memory."""
+
+    __slots__ = ("packed", "_u0", "_numbers", "_solution")
+    age = 0
+
+    def __init__(self, packed: np.ndarray, u0: np.ndarray, numbers: tuple):
+        self.packed = packed  # read-only
+        self._u0 = u0  # read-only
+        self._numbers = numbers  # (SqpSolution, unpack, cost, status, iterations, solve_time)
+        self._solution = None
+
+    @property
+    def plan(self) -> OcpSolution:
+        if self._solution is None:
+            solution_class, unpack, cost, status, iterations, solve_time = self._numbers
+            X, U = unpack(self.packed)
+            self._solution = solution_class(
+                u0=self._u0, U=U, X=X, cost=cost, success=True, status=status,
+                iterations=iterations, solve_time=solve_time, fast_status=status,
+                fast_iterations=iterations, fast_solve_time=solve_time,
+            )  # fmt: skip
+        return self._solution
+
+    last_solution = plan
+
+    def __deepcopy__(self, memo):
         return self
 
 
@@ -201,7 +237,10 @@ class NmpcController(LeafSystem):
     :class:`~drake_arm.arm_model.ArmModel`; default: the paper's equations,
     ``EquationsArmModel()``). The ``backend`` keyword swaps in a prebuilt
     :class:`OcpBackend` for the same config (e.g. for tests); by default
-    ``config.backend`` is built for ``model``.
+    ``config.backend`` is built for ``model``. ``lean`` (default True) lets the
+    compiled backend finish its usual samples in one C call (see
+    ``uses_lean_path``; the same Context bit for bit); False runs the general
+    path every sample.
     """
 
     def __init__(
@@ -211,6 +250,7 @@ class NmpcController(LeafSystem):
         *,
         backend: OcpBackend | None = None,
         end_effector_target=None,
+        lean: bool = True,
     ):
         super().__init__()
         # An end-effector cost (config.end_effector_weight > 0) needs its targets p*(t)
@@ -269,6 +309,52 @@ class NmpcController(LeafSystem):
         self._minus_limit = -self._limit
         self._zero_state = np.zeros(config.nx)
         self._node_times = config.h * np.arange(config.horizon + 1)
+        if not isinstance(lean, bool):
+            raise ValueError(f"lean = {lean!r} is not allowed: give True or False")
+        self._lean = self._lean_step(end_effector_target) if lean else None
+        self.lean_samples = 0  # samples the lean path finished (not in the Context)
+
+    def _lean_step(self, end_effector_target):
+        """The lean path's compiled call (CompiledBackend.lean_step), or None where the
+        general path must run every sample.
+
+        The lean path is the usual sample of the compiled backend as one C call: a
+        parsed arm (the reference check a CasADi Function), no disturbance, payload or
+        end-effector input, a warm start, no solve-time cap. It finishes only the
+        samples that follow an accepted plan (age 0) and whose reference and solve pass
+        every check; any other sample (hold, failure, rejection, non-finite input, the
+        first one) runs the general path, so both give the same Context bit for bit.
+        """
+        from drake_arm.controllers.compiled_backend import CompiledBackend
+        from drake_arm.controllers.fast_backend import RTI_STATUS, SqpSolution
+
+        config, fused = self._config, self._make_problem._fused
+        if (
+            type(self._backend) is not CompiledBackend
+            or fused is None
+            or config.disturbance_input
+            or config.payload_input
+            or end_effector_target is not None
+            or config.solve_time_cap is not None
+            or not config.warm_start
+        ):
+            return None
+        # The warm start's shifts after one sample (as _warm_start counts them, age 0).
+        shifts = min(round(config.dt / config.h), config.horizon + 1)
+        lean = self._backend.lean_step(fused.function, shifts)
+        mode = self._backend.options.mode
+        status = RTI_STATUS if mode == "rti" else "Solve_Succeeded"
+        transcription = self._backend.transcription
+        self._lean_constants = (
+            transcription.num_x, SqpSolution, transcription.unpack, status,
+            float(status_code(status)),
+        )  # fmt: skip
+        return lean
+
+    @property
+    def uses_lean_path(self) -> bool:
+        """True if this controller finishes its usual samples in one compiled call."""
+        return self._lean is not None
 
     @property
     def config(self) -> NmpcConfig:
@@ -352,13 +438,71 @@ class NmpcController(LeafSystem):
 
     def _update(self, context, state):
         start = time.perf_counter()
-        config = self._config
         memory = context.get_abstract_state(self._memory_index).get_value()
+        x_hat = self._estimated_state.Eval(context)  # a new float array
+        preview = self._reference_preview.Eval(context)
+        lean = self._lean
+        if lean is not None and memory.age == 0 and (
+            memory.packed is not None or memory.plan is not None
+        ):
+            if self._lean_update(context, state, memory, x_hat, preview, start):
+                return
+        self._general_update(context, state, memory, x_hat, preview, start)
+
+    def _lean_update(self, context, state, memory, x_hat, preview, start) -> bool:
+        """The usual sample in one compiled call (see _lean_step); False, with nothing
+        written, where the general path must take it."""
+        lean = self._lean
+        num_x, solution_class, unpack, status, code = self._lean_constants
+        packed = memory.packed
+        if packed is None:  # a plan of the general path
+            plan = memory.plan
+            lean.w_prev[:num_x] = plan.X.ravel()
+            lean.w_prev[num_x:] = plan.U.ravel()
+        else:
+            lean.w_prev[:] = packed
+        lean.x_hat[:] = x_hat
+        lean.preview[:] = preview
+        accepted, solve_time = lean()
+        if not accepted:
+            return False
+        info = lean.info
+        w = lean.w.copy()
+        w.setflags(write=False)
+        u0 = lean.u0.copy()
+        u0.setflags(write=False)
+        iterations = int(info[1])
+        cost = float(info[2])
+        stats = state.get_mutable_discrete_state(self._stats_index).get_mutable_value()
+        stats[_ITERATIONS] = iterations
+        stats[_STATUS] = code
+        stats[_COST] = cost
+        stats[_SUCCESS] = 1.0
+        stats[_FALLBACK] = 0.0
+        stats[_FAILURES] += 0.0
+        stats[_SAMPLES] += 1.0
+        stats[_CONSECUTIVE_FAILURES] = 0.0
+        stats[_MEASUREMENT_FAULT] = 0.0
+        stats[_REFERENCE_FAULT] = 0.0
+        stats[_REFERENCE_CLIPPED] = info[3]
+        excess = info[4]  # the report's max(excess, 0.0) (-0.0 kept, as max keeps it)
+        stats[_TORQUE_REFERENCE_EXCESS] = excess if excess >= 0.0 else 0.0
+        stats[_TIME_OVERRUN] = 0.0
+        stats[_INFEASIBLE] = 0.0
+        stats[_BACKEND_FALLBACKS] += 0.0
+        state.get_mutable_discrete_state(self._torque_index).SetFromVector(u0)
+        numbers = (solution_class, unpack, cost, status, iterations, solve_time)
+        new_memory = _LeanMemory(w, u0, numbers)
+        state.get_mutable_abstract_state(self._memory_index).set_value(new_memory)
+        self.lean_samples += 1
+        self._timing.append(context.get_time(), solve_time, time.perf_counter() - start)
+        return True
+
+    def _general_update(self, context, state, memory, x_hat, preview, start):
+        config = self._config
         # The update's state starts as a copy of the context's: the statistics are
         # updated in place there (the held torque is read only for a fallback).
         stats = state.get_mutable_discrete_state(self._stats_index).get_mutable_value()
-        x_hat = self._estimated_state.Eval(context)  # a new float array
-        preview = self._reference_preview.Eval(context)
 
         measurement_ok = bool(np.isfinite(x_hat).all())
         disturbance = None

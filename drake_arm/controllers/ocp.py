@@ -1100,6 +1100,12 @@ class _FusedReference:
         for i, array in enumerate(self._outputs):
             self._buffer.set_res(i, memoryview(array))
 
+    @property
+    def function(self):
+        """The CasADi Function nodes (3n, N + 1) -> (x_ref (2n, N + 1), τ (n, N),
+        u_ref (n, N), [excess, clipped, governed])."""
+        return self._function
+
     def __call__(self, preview: np.ndarray):
         """(x_ref (N + 1, 2n), τ (N, n), u_ref (N, n), excess, clipped, governed) of a finite
         preview (governed: max(|τ| − reference_governor·limit), > 0 where the governor acts);
