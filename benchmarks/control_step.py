@@ -12,14 +12,18 @@ record gives, per control sample:
          the solve, the torque and the statistics.
 
 It prints mean, p50, p99 and max of each (µs), the ratio step / solve (p50 and mean),
-and the wall time of each run's simulation. With ``--compare`` it also times the CLI
-end to end, ``drake-arm compare --backend B --jobs J`` (simulation, plots, replay,
-metrics) in a subprocess per call, after a first untimed call that fills the compiled
-backend's cache: ``--rounds`` rounds, each J of ``--jobs`` in turn (round robin), with
-the machine's load average before each round (the machine may be shared).
+and the wall time of each run's simulation. For the compiled backend it times both of
+the NmpcController's paths, ``--rounds`` runs each in turn: the lean path (the usual
+sample in one C call: ``solve`` is then that call, reference check, parameters and warm
+start included) and the general one (``lean=False``), and their ratio. With
+``--compare`` it also times the CLI end to end, ``drake-arm compare --backend B --jobs
+J`` (simulation, plots, replay, metrics) in a subprocess per call, after a first untimed
+call that fills the compiled backend's cache: ``--rounds`` rounds, each J of ``--jobs``
+in turn (round robin), with the machine's load average before each round (the machine
+may be shared).
 
     python benchmarks/control_step.py [--duration 50] [--backends compiled fast] [--compare]
-        [--jobs 1 2] [--rounds 2]
+        [--jobs 1 2] [--rounds 2] [--no-steps]
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from drake_arm.controllers.nmpc import NmpcController  # noqa: E402
 from drake_arm.controllers.ocp import BACKENDS  # noqa: E402
 from drake_arm.diagram import SimulateClosedLoop  # noqa: E402
 from drake_arm.studies.paper_2020 import paper_scenarios  # noqa: E402
@@ -48,23 +53,47 @@ def summary_us(times) -> np.ndarray:
     return 1e6 * np.array([times.mean(), *np.percentile(times, [50, 99]), times.max()])
 
 
-def measure(backend: str, duration: float) -> None:
+def _controller(scenario, lean: bool) -> NmpcController:
+    return NmpcController(scenario.controller_config(), scenario.controller_model(), lean=lean)
+
+
+def measure(backend: str, duration: float, rounds: int) -> None:
+    """Per scenario: for "compiled" the lean path (one C call per usual sample) and the
+    general path (lean=False), ``rounds`` runs each, alternating in one process; the
+    samples of all rounds pooled."""
     scenarios = [s for s in paper_scenarios(duration=duration, backend=backend)
                  if s.controller.kind == "nmpc"]  # fmt: skip
+    paths = ("lean", "general") if backend == "compiled" else ("",)
     for scenario in scenarios:
-        SimulateClosedLoop(scenario)  # builds (and for "compiled" loads) once, untimed
-        start = time.perf_counter()
-        result = SimulateClosedLoop(scenario)
-        wall = time.perf_counter() - start
-        solve = result.stat("solve_time")[1:]
-        step = result.stat("step_time")[1:]
-        s, t = summary_us(solve), summary_us(step)
-        fallbacks = int(result.stat("backend_fallbacks")[-1])
-        print(f"{backend:9s} {scenario.name:11s} {len(step) + 1:6d} samples, run {wall:6.2f} s | "
-              f"solve {s[0]:7.1f} {s[1]:7.1f} {s[2]:7.1f} {s[3]:8.1f} | "
-              f"step {t[0]:7.1f} {t[1]:7.1f} {t[2]:7.1f} {t[3]:8.1f} | "
-              f"step/solve p50 {t[1] / s[1]:5.2f} mean {t[0] / s[0]:5.2f} | "
-              f"fallbacks {fallbacks}")  # fmt: skip
+        pooled = {path: ([], [], 0.0, 0, 0) for path in paths}
+        for path in paths:  # builds (and for "compiled" loads) once, untimed
+            SimulateClosedLoop(scenario, controller=_controller(scenario, path != "general"))
+        for _ in range(rounds):
+            for path in paths:
+                controller = _controller(scenario, path != "general")
+                start = time.perf_counter()
+                result = SimulateClosedLoop(scenario, controller=controller)
+                wall = time.perf_counter() - start
+                solve, step, walls, lean, fallbacks = pooled[path]
+                solve.extend(result.stat("solve_time")[1:])
+                step.extend(result.stat("step_time")[1:])
+                fallbacks += int(result.stat("backend_fallbacks")[-1])
+                pooled[path] = (solve, step, walls + wall, lean + controller.lean_samples,
+                                fallbacks)  # fmt: skip
+        for path in paths:
+            solve, step, wall, lean, fallbacks = pooled[path]
+            s, t = summary_us(solve), summary_us(step)
+            name = f"{backend} {path}".strip()
+            print(f"{name:16s} {scenario.name:11s} {len(step) + rounds:6d} samples "
+                  f"({lean:5d} lean), run {wall / rounds:5.2f} s | "
+                  f"solve {s[0]:6.1f} {s[1]:6.1f} {s[2]:6.1f} {s[3]:7.1f} | "
+                  f"step {t[0]:6.1f} {t[1]:6.1f} {t[2]:6.1f} {t[3]:7.1f} | "
+                  f"step/solve p50 {t[1] / s[1]:5.2f} mean {t[0] / s[0]:5.2f} | "
+                  f"fallbacks {fallbacks}")  # fmt: skip
+        if len(paths) == 2:
+            lean_step, general_step = (np.median(pooled[p][1]) for p in paths)
+            print(f"{'':16s} {scenario.name:11s} lean / general step p50 "
+                  f"{lean_step / general_step:.3f}")
 
 
 def time_compare(backend: str, jobs: list[int], rounds: int) -> dict[int, list[float]]:
@@ -94,7 +123,7 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--compare", action="store_true", help="also time drake-arm compare")
     parser.add_argument("--jobs", type=int, nargs="+", default=[1, 2], help="with --compare")
-    parser.add_argument("--rounds", type=int, default=2, help="with --compare")
+    parser.add_argument("--rounds", type=int, default=2, help="runs per path and with --compare")
     parser.add_argument("--no-steps", action="store_true", help="only --compare")
     args = parser.parse_args(argv)
     if not args.duration > 0 or args.rounds < 1 or min(args.jobs) < 1:
@@ -104,7 +133,7 @@ def main(argv=None) -> int:
     if not args.no_steps:
         print("per control sample, µs: mean p50 p99 max (first sample of each run dropped)")
         for backend in args.backends:
-            measure(backend, args.duration)
+            measure(backend, args.duration, args.rounds)
     if args.compare:
         print("\ndrake-arm compare (4 runs of 50 s, every output), wall time of the CLI:")
         for backend in args.backends:

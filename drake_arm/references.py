@@ -95,6 +95,20 @@ class JointReference:
         view of one): what :class:`ReferenceSource` calls for its preview every sample."""
         out[...] = self.evaluate_many(times)
 
+    def preview_evaluator(self, offsets: np.ndarray):
+        """A callable (t, output) that writes ``evaluate_many(t + offsets)`` into ``output``,
+        the flat (len(offsets)·3n) preview: a BasicVector (what :class:`ReferenceSource`
+        gives every sample) or an array. This one calls ``evaluate_into``; a subclass may
+        make it faster."""
+        offsets = np.array(offsets, dtype=float)
+        shape = (offsets.size, preview_width(self.num_joints))
+
+        def evaluate(t: float, output) -> None:
+            out = output if isinstance(output, np.ndarray) else output.get_mutable_value()
+            self.evaluate_into(t + offsets, out.reshape(shape))
+
+        return evaluate
+
     def desired_state_into(self, t: float, out: np.ndarray) -> None:
         """[q_ref(t); v_ref(t)] (2n) written into ``out``."""
         q, v, _ = self.evaluate(t)
@@ -224,6 +238,14 @@ class Sinusoid(JointReference):
         np.multiply(Aw, np.cos(angle, out=angle), out=out[:, n : 2 * n])
         np.multiply(mAw2, s, out=out[:, 2 * n :])
 
+    def preview_evaluator(self, offsets: np.ndarray):
+        """``evaluate_into`` at the times t + offsets as one buffered CasADi call: the
+        same operations on the same numbers (w·t_k + φ, sin and cos, A·s + a, Aω·cos and
+        −Aω²·s, the fields as the Function's inputs so that nothing is folded), so the
+        same preview bit for bit where CasADi's sin and cos are numpy's (the C library's;
+        tests/test_control_step.py checks it)."""
+        return _SinusoidPreview(self._arrays, offsets)
+
     def desired_state_into(self, t: float, out: np.ndarray) -> None:
         a, A, w, phi, Aw, _ = self._arrays
         n = a.size
@@ -340,6 +362,49 @@ class TrajectoryReference(JointReference):
         super().check_within(limit, end, samples, lower=lower, upper=upper)
 
 
+class _SinusoidPreview:
+    """:meth:`Sinusoid.preview_evaluator`: the preview rows [q, v, v̇] at t + o_k written by
+    one buffered CasADi SX Function of (t, o, a, A, ω, φ, Aω, −Aω²), the operations of
+    ``Sinusoid.evaluate_into`` in its order."""
+
+    def __init__(self, arrays, offsets):
+        import casadi as ca
+
+        a, A, w, phi, Aw, mAw2 = arrays
+        n, count = a.size, len(offsets)
+        t, o = ca.SX.sym("t"), ca.SX.sym("o", count)
+        fields = [ca.SX.sym(name, n) for name in ("a", "A", "w", "phi", "Aw", "mAw2")]
+        sa, sA, sw, sphi, sAw, smAw2 = fields
+        rows = []
+        for k in range(count):
+            time_k = t + o[k]  # numpy: t + offsets
+            angle = [sw[i] * time_k + sphi[i] for i in range(n)]  # w·t, then += φ
+            s = [ca.sin(x) for x in angle]
+            q = [sa[i] + sA[i] * s[i] for i in range(n)]  # A·s, then a + (A·s)
+            v = [sAw[i] * ca.cos(angle[i]) for i in range(n)]
+            vdot = [smAw2[i] * s[i] for i in range(n)]
+            rows += q + v + vdot
+        self._function = ca.Function("sinusoid_preview", [t, o, *fields], [ca.vertcat(*rows)])
+        self._time = np.zeros(1)
+        self._inputs = [self._time, np.array(offsets, dtype=float)]
+        self._inputs += [np.array(x, dtype=float) for x in arrays]
+        self._output = np.zeros(count * 3 * n)
+        self._buffer, self._evaluate = self._function.buffer()
+        for i, array in enumerate(self._inputs):
+            self._buffer.set_arg(i, memoryview(array))
+        self._buffer.set_res(0, memoryview(self._output))
+
+    def __call__(self, t: float, output) -> None:
+        """Write the preview at t into ``output``, a BasicVector (its SetFromVector) or an
+        array."""
+        self._time[0] = t
+        self._evaluate()
+        if isinstance(output, np.ndarray):
+            output[:] = self._output
+        else:
+            output.SetFromVector(self._output)
+
+
 class ReferenceSource(LeafSystem):
     """Publishes a :class:`JointReference` of n joints to controllers.
 
@@ -371,6 +436,8 @@ class ReferenceSource(LeafSystem):
         n = reference.num_joints
         self._offsets = step * np.arange(horizon_steps + 1)
         self._shape = (horizon_steps + 1, preview_width(n))
+        # The preview at t + offsets, written in place (a Sinusoid's: one CasADi call).
+        self._preview_into = reference.preview_evaluator(self._offsets)
         self._desired_state = self.DeclareVectorOutputPort(
             "desired_state", 2 * n, self._calc_desired_state, {self.time_ticket()}
         )
@@ -402,8 +469,7 @@ class ReferenceSource(LeafSystem):
     def _calc_preview(self, context, output):
         # The node times t + k·h as before (the offsets k·h made once, the same numbers),
         # evaluated into the output vector in place.
-        times = context.get_time() + self._offsets
-        self._reference.evaluate_into(times, output.get_mutable_value().reshape(self._shape))
+        self._preview_into(context.get_time(), output)
 
 
 def unpack_preview(

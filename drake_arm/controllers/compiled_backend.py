@@ -806,9 +806,12 @@ def lean_step_function(
     reference: ca.Function,
     options: CompiledOptions,
     shifts: int,
+    statistics=None,
 ) -> ca.Function:
     """The NmpcController's usual sample as one Function "lean_step"
-    (x̂, preview, w_prev) -> (w, u_0, info), ``info`` laid out by :data:`LEAN_INFO_NAMES`.
+    (x̂, preview, w_prev) -> (w, u_0, info, statistics), ``info`` laid out by
+    :data:`LEAN_INFO_NAMES`; ``statistics`` (None: an empty output) maps the entries of
+    ``info`` (MX scalars, by name) to the caller's statistics vector (MX).
 
     What the controller's general path does on such a sample, the same operations on the
     same numbers: ``reference`` (the :class:`~drake_arm.controllers.ocp._FusedReference`
@@ -879,16 +882,20 @@ def lean_step_function(
     w_out, u0_out, accepted, iterations, cost = ca.Function.conditional(
         "lean_solve_if_ready", [skip], solve
     )(ready, w_guess, p)
-    info_out = ca.vertcat(accepted, iterations, cost, clipped != 0, excess)
+    info = dict(accepted=accepted, iterations=iterations, cost=cost, clipped=clipped != 0,
+                excess=excess)  # fmt: skip
+    info_out = ca.vertcat(*(info[name] for name in LEAN_INFO_NAMES))
+    stats_out = ca.MX(0, 1) if statistics is None else statistics(info)
     return ca.Function(
-        "lean_step", [x_hat, preview, w_prev], [w_out, u0_out, info_out],
-        ["x_hat", "preview", "w_prev"], ["w", "u0", "info"],
+        "lean_step", [x_hat, preview, w_prev], [w_out, u0_out, info_out, stats_out],
+        ["x_hat", "preview", "w_prev"], ["w", "u0", "info", "statistics"],
     )  # fmt: skip
 
 
 class LeanStep:
     """:func:`lean_step_function`, compiled, behind preallocated buffers: write ``x_hat``,
-    ``preview`` and ``w_prev``, :meth:`__call__`, read ``w``, ``u0`` and ``info``."""
+    ``preview`` and ``w_prev``, :meth:`__call__`, read ``w``, ``u0``, ``info`` and
+    ``statistics``."""
 
     def __init__(self, function: ca.Function, library: Path, config: NmpcConfig, num_w: int):
         self.function, self.library = function, library
@@ -898,21 +905,24 @@ class LeanStep:
         self.w = np.zeros(num_w)
         self.u0 = np.zeros(config.nu)
         self.info = np.zeros(len(LEAN_INFO_NAMES))
+        self.statistics = np.zeros(function.numel_out(3))
         self._buffer, self._evaluate = function.buffer()
         for i, array in enumerate((self.x_hat, self.preview, self.w_prev)):
             self._buffer.set_arg(i, memoryview(array))
-        for i, array in enumerate((self.w, self.u0, self.info)):
+        for i, array in enumerate((self.w, self.u0, self.info, self.statistics)):
             self._buffer.set_res(i, memoryview(array))
 
     def __call__(self) -> tuple[bool, float]:
         """Run the function on the buffers: (True if it ran to the end and accepted its
-        plan, the wall time of the call, s). ``info`` is zeroed first: a C function that
-        stops early (a failed QP set-up) writes nothing, and that reads as not accepted."""
-        self.info.fill(0.0)
+        plan, the wall time of the call, s). ``accepted`` is zeroed first: a C function
+        that stops early (a failed QP set-up) returns a nonzero code before it writes it
+        (it is computed from the solve's outputs), and that reads as not accepted too."""
+        info = self.info
+        info[0] = 0.0
         start = time.perf_counter()
         self._evaluate()
         elapsed = time.perf_counter() - start
-        return self._buffer.ret() == 0 and self.info[0] == 1.0, elapsed
+        return info[0] == 1.0 and self._buffer.ret() == 0, elapsed
 
 
 # Loaded functions by (config, model key, linearize_about, options' solver choice, folder):
@@ -1002,18 +1012,21 @@ class CompiledBackend(TranscribedBackend):
             step = _LOADED[step_key][0]
         self._step = _BufferedStep(step, config.nx, config.nu)
 
-    def lean_step(self, reference: ca.Function, shifts: int) -> LeanStep:
+    def lean_step(
+        self, reference: ca.Function, shifts: int, statistics=None, statistics_key=None
+    ) -> LeanStep:
         """The NmpcController's usual sample as one compiled call (:func:`lean_step_function`,
         ``reference`` the controller's :class:`~drake_arm.controllers.ocp._FusedReference`
-        Function for this config and model), linked against this backend's library and
-        cached like it."""
-        key = ("lean", shifts, *self._key)
+        Function for this config and model, ``statistics`` its statistics vector, named by
+        ``statistics_key``), linked against this backend's library and cached like it."""
+        key = ("lean", shifts, statistics_key, *self._key)
         if key not in _LOADED:
             if len(_LOADED) >= _LOADED_SIZE:
                 _LOADED.pop(next(iter(_LOADED)))
             function = lean_step_function(
-                self._transcription, self._function, reference, self._options, shifts
-            )
+                self._transcription, self._function, reference, self._options, shifts,
+                statistics,
+            )  # fmt: skip
             _LOADED[key] = compiled_function(function, self._options, link=(self._library,))
         function, library = _LOADED[key]
         return LeanStep(function, library, self._config, self._transcription.num_w)

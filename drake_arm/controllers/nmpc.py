@@ -313,6 +313,9 @@ class NmpcController(LeafSystem):
             raise ValueError(f"lean = {lean!r} is not allowed: give True or False")
         self._lean = self._lean_step(end_effector_target) if lean else None
         self.lean_samples = 0  # samples the lean path finished (not in the Context)
+        # The statistics the lean path sets (the others are counters, left or counted).
+        self._lean_blocks = (slice(0, _FAILURES), slice(_CONSECUTIVE_FAILURES, _BACKEND_FALLBACKS))
+        assert _SAMPLES == _FAILURES + 1 and _CONSECUTIVE_FAILURES == _SAMPLES + 1
 
     def _lean_step(self, end_effector_target):
         """The lean path's compiled call (CompiledBackend.lean_step), or None where the
@@ -341,14 +344,28 @@ class NmpcController(LeafSystem):
             return None
         # The warm start's shifts after one sample (as _warm_start counts them, age 0).
         shifts = min(round(config.dt / config.h), config.horizon + 1)
-        lean = self._backend.lean_step(fused.function, shifts)
         mode = self._backend.options.mode
         status = RTI_STATUS if mode == "rti" else "Solve_Succeeded"
+        code = float(status_code(status))
+
+        def statistics(info):
+            # The statistics of an accepted sample, as _general_update writes them: the
+            # entries it sets (the counters failures and backend_fallbacks are left, +0.0;
+            # samples is counted in Python). The torque reference's excess is the report's
+            # max(excess, 0.0), which keeps -0.0 (c ? x : 0 in the C code, as Python's max).
+            import casadi as ca
+
+            values = [ca.MX(0.0)] * len(STAT_NAMES)
+            values[_ITERATIONS], values[_STATUS] = info["iterations"], ca.MX(code)
+            values[_COST], values[_SUCCESS] = info["cost"], ca.MX(1.0)
+            values[_REFERENCE_CLIPPED] = info["clipped"]
+            excess = info["excess"]
+            values[_TORQUE_REFERENCE_EXCESS] = ca.if_else(excess >= 0, excess, 0)
+            return ca.vertcat(*values)
+
+        lean = self._backend.lean_step(fused.function, shifts, statistics, (STAT_NAMES, code))
         transcription = self._backend.transcription
-        self._lean_constants = (
-            transcription.num_x, SqpSolution, transcription.unpack, status,
-            float(status_code(status)),
-        )  # fmt: skip
+        self._lean_constants = (transcription.num_x, SqpSolution, transcription.unpack, status)
         return lean
 
     @property
@@ -453,7 +470,7 @@ class NmpcController(LeafSystem):
         """The usual sample in one compiled call (see _lean_step); False, with nothing
         written, where the general path must take it."""
         lean = self._lean
-        num_x, solution_class, unpack, status, code = self._lean_constants
+        num_x, solution_class, unpack, status = self._lean_constants
         packed = memory.packed
         if packed is None:  # a plan of the general path
             plan = memory.plan
@@ -463,39 +480,34 @@ class NmpcController(LeafSystem):
             lean.w_prev[:] = packed
         lean.x_hat[:] = x_hat
         lean.preview[:] = preview
-        accepted, solve_time = lean()
-        if not accepted:
-            return False
+        # What the writes need, fetched before the call (Drake's handles; the time).
+        values = state.get_mutable_discrete_state()
+        stats = values.get_mutable_value(self._stats_index)
+        memory_value = state.get_mutable_abstract_state(self._memory_index)
+        t = context.get_time()
+        # LeanStep.__call__, inlined.
         info = lean.info
+        info[0] = 0.0
+        call_start = time.perf_counter()
+        lean._evaluate()
+        solve_time = time.perf_counter() - call_start
+        if info[0] != 1.0:
+            return False
         w = lean.w.copy()
         w.setflags(write=False)
         u0 = lean.u0.copy()
         u0.setflags(write=False)
-        iterations = int(info[1])
-        cost = float(info[2])
-        stats = state.get_mutable_discrete_state(self._stats_index).get_mutable_value()
-        stats[_ITERATIONS] = iterations
-        stats[_STATUS] = code
-        stats[_COST] = cost
-        stats[_SUCCESS] = 1.0
-        stats[_FALLBACK] = 0.0
-        stats[_FAILURES] += 0.0
+        new_stats = lean.statistics
+        head, tail = self._lean_blocks
+        stats[head] = new_stats[head]
+        stats[tail] = new_stats[tail]
         stats[_SAMPLES] += 1.0
-        stats[_CONSECUTIVE_FAILURES] = 0.0
-        stats[_MEASUREMENT_FAULT] = 0.0
-        stats[_REFERENCE_FAULT] = 0.0
-        stats[_REFERENCE_CLIPPED] = info[3]
-        excess = info[4]  # the report's max(excess, 0.0) (-0.0 kept, as max keeps it)
-        stats[_TORQUE_REFERENCE_EXCESS] = excess if excess >= 0.0 else 0.0
-        stats[_TIME_OVERRUN] = 0.0
-        stats[_INFEASIBLE] = 0.0
-        stats[_BACKEND_FALLBACKS] += 0.0
-        state.get_mutable_discrete_state(self._torque_index).SetFromVector(u0)
-        numbers = (solution_class, unpack, cost, status, iterations, solve_time)
-        new_memory = _LeanMemory(w, u0, numbers)
-        state.get_mutable_abstract_state(self._memory_index).set_value(new_memory)
+        values.set_value(self._torque_index, u0)
+        numbers = (solution_class, unpack, float(new_stats[_COST]), status,
+                   int(new_stats[_ITERATIONS]), solve_time)  # fmt: skip
+        memory_value.set_value(_LeanMemory(w, u0, numbers))
         self.lean_samples += 1
-        self._timing.append(context.get_time(), solve_time, time.perf_counter() - start)
+        self._timing._rows.append((t, solve_time, time.perf_counter() - start))  # floats
         return True
 
     def _general_update(self, context, state, memory, x_hat, preview, start):
