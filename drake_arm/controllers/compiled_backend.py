@@ -894,16 +894,17 @@ def lean_step_function(
 
 class LeanStep:
     """:func:`lean_step_function`, compiled, behind preallocated buffers: write ``x_hat``,
-    ``preview`` and ``w_prev``, :meth:`__call__`, read ``w``, ``u0``, ``info`` and
-    ``statistics``."""
+    ``preview`` and ``w_prev``, :meth:`__call__`, read ``w`` and ``u0`` (views of
+    ``plan`` = [w; u_0]), ``info`` and ``statistics``."""
 
     def __init__(self, function: ca.Function, library: Path, config: NmpcConfig, num_w: int):
         self.function, self.library = function, library
         self.x_hat = np.zeros(config.nx)
         self.preview = np.zeros(config.preview_size)
         self.w_prev = np.zeros(num_w)
-        self.w = np.zeros(num_w)
-        self.u0 = np.zeros(config.nu)
+        # w and u_0 side by side in one array (one copy takes both).
+        self.plan = np.zeros(num_w + config.nu)
+        self.w, self.u0 = self.plan[:num_w], self.plan[num_w:]
         self.info = np.zeros(len(LEAN_INFO_NAMES))
         self.statistics = np.zeros(function.numel_out(3))
         self._buffer, self._evaluate = function.buffer()

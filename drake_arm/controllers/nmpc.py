@@ -176,6 +176,7 @@ class _LeanMemory:
     def plan(self) -> OcpSolution:
         if self._solution is None:
             solution_class, unpack, cost, status, iterations, solve_time = self._numbers
+            cost, iterations = float(cost), int(iterations)  # as CompiledBackend.solve's
             X, U = unpack(self.packed)
             self._solution = solution_class(
                 u0=self._u0, U=U, X=X, cost=cost, success=True, status=status,
@@ -301,6 +302,9 @@ class NmpcController(LeafSystem):
         self._solver_statistics = self.DeclareStateOutputPort(
             "solver_statistics", self._stats_index
         )
+        # Plain ints from here on: pybind converts an int faster than Drake's index types.
+        self._torque_index, self._stats_index = int(self._torque_index), int(self._stats_index)
+        self._memory_index = int(self._memory_index)
         self.DeclarePeriodicUnrestrictedUpdateEvent(config.dt, 0.0, self._update)
         self._timing = TimingRecord()
         # Made once: the per-sample constants of _update.
@@ -365,7 +369,9 @@ class NmpcController(LeafSystem):
 
         lean = self._backend.lean_step(fused.function, shifts, statistics, (STAT_NAMES, code))
         transcription = self._backend.transcription
-        self._lean_constants = (transcription.num_x, SqpSolution, transcription.unpack, status)
+        self._lean_constants = (
+            transcription.num_x, transcription.num_w, SqpSolution, transcription.unpack, status
+        )  # fmt: skip
         return lean
 
     @property
@@ -470,7 +476,7 @@ class NmpcController(LeafSystem):
         """The usual sample in one compiled call (see _lean_step); False, with nothing
         written, where the general path must take it."""
         lean = self._lean
-        num_x, solution_class, unpack, status = self._lean_constants
+        num_x, num_w, solution_class, unpack, status = self._lean_constants
         packed = memory.packed
         if packed is None:  # a plan of the general path
             plan = memory.plan
@@ -493,18 +499,17 @@ class NmpcController(LeafSystem):
         solve_time = time.perf_counter() - call_start
         if info[0] != 1.0:
             return False
-        w = lean.w.copy()
-        w.setflags(write=False)
-        u0 = lean.u0.copy()
-        u0.setflags(write=False)
+        plan = lean.plan.copy()  # [w; u_0], read-only views of one new array
+        plan.setflags(write=False)
+        w, u0 = plan[:num_w], plan[num_w:]
         new_stats = lean.statistics
         head, tail = self._lean_blocks
         stats[head] = new_stats[head]
         stats[tail] = new_stats[tail]
         stats[_SAMPLES] += 1.0
         values.set_value(self._torque_index, u0)
-        numbers = (solution_class, unpack, float(new_stats[_COST]), status,
-                   int(new_stats[_ITERATIONS]), solve_time)  # fmt: skip
+        numbers = (solution_class, unpack, new_stats[_COST], status, new_stats[_ITERATIONS],
+                   solve_time)  # fmt: skip
         memory_value.set_value(_LeanMemory(w, u0, numbers))
         self.lean_samples += 1
         self._timing._rows.append((t, solve_time, time.perf_counter() - start))  # floats
