@@ -395,14 +395,14 @@ class _SinusoidPreview:
         self._buffer.set_res(0, memoryview(self._output))
 
     def __call__(self, t: float, output) -> None:
-        """Write the preview at t into ``output``, a BasicVector (its SetFromVector) or an
+        """Write the preview at t into ``output``, a BasicVector (its set_value) or an
         array."""
         self._time[0] = t
         self._evaluate()
         if isinstance(output, np.ndarray):
             output[:] = self._output
         else:
-            output.SetFromVector(self._output)
+            output.set_value(self._output)
 
 
 class ReferenceSource(LeafSystem):

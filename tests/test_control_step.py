@@ -199,6 +199,28 @@ def test_reference_source_ports_are_the_old_arithmetic_bit_for_bit(rng, joints):
     ).tobytes()
 
 
+def test_sinusoid_preview_call_is_evaluate_into_bit_for_bit(rng):
+    # The preview's buffered CasADi call against the numpy arithmetic, where folding a
+    # constant would change a bit: zero offsets, amplitudes and phases (a + A·s with
+    # a = 0 keeps -0.0 only without folding), negative frequencies, t = 0 and -0.0.
+    fields = [
+        dict(offset=0.0, amplitude=(0.0, 0.3), frequency=(-1.0, 2.0), phase=0.0),
+        dict(offset=(0.0, -0.0), amplitude=(-0.5, 0.0), frequency=(0.0, -3.0), phase=(-0.0, 1.0)),
+        dict(offset=tuple(rng.uniform(-1, 1, 7)), amplitude=tuple(rng.uniform(-2, 2, 7)),
+             frequency=tuple(rng.uniform(-5, 5, 7)), phase=tuple(rng.uniform(-3, 3, 7))),
+    ]  # fmt: skip
+    for field in fields:
+        reference = Sinusoid(**field)
+        offsets = 0.1 * np.arange(6)
+        preview = reference.preview_evaluator(offsets)
+        out = np.zeros(offsets.size * 3 * reference.num_joints)
+        for t in (0.0, -0.0, *rng.uniform(0, 1e3, 20)):
+            preview(t, out)
+            want = np.zeros((offsets.size, 3 * reference.num_joints))
+            reference.evaluate_into(t + offsets, want)
+            assert out.tobytes() == want.tobytes()
+
+
 @pytest.fixture(scope="module")
 def parsed_arm():
     """The paper's arm generated from its URDF: a CasADi inverse dynamics (the fused path)."""

@@ -54,6 +54,12 @@ N = 10; see README, "The NMPC at 3 and 7 DOF"): about 0.5 ms per converged solve
 steps) on an unloaded core, 1.3 MB of C compiled in 40-75 s (then cached); the 3-DOF
 arm at N = 10: 0.08-0.12 ms.
 
+The NmpcController's usual sample is one C call too (:meth:`CompiledBackend.lean_step`,
+:func:`lean_step_function`): its reference check, parameters, warm-start shift, this
+step and the checks below, generated into a small second library that links this one
+(so the step is compiled once); the controller takes every other sample the general
+way, through :meth:`CompiledBackend.solve`, with the same results bit for bit.
+
 Safety, as in :mod:`~drake_arm.controllers.fast_backend`: a fast plan is used
 only if it converged (``"converged"``), is finite, within the bounds up to
 ``bound_tolerance``, and its largest defect is below ``bound_tolerance``
@@ -807,11 +813,13 @@ def lean_step_function(
     options: CompiledOptions,
     shifts: int,
     statistics=None,
+    statistics_size: int = 0,
 ) -> ca.Function:
     """The NmpcController's usual sample as one Function "lean_step"
-    (x̂, preview, w_prev) -> (w, u_0, info, statistics), ``info`` laid out by
-    :data:`LEAN_INFO_NAMES`; ``statistics`` (None: an empty output) maps the entries of
-    ``info`` (MX scalars, by name) to the caller's statistics vector (MX).
+    (x̂, preview, w_prev, statistics_prev) -> (w, u_0, info, statistics), ``info`` laid
+    out by :data:`LEAN_INFO_NAMES`; ``statistics(info, previous)`` (None: an empty
+    output) gives the caller's new statistics vector (MX) from the entries of ``info``
+    (MX scalars, by name) and its previous one (``statistics_size`` entries).
 
     What the controller's general path does on such a sample, the same operations on the
     same numbers: ``reference`` (the :class:`~drake_arm.controllers.ocp._FusedReference`
@@ -837,6 +845,7 @@ def lean_step_function(
     x_hat = ca.MX.sym("x_hat", nx)
     preview = ca.MX.sym("preview", config.preview_size)
     w_prev = ca.MX.sym("w_prev", num_w)
+    statistics_prev = ca.MX.sym("statistics_prev", statistics_size)
     checked, torque, u_ref, flags = reference(ca.reshape(preview, width, N + 1))
     excess, clipped, governed = flags[0], flags[1], flags[2]
     ready = ca.logic_and(_all_finite(x_hat), _all_finite(preview))
@@ -885,30 +894,34 @@ def lean_step_function(
     info = dict(accepted=accepted, iterations=iterations, cost=cost, clipped=clipped != 0,
                 excess=excess)  # fmt: skip
     info_out = ca.vertcat(*(info[name] for name in LEAN_INFO_NAMES))
-    stats_out = ca.MX(0, 1) if statistics is None else statistics(info)
+    stats_out = ca.MX(0, 1) if statistics is None else statistics(info, statistics_prev)
     return ca.Function(
-        "lean_step", [x_hat, preview, w_prev], [w_out, u0_out, info_out, stats_out],
-        ["x_hat", "preview", "w_prev"], ["w", "u0", "info", "statistics"],
+        "lean_step", [x_hat, preview, w_prev, statistics_prev],
+        [w_out, u0_out, info_out, stats_out],
+        ["x_hat", "preview", "w_prev", "statistics_prev"], ["w", "u0", "info", "statistics"],
     )  # fmt: skip
 
 
 class LeanStep:
     """:func:`lean_step_function`, compiled, behind preallocated buffers: write ``x_hat``,
-    ``preview`` and ``w_prev``, :meth:`__call__`, read ``w`` and ``u0`` (views of
-    ``plan`` = [w; u_0]), ``info`` and ``statistics``."""
+    ``preview``, ``w_prev`` (or ``plan_prev``, [w_prev; anything]) and
+    ``statistics_prev``, :meth:`__call__`, read ``w`` and ``u0`` (views of ``plan`` =
+    [w; u_0]), ``info`` and ``statistics``."""
 
     def __init__(self, function: ca.Function, library: Path, config: NmpcConfig, num_w: int):
         self.function, self.library = function, library
         self.x_hat = np.zeros(config.nx)
         self.preview = np.zeros(config.preview_size)
-        self.w_prev = np.zeros(num_w)
+        self.plan_prev = np.zeros(num_w + config.nu)  # w_prev and room for a u_0
+        self.w_prev = self.plan_prev[:num_w]
+        self.statistics_prev = np.zeros(function.numel_in(3))
         # w and u_0 side by side in one array (one copy takes both).
         self.plan = np.zeros(num_w + config.nu)
         self.w, self.u0 = self.plan[:num_w], self.plan[num_w:]
         self.info = np.zeros(len(LEAN_INFO_NAMES))
         self.statistics = np.zeros(function.numel_out(3))
         self._buffer, self._evaluate = function.buffer()
-        for i, array in enumerate((self.x_hat, self.preview, self.w_prev)):
+        for i, array in enumerate((self.x_hat, self.preview, self.w_prev, self.statistics_prev)):
             self._buffer.set_arg(i, memoryview(array))
         for i, array in enumerate((self.w, self.u0, self.info, self.statistics)):
             self._buffer.set_res(i, memoryview(array))
@@ -1014,19 +1027,24 @@ class CompiledBackend(TranscribedBackend):
         self._step = _BufferedStep(step, config.nx, config.nu)
 
     def lean_step(
-        self, reference: ca.Function, shifts: int, statistics=None, statistics_key=None
+        self,
+        reference: ca.Function,
+        shifts: int,
+        statistics=None,
+        statistics_size: int = 0,
+        statistics_key=None,
     ) -> LeanStep:
         """The NmpcController's usual sample as one compiled call (:func:`lean_step_function`,
         ``reference`` the controller's :class:`~drake_arm.controllers.ocp._FusedReference`
         Function for this config and model, ``statistics`` its statistics vector, named by
         ``statistics_key``), linked against this backend's library and cached like it."""
-        key = ("lean", shifts, statistics_key, *self._key)
+        key = ("lean", shifts, statistics_size, statistics_key, *self._key)
         if key not in _LOADED:
             if len(_LOADED) >= _LOADED_SIZE:
                 _LOADED.pop(next(iter(_LOADED)))
             function = lean_step_function(
                 self._transcription, self._function, reference, self._options, shifts,
-                statistics,
+                statistics, statistics_size,
             )  # fmt: skip
             _LOADED[key] = compiled_function(function, self._options, link=(self._library,))
         function, library = _LOADED[key]

@@ -147,8 +147,8 @@ class _Memory:
     age: int = 0  # samples since ``plan`` was computed
     last_solution: OcpSolution | None = None  # what the solver returned last (may have failed)
 
-    # The plan packed as the compiled step's w = [vec(X); vec(U)] (read-only), or None.
-    packed = None
+    # The lean path's [w; u_0] (w = [vec(X); vec(U)], read-only), or None.
+    plan_array = None
 
     def __deepcopy__(self, memo):
         # Drake clones abstract state by deepcopy; this value is immutable (frozen
@@ -159,27 +159,27 @@ class _Memory:
 
 class _LeanMemory:
     """A :class:`_Memory` made by the lean path (NmpcController's compiled sample): the
-    accepted plan kept packed, as the C function gave it, its OcpSolution (the
+    accepted plan kept packed ([w; u_0] as the C function gave it), its OcpSolution (the
     CompiledBackend's SqpSolution, field for field) built only when asked for (the
     general path's warm start or fallback, ``get_last_solution``). Immutable as _Memory."""
 
-    __slots__ = ("packed", "_u0", "_numbers", "_solution")
+    __slots__ = ("plan_array", "_numbers", "_solution")
     age = 0
 
-    def __init__(self, packed: np.ndarray, u0: np.ndarray, numbers: tuple):
-        self.packed = packed  # read-only
-        self._u0 = u0  # read-only
-        self._numbers = numbers  # (SqpSolution, unpack, cost, status, iterations, solve_time)
+    def __init__(self, plan_array: np.ndarray, numbers: tuple):
+        self.plan_array = plan_array  # [w; u_0], read-only
+        # (SqpSolution, num_w, unpack, cost, status, iterations, solve_time)
+        self._numbers = numbers
         self._solution = None
 
     @property
     def plan(self) -> OcpSolution:
         if self._solution is None:
-            solution_class, unpack, cost, status, iterations, solve_time = self._numbers
+            solution_class, num_w, unpack, cost, status, iterations, solve_time = self._numbers
             cost, iterations = float(cost), int(iterations)  # as CompiledBackend.solve's
-            X, U = unpack(self.packed)
+            X, U = unpack(self.plan_array[:num_w])
             self._solution = solution_class(
-                u0=self._u0, U=U, X=X, cost=cost, success=True, status=status,
+                u0=self.plan_array[num_w:], U=U, X=X, cost=cost, success=True, status=status,
                 iterations=iterations, solve_time=solve_time, fast_status=status,
                 fast_iterations=iterations, fast_solve_time=solve_time,
             )  # fmt: skip
@@ -317,9 +317,6 @@ class NmpcController(LeafSystem):
             raise ValueError(f"lean = {lean!r} is not allowed: give True or False")
         self._lean = self._lean_step(end_effector_target) if lean else None
         self.lean_samples = 0  # samples the lean path finished (not in the Context)
-        # The statistics the lean path sets (the others are counters, left or counted).
-        self._lean_blocks = (slice(0, _FAILURES), slice(_CONSECUTIVE_FAILURES, _BACKEND_FALLBACKS))
-        assert _SAMPLES == _FAILURES + 1 and _CONSECUTIVE_FAILURES == _SAMPLES + 1
 
     def _lean_step(self, end_effector_target):
         """The lean path's compiled call (CompiledBackend.lean_step), or None where the
@@ -352,22 +349,27 @@ class NmpcController(LeafSystem):
         status = RTI_STATUS if mode == "rti" else "Solve_Succeeded"
         code = float(status_code(status))
 
-        def statistics(info):
-            # The statistics of an accepted sample, as _general_update writes them: the
-            # entries it sets (the counters failures and backend_fallbacks are left, +0.0;
-            # samples is counted in Python). The torque reference's excess is the report's
-            # max(excess, 0.0), which keeps -0.0 (c ? x : 0 in the C code, as Python's max).
+        def statistics(info, previous):
+            # The statistics of an accepted sample, as _general_update writes them (its
+            # counters' += 0.0 left out: they are never -0.0). The torque reference's
+            # excess is the report's max(excess, 0.0), which keeps -0.0 (c ? x : 0 in the
+            # C code, as Python's max).
             import casadi as ca
 
             values = [ca.MX(0.0)] * len(STAT_NAMES)
             values[_ITERATIONS], values[_STATUS] = info["iterations"], ca.MX(code)
             values[_COST], values[_SUCCESS] = info["cost"], ca.MX(1.0)
+            values[_FAILURES] = previous[_FAILURES]
+            values[_SAMPLES] = previous[_SAMPLES] + 1.0
             values[_REFERENCE_CLIPPED] = info["clipped"]
             excess = info["excess"]
             values[_TORQUE_REFERENCE_EXCESS] = ca.if_else(excess >= 0, excess, 0)
+            values[_BACKEND_FALLBACKS] = previous[_BACKEND_FALLBACKS]
             return ca.vertcat(*values)
 
-        lean = self._backend.lean_step(fused.function, shifts, statistics, (STAT_NAMES, code))
+        lean = self._backend.lean_step(
+            fused.function, shifts, statistics, len(STAT_NAMES), (STAT_NAMES, code)
+        )
         transcription = self._backend.transcription
         self._lean_constants = (
             transcription.num_x, transcription.num_w, SqpSolution, transcription.unpack, status
@@ -466,7 +468,7 @@ class NmpcController(LeafSystem):
         preview = self._reference_preview.Eval(context)
         lean = self._lean
         if lean is not None and memory.age == 0 and (
-            memory.packed is not None or memory.plan is not None
+            memory.plan_array is not None or memory.plan is not None
         ):
             if self._lean_update(context, state, memory, x_hat, preview, start):
                 return
@@ -477,18 +479,19 @@ class NmpcController(LeafSystem):
         written, where the general path must take it."""
         lean = self._lean
         num_x, num_w, solution_class, unpack, status = self._lean_constants
-        packed = memory.packed
-        if packed is None:  # a plan of the general path
+        plan_array = memory.plan_array
+        if plan_array is None:  # a plan of the general path
             plan = memory.plan
             lean.w_prev[:num_x] = plan.X.ravel()
             lean.w_prev[num_x:] = plan.U.ravel()
         else:
-            lean.w_prev[:] = packed
+            lean.plan_prev[:] = plan_array
         lean.x_hat[:] = x_hat
         lean.preview[:] = preview
         # What the writes need, fetched before the call (Drake's handles; the time).
         values = state.get_mutable_discrete_state()
         stats = values.get_mutable_value(self._stats_index)
+        lean.statistics_prev[:] = stats
         memory_value = state.get_mutable_abstract_state(self._memory_index)
         t = context.get_time()
         # LeanStep.__call__, inlined.
@@ -499,18 +502,14 @@ class NmpcController(LeafSystem):
         solve_time = time.perf_counter() - call_start
         if info[0] != 1.0:
             return False
-        plan = lean.plan.copy()  # [w; u_0], read-only views of one new array
-        plan.setflags(write=False)
-        w, u0 = plan[:num_w], plan[num_w:]
+        plan_array = lean.plan.copy()  # [w; u_0]
+        plan_array.setflags(write=False)
         new_stats = lean.statistics
-        head, tail = self._lean_blocks
-        stats[head] = new_stats[head]
-        stats[tail] = new_stats[tail]
-        stats[_SAMPLES] += 1.0
-        values.set_value(self._torque_index, u0)
-        numbers = (solution_class, unpack, new_stats[_COST], status, new_stats[_ITERATIONS],
-                   solve_time)  # fmt: skip
-        memory_value.set_value(_LeanMemory(w, u0, numbers))
+        stats[:] = new_stats
+        values.set_value(self._torque_index, lean.u0)
+        numbers = (solution_class, num_w, unpack, new_stats[_COST], status,
+                   new_stats[_ITERATIONS], solve_time)  # fmt: skip
+        memory_value.set_value(_LeanMemory(plan_array, numbers))
         self.lean_samples += 1
         self._timing._rows.append((t, solve_time, time.perf_counter() - start))  # floats
         return True
