@@ -522,3 +522,45 @@ def test_lean_path_only_where_it_is_the_general_path(parsed_arm):
     assert not NmpcController(capped, parsed_arm, backend=backend).uses_lean_path
     with pytest.raises(ValueError, match="lean = 1 is not allowed"):
         NmpcController(config, parsed_arm, backend=backend, lean=1)
+
+
+def test_lean_step_call_is_the_backends_solve_bit_for_bit(rng, parsed_arm):
+    # One call of the lean function against CompiledBackend.solve on the problem and warm
+    # start the general path builds, from random states and references (bounds active on
+    # some): the same plan and u_0, bit for bit; a NaN measurement is not accepted.
+    from drake_arm.controllers.compiled_backend import CompiledBackend
+    from drake_arm.controllers.nmpc import NmpcController
+
+    config = ocp.NmpcConfig(dt=0.1, backend="compiled", torque_limit=(15.0, 8.0))
+    backend = CompiledBackend(config, parsed_arm)
+    controller = NmpcController(config, parsed_arm, backend=backend)
+    lean, maker = controller._lean, controller._make_problem
+    transcription = backend.transcription
+    accepted = saturated = 0
+    for t in rng.uniform(0, 20, 30):
+        reference = Sinusoid(amplitude=rng.uniform(0.1, 1.0, 2), frequency=rng.uniform(0.5, 3, 2))
+        preview = preview_at(reference, t, config)
+        x_hat = rng.uniform(-0.5, 0.5, 4)
+        problem, _ = maker(x_hat, preview)
+        previous = backend.solve(problem)  # a plan to shift (dt = h: one node)
+        if not previous.success or problem.hold:
+            continue
+        x_next = previous.X[1] + rng.normal(0, 1e-3, 4)
+        t_next = t + config.dt
+        preview_next = preview_at(reference, t_next, config)
+        problem_next, _ = maker(x_next, preview_next)
+        expected = backend.solve(problem_next, backend.shift(previous, x_next))
+        lean.w_prev[:] = transcription.pack(previous.X, previous.U)
+        lean.x_hat[:], lean.preview[:] = x_next, preview_next
+        ok, _ = lean()
+        want = expected.success and not expected.fallback and not problem_next.hold
+        assert ok == want
+        if ok:
+            accepted += 1
+            assert lean.w.tobytes() == transcription.pack(expected.X, expected.U).tobytes()
+            assert lean.u0.tobytes() == expected.u0.tobytes()
+            saturated += bool(np.any(np.abs(expected.U) >= np.array(config.torque_limit) - 1e-9))
+        lean.x_hat[1] = np.nan
+        ok, _ = lean()
+        assert not ok and not lean.w.any()  # the solve skipped: zeros
+    assert accepted > 10 and saturated > 0

@@ -920,7 +920,8 @@ class LeanStep:
         self.w, self.u0 = self.plan[:num_w], self.plan[num_w:]
         self.info = np.zeros(len(LEAN_INFO_NAMES))
         self.statistics = np.zeros(function.numel_out(3))
-        self._buffer, self._evaluate = function.buffer()
+        # evaluate(): one call on the buffers, unchecked (see __call__).
+        self._buffer, self.evaluate = function.buffer()
         for i, array in enumerate((self.x_hat, self.preview, self.w_prev, self.statistics_prev)):
             self._buffer.set_arg(i, memoryview(array))
         for i, array in enumerate((self.w, self.u0, self.info, self.statistics)):
@@ -934,7 +935,7 @@ class LeanStep:
         info = self.info
         info[0] = 0.0
         start = time.perf_counter()
-        self._evaluate()
+        self.evaluate()
         elapsed = time.perf_counter() - start
         return info[0] == 1.0 and self._buffer.ret() == 0, elapsed
 

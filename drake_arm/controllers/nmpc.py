@@ -494,11 +494,12 @@ class NmpcController(LeafSystem):
         lean.statistics_prev[:] = stats
         memory_value = state.get_mutable_abstract_state(self._memory_index)
         t = context.get_time()
-        # LeanStep.__call__, inlined.
+        # LeanStep.__call__, inlined, without its return-code call (~1 µs): "accepted" is
+        # written only after the solve returned, so a call that stopped early reads 0.
         info = lean.info
         info[0] = 0.0
         call_start = time.perf_counter()
-        lean._evaluate()
+        lean.evaluate()
         solve_time = time.perf_counter() - call_start
         if info[0] != 1.0:
             return False
