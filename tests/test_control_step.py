@@ -564,3 +564,31 @@ def test_lean_step_call_is_the_backends_solve_bit_for_bit(rng, parsed_arm):
         ok, _ = lean()
         assert not ok and not lean.w.any()  # the solve skipped: zeros
     assert accepted > 10 and saturated > 0
+
+
+def test_no_lean_path_when_it_cannot_be_built(tmp_path, parsed_arm):
+    # The step's library gone from its cache folder after the backend loaded it (a cache
+    # cleaned under a running process): the lean function cannot link it, so the
+    # controller warns and takes the general path, which still solves.
+    import shutil
+
+    from drake_arm.controllers.compiled_backend import CompiledBackend, CompiledOptions
+    from drake_arm.controllers.nmpc import NmpcController
+
+    config = ocp.NmpcConfig(dt=0.1, backend="compiled")
+    library = CompiledBackend(config, parsed_arm).library
+    shutil.copy(library, tmp_path / library.name)  # the same hash: found, not compiled
+    backend = CompiledBackend(config, parsed_arm, options=CompiledOptions(cache_dir=tmp_path))
+    assert backend.library == tmp_path / library.name
+    (tmp_path / library.name).unlink()
+    with pytest.warns(RuntimeWarning, match="no lean path"):
+        controller = NmpcController(config, parsed_arm, backend=backend)
+    assert not controller.uses_lean_path
+    context = controller.CreateDefaultContext()
+    controller.get_input_port_estimated_state().FixValue(context, np.zeros(4))
+    controller.get_input_port_reference_preview().FixValue(
+        context, preview_at(Sinusoid(), 0.0, config)
+    )
+    state = context.get_mutable_state()
+    controller._update(context, state)
+    assert controller.get_last_solution(context).success

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+import warnings
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -367,9 +368,18 @@ class NmpcController(LeafSystem):
             values[_BACKEND_FALLBACKS] = previous[_BACKEND_FALLBACKS]
             return ca.vertcat(*values)
 
-        lean = self._backend.lean_step(
-            fused.function, shifts, statistics, len(STAT_NAMES), (STAT_NAMES, code)
-        )
+        try:
+            lean = self._backend.lean_step(
+                fused.function, shifts, statistics, len(STAT_NAMES), (STAT_NAMES, code)
+            )
+        except (RuntimeError, ValueError, OSError) as error:  # e.g. a read-only cache
+            warnings.warn(
+                f"NmpcController: no lean path ({error}); every sample takes the general "
+                "path (the same results, slower)",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+            return None
         transcription = self._backend.transcription
         self._lean_constants = (
             transcription.num_x, transcription.num_w, SqpSolution, transcription.unpack, status
