@@ -199,6 +199,28 @@ def test_reference_source_ports_are_the_old_arithmetic_bit_for_bit(rng, joints):
     ).tobytes()
 
 
+def test_sinusoid_preview_call_is_evaluate_into_bit_for_bit(rng):
+    # The preview's buffered CasADi call against the numpy arithmetic, where folding a
+    # constant would change a bit: zero offsets, amplitudes and phases (a + A·s with
+    # a = 0 keeps -0.0 only without folding), negative frequencies, t = 0 and -0.0.
+    fields = [
+        dict(offset=0.0, amplitude=(0.0, 0.3), frequency=(-1.0, 2.0), phase=0.0),
+        dict(offset=(0.0, -0.0), amplitude=(-0.5, 0.0), frequency=(0.0, -3.0), phase=(-0.0, 1.0)),
+        dict(offset=tuple(rng.uniform(-1, 1, 7)), amplitude=tuple(rng.uniform(-2, 2, 7)),
+             frequency=tuple(rng.uniform(-5, 5, 7)), phase=tuple(rng.uniform(-3, 3, 7))),
+    ]  # fmt: skip
+    for field in fields:
+        reference = Sinusoid(**field)
+        offsets = 0.1 * np.arange(6)
+        preview = reference.preview_evaluator(offsets)
+        out = np.zeros(offsets.size * 3 * reference.num_joints)
+        for t in (0.0, -0.0, *rng.uniform(0, 1e3, 20)):
+            preview(t, out)
+            want = np.zeros((offsets.size, 3 * reference.num_joints))
+            reference.evaluate_into(t + offsets, want)
+            assert out.tobytes() == want.tobytes()
+
+
 @pytest.fixture(scope="module")
 def parsed_arm():
     """The paper's arm generated from its URDF: a CasADi inverse dynamics (the fused path)."""
@@ -345,3 +367,228 @@ def test_pid_update_is_the_numpy_law_bit_for_bit(rng, anti_windup, joints):
     assert {s[0] for s in seen} == {0.0, 1.0} and {s[1] for s in seen} == {0.0, 1.0}
     assert {s[2] for s in seen} == {0.0, 1.0} and {s[3] for s in seen} == {0.0, 1.0}
     assert True in {s[4] for s in seen}
+
+
+# --- The lean path (NmpcController's usual compiled sample in one C call) ----------------
+
+_PLAN_FIELDS = ("u0", "U", "X", "cost", "success", "status", "iterations", "fallback",
+                "fast_status", "fast_iterations")  # fmt: skip
+
+
+def _recording_controller(*args, **kwargs):
+    """An NmpcController that keeps, after every update, its solver's last answer (the
+    plan as get_last_solution returns it), the memory's age and plan (both paths'
+    methods wrapped on the instance: the diagram takes NmpcController itself only)."""
+    from drake_arm.controllers.nmpc import NmpcController
+
+    controller = NmpcController(*args, **kwargs)
+    controller.answers = []
+
+    def recorded(method):
+        def update(context, state, *rest):
+            finished = method(context, state, *rest)
+            if finished is not False:  # the lean path's False: the general path follows
+                memory = state.get_abstract_state(controller._memory_index).get_value()
+                controller.answers.append((memory.last_solution, memory.age, memory.plan))
+            return finished
+
+        return update
+
+    controller._lean_update = recorded(controller._lean_update)
+    controller._general_update = recorded(controller._general_update)
+    return controller
+
+
+def _lean_and_general_runs(config, options, scenario, reference, parsed_arm):
+    from drake_arm.controllers.compiled_backend import CompiledBackend
+    from drake_arm.diagram import SimulateClosedLoop
+
+    runs = {}
+    for lean in (True, False):
+        backend = CompiledBackend(config, parsed_arm, options=options)
+        controller = _recording_controller(config, parsed_arm, backend=backend, lean=lean)
+        assert controller.uses_lean_path == lean
+        result = SimulateClosedLoop(scenario, controller=controller, reference=reference)
+        assert result.stopped_reason is None
+        runs[lean] = (controller, result)
+    (lean, lean_run), (general, general_run) = runs[True], runs[False]
+    # The logs: state, torque, statistics (the Context's discrete state), bit for bit.
+    for name in ("x", "u", "stats"):
+        assert getattr(lean_run, name).tobytes() == getattr(general_run, name).tobytes(), name
+    # The abstract state after every update: the same plans, statuses and ages.
+    assert len(lean.answers) == len(general.answers) > 0
+    for (a, age_a, plan_a), (b, age_b, plan_b) in zip(lean.answers, general.answers, strict=True):
+        assert age_a == age_b
+        for x, y in ((a, b), (plan_a, plan_b)):
+            assert (x is None) == (y is None)
+            if x is None:
+                continue
+            assert type(x) is type(y)
+            for field in _PLAN_FIELDS:
+                u, v = getattr(x, field), getattr(y, field)
+                if isinstance(v, np.ndarray):
+                    assert u.tobytes() == v.tobytes() and u.shape == v.shape, field
+                    assert not u.flags.writeable, field
+                else:
+                    assert u == v and type(u) is type(v), field
+    assert general.lean_samples == 0
+    return lean, general_run
+
+
+def _lean_eligible(answers) -> int:
+    """The samples the lean path should finish without a governor: after an accepted
+    plan (age 0), the compiled step's own plan accepted (no hold, no fallback, no
+    failure)."""
+    count = 0
+    for (answer, _, _), (_, age, plan) in zip(answers[1:], answers[:-1], strict=True):
+        count += (
+            age == 0 and plan is not None and answer is not None and answer.success
+            and not answer.fallback and answer.fast_status in ("Solve_Succeeded", "RTI_Step_Taken")
+        )  # fmt: skip
+    return count
+
+
+@pytest.fixture(scope="module")
+def paper_dt001():
+    from drake_arm.scenario import FaultSpec
+    from drake_arm.studies.paper_2020 import paper_scenarios
+
+    scenario = paper_scenarios(duration=3.0, backend="compiled")[0]
+    assert scenario.name == "nmpc_dt0.01"
+    # A sensor that stops answering for three samples: NaN measurements.
+    return dataclasses.replace(scenario, faults=FaultSpec(sensor_dropouts=[[1.0, 0.03]]))
+
+
+def test_lean_path_is_the_general_path_bit_for_bit(paper_dt001, parsed_arm):
+    from drake_arm.controllers.compiled_backend import CompiledOptions
+    from drake_arm.controllers.nmpc import STAT_INDEX
+
+    # dt = 0.01 s, h = 0.1 s (no shift per sample), tight velocity and torque bounds and the
+    # terminal hold: samples with a clipped reference, an active torque bound, a hold
+    # (IPOPT's), a NaN measurement, and the lean path's usual ones in between. Without
+    # the governor, so that the lean path must finish every sample the compiled step did.
+    config = dataclasses.replace(
+        paper_dt001.controller_config(), terminal_hold=0.9, torque_limit=(20.0, 7.0),
+        velocity_limit=(0.95, 0.95), reference_governor=None,
+    )  # fmt: skip
+    reference = Sinusoid(amplitude=(0.6, 0.4), frequency=(1.5, 2.5))
+    lean, run = _lean_and_general_runs(
+        config, CompiledOptions(), paper_dt001, reference, parsed_arm
+    )
+    stats = run.stats
+    samples = int(stats[-1, STAT_INDEX["samples"]])
+    assert samples == 300
+    holds = sum(a is not None and a.fast_status == "Terminal_Hold" for a, _, _ in lean.answers)
+    assert stats[:, STAT_INDEX["measurement_fault"]].sum() == 3
+    assert stats[:, STAT_INDEX["reference_clipped"]].sum() > 0
+    assert (np.abs(run.u) >= np.array(config.torque_limit) - 1e-9).any()  # the torque bound
+    assert 0 < holds < samples
+    assert lean.lean_samples == _lean_eligible(lean.answers) > 0
+
+
+def test_lean_rti_path_is_the_general_path_bit_for_bit(paper_dt001, parsed_arm):
+    from drake_arm.controllers.compiled_backend import CompiledOptions
+    from drake_arm.controllers.nmpc import STAT_INDEX
+
+    # dt = h = 0.1 s (one shift per sample), RTI with a defect limit that rejects some
+    # steps: those are IPOPT's (the backend's fallback), the others the lean path's; the
+    # paper's governor and hold, whose samples the general path takes.
+    scenario = dataclasses.replace(
+        paper_dt001, controller=dataclasses.replace(paper_dt001.controller, dt=0.1)
+    )
+    config = scenario.controller_config()
+    reference = Sinusoid(amplitude=(0.6, 0.4), frequency=(1.5, 2.5))
+    options = CompiledOptions(mode="rti", rti_defect_limit=1e-3)
+    lean, run = _lean_and_general_runs(config, options, scenario, reference, parsed_arm)
+    stats = run.stats
+    assert stats[-1, STAT_INDEX["backend_fallbacks"]] > 0  # rejected RTI steps
+    assert stats[:, STAT_INDEX["measurement_fault"]].sum() == 1
+    assert config.reference_governor is not None and config.terminal_hold is not None
+    assert 0 < lean.lean_samples <= _lean_eligible(lean.answers) < stats[-1, STAT_INDEX["samples"]]
+
+
+def test_lean_path_only_where_it_is_the_general_path(parsed_arm):
+    from drake_arm.controllers.compiled_backend import CompiledBackend
+    from drake_arm.controllers.nmpc import NmpcController
+
+    config = ocp.NmpcConfig(dt=0.01, prediction_step=0.1, backend="compiled")
+    backend = CompiledBackend(config, parsed_arm)
+    assert NmpcController(config, parsed_arm, backend=backend).uses_lean_path
+    assert not NmpcController(config, parsed_arm, backend=backend, lean=False).uses_lean_path
+    # The paper's equations (a numpy feed-forward), a solve-time cap: the general path.
+    assert not NmpcController(config).uses_lean_path
+    capped = dataclasses.replace(config, max_solve_time=1.0)
+    backend = CompiledBackend(capped, parsed_arm)
+    assert not NmpcController(capped, parsed_arm, backend=backend).uses_lean_path
+    with pytest.raises(ValueError, match="lean = 1 is not allowed"):
+        NmpcController(config, parsed_arm, backend=backend, lean=1)
+
+
+def test_lean_step_call_is_the_backends_solve_bit_for_bit(rng, parsed_arm):
+    # One call of the lean function against CompiledBackend.solve on the problem and warm
+    # start the general path builds, from random states and references (bounds active on
+    # some): the same plan and u_0, bit for bit; a NaN measurement is not accepted.
+    from drake_arm.controllers.compiled_backend import CompiledBackend
+    from drake_arm.controllers.nmpc import NmpcController
+
+    config = ocp.NmpcConfig(dt=0.1, backend="compiled", torque_limit=(15.0, 8.0))
+    backend = CompiledBackend(config, parsed_arm)
+    controller = NmpcController(config, parsed_arm, backend=backend)
+    lean, maker = controller._lean, controller._make_problem
+    transcription = backend.transcription
+    accepted = saturated = 0
+    for t in rng.uniform(0, 20, 30):
+        reference = Sinusoid(amplitude=rng.uniform(0.1, 1.0, 2), frequency=rng.uniform(0.5, 3, 2))
+        preview = preview_at(reference, t, config)
+        x_hat = rng.uniform(-0.5, 0.5, 4)
+        problem, _ = maker(x_hat, preview)
+        previous = backend.solve(problem)  # a plan to shift (dt = h: one node)
+        if not previous.success or problem.hold:
+            continue
+        x_next = previous.X[1] + rng.normal(0, 1e-3, 4)
+        t_next = t + config.dt
+        preview_next = preview_at(reference, t_next, config)
+        problem_next, _ = maker(x_next, preview_next)
+        expected = backend.solve(problem_next, backend.shift(previous, x_next))
+        lean.w_prev[:] = transcription.pack(previous.X, previous.U)
+        lean.x_hat[:], lean.preview[:] = x_next, preview_next
+        ok, _ = lean()
+        want = expected.success and not expected.fallback and not problem_next.hold
+        assert ok == want
+        if ok:
+            accepted += 1
+            assert lean.w.tobytes() == transcription.pack(expected.X, expected.U).tobytes()
+            assert lean.u0.tobytes() == expected.u0.tobytes()
+            saturated += bool(np.any(np.abs(expected.U) >= np.array(config.torque_limit) - 1e-9))
+        lean.x_hat[1] = np.nan
+        ok, _ = lean()
+        assert not ok and not lean.w.any()  # the solve skipped: zeros
+    assert accepted > 10 and saturated > 0
+
+
+def test_no_lean_path_when_it_cannot_be_built(tmp_path, parsed_arm):
+    # The step's library gone from its cache folder after the backend loaded it (a cache
+    # cleaned under a running process): the lean function cannot link it, so the
+    # controller warns and takes the general path, which still solves.
+    import shutil
+
+    from drake_arm.controllers.compiled_backend import CompiledBackend, CompiledOptions
+    from drake_arm.controllers.nmpc import NmpcController
+
+    config = ocp.NmpcConfig(dt=0.1, backend="compiled")
+    library = CompiledBackend(config, parsed_arm).library
+    shutil.copy(library, tmp_path / library.name)  # the same hash: found, not compiled
+    backend = CompiledBackend(config, parsed_arm, options=CompiledOptions(cache_dir=tmp_path))
+    assert backend.library == tmp_path / library.name
+    (tmp_path / library.name).unlink()
+    with pytest.warns(RuntimeWarning, match="no lean path"):
+        controller = NmpcController(config, parsed_arm, backend=backend)
+    assert not controller.uses_lean_path
+    context = controller.CreateDefaultContext()
+    controller.get_input_port_estimated_state().FixValue(context, np.zeros(4))
+    controller.get_input_port_reference_preview().FixValue(
+        context, preview_at(Sinusoid(), 0.0, config)
+    )
+    state = context.get_mutable_state()
+    controller._update(context, state)
+    assert controller.get_last_solution(context).success

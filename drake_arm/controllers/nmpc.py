@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+import warnings
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -147,10 +148,47 @@ class _Memory:
     age: int = 0  # samples since ``plan`` was computed
     last_solution: OcpSolution | None = None  # what the solver returned last (may have failed)
 
+    # The lean path's [w; u_0] (w = [vec(X); vec(U)], read-only), or None.
+    plan_array = None
+
     def __deepcopy__(self, memo):
         # Drake clones abstract state by deepcopy; this value is immutable (frozen
         # dataclasses of read-only arrays, never modified in place), so sharing it is a
         # correct copy and saves ~0.1 ms per clone.
+        return self
+
+
+class _LeanMemory:
+    """A :class:`_Memory` made by the lean path (NmpcController's compiled sample): the
+    accepted plan kept packed ([w; u_0] as the C function gave it), its OcpSolution (the
+    CompiledBackend's SqpSolution, field for field) built only when asked for (the
+    general path's warm start or fallback, ``get_last_solution``). Immutable as _Memory."""
+
+    __slots__ = ("plan_array", "_numbers", "_solution")
+    age = 0
+
+    def __init__(self, plan_array: np.ndarray, numbers: tuple):
+        self.plan_array = plan_array  # [w; u_0], read-only
+        # (SqpSolution, num_w, unpack, cost, status, iterations, solve_time)
+        self._numbers = numbers
+        self._solution = None
+
+    @property
+    def plan(self) -> OcpSolution:
+        if self._solution is None:
+            solution_class, num_w, unpack, cost, status, iterations, solve_time = self._numbers
+            cost, iterations = float(cost), int(iterations)  # as CompiledBackend.solve's
+            X, U = unpack(self.plan_array[:num_w])
+            self._solution = solution_class(
+                u0=self.plan_array[num_w:], U=U, X=X, cost=cost, success=True, status=status,
+                iterations=iterations, solve_time=solve_time, fast_status=status,
+                fast_iterations=iterations, fast_solve_time=solve_time,
+            )  # fmt: skip
+        return self._solution
+
+    last_solution = plan
+
+    def __deepcopy__(self, memo):
         return self
 
 
@@ -201,7 +239,10 @@ class NmpcController(LeafSystem):
     :class:`~drake_arm.arm_model.ArmModel`; default: the paper's equations,
     ``EquationsArmModel()``). The ``backend`` keyword swaps in a prebuilt
     :class:`OcpBackend` for the same config (e.g. for tests); by default
-    ``config.backend`` is built for ``model``.
+    ``config.backend`` is built for ``model``. ``lean`` (default True) lets the
+    compiled backend finish its usual samples in one C call (see
+    ``uses_lean_path``; the same Context bit for bit); False runs the general
+    path every sample.
     """
 
     def __init__(
@@ -211,6 +252,7 @@ class NmpcController(LeafSystem):
         *,
         backend: OcpBackend | None = None,
         end_effector_target=None,
+        lean: bool = True,
     ):
         super().__init__()
         # An end-effector cost (config.end_effector_weight > 0) needs its targets p*(t)
@@ -261,6 +303,9 @@ class NmpcController(LeafSystem):
         self._solver_statistics = self.DeclareStateOutputPort(
             "solver_statistics", self._stats_index
         )
+        # Plain ints from here on: pybind converts an int faster than Drake's index types.
+        self._torque_index, self._stats_index = int(self._torque_index), int(self._stats_index)
+        self._memory_index = int(self._memory_index)
         self.DeclarePeriodicUnrestrictedUpdateEvent(config.dt, 0.0, self._update)
         self._timing = TimingRecord()
         # Made once: the per-sample constants of _update.
@@ -269,6 +314,82 @@ class NmpcController(LeafSystem):
         self._minus_limit = -self._limit
         self._zero_state = np.zeros(config.nx)
         self._node_times = config.h * np.arange(config.horizon + 1)
+        if not isinstance(lean, bool):
+            raise ValueError(f"lean = {lean!r} is not allowed: give True or False")
+        self._lean = self._lean_step(end_effector_target) if lean else None
+        self.lean_samples = 0  # samples the lean path finished (not in the Context)
+
+    def _lean_step(self, end_effector_target):
+        """The lean path's compiled call (CompiledBackend.lean_step), or None where the
+        general path must run every sample.
+
+        The lean path is the usual sample of the compiled backend as one C call: a
+        parsed arm (the reference check a CasADi Function), no disturbance, payload or
+        end-effector input, a warm start, no solve-time cap. It finishes only the
+        samples that follow an accepted plan (age 0) and whose reference and solve pass
+        every check; any other sample (hold, failure, rejection, non-finite input, the
+        first one) runs the general path, so both give the same Context bit for bit.
+        """
+        from drake_arm.controllers.compiled_backend import CompiledBackend
+        from drake_arm.controllers.fast_backend import RTI_STATUS, SqpSolution
+
+        config, fused = self._config, self._make_problem._fused
+        if (
+            type(self._backend) is not CompiledBackend
+            or fused is None
+            or config.disturbance_input
+            or config.payload_input
+            or end_effector_target is not None
+            or config.solve_time_cap is not None
+            or not config.warm_start
+        ):
+            return None
+        # The warm start's shifts after one sample (as _warm_start counts them, age 0).
+        shifts = min(round(config.dt / config.h), config.horizon + 1)
+        mode = self._backend.options.mode
+        status = RTI_STATUS if mode == "rti" else "Solve_Succeeded"
+        code = float(status_code(status))
+
+        def statistics(info, previous):
+            # The statistics of an accepted sample, as _general_update writes them (its
+            # counters' += 0.0 left out: they are never -0.0). The torque reference's
+            # excess is the report's max(excess, 0.0), which keeps -0.0 (c ? x : 0 in the
+            # C code, as Python's max).
+            import casadi as ca
+
+            values = [ca.MX(0.0)] * len(STAT_NAMES)
+            values[_ITERATIONS], values[_STATUS] = info["iterations"], ca.MX(code)
+            values[_COST], values[_SUCCESS] = info["cost"], ca.MX(1.0)
+            values[_FAILURES] = previous[_FAILURES]
+            values[_SAMPLES] = previous[_SAMPLES] + 1.0
+            values[_REFERENCE_CLIPPED] = info["clipped"]
+            excess = info["excess"]
+            values[_TORQUE_REFERENCE_EXCESS] = ca.if_else(excess >= 0, excess, 0)
+            values[_BACKEND_FALLBACKS] = previous[_BACKEND_FALLBACKS]
+            return ca.vertcat(*values)
+
+        try:
+            lean = self._backend.lean_step(
+                fused.function, shifts, statistics, len(STAT_NAMES), (STAT_NAMES, code)
+            )
+        except (RuntimeError, ValueError, OSError) as error:  # e.g. a read-only cache
+            warnings.warn(
+                f"NmpcController: no lean path ({error}); every sample takes the general "
+                "path (the same results, slower)",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+            return None
+        transcription = self._backend.transcription
+        self._lean_constants = (
+            transcription.num_x, transcription.num_w, SqpSolution, transcription.unpack, status
+        )  # fmt: skip
+        return lean
+
+    @property
+    def uses_lean_path(self) -> bool:
+        """True if this controller finishes its usual samples in one compiled call."""
+        return self._lean is not None
 
     @property
     def config(self) -> NmpcConfig:
@@ -352,13 +473,63 @@ class NmpcController(LeafSystem):
 
     def _update(self, context, state):
         start = time.perf_counter()
-        config = self._config
         memory = context.get_abstract_state(self._memory_index).get_value()
+        x_hat = self._estimated_state.Eval(context)  # a new float array
+        preview = self._reference_preview.Eval(context)
+        lean = self._lean
+        if lean is not None and memory.age == 0 and (
+            memory.plan_array is not None or memory.plan is not None
+        ):
+            if self._lean_update(context, state, memory, x_hat, preview, start):
+                return
+        self._general_update(context, state, memory, x_hat, preview, start)
+
+    def _lean_update(self, context, state, memory, x_hat, preview, start) -> bool:
+        """The usual sample in one compiled call (see _lean_step); False, with nothing
+        written, where the general path must take it."""
+        lean = self._lean
+        num_x, num_w, solution_class, unpack, status = self._lean_constants
+        plan_array = memory.plan_array
+        if plan_array is None:  # a plan of the general path
+            plan = memory.plan
+            lean.w_prev[:num_x] = plan.X.ravel()
+            lean.w_prev[num_x:] = plan.U.ravel()
+        else:
+            lean.plan_prev[:] = plan_array
+        lean.x_hat[:] = x_hat
+        lean.preview[:] = preview
+        # What the writes need, fetched before the call (Drake's handles; the time).
+        values = state.get_mutable_discrete_state()
+        stats = values.get_mutable_value(self._stats_index)
+        lean.statistics_prev[:] = stats
+        memory_value = state.get_mutable_abstract_state(self._memory_index)
+        t = context.get_time()
+        # LeanStep.__call__, inlined, without its return-code call (~1 µs): "accepted" is
+        # written only after the solve returned, so a call that stopped early reads 0.
+        info = lean.info
+        info[0] = 0.0
+        call_start = time.perf_counter()
+        lean.evaluate()
+        solve_time = time.perf_counter() - call_start
+        if info[0] != 1.0:
+            return False
+        plan_array = lean.plan.copy()  # [w; u_0]
+        plan_array.setflags(write=False)
+        new_stats = lean.statistics
+        stats[:] = new_stats
+        values.set_value(self._torque_index, lean.u0)
+        numbers = (solution_class, num_w, unpack, new_stats[_COST], status,
+                   new_stats[_ITERATIONS], solve_time)  # fmt: skip
+        memory_value.set_value(_LeanMemory(plan_array, numbers))
+        self.lean_samples += 1
+        self._timing._rows.append((t, solve_time, time.perf_counter() - start))  # floats
+        return True
+
+    def _general_update(self, context, state, memory, x_hat, preview, start):
+        config = self._config
         # The update's state starts as a copy of the context's: the statistics are
         # updated in place there (the held torque is read only for a fallback).
         stats = state.get_mutable_discrete_state(self._stats_index).get_mutable_value()
-        x_hat = self._estimated_state.Eval(context)  # a new float array
-        preview = self._reference_preview.Eval(context)
 
         measurement_ok = bool(np.isfinite(x_hat).all())
         disturbance = None
