@@ -2,6 +2,7 @@
 path give the same values, bit for bit, as the general code they stand in for."""
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -149,6 +150,28 @@ def test_with_p_ref_is_dataclasses_replace(rng):
         problem.with_p_ref(np.full((config.horizon + 1, 3), np.nan))
 
 
+def _numpy_trig_is_libm() -> bool:
+    """Whether numpy's float64 sin and cos give libm's bits here (CasADi calls libm). On
+    CPUs where numpy dispatches them to its own SIMD code (AVX-512) they may differ in
+    the last bit."""
+    x = np.random.default_rng(0).uniform(-1e3, 1e3, 4096)
+    return np.array_equal(np.sin(x), [math.sin(v) for v in x]) and np.array_equal(
+        np.cos(x), [math.cos(v) for v in x]
+    )
+
+
+NUMPY_TRIG_IS_LIBM = _numpy_trig_is_libm()
+
+
+def _assert_same_preview(value: np.ndarray, want: np.ndarray) -> None:
+    """The preview's CasADi call against numpy's arithmetic: bit for bit (signed zeros
+    too) where numpy's sin and cos are libm's, else within a few units in the last place."""
+    if NUMPY_TRIG_IS_LIBM:
+        assert value.tobytes() == want.tobytes()
+    else:
+        np.testing.assert_array_max_ulp(value, want, maxulp=4)
+
+
 def _sinusoid_rows_as_before(reference: Sinusoid, times) -> np.ndarray:
     """Sinusoid.evaluate_many as it was written before the preview's fast path: the
     fields made arrays per call, the products in the expression's order."""
@@ -185,7 +208,7 @@ def test_reference_source_ports_are_the_old_arithmetic_bit_for_bit(rng, joints):
                 else:
                     rows = reference.evaluate_many(times)
                 preview = source.get_output_port_preview().Eval(context)
-                assert preview.tobytes() == rows.ravel().tobytes()
+                _assert_same_preview(np.asarray(preview), rows.ravel())
                 desired = source.get_output_port_desired_state().Eval(context)
                 if isinstance(reference, Sinusoid):
                     q, v, _ = np.split(_sinusoid_rows_as_before(reference, [t])[0], 3)
@@ -218,7 +241,7 @@ def test_sinusoid_preview_call_is_evaluate_into_bit_for_bit(rng):
             preview(t, out)
             want = np.zeros((offsets.size, 3 * reference.num_joints))
             reference.evaluate_into(t + offsets, want)
-            assert out.tobytes() == want.tobytes()
+            _assert_same_preview(out, want.ravel())
 
 
 @pytest.fixture(scope="module")

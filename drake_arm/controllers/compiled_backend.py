@@ -89,6 +89,7 @@ from drake_arm.controllers import ocp
 from drake_arm.controllers.casadi_backend import CasadiBackend
 from drake_arm.controllers.fast_backend import (
     HOLD_SOLVERS,
+    HOLD_STATUS,
     RTI_STATUS,
     SqpOptions,
     SqpSolution,
@@ -1156,7 +1157,7 @@ class CompiledBackend(TranscribedBackend):
             return _as_sqp_solution(
                 self._ipopt_backend().solve(problem, warm_start),
                 fallback=False,
-                fast_status="Terminal_Hold",
+                fast_status=HOLD_STATUS,
             )
         if cold and options.mode == "rti":
             # No plan to refine (the first sample of a run): converge once with IPOPT.

@@ -109,6 +109,9 @@ JIT_CHOICES = ("auto", "on", "off")
 # for N >= SqpOptions.mapped_min_horizon.
 ORACLES = ("auto", "inline", "mapped")
 HOLD_SOLVERS = ("sqp", "ipopt")  # SqpOptions.hold_solver
+# SqpSolution.fast_status of a terminal-hold sample's accepted answer (the hold SQP's or,
+# with hold_solver "ipopt", IPOPT's); its status is the solver's own.
+HOLD_STATUS = "Terminal_Hold"
 ACTIVE_TOLERANCE = 1e-6  # how close to a bound a warm start counts as on it (lam_x kept)
 # Curvature (per unit of the cost) given to the hold's extra variables (slacks, holding
 # torque) in its Gauss-Newton Hessian, whose cost is linear in them: it keeps each QP's
@@ -725,7 +728,7 @@ class SqpBackend(TranscribedBackend):
             return _as_sqp_solution(
                 self._ipopt_backend().solve(problem, warm_start),
                 fallback=False,
-                fast_status="Terminal_Hold",
+                fast_status=HOLD_STATUS,
             )
         if cold and options.mode == "rti":
             # No plan to refine (the first sample of a run): converge once with IPOPT.
@@ -970,15 +973,17 @@ class _HoldSqp:
 
 def fast_answer(
     backend, fallback: bool, problem, warm_start, reject, status, iterations, fast_time, X, U,
-    cost, multipliers,
+    cost, multipliers, label: str | None = None,
 ) -> SqpSolution:  # fmt: skip
     """A fast solver's plan (X, U) as the solution when accepted (``reject`` None) or kept
     because ``fallback`` is off (then ``reject`` is its status); else the IPOPT answer of
     ``backend`` (a TranscribedBackend) to the same problem from the same warm start (the
-    previous good plan), flagged. ``multipliers()`` gives the accepted plan's warm start."""
+    previous good plan), flagged. ``multipliers()`` gives the accepted plan's warm start;
+    ``label`` its ``fast_status`` (default: ``status``)."""
     accepted = reject is None
     if not accepted:
         status = reject
+    fast_status = label if accepted and label is not None else status
     if accepted or not fallback:
         # An accepted plan is finite and within the bounds; a rejected one (kept because
         # the fallback is off) may not be, hence nan_to_num before the clip.
@@ -992,7 +997,7 @@ def fast_answer(
             iterations=iterations,
             solve_time=fast_time,
             warm_start_data=multipliers() if accepted else None,
-            fast_status=status,
+            fast_status=fast_status,
             fast_iterations=iterations,
             fast_solve_time=fast_time,
         )
@@ -1025,6 +1030,7 @@ def solve_hold(backend, hold: _HoldSqp, problem, warm_start, fallback: bool) -> 
         float(hold.outputs["f"][0]),
         # The plan's multipliers, and the hold's own apart (as IPOPT's hold).
         lambda: Multipliers(lam_x[:num_w], lam_g[:num_g], lam_x[num_w:], lam_g[num_g:]),
+        label=HOLD_STATUS,
     )  # fmt: skip
 
 
