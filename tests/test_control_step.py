@@ -488,7 +488,7 @@ def test_lean_path_is_the_general_path_bit_for_bit(paper_dt001, parsed_arm):
 
     # dt = 0.01 s, h = 0.1 s (no shift per sample), tight velocity and torque bounds and the
     # terminal hold: samples with a clipped reference, an active torque bound, a hold
-    # (IPOPT's), a NaN measurement, and the lean path's usual ones in between. Without
+    # (the hold SQP's), a NaN measurement, and the lean path's usual ones in between. Without
     # the governor, so that the lean path must finish every sample the compiled step did.
     config = dataclasses.replace(
         paper_dt001.controller_config(), terminal_hold=0.9, torque_limit=(20.0, 7.0),
