@@ -608,3 +608,47 @@ def test_a_jit_solver_is_saved_on_disk_and_the_next_build_loads_it_bit_for_bit(
     assert rebuilt.jit_enabled and not rebuilt.jit_loaded
     problem = random_problem(rng, config, angle=1.0, speed=3.0)
     assert np.array_equal(rebuilt.solve(problem).U, built.solve(problem).U)
+
+
+_BUILD_IN_ANOTHER_PROCESS = """
+import json, sys
+import numpy as np
+from drake_arm.controllers.fast_backend import SqpBackend, SqpOptions
+from drake_arm.controllers.ocp import NmpcConfig
+from tests.test_fast_backend import random_problem
+backend = SqpBackend(NmpcConfig(dt=0.05), options=SqpOptions(jit="on", fallback=False))
+problem = random_problem(np.random.default_rng(7), NmpcConfig(dt=0.05), angle=1.0, speed=3.0)
+solution = backend.solve(problem)
+print(json.dumps({"loaded": backend.jit_loaded, "U": solution.U.tobytes().hex()}))
+"""
+
+
+def test_a_solver_built_by_another_process_loads_from_its_files_alone(tmp_path, monkeypatch):
+    import json
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    env = {**__import__("os").environ, "DRAKE_ARM_CACHE_DIR": str(tmp_path),
+           "PYTHONPATH": str(root)}  # fmt: skip
+    built = subprocess.run([sys.executable, "-c", _BUILD_IN_ANOTHER_PROCESS], env=env,
+                           capture_output=True, text=True, check=True, timeout=300)  # fmt: skip
+    first = json.loads(built.stdout.strip().splitlines()[-1])
+    assert first["loaded"] is False
+    files = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    # The builder is gone (its temporary folder with it): this process loads the cache.
+    monkeypatch.setenv("DRAKE_ARM_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(fast_backend, "_SOLVER_CACHE", {})
+    config = NmpcConfig(dt=0.05)
+    loaded = SqpBackend(config, options=SqpOptions(jit="on", fallback=False))
+    assert loaded.jit_loaded
+    problem = random_problem(np.random.default_rng(7), config, angle=1.0, speed=3.0)
+    assert loaded.solve(problem).U.tobytes().hex() == first["U"]
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == files  # no writes
+    # Without its library the saved solver does not load (in a new process: this one has
+    # the library open): built again, not a crash.
+    for library in tmp_path.rglob("*.so"):
+        library.unlink()
+    rebuilt = subprocess.run([sys.executable, "-c", _BUILD_IN_ANOTHER_PROCESS], env=env,
+                             capture_output=True, text=True, check=True, timeout=300)  # fmt: skip
+    again = json.loads(rebuilt.stdout.strip().splitlines()[-1])
+    assert again == first  # not loaded, and the same answer

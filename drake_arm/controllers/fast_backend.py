@@ -260,9 +260,10 @@ def _jit_directory_path() -> str:
 def _cached_solver_path(oracle: ca.Function, hessian, options: dict) -> Path | None:
     """Where the JIT-compiled solver of this NLP and these options is kept on disk (the
     compiled backend's cache folder, :func:`~drake_arm.controllers.compiled_backend.
-    cache_folder`), or None when there is no usable folder. The name is a hash of the
-    NLP's and the Hessian's serialized graphs, the options, the compiler and the CasADi
-    version: a changed problem or flag gives a new file, never a stale solver."""
+    cache_folder`): ``nmpc_sqp_<key>.casadi``, its library in the folder
+    ``nmpc_sqp_<key>/`` beside it; None when there is no usable folder. The key is a hash
+    of the NLP's and the Hessian's serialized graphs, the options, the compiler and the
+    CasADi version: a changed problem or flag gives a new file, never a stale solver."""
     from drake_arm.controllers.compiled_backend import cache_folder
 
     try:
@@ -270,7 +271,7 @@ def _cached_solver_path(oracle: ca.Function, hessian, options: dict) -> Path | N
     except (OSError, RuntimeError):  # no home folder
         return None
     parts = [oracle.serialize(), "" if hessian is None else hessian.serialize()]
-    # The options but the Hessian (serialized above) and the JIT's temporary folder.
+    # The options but the Hessian (serialized above) and the JIT's folder.
     keyed = {name: value for name, value in options.items() if name != "hess_lag"}
     if "jit_options" in keyed:
         keyed["jit_options"] = {
@@ -282,22 +283,27 @@ def _cached_solver_path(oracle: ca.Function, hessian, options: dict) -> Path | N
 
 
 def _load_cached_solver(path: Path | None) -> ca.Function | None:
-    """The solver saved at ``path``, or None (no file, or one that does not load)."""
+    """The solver saved at ``path``, or None (no file, or one that does not load: e.g.
+    its library gone). Loading writes nothing but an empty ``jit_tmp*.c`` of CasADi's
+    into the library's folder, removed here."""
     if path is None or not path.is_file():
         return None
+    folder = path.with_suffix("")
+    before = set(folder.glob("jit_tmp*.c"))
     try:
         return ca.Function.load(str(path))
-    except RuntimeError:  # truncated or from an incompatible build: built again
+    except RuntimeError:  # truncated, from an incompatible build, its library gone
         return None
+    finally:
+        for stray in set(folder.glob("jit_tmp*.c")) - before:
+            stray.unlink(missing_ok=True)
 
 
-def _save_cached_solver(solver: ca.Function, path: Path | None) -> None:
-    """Save ``solver`` (with its binary) at ``path``, atomically; a folder that cannot be
-    written only costs the next process the build."""
-    if path is None:
-        return
+def _save_cached_solver(solver: ca.Function, path: Path) -> None:
+    """Save ``solver`` (which links its library by path) at ``path``, atomically, once the
+    library is complete; a folder that cannot be written only costs the next process
+    the build."""
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile(dir=path.parent, prefix=".sqp_", delete=False) as f:
             temporary = Path(f.name)
         try:
@@ -472,31 +478,37 @@ def _sqp_nlpsol(name: str, oracle: ca.Function, hessian, solver_options: dict, j
     "auto", "on" or "off", ``flags`` the C compiler's."""
     compiler = _c_compiler()
     if jit != "off" and compiler is not None:
-        directory = _jit_directory_path()
         jit_options = {
             "jit": True,
             "jit_cleanup": False,
             "compiler": "shell",
-            # A saved solver carries its compiled binary (the on-disk cache).
-            "jit_serialize": "embed",
-            "jit_options": {
-                "compiler": compiler,
-                "flags": list(flags),
-                "verbose": False,
-                "directory": directory + os.sep,
-                "cleanup": False,
-            },
-        }
-        options = {**solver_options, **jit_options}
-        cached = _cached_solver_path(oracle, hessian, options)
+            # A saved solver refers to its library by path (nothing written on loading).
+            "jit_serialize": "link",
+            "jit_options": {"compiler": compiler, "flags": list(flags), "verbose": False,
+                            "cleanup": False},
+        }  # fmt: skip
+        cached = _cached_solver_path(oracle, hessian, {**solver_options, **jit_options})
         solver = _load_cached_solver(cached)
         if solver is not None:
             return solver, True, True
+        # The library goes into the cache (a folder of its own beside the saved solver,
+        # kept), else into this process's temporary folder (removed at exit).
+        directory = None
+        if cached is not None:
+            try:
+                cached.with_suffix("").mkdir(parents=True, exist_ok=True)
+                directory = str(cached.with_suffix(""))
+            except OSError:  # a cache that cannot be written: this process's build only
+                cached = None
+        if directory is None:
+            directory = _jit_directory_path()
+        jit_options["jit_options"]["directory"] = directory + os.sep
         working_folder = os.getcwd()
         try:
             os.chdir(directory)
-            solver = ca.nlpsol(name, "sqpmethod", oracle, options)
-            _save_cached_solver(solver, cached)
+            solver = ca.nlpsol(name, "sqpmethod", oracle, {**solver_options, **jit_options})
+            if cached is not None:
+                _save_cached_solver(solver, cached)
             return solver, True, False
         except RuntimeError as error:
             if jit == "on":
