@@ -571,8 +571,14 @@ def WriteTraceReplayHtml(
     )
 
 
-# A system's id in Drake's Graphviz text: "digraph _7", "cluster7diagram", "s2 [", "s2:y0".
-_SYSTEM_ID = re.compile(r"(?<![A-Za-z0-9])(digraph _|cluster|s)(\d+)")
+# Where Drake's Graphviz text names a system by its id N (nowhere else: label lines such
+# as "name=top s99" keep their text): the graph "digraph _N {", its clusters
+# "subgraph clusterNdiagram {" / "subgraph clustersNin {", its nodes "sN [" / "sNin [",
+# and the two ends of an edge "sN:y0:e -> sM:u0:w".
+_GRAPH_LINE = re.compile(r"^(digraph _)(\d+)( \{\s*)$")
+_CLUSTER_LINE = re.compile(r"^(subgraph clusters?)(\d+)([a-z]+ \{\s*)$")
+_NODE_LINE = re.compile(r"^(s)(\d+)((?:in|out)? \[.*)$", re.DOTALL)
+_EDGE_LINE = re.compile(r"^(s)(\d+)((?:in|out)?:\S* -> s)(\d+)((?:in|out)?:.*)$", re.DOTALL)
 
 
 def _canonical_graphviz(text: str) -> str:
@@ -580,17 +586,28 @@ def _canonical_graphviz(text: str) -> str:
     a count of the systems made so far in the process, and lists the connections in the
     order of the systems' addresses in memory: both differ between processes (a worker's
     picture and this process's, one run and the next). Here the ids are renumbered from 0
-    in the order they first appear (outside the HTML labels, whose lines start with "<"),
-    and each block of consecutive edge lines ("a -> b") is sorted."""
+    in the order they first appear, where the text uses them as names only, and each
+    block of consecutive edge lines ("a -> b") is sorted."""
     ids: dict[str, str] = {}
 
-    def renumber(match):
-        return match.group(1) + ids.setdefault(match.group(2), str(len(ids)))
+    def new(old: str) -> str:
+        return ids.setdefault(old, str(len(ids)))
 
-    lines = [
-        line if line.lstrip().startswith("<") else _SYSTEM_ID.sub(renumber, line)
-        for line in text.splitlines(keepends=True)
-    ]
+    lines = []
+    for line in text.splitlines(keepends=True):
+        for pattern in (_GRAPH_LINE, _CLUSTER_LINE, _NODE_LINE):
+            match = pattern.match(line)
+            if match:
+                line = match.group(1) + new(match.group(2)) + match.group(3)
+                break
+        else:
+            match = _EDGE_LINE.match(line)
+            if match:
+                head, tail = new(match.group(2)), new(match.group(4))
+                line = "".join(
+                    (match.group(1), head, match.group(3), tail, match.group(5))
+                )
+        lines.append(line)
     out, block = [], []
     for line in [*lines, ""]:
         if " -> " in line:

@@ -633,3 +633,46 @@ def test_diagram_picture_depends_on_the_diagram_only(tmp_path, monkeypatch):
     assert written[0] == written[1] == written[2]
     other = WriteDiagramPicture(_small_diagram(), tmp_path / "small.svg").read_text()
     assert other != written[0]
+
+
+def _nested_diagram():
+    """A diagram with a sub-diagram that exports ports, and names that look like ids."""
+    from pydrake.systems.primitives import PassThrough
+
+    inner = DiagramBuilder()
+    passing = inner.AddSystem(PassThrough(2))
+    passing.set_name("x_s12 cluster3")
+    inner.ExportInput(passing.get_input_port(), "in")
+    inner.ExportOutput(passing.get_output_port(), "out")
+    sub = inner.Build()
+    sub.set_name("top s99")
+    builder = DiagramBuilder()
+    source = builder.AddSystem(ConstantVectorSource(np.zeros(2)))
+    builder.AddSystem(sub)
+    builder.Connect(source.get_output_port(), sub.get_input_port(0))
+    LogVectorOutput(sub.get_output_port(0), builder)
+    return builder.Build()
+
+
+def test_diagram_picture_renumbers_ids_only_where_they_are_names(tmp_path, monkeypatch):
+    monkeypatch.setattr(replay.shutil, "which", lambda name: None)
+    texts = [_nested_diagram().GetGraphvizString(max_depth=2) for _ in range(2)]
+    assert texts[0] != texts[1]
+    written = [
+        WriteDiagramPicture(t, tmp_path / f"{i}.svg").read_text() for i, t in enumerate(texts)
+    ]
+    assert written[0] == written[1]
+    text = written[0]
+    # The names keep their text; the ids, wherever they name a system, are renumbered
+    # from 0 in order of appearance (the exported ports' clusters and nodes too).
+    assert "top s99" in text and "x_s12 cluster3" in text
+    assert text.startswith("digraph _0 {")
+    for name in ("cluster0diagram", "subgraph clusters", "in [", "out ["):
+        assert name in text
+    ids = {int(m) for m in re.findall(r"(?m)^s(\d+)(?:in|out)? \[", text)}
+    assert ids == set(range(1, len(ids) + 1))
+    edges = [line for line in text.splitlines() if " -> " in line]
+    nodes = set(re.findall(r"(?m)^(s\d+(?:in|out)?) \[", text))
+    assert len(edges) == 4 and all(
+        end.split(":")[0] in nodes for line in edges for end in line.split(" -> ")
+    )
