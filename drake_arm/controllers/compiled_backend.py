@@ -96,6 +96,7 @@ from drake_arm.controllers.fast_backend import (
     _as_sqp_solution,
     _BufferedStep,
     _HoldSqp,
+    prepared_hold,
     solve_hold,
 )
 from drake_arm.controllers.ocp import NmpcConfig, OcpProblem, OcpSolution, replace_plan
@@ -987,7 +988,12 @@ class CompiledBackend(TranscribedBackend):
         transcription = self._transcription
         self._options = options
         self._structure = structure_for(config, options)
-        self._hold: _HoldSqp | None = None  # the terminal hold's SQP, built on first need
+        # The terminal hold's SQP (and IPOPT's hold), built now when the OCP has the hold
+        # (fast_backend.prepared_hold): not inside the first hold sample.
+        self._hold: _HoldSqp | None = None
+        if config.terminal_hold is not None and options.hold_solver == "sqp":
+            sqp_options = SqpOptions(bound_tolerance=options.bound_tolerance)
+            self._hold = prepared_hold(self, sqp_options, options.fallback)
         if options.fallback or options.mode == "rti":
             self._ipopt_backend()
         key = (
@@ -1149,10 +1155,7 @@ class CompiledBackend(TranscribedBackend):
         if problem.hold:
             # The terminal hold (NmpcConfig.terminal_hold): its own NLP, by the fast
             # backend's hold SQP (CompiledOptions.hold_solver "sqp") or by IPOPT.
-            if options.hold_solver == "sqp":
-                if self._hold is None:  # built on first need, as IPOPT's
-                    sqp_options = SqpOptions(bound_tolerance=options.bound_tolerance)
-                    self._hold = _HoldSqp(self._transcription, sqp_options)
+            if self._hold is not None:  # hold_solver "sqp" (built in __init__)
                 return solve_hold(self, self._hold, problem, warm_start, options.fallback)
             return _as_sqp_solution(
                 self._ipopt_backend().solve(problem, warm_start),

@@ -660,7 +660,11 @@ class SqpBackend(TranscribedBackend):
         # The RK4 model for shifting warm starts, as a buffered CasADi Function:
         # ~3 µs a call against ~30 µs for the numpy evaluation of dynamics.py.
         self._step = _BufferedStep(transcription.step_function, config.nx, config.nu)
-        self._hold: _HoldSqp | None = None  # the terminal hold's SQP, built on first need
+        # The terminal hold's SQP (and IPOPT's hold, its fallback), built now when the OCP
+        # has the hold: building them inside the first hold sample would stall it (~1 s).
+        self._hold: _HoldSqp | None = None
+        if config.terminal_hold is not None and options.hold_solver == "sqp":
+            self._hold = prepared_hold(self, options, options.fallback)
 
     def model_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """x_{k+1} = RK4(x_k, u_k, h) (or the linear model), from the compiled expression."""
@@ -802,7 +806,7 @@ class SqpBackend(TranscribedBackend):
                            lambda: Multipliers(lam_x, lam_g))  # fmt: skip
 
     def _hold_sqp(self) -> _HoldSqp:
-        """The SQP on the terminal hold's NLP (built on first need, like IPOPT's)."""
+        """The SQP on the terminal hold's NLP (built in __init__ when the OCP has the hold)."""
         if self._hold is None:
             self._hold = _HoldSqp(self._transcription, self._options)
         return self._hold
@@ -1022,6 +1026,15 @@ def fast_answer(
         fast_solve_time=fast_time,
         solve_time=fast_time + reference.solve_time,
     )
+
+
+def prepared_hold(backend, options: SqpOptions, fallback: bool) -> _HoldSqp:
+    """The hold SQP of ``backend`` (a TranscribedBackend) for its transcription, with
+    IPOPT's hold built too when ``fallback`` (so that no hold sample builds either)."""
+    hold = _HoldSqp(backend.transcription, options)
+    if fallback:
+        backend._ipopt_backend()._hold()
+    return hold
 
 
 def solve_hold(backend, hold: _HoldSqp, problem, warm_start, fallback: bool) -> SqpSolution:
