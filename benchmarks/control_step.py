@@ -63,7 +63,7 @@ def measure(backend: str, duration: float, rounds: int) -> None:
     samples of all rounds pooled."""
     scenarios = [s for s in paper_scenarios(duration=duration, backend=backend)
                  if s.controller.kind == "nmpc"]  # fmt: skip
-    paths = ("lean", "general") if backend == "compiled" else ("",)
+    paths = ("lean", "general") if backend in ("compiled", "fast") else ("",)
     for scenario in scenarios:
         pooled = {path: ([], [], 0.0, 0, 0) for path in paths}
         for path in paths:  # builds (and for "compiled" loads) once, untimed

@@ -424,11 +424,13 @@ def _recording_controller(*args, **kwargs):
 
 def _lean_and_general_runs(config, options, scenario, reference, parsed_arm):
     from drake_arm.controllers.compiled_backend import CompiledBackend
+    from drake_arm.controllers.fast_backend import SqpBackend, SqpOptions
     from drake_arm.diagram import SimulateClosedLoop
 
+    backend_class = SqpBackend if isinstance(options, SqpOptions) else CompiledBackend
     runs = {}
     for lean in (True, False):
-        backend = CompiledBackend(config, parsed_arm, options=options)
+        backend = backend_class(config, parsed_arm, options=options)
         controller = _recording_controller(config, parsed_arm, backend=backend, lean=lean)
         assert controller.uses_lean_path == lean
         result = SimulateClosedLoop(scenario, controller=controller, reference=reference)
@@ -615,3 +617,58 @@ def test_no_lean_path_when_it_cannot_be_built(tmp_path, parsed_arm):
     state = context.get_mutable_state()
     controller._update(context, state)
     assert controller.get_last_solution(context).success
+
+
+# --- The fast backend's lean path (FastLeanStep: prepare, sqpmethod, finish) -------------
+
+
+def test_fast_lean_path_is_the_general_path_bit_for_bit(paper_dt001, parsed_arm):
+    from drake_arm.controllers.fast_backend import SqpOptions
+    from drake_arm.controllers.nmpc import STAT_INDEX
+
+    # As the compiled test: dt = 0.01 s (no shift), clipped references, active torque
+    # bounds, hold samples (the hold SQP's), NaN measurements; and a max_iter of 3 that
+    # rejects some SQP solves (IPOPT's answers, whose multipliers the next lean sample
+    # shifts).
+    config = dataclasses.replace(
+        paper_dt001.controller_config(), terminal_hold=0.9, torque_limit=(20.0, 7.0),
+        velocity_limit=(0.95, 0.95), reference_governor=None, backend="fast",
+    )  # fmt: skip
+    reference = Sinusoid(amplitude=(0.6, 0.4), frequency=(1.5, 2.5))
+    lean, run = _lean_and_general_runs(config, SqpOptions(), paper_dt001, reference, parsed_arm)
+    stats = run.stats
+    samples = int(stats[-1, STAT_INDEX["samples"]])
+    assert samples == 300
+    holds = sum(a is not None and a.fast_status == "Terminal_Hold" for a, _, _ in lean.answers)
+    assert stats[:, STAT_INDEX["measurement_fault"]].sum() == 3
+    assert stats[:, STAT_INDEX["reference_clipped"]].sum() > 0
+    assert (np.abs(run.u) >= np.array(config.torque_limit) - 1e-9).any()
+    assert 0 < holds < samples
+    assert lean.lean_samples == _lean_eligible(lean.answers) > 0
+
+
+def test_fast_lean_path_with_shifts_bit_for_bit(paper_dt001, parsed_arm):
+    from drake_arm.controllers.fast_backend import SqpOptions
+    from drake_arm.controllers.nmpc import STAT_INDEX
+
+    # dt = h = 0.1 s (one shift of plan and multipliers per sample), the paper's governor
+    # and hold (the general path's samples), the hold solved by IPOPT: the lean samples
+    # after a hold start from IPOPT's multipliers, shifted.
+    scenario = dataclasses.replace(
+        paper_dt001, controller=dataclasses.replace(paper_dt001.controller, dt=0.1)
+    )
+    config = dataclasses.replace(scenario.controller_config(), backend="fast")
+    reference = Sinusoid(amplitude=(0.6, 0.4), frequency=(1.5, 2.5))
+    options = SqpOptions(hold_solver="ipopt")
+    succeeded = "Solve_Succeeded"
+    lean, run = _lean_and_general_runs(config, options, scenario, reference, parsed_arm)
+    stats = run.stats
+    assert stats[:, STAT_INDEX["measurement_fault"]].sum() == 1
+    assert 0 < lean.lean_samples == _lean_eligible(lean.answers) < stats[-1, STAT_INDEX["samples"]]
+    # Lean samples right after IPOPT's hold samples.
+    pairs = zip(lean.answers[:-1], lean.answers[1:], strict=True)
+    after_hold = sum(
+        None not in (a, b) and (a.fast_status, b.fast_status) == ("Terminal_Hold", succeeded)
+        for (a, _, _), (b, _, _) in pairs
+    )
+    assert after_hold > 0

@@ -789,6 +789,19 @@ class SqpBackend(TranscribedBackend):
                            iterations, fast_time, X, U, cost,
                            lambda: Multipliers(lam_x, lam_g))  # fmt: skip
 
+    def lean_step(self, reference: ca.Function, shifts: int, statistics,
+                  statistics_size: int) -> FastLeanStep:  # fmt: skip
+        """The NmpcController's usual sample in three buffered calls (:class:`FastLeanStep`,
+        sharing this backend's solver buffers); converged mode in w's own layout only
+        (ValueError otherwise)."""
+        if self._options.mode != "converged" or self._w_order is not None:
+            raise ValueError(
+                "SqpBackend.lean_step: only for SqpOptions.mode = 'converged' in w's own "
+                f"layout (mode {self._options.mode!r}, oracle {self._oracle_choice!r}, "
+                f"qpsol {self._options.qpsol!r})"
+            )
+        return FastLeanStep(self, reference, shifts, statistics, statistics_size)
+
     def _hold_sqp(self) -> _HoldSqp:
         """The SQP on the terminal hold's NLP (built on first need, like IPOPT's)."""
         if self._hold is None:
@@ -1165,3 +1178,142 @@ class FatropBackend(TranscribedBackend):
     def shift(self, solution: OcpSolution, x0: np.ndarray | None = None) -> OcpSolution:
         """The primal plan shifted (fatrop takes no multipliers)."""
         return shift_solution(solution, x0=x0, step=self.model_step)
+
+
+def _all_finite(x):
+    """1 if every entry of the MX x is finite, else 0 (NaN and ±inf fail |x| < inf)."""
+    return ca.sum1(ca.logic_not(ca.fabs(ca.vec(x)) < ca.inf)) == 0
+
+
+class FastLeanStep:
+    """The NmpcController's usual sample of a converged :class:`SqpBackend` (w's own layout)
+    in three buffered calls on preallocated arrays: ``prepare``, the backend's sqpmethod
+    (its own buffers) and ``finish``, with the solver's ``stats()`` read in between.
+
+    ``prepare`` (one MX Function, x̂, preview, plan_prev -> the solver's x0, p, lam_x0,
+    lam_g0 written straight into its input buffers, and [ready, clipped, excess]) is what
+    the general path does before the solve, the same operations on the same numbers:
+    ``reference`` (the controller's ``_FusedReference`` Function) and its tests, the
+    parameters (``Transcription.parameters``), the previous plan and its multipliers
+    shifted ``shifts`` nodes (``Transcription.shift_warm_start`` with the NLP's model,
+    X_0 = x̂) and lam_x kept only where the guess is at its bound (``SqpBackend.solve``).
+    ``plan_prev`` is packed as [w; u_0; lam_x; lam_g] (``plan``'s layout).
+
+    ``finish`` (x, f, lam_x, lam_g, [iterations], statistics_prev -> plan, [inside],
+    statistics) packs the answer, u_0 = U_0 clipped to the torque bounds, checks the plan
+    (``SqpBackend._reject_reason``'s bounds, and every entry and the cost finite, as the
+    controller's ``is_finite``) and, through ``statistics(info, previous)``, writes the
+    controller's statistics of an accepted sample.
+    """
+
+    def __init__(self, backend: SqpBackend, reference: ca.Function, shifts: int,
+                 statistics, statistics_size: int):  # fmt: skip
+        transcription = backend.transcription
+        config = transcription.config
+        N, nx, nu = config.horizon, config.nx, config.nu
+        num_x, num_w, num_g = transcription.num_x, transcription.num_w, transcription.num_g
+        self.num_w, self.num_g, self.nu = num_w, num_g, nu
+        width = config.preview_size // (N + 1)
+        x_hat = ca.MX.sym("x_hat", nx)
+        preview = ca.MX.sym("preview", config.preview_size)
+        size = 2 * num_w + nu + num_g
+        plan_prev = ca.MX.sym("plan_prev", size)
+        checked, torque, u_ref, flags = reference(ca.reshape(preview, width, N + 1))
+        excess, clipped, governed = flags[0], flags[1], flags[2]
+        ready = ca.logic_and(_all_finite(x_hat), _all_finite(preview))
+        ready = ca.logic_and(ready, _all_finite(torque))
+        if config.reference_governor is not None:  # the governor scales this preview
+            ready = ca.logic_and(ready, governed <= 0)
+        if config.terminal_hold is not None:  # a hold sample: the hold SQP's
+            ready = ca.logic_and(ready, ca.logic_not(excess > 0))
+        if config.torque_reference == "zero":
+            u_ref = ca.MX.zeros(nu, N)
+        p = ca.vertcat(x_hat, ca.vec(checked), ca.vec(u_ref))
+        # The warm start, shift by shift as Transcription.shift_warm_start (shift_solution:
+        # the tail by the model, X_0 = x̂; shift_multipliers: lam of x_0 zeroed).
+        step = transcription.step_function
+        X = ca.reshape(plan_prev[:num_x], nx, N + 1)
+        U = ca.reshape(plan_prev[num_x:num_w], nu, N)
+        start = num_w + nu
+        lam_X = ca.reshape(plan_prev[start : start + num_x], nx, N + 1)
+        lam_U = ca.reshape(plan_prev[start + num_x : start + num_w], nu, N)
+        lam_G = ca.reshape(plan_prev[start + num_w :], nx, N + 1)
+        zero_node = ca.MX.zeros(nx, 1)
+        for _ in range(shifts):
+            tail = step(X[:, N], U[:, N - 1])
+            ready = ca.logic_and(ready, _all_finite(tail))  # else the general path's guess
+            X = ca.horzcat(X[:, 1:], tail)
+            U = ca.horzcat(U[:, 1:], U[:, N - 1])
+            lam_X = ca.horzcat(zero_node, lam_X[:, 2:], lam_X[:, N])
+            lam_U = ca.horzcat(lam_U[:, 1:], lam_U[:, N - 1])
+            lam_G = ca.horzcat(lam_G[:, 1:], lam_G[:, N])
+        guess = ca.vertcat(x_hat, ca.vec(X[:, 1:]), ca.vec(U))
+        lower, upper = ca.DM(backend._lower), ca.DM(backend._upper)
+        tolerance = backend._active_tolerance
+        at_bound = ca.logic_or(ca.fabs(guess - lower) <= tolerance,
+                               ca.fabs(guess - upper) <= tolerance)  # fmt: skip
+        lam_x0 = ca.vertcat(ca.vec(lam_X), ca.vec(lam_U)) * at_bound
+        self.prepare_function = ca.Function(
+            "fast_lean_prepare", [x_hat, preview, plan_prev],
+            [guess, p, lam_x0, ca.vec(lam_G), ca.vertcat(ready, clipped != 0, excess)],
+            ["x_hat", "preview", "plan_prev"], ["x0", "p", "lam_x0", "lam_g0", "flags"],
+        )  # fmt: skip
+
+        w, f = ca.MX.sym("x", num_w), ca.MX.sym("f")
+        lam_x, lam_g = ca.MX.sym("lam_x", num_w), ca.MX.sym("lam_g", num_g)
+        numbers = ca.MX.sym("numbers", 3)  # iterations, clipped, excess
+        statistics_prev = ca.MX.sym("statistics_prev", statistics_size)
+        w_min, w_max = ca.DM(backend._w_min), ca.DM(backend._w_max)
+        inside = ca.sum1(ca.logic_not(w >= w_min) + ca.logic_not(w <= w_max)) == 0
+        inside = ca.logic_and(ca.logic_and(inside, _all_finite(w)), ca.fabs(f) < ca.inf)
+        u_min, u_max = config.torque_bounds()
+        u0 = ca.fmin(ca.fmax(w[num_x : num_x + nu], ca.DM(u_min)), ca.DM(u_max))
+        info = dict(iterations=numbers[0], cost=f, clipped=numbers[1], excess=numbers[2])
+        self.finish_function = ca.Function(
+            "fast_lean_finish", [w, f, lam_x, lam_g, numbers, statistics_prev],
+            [ca.vertcat(w, u0, lam_x, lam_g), inside, statistics(info, statistics_prev)],
+            ["x", "f", "lam_x", "lam_g", "numbers", "statistics_prev"],
+            ["plan", "inside", "statistics"],
+        )  # fmt: skip
+
+        self.x_hat = np.zeros(nx)
+        self.preview = np.zeros(config.preview_size)
+        self.plan_prev = np.zeros(size)  # [w; u_0; lam_x; lam_g]
+        self.flags = np.zeros(3)
+        inputs, outputs = backend._inputs, backend._outputs
+        self._prepare_buffer, self.prepare = self.prepare_function.buffer()
+        for i, array in enumerate((self.x_hat, self.preview, self.plan_prev)):
+            self._prepare_buffer.set_arg(i, memoryview(array))
+        results = (inputs["x0"], inputs["p"], inputs["lam_x0"], inputs["lam_g0"], self.flags)
+        for i, array in enumerate(results):
+            self._prepare_buffer.set_res(i, memoryview(array))
+        self.solver_buffer, self.solve = backend._buffer, backend._evaluate
+        self.numbers = np.zeros(3)
+        self.statistics_prev = np.zeros(statistics_size)
+        self.plan = np.zeros(size)
+        self.u0 = self.plan[num_w : num_w + nu]
+        self.inside = np.zeros(1)
+        self.statistics = np.zeros(statistics_size)
+        self._finish_buffer, self.finish = self.finish_function.buffer()
+        arguments = (outputs["x"], outputs["f"], outputs["lam_x"], outputs["lam_g"],
+                     self.numbers, self.statistics_prev)  # fmt: skip
+        for i, array in enumerate(arguments):
+            self._finish_buffer.set_arg(i, memoryview(array))
+        for i, array in enumerate((self.plan, self.inside, self.statistics)):
+            self._finish_buffer.set_res(i, memoryview(array))
+        self._backend = backend  # keeps the solver (and its buffers) alive
+
+    def plan_solution(self, plan: np.ndarray, numbers: tuple) -> SqpSolution:
+        """The SqpSolution of a packed accepted ``plan`` (read-only), field for field as
+        SqpBackend.solve's: ``numbers`` = (cost, iterations, solve_time)."""
+        num_w, nu = self.num_w, self.nu
+        cost, iterations, solve_time = numbers
+        X, U = self._backend.transcription.unpack(plan[:num_w])
+        lam = plan[num_w + nu :]
+        status = "Solve_Succeeded"
+        return SqpSolution(
+            u0=plan[num_w : num_w + nu], U=U, X=X, cost=float(cost), success=True,
+            status=status, iterations=int(iterations), solve_time=solve_time,
+            warm_start_data=Multipliers(lam[:num_w], lam[num_w:]), fast_status=status,
+            fast_iterations=int(iterations), fast_solve_time=solve_time,
+        )  # fmt: skip

@@ -21,6 +21,7 @@ from drake_arm.controllers.ocp import (
     make_backend,
     replace_plan,
 )
+from drake_arm.controllers.transcription import Multipliers
 
 # Layout of the ``solver_statistics`` output, one entry per name. Deterministic: the same
 # inputs give the same values; the wall-clock times are in TimingRecord, not here.
@@ -192,6 +193,32 @@ class _LeanMemory:
         return self
 
 
+class _FastLeanMemory:
+    """A :class:`_Memory` made by the fast backend's lean path: the accepted plan packed
+    ([w; u_0; lam_x; lam_g]), its SqpSolution (SqpBackend.solve's, field for field) built
+    only when asked for. Immutable as _Memory."""
+
+    __slots__ = ("plan_array", "_lean", "_numbers", "_solution")
+    age = 0
+
+    def __init__(self, plan_array: np.ndarray, lean, numbers: tuple):
+        self.plan_array = plan_array  # read-only
+        self._lean = lean  # FastLeanStep: the layout
+        self._numbers = numbers  # (cost, iterations, solve_time)
+        self._solution = None
+
+    @property
+    def plan(self) -> OcpSolution:
+        if self._solution is None:
+            self._solution = self._lean.plan_solution(self.plan_array, self._numbers)
+        return self._solution
+
+    last_solution = plan
+
+    def __deepcopy__(self, memo):
+        return self
+
+
 class NmpcController(LeafSystem):
     """Nonlinear MPC with a zero-order hold: the paper's controller (sections 3.1-3.5).
 
@@ -316,6 +343,7 @@ class NmpcController(LeafSystem):
         self._node_times = config.h * np.arange(config.horizon + 1)
         if not isinstance(lean, bool):
             raise ValueError(f"lean = {lean!r} is not allowed: give True or False")
+        self._fast_lean = False  # the lean path is the fast backend's (FastLeanStep)
         self._lean = self._lean_step(end_effector_target) if lean else None
         self.lean_samples = 0  # samples the lean path finished (not in the Context)
 
@@ -331,11 +359,17 @@ class NmpcController(LeafSystem):
         first one) runs the general path, so both give the same Context bit for bit.
         """
         from drake_arm.controllers.compiled_backend import CompiledBackend
-        from drake_arm.controllers.fast_backend import RTI_STATUS, SqpSolution
+        from drake_arm.controllers.fast_backend import RTI_STATUS, SqpBackend, SqpSolution
 
         config, fused = self._config, self._make_problem._fused
+        backend = self._backend
+        fast = (
+            type(backend) is SqpBackend
+            and backend.options.mode == "converged"
+            and backend._w_order is None
+        )
         if (
-            type(self._backend) is not CompiledBackend
+            not (type(backend) is CompiledBackend or fast)
             or fused is None
             or config.disturbance_input
             or config.payload_input
@@ -346,7 +380,7 @@ class NmpcController(LeafSystem):
             return None
         # The warm start's shifts after one sample (as _warm_start counts them, age 0).
         shifts = min(round(config.dt / config.h), config.horizon + 1)
-        mode = self._backend.options.mode
+        mode = backend.options.mode
         status = RTI_STATUS if mode == "rti" else "Solve_Succeeded"
         code = float(status_code(status))
 
@@ -368,8 +402,11 @@ class NmpcController(LeafSystem):
             values[_BACKEND_FALLBACKS] = previous[_BACKEND_FALLBACKS]
             return ca.vertcat(*values)
 
+        if fast:
+            self._fast_lean = True
+            return backend.lean_step(fused.function, shifts, statistics, len(STAT_NAMES))
         try:
-            lean = self._backend.lean_step(
+            lean = backend.lean_step(
                 fused.function, shifts, statistics, len(STAT_NAMES), (STAT_NAMES, code)
             )
         except (RuntimeError, ValueError, OSError) as error:  # e.g. a read-only cache
@@ -487,6 +524,8 @@ class NmpcController(LeafSystem):
     def _lean_update(self, context, state, memory, x_hat, preview, start) -> bool:
         """The usual sample in one compiled call (see _lean_step); False, with nothing
         written, where the general path must take it."""
+        if self._fast_lean:
+            return self._fast_lean_update(context, state, memory, x_hat, preview, start)
         lean = self._lean
         num_x, num_w, solution_class, unpack, status = self._lean_constants
         plan_array = memory.plan_array
@@ -521,6 +560,66 @@ class NmpcController(LeafSystem):
         numbers = (solution_class, num_w, unpack, new_stats[_COST], status,
                    new_stats[_ITERATIONS], solve_time)  # fmt: skip
         memory_value.set_value(_LeanMemory(plan_array, numbers))
+        self.lean_samples += 1
+        self._timing._rows.append((t, solve_time, time.perf_counter() - start))  # floats
+        return True
+
+    def _fast_lean_update(self, context, state, memory, x_hat, preview, start) -> bool:
+        """The fast backend's usual sample (FastLeanStep: prepare, sqpmethod, finish); False,
+        with nothing written to the state, where the general path must take it."""
+        lean = self._lean
+        plan_array = memory.plan_array
+        if plan_array is None:  # a plan of the general path (e.g. IPOPT's after a fallback)
+            plan = memory.plan
+            data = plan.warm_start_data
+            if not isinstance(data, Multipliers):
+                return False
+            num_w, nu = lean.num_w, lean.nu
+            prev = lean.plan_prev
+            num_x = plan.X.size
+            prev[:num_x] = plan.X.ravel()
+            prev[num_x:num_w] = plan.U.ravel()
+            prev[num_w + nu : 2 * num_w + nu] = data.lam_x
+            prev[2 * num_w + nu :] = data.lam_g
+        else:
+            lean.plan_prev[:] = plan_array
+        lean.x_hat[:] = x_hat
+        lean.preview[:] = preview
+        flags = lean.flags
+        flags[0] = 0.0  # written only by a call that ran to the end
+        lean.prepare()
+        if flags[0] != 1.0:
+            return False
+        values = state.get_mutable_discrete_state()
+        stats = values.get_mutable_value(self._stats_index)
+        memory_value = state.get_mutable_abstract_state(self._memory_index)
+        t = context.get_time()
+        call_start = time.perf_counter()
+        lean.solve()
+        solve_time = time.perf_counter() - call_start
+        try:
+            solver_stats = lean.solver_buffer.stats()
+        except RuntimeError:  # as SqpBackend.solve: a failure, the general path's
+            return False
+        if not solver_stats["success"] or solver_stats["return_status"] != "Solve_Succeeded":
+            return False
+        numbers = lean.numbers
+        iterations = solver_stats["iter_count"]
+        numbers[0], numbers[1], numbers[2] = iterations, flags[1], flags[2]
+        lean.statistics_prev[:] = stats
+        inside = lean.inside
+        inside[0] = 0.0
+        lean.finish()
+        if inside[0] != 1.0:
+            return False
+        plan_array = lean.plan.copy()  # [w; u_0; lam_x; lam_g]
+        plan_array.setflags(write=False)
+        new_stats = lean.statistics
+        stats[:] = new_stats
+        values.set_value(self._torque_index, lean.u0)
+        memory_value.set_value(
+            _FastLeanMemory(plan_array, lean, (new_stats[_COST], iterations, solve_time))
+        )
         self.lean_samples += 1
         self._timing._rows.append((t, solve_time, time.perf_counter() - start))  # floats
         return True
