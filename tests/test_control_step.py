@@ -419,6 +419,15 @@ def _recording_controller(*args, **kwargs):
 
     controller._lean_update = recorded(controller._lean_update)
     controller._general_update = recorded(controller._general_update)
+    controller.lean_solves = 0  # the fast lean path's sqpmethod calls
+    if controller._fast_lean:
+        solve = controller._lean.solve
+
+        def counted():
+            controller.lean_solves += 1
+            solve()
+
+        controller._lean.solve = counted
     return controller
 
 
@@ -672,3 +681,107 @@ def test_fast_lean_path_with_shifts_bit_for_bit(paper_dt001, parsed_arm):
         for (a, _, _), (b, _, _) in pairs
     )
     assert after_hold > 0
+
+
+def test_fast_lean_path_rejected_solves_bit_for_bit(paper_dt001, parsed_arm):
+    from drake_arm.controllers.fast_backend import SqpOptions
+    from drake_arm.controllers.nmpc import STAT_INDEX
+
+    # dt = h = 0.1 s, a reference beyond the torque limits and no hold or governor: failed
+    # samples, IPOPT's fallbacks, and an SQP solve of the lean path that is rejected (its
+    # sample then the general path's, which solves it again).
+    scenario = dataclasses.replace(
+        paper_dt001, controller=dataclasses.replace(paper_dt001.controller, dt=0.1)
+    )
+    config = dataclasses.replace(
+        scenario.controller_config(), backend="fast", torque_limit=(20.0, 7.0),
+        terminal_hold=None, reference_governor=None, velocity_limit=(0.95, 0.95),
+    )  # fmt: skip
+    reference = Sinusoid(amplitude=(1.5, 1.5), frequency=(1.5, 2.5))
+    lean, run = _lean_and_general_runs(config, SqpOptions(), scenario, reference, parsed_arm)
+    stats = run.stats
+    assert stats[-1, STAT_INDEX["backend_fallbacks"]] > 0
+    assert stats[-1, STAT_INDEX["failures"]] > 0
+    assert 0 < lean.lean_samples == _lean_eligible(lean.answers) < lean.lean_solves
+
+
+def test_fast_lean_step_calls_are_the_backends_solve_bit_for_bit(rng, parsed_arm):
+    # FastLeanStep's calls against SqpBackend.solve on the problem and warm start (plan and
+    # multipliers shifted one node) the general path builds, from random states and
+    # references (bounds active on some): the same solver inputs, plan, u_0, multipliers
+    # and iterations, bit for bit; a NaN measurement is not ready.
+    from drake_arm.controllers.fast_backend import SqpBackend
+    from drake_arm.controllers.nmpc import STAT_INDEX, NmpcController
+
+    config = ocp.NmpcConfig(dt=0.1, backend="fast", torque_limit=(15.0, 8.0))
+    backend = SqpBackend(config, parsed_arm)
+    controller = NmpcController(config, parsed_arm, backend=backend)
+    lean, maker = controller._lean, controller._make_problem
+    transcription = backend.transcription
+    names = ("x0", "p", "lam_x0", "lam_g0")
+    accepted = saturated = 0
+    for t in rng.uniform(0, 20, 30):
+        reference = Sinusoid(amplitude=rng.uniform(0.1, 1.0, 2), frequency=rng.uniform(0.5, 3, 2))
+        preview = preview_at(reference, t, config)
+        x_hat = rng.uniform(-0.5, 0.5, 4)
+        problem, _ = maker(x_hat, preview)
+        previous = backend.solve(problem)  # a plan to shift (dt = h: one node)
+        if not previous.success or problem.hold:
+            continue
+        x_next = previous.X[1] + rng.normal(0, 1e-3, 4)
+        preview_next = preview_at(reference, t + config.dt, config)
+        problem_next, _ = maker(x_next, preview_next)
+        expected = backend.solve(problem_next, backend.shift(previous, x_next))
+        inputs = {name: backend._inputs[name].copy() for name in names}
+        data = previous.warm_start_data
+        lean.plan_prev[:] = np.concatenate([
+            transcription.pack(previous.X, previous.U), previous.u0, data.lam_x, data.lam_g
+        ])  # fmt: skip
+        lean.x_hat[:], lean.preview[:] = x_next, preview_next
+        lean.prepare()
+        assert lean.flags[0] == float(not problem_next.hold)
+        if problem_next.hold:
+            continue
+        for name in names:
+            assert backend._inputs[name].tobytes() == inputs[name].tobytes(), name
+        lean.solve()
+        stats = lean.solver_buffer.stats()
+        lean.numbers[:] = stats["iter_count"], lean.flags[1], lean.flags[2]
+        lean.finish()
+        ok = bool(stats["success"]) and lean.inside[0] == 1.0
+        assert ok == (expected.success and not expected.fallback)
+        if ok:
+            accepted += 1
+            solution = lean.plan_solution(lean.plan, (expected.cost, stats["iter_count"], 0.0))
+            for field in ("u0", "U", "X"):
+                assert getattr(solution, field).tobytes() == getattr(expected, field).tobytes()
+            for field in ("lam_x", "lam_g"):
+                got = getattr(solution.warm_start_data, field)
+                assert got.tobytes() == getattr(expected.warm_start_data, field).tobytes()
+            assert solution.iterations == expected.iterations
+            assert lean.statistics[STAT_INDEX["iterations"]] == expected.iterations
+            assert lean.statistics[STAT_INDEX["cost"]] == expected.cost
+            saturated += bool(np.any(np.abs(expected.U) >= np.array(config.torque_limit) - 1e-9))
+        lean.x_hat[1] = np.nan
+        lean.prepare()
+        assert lean.flags[0] == 0.0
+    assert accepted > 10 and saturated > 0
+
+
+def test_fast_lean_path_only_where_it_is_the_general_path(parsed_arm):
+    from drake_arm.controllers.fast_backend import SqpBackend, SqpOptions
+    from drake_arm.controllers.nmpc import NmpcController
+
+    config = ocp.NmpcConfig(dt=0.01, prediction_step=0.1, backend="fast")
+    backend = SqpBackend(config, parsed_arm)
+    assert NmpcController(config, parsed_arm, backend=backend).uses_lean_path
+    assert not NmpcController(config, parsed_arm, backend=backend, lean=False).uses_lean_path
+    # The stage-wise layout (HPIPM), a solve-time cap, the paper's equations: general.
+    hpipm = SqpBackend(config, parsed_arm, options=SqpOptions(qpsol="hpipm"))
+    assert not NmpcController(config, parsed_arm, backend=hpipm).uses_lean_path
+    capped = dataclasses.replace(config, max_solve_time=1.0)
+    capped_backend = SqpBackend(capped, parsed_arm)
+    assert not NmpcController(capped, parsed_arm, backend=capped_backend).uses_lean_path
+    assert not NmpcController(config).uses_lean_path
+    with pytest.raises(ValueError, match="only for SqpOptions.mode = 'converged'"):
+        hpipm.lean_step(None, 0, None, 0)
