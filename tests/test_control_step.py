@@ -783,5 +783,26 @@ def test_fast_lean_path_only_where_it_is_the_general_path(parsed_arm):
     capped_backend = SqpBackend(capped, parsed_arm)
     assert not NmpcController(capped, parsed_arm, backend=capped_backend).uses_lean_path
     assert not NmpcController(config).uses_lean_path
-    with pytest.raises(ValueError, match="only for SqpOptions.mode = 'converged'"):
+    with pytest.raises(ValueError, match="only in w's own layout"):
         hpipm.lean_step(None, 0, None, 0)
+
+
+def test_fast_lean_rti_path_is_the_general_path_bit_for_bit(paper_dt001, parsed_arm):
+    from drake_arm.controllers.fast_backend import SqpOptions
+    from drake_arm.controllers.nmpc import STAT_INDEX
+
+    # RTI at dt = h = 0.1 s with a defect limit that rejects some steps (IPOPT's answers,
+    # after the lean path's rejected call), the paper's governor and hold (the general
+    # path's samples), a NaN measurement.
+    scenario = dataclasses.replace(
+        paper_dt001, controller=dataclasses.replace(paper_dt001.controller, dt=0.1)
+    )
+    config = dataclasses.replace(scenario.controller_config(), backend="fast")
+    reference = Sinusoid(amplitude=(0.6, 0.4), frequency=(1.5, 2.5))
+    options = SqpOptions(mode="rti", rti_defect_limit=1e-3)
+    lean, run = _lean_and_general_runs(config, options, scenario, reference, parsed_arm)
+    stats = run.stats
+    assert stats[-1, STAT_INDEX["backend_fallbacks"]] > 0  # rejected RTI steps
+    assert stats[:, STAT_INDEX["measurement_fault"]].sum() == 1
+    samples = stats[-1, STAT_INDEX["samples"]]
+    assert 0 < lean.lean_samples == _lean_eligible(lean.answers) < lean.lean_solves < samples

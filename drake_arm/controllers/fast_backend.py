@@ -792,13 +792,12 @@ class SqpBackend(TranscribedBackend):
     def lean_step(self, reference: ca.Function, shifts: int, statistics,
                   statistics_size: int) -> FastLeanStep:  # fmt: skip
         """The NmpcController's usual sample in three buffered calls (:class:`FastLeanStep`,
-        sharing this backend's solver buffers); converged mode in w's own layout only
-        (ValueError otherwise)."""
-        if self._options.mode != "converged" or self._w_order is not None:
+        sharing this backend's solver buffers); in w's own layout only (ValueError for
+        HPIPM's stage-wise one)."""
+        if self._w_order is not None:
             raise ValueError(
-                "SqpBackend.lean_step: only for SqpOptions.mode = 'converged' in w's own "
-                f"layout (mode {self._options.mode!r}, oracle {self._oracle_choice!r}, "
-                f"qpsol {self._options.qpsol!r})"
+                "SqpBackend.lean_step: only in w's own layout, not qpsol = 'hpipm''s "
+                f"stage-wise one (oracle {self._oracle_choice!r})"
             )
         return FastLeanStep(self, reference, shifts, statistics, statistics_size)
 
@@ -1257,24 +1256,32 @@ class FastLeanStep:
             "fast_lean_prepare", [x_hat, preview, plan_prev],
             [guess, p, lam_x0, ca.vec(lam_G), ca.vertcat(ready, clipped != 0, excess)],
             ["x_hat", "preview", "plan_prev"], ["x0", "p", "lam_x0", "lam_g0", "flags"],
-        )  # fmt: skip
+        ).expand()  # fmt: skip
 
-        w, f = ca.MX.sym("x", num_w), ca.MX.sym("f")
+        w, f, g = ca.MX.sym("x", num_w), ca.MX.sym("f"), ca.MX.sym("g", num_g)
         lam_x, lam_g = ca.MX.sym("lam_x", num_w), ca.MX.sym("lam_g", num_g)
         numbers = ca.MX.sym("numbers", 3)  # iterations, clipped, excess
         statistics_prev = ca.MX.sym("statistics_prev", statistics_size)
         w_min, w_max = ca.DM(backend._w_min), ca.DM(backend._w_max)
         inside = ca.sum1(ca.logic_not(w >= w_min) + ca.logic_not(w <= w_max)) == 0
         inside = ca.logic_and(ca.logic_and(inside, _all_finite(w)), ca.fabs(f) < ca.inf)
+        options = backend.options
+        self.rti = options.mode == "rti"
+        if self.rti:  # _reject_reason's QP and defect tests (g finite here: else general)
+            inside = ca.logic_and(inside, _all_finite(g))
+            qp_solved = ca.logic_not(ca.mmax(ca.fabs(g[:nx])) > options.bound_tolerance)
+            small_defects = ca.logic_not(ca.mmax(ca.fabs(g[nx:])) > options.rti_defect_limit)
+            inside = ca.logic_and(inside, ca.logic_and(qp_solved, small_defects))
+        self.status = RTI_STATUS if self.rti else "Solve_Succeeded"
         u_min, u_max = config.torque_bounds()
         u0 = ca.fmin(ca.fmax(w[num_x : num_x + nu], ca.DM(u_min)), ca.DM(u_max))
         info = dict(iterations=numbers[0], cost=f, clipped=numbers[1], excess=numbers[2])
         self.finish_function = ca.Function(
-            "fast_lean_finish", [w, f, lam_x, lam_g, numbers, statistics_prev],
+            "fast_lean_finish", [w, f, g, lam_x, lam_g, numbers, statistics_prev],
             [ca.vertcat(w, u0, lam_x, lam_g), inside, statistics(info, statistics_prev)],
-            ["x", "f", "lam_x", "lam_g", "numbers", "statistics_prev"],
+            ["x", "f", "g", "lam_x", "lam_g", "numbers", "statistics_prev"],
             ["plan", "inside", "statistics"],
-        )  # fmt: skip
+        ).expand()  # fmt: skip
 
         self.x_hat = np.zeros(nx)
         self.preview = np.zeros(config.preview_size)
@@ -1295,8 +1302,8 @@ class FastLeanStep:
         self.inside = np.zeros(1)
         self.statistics = np.zeros(statistics_size)
         self._finish_buffer, self.finish = self.finish_function.buffer()
-        arguments = (outputs["x"], outputs["f"], outputs["lam_x"], outputs["lam_g"],
-                     self.numbers, self.statistics_prev)  # fmt: skip
+        arguments = (outputs["x"], outputs["f"], outputs["g"], outputs["lam_x"],
+                     outputs["lam_g"], self.numbers, self.statistics_prev)  # fmt: skip
         for i, array in enumerate(arguments):
             self._finish_buffer.set_arg(i, memoryview(array))
         for i, array in enumerate((self.plan, self.inside, self.statistics)):
@@ -1310,7 +1317,7 @@ class FastLeanStep:
         cost, iterations, solve_time = numbers
         X, U = self._backend.transcription.unpack(plan[:num_w])
         lam = plan[num_w + nu :]
-        status = "Solve_Succeeded"
+        status = self.status
         return SqpSolution(
             u0=plan[num_w : num_w + nu], U=U, X=X, cost=float(cost), success=True,
             status=status, iterations=int(iterations), solve_time=solve_time,

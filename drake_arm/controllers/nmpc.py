@@ -363,11 +363,7 @@ class NmpcController(LeafSystem):
 
         config, fused = self._config, self._make_problem._fused
         backend = self._backend
-        fast = (
-            type(backend) is SqpBackend
-            and backend.options.mode == "converged"
-            and backend._w_order is None
-        )
+        fast = type(backend) is SqpBackend and backend._w_order is None
         if (
             not (type(backend) is CompiledBackend or fast)
             or fused is None
@@ -597,14 +593,17 @@ class NmpcController(LeafSystem):
         call_start = time.perf_counter()
         lean.solve()
         solve_time = time.perf_counter() - call_start
-        try:
-            solver_stats = lean.solver_buffer.stats()
-        except RuntimeError:  # as SqpBackend.solve: a failure, the general path's
-            return False
-        if not solver_stats["success"] or solver_stats["return_status"] != "Solve_Succeeded":
-            return False
+        if lean.rti:  # one step by construction; finish's checks judge it
+            iterations = 1
+        else:
+            try:
+                solver_stats = lean.solver_buffer.stats()
+            except RuntimeError:  # as SqpBackend.solve: a failure, the general path's
+                return False
+            if not solver_stats["success"] or solver_stats["return_status"] != "Solve_Succeeded":
+                return False
+            iterations = solver_stats["iter_count"]
         numbers = lean.numbers
-        iterations = solver_stats["iter_count"]
         numbers[0], numbers[1], numbers[2] = iterations, flags[1], flags[2]
         lean.statistics_prev[:] = stats
         inside = lean.inside
