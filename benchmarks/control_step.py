@@ -12,10 +12,12 @@ record gives, per control sample:
          the solve, the torque and the statistics.
 
 It prints mean, p50, p99 and max of each (µs), the ratio step / solve (p50 and mean),
-and the wall time of each run's simulation. For the compiled backend it times both of
-the NmpcController's paths, ``--rounds`` runs each in turn: the lean path (the usual
-sample in one C call: ``solve`` is then that call, reference check, parameters and warm
-start included) and the general one (``lean=False``), and their ratio. With
+and the wall time of each run's simulation. For the compiled and fast backends it times
+both of the NmpcController's paths, ``--rounds`` runs each in turn: the lean path (the
+usual sample in one C call for "compiled": ``solve`` is then that call, reference check,
+parameters and warm start included; for "fast" three buffered calls, ``solve`` the
+``sqpmethod`` call alone) and the general one (``lean=False``), and their ratio;
+``--rti`` runs both backends in RTI mode. With
 ``--compare`` it also times the CLI end to end, ``drake-arm compare --backend B --jobs
 J`` (simulation, plots, replay, metrics) in a subprocess per call, after a first untimed
 call that fills the compiled backend's cache: ``--rounds`` rounds, each J of ``--jobs``
@@ -23,7 +25,7 @@ in turn (round robin), with the machine's load average before each round (the ma
 may be shared).
 
     python benchmarks/control_step.py [--duration 50] [--backends compiled fast] [--compare]
-        [--jobs 1 2] [--rounds 2] [--no-steps]
+        [--jobs 1 2] [--rounds 2] [--no-steps] [--rti]
 """
 
 from __future__ import annotations
@@ -53,24 +55,36 @@ def summary_us(times) -> np.ndarray:
     return 1e6 * np.array([times.mean(), *np.percentile(times, [50, 99]), times.max()])
 
 
-def _controller(scenario, lean: bool) -> NmpcController:
-    return NmpcController(scenario.controller_config(), scenario.controller_model(), lean=lean)
+def _controller(scenario, lean: bool, rti: bool = False) -> NmpcController:
+    config, model = scenario.controller_config(), scenario.controller_model()
+    backend = None
+    if rti:  # the backend's real-time iteration (one SQP step per sample)
+        if config.backend == "fast":
+            from drake_arm.controllers.fast_backend import SqpBackend, SqpOptions
+
+            backend = SqpBackend(config, model, options=SqpOptions(mode="rti"))
+        else:
+            from drake_arm.controllers.compiled_backend import CompiledBackend, CompiledOptions
+
+            backend = CompiledBackend(config, model, options=CompiledOptions(mode="rti"))
+    return NmpcController(config, model, backend=backend, lean=lean)
 
 
-def measure(backend: str, duration: float, rounds: int) -> None:
-    """Per scenario: for "compiled" the lean path (one C call per usual sample) and the
-    general path (lean=False), ``rounds`` runs each, alternating in one process; the
-    samples of all rounds pooled."""
+def measure(backend: str, duration: float, rounds: int, rti: bool = False) -> None:
+    """Per scenario: for "compiled" and "fast" the lean path (the usual sample in one C
+    call, or three buffered calls for "fast") and the general path (lean=False),
+    ``rounds`` runs each, alternating in one process; the samples of all rounds pooled."""
     scenarios = [s for s in paper_scenarios(duration=duration, backend=backend)
                  if s.controller.kind == "nmpc"]  # fmt: skip
     paths = ("lean", "general") if backend in ("compiled", "fast") else ("",)
     for scenario in scenarios:
         pooled = {path: ([], [], 0.0, 0, 0) for path in paths}
         for path in paths:  # builds (and for "compiled" loads) once, untimed
-            SimulateClosedLoop(scenario, controller=_controller(scenario, path != "general"))
+            controller = _controller(scenario, path != "general", rti)
+            SimulateClosedLoop(scenario, controller=controller)
         for _ in range(rounds):
             for path in paths:
-                controller = _controller(scenario, path != "general")
+                controller = _controller(scenario, path != "general", rti)
                 start = time.perf_counter()
                 result = SimulateClosedLoop(scenario, controller=controller)
                 wall = time.perf_counter() - start
@@ -83,7 +97,7 @@ def measure(backend: str, duration: float, rounds: int) -> None:
         for path in paths:
             solve, step, wall, lean, fallbacks = pooled[path]
             s, t = summary_us(solve), summary_us(step)
-            name = f"{backend} {path}".strip()
+            name = f"{backend}{' rti' if rti else ''} {path}".strip()
             print(f"{name:16s} {scenario.name:11s} {len(step) + rounds:6d} samples "
                   f"({lean:5d} lean), run {wall / rounds:5.2f} s | "
                   f"solve {s[0]:6.1f} {s[1]:6.1f} {s[2]:6.1f} {s[3]:7.1f} | "
@@ -125,6 +139,9 @@ def main(argv=None) -> int:
     parser.add_argument("--jobs", type=int, nargs="+", default=[1, 2], help="with --compare")
     parser.add_argument("--rounds", type=int, default=2, help="runs per path and with --compare")
     parser.add_argument("--no-steps", action="store_true", help="only --compare")
+    parser.add_argument(
+        "--rti", action="store_true", help="fast and compiled in RTI mode (one SQP step)"
+    )
     args = parser.parse_args(argv)
     if not args.duration > 0 or args.rounds < 1 or min(args.jobs) < 1:
         print("control_step.py: --duration must be > 0, --rounds and --jobs >= 1", file=sys.stderr)
@@ -133,7 +150,9 @@ def main(argv=None) -> int:
     if not args.no_steps:
         print("per control sample, µs: mean p50 p99 max (first sample of each run dropped)")
         for backend in args.backends:
-            measure(backend, args.duration, args.rounds)
+            if args.rti and backend not in ("fast", "compiled"):
+                continue
+            measure(backend, args.duration, args.rounds, args.rti)
     if args.compare:
         print("\ndrake-arm compare (4 runs of 50 s, every output), wall time of the CLI:")
         for backend in args.backends:

@@ -149,7 +149,8 @@ class _Memory:
     age: int = 0  # samples since ``plan`` was computed
     last_solution: OcpSolution | None = None  # what the solver returned last (may have failed)
 
-    # The lean path's [w; u_0] (w = [vec(X); vec(U)], read-only), or None.
+    # The lean path's packed plan (read-only; compiled: [w; u_0], fast: [w; u_0; lam_x;
+    # lam_g], w = [vec(X); vec(U)]), or None.
     plan_array = None
 
     def __deepcopy__(self, memo):
@@ -267,9 +268,9 @@ class NmpcController(LeafSystem):
     ``EquationsArmModel()``). The ``backend`` keyword swaps in a prebuilt
     :class:`OcpBackend` for the same config (e.g. for tests); by default
     ``config.backend`` is built for ``model``. ``lean`` (default True) lets the
-    compiled backend finish its usual samples in one C call (see
-    ``uses_lean_path``; the same Context bit for bit); False runs the general
-    path every sample.
+    compiled backend finish its usual samples in one C call, and the fast one in
+    three buffered calls around its ``sqpmethod`` (see ``uses_lean_path``; the
+    same Context bit for bit); False runs the general path every sample.
     """
 
     def __init__(
@@ -348,8 +349,9 @@ class NmpcController(LeafSystem):
         self.lean_samples = 0  # samples the lean path finished (not in the Context)
 
     def _lean_step(self, end_effector_target):
-        """The lean path's compiled call (CompiledBackend.lean_step), or None where the
-        general path must run every sample.
+        """The lean path's compiled call (CompiledBackend.lean_step) or the fast backend's
+        buffered calls (SqpBackend.lean_step, FastLeanStep: then ``_fast_lean`` is set),
+        or None where the general path must run every sample.
 
         The lean path is the usual sample of the compiled backend as one C call: a
         parsed arm (the reference check a CasADi Function), no disturbance, payload or
