@@ -429,6 +429,7 @@ def _new_figure(nrows: int, ncols: int = 1, *, size=(10.0, 6.0), sharex=True, la
 # of by the constrained layout, which measured every text at every save: a third of the
 # paper comparison's drawing time.
 _MARGINS = {"left": 1.0, "right": 0.3, "top": 0.8, "bottom": 0.95, "between": 0.55}
+_LEGEND_ROW = 0.25  # in, each further row of the figure legend (5 entries a row)
 
 
 def _fixed_layout(figure: Figure, *, top: float | None = None, bottom: float | None = None):
@@ -488,11 +489,15 @@ def _figure_legend(figure: Figure, axes) -> None:
         for label, handle in zip(labels, handles, strict=True):
             unique.setdefault(label, handle)
     fixed = figure.get_layout_engine() is None  # _fixed_layout's bottom margin holds it
+    columns = min(len(unique), 5)
+    if fixed and len(unique) > columns:  # more rows of entries: a deeper bottom margin
+        rows = -(-len(unique) // columns)
+        _fixed_layout(figure, bottom=_MARGINS["bottom"] + _LEGEND_ROW * (rows - 1))
     figure.legend(
         unique.values(),
         unique.keys(),
         loc="lower center" if fixed else "outside lower center",
-        ncols=min(len(unique), 5),
+        ncols=columns,
         frameon=False,
     )
 

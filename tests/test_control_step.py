@@ -556,6 +556,11 @@ def test_lean_path_only_where_it_is_the_general_path(parsed_arm):
     assert not NmpcController(capped, parsed_arm, backend=backend).uses_lean_path
     with pytest.raises(ValueError, match="lean = 1 is not allowed"):
         NmpcController(config, parsed_arm, backend=backend, lean=1)
+    # A backend built for other guards (the lean call would decide them by its config):
+    # the general path, which decides them by the controller's.
+    guarded = dataclasses.replace(config, reference_governor=0.9, terminal_hold=0.9)
+    other = CompiledBackend(guarded, parsed_arm)
+    assert not NmpcController(config, parsed_arm, backend=other).uses_lean_path
 
 
 def test_lean_step_call_is_the_backends_solve_bit_for_bit(rng, parsed_arm):

@@ -177,6 +177,16 @@ def test_a_failed_hold_sqp_is_redone_by_ipopt_and_counted():
     assert np.all(np.abs(fast.u0) <= 20.0)
 
 
+def test_a_failed_hold_sqp_without_fallback_is_a_failure_with_an_in_limit_torque():
+    config = NmpcConfig(terminal_hold=BETA, backend="fast", max_iter=1)
+    problem, _ = _large_problem(config)
+    fast = SqpBackend(config, MODEL, options=SqpOptions(fallback=False)).solve(problem)
+    assert not fast.success and not fast.fallback
+    assert fast.status == fast.fast_status == "Maximum_Iterations_Exceeded"
+    assert fast.warm_start_data is None  # nothing of a failed plan is carried on
+    assert np.all(np.isfinite(fast.u0)) and np.all(np.abs(fast.u0) <= 20.0)
+
+
 @pytest.mark.slow
 def test_the_fast_guarded_closed_loop_is_ipopts():
     from drake_arm.diagram import SimulateClosedLoop

@@ -368,6 +368,9 @@ class NmpcController(LeafSystem):
         fast = type(backend) is SqpBackend and backend._w_order is None
         if (
             not (type(backend) is CompiledBackend or fast)
+            # The lean call decides the guards (governor, hold) by the backend's config:
+            # only where that is the controller's own, as the general path decides them.
+            or backend.config != config
             or fused is None
             or config.disturbance_input
             or config.payload_input
