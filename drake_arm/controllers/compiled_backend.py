@@ -92,10 +92,10 @@ from drake_arm.controllers.fast_backend import (
     HOLD_STATUS,
     RTI_STATUS,
     SqpOptions,
-    SqpSolution,
     _as_sqp_solution,
     _BufferedStep,
     _HoldSqp,
+    fast_answer,
     prepared_hold,
     solve_hold,
 )
@@ -1179,37 +1179,13 @@ class CompiledBackend(TranscribedBackend):
         w, info = self._w_out.copy(), self._info
         iterations = info[_INFO["iterations"]]
         iterations = int(iterations) if iterations == iterations else 0  # NaN: did not run
-        status = "QP_Failed" if code != 0 else self._reject_reason(w, info)
-        accepted = status is None
-        if accepted:
-            status = RTI_STATUS if options.mode == "rti" else "Solve_Succeeded"
-        if accepted or not options.fallback:
-            X, U = transcription.unpack(w)
-            # An accepted plan is finite and within the bounds up to bound_tolerance; a
-            # rejected one (kept because the fallback is off) may not be.
-            u0 = U[0] if accepted else np.nan_to_num(U[0], nan=0.0)
-            return SqpSolution(
-                u0=np.minimum(np.maximum(u0, self._u_min), self._u_max),
-                U=U,
-                X=X,
-                cost=float(info[_INFO["cost"]]),
-                success=accepted,
-                status=status,
-                iterations=iterations,
-                solve_time=fast_time,
-                fast_status=status,
-                fast_iterations=iterations,
-                fast_solve_time=fast_time,
-            )
-        reference = self._ipopt_backend().solve(problem, warm_start)
-        return _as_sqp_solution(
-            reference,
-            fallback=True,
-            fast_status=status,
-            fast_iterations=iterations,
-            fast_solve_time=fast_time,
-            solve_time=fast_time + reference.solve_time,
-        )
+        reject = "QP_Failed" if code != 0 else self._reject_reason(w, info)
+        status = RTI_STATUS if options.mode == "rti" else "Solve_Succeeded"
+        X, U = transcription.unpack(w)
+        # The compiled step takes no multipliers: an accepted plan carries none.
+        return fast_answer(self, options.fallback, problem, warm_start, reject, status,
+                           iterations, fast_time, X, U, float(info[_INFO["cost"]]),
+                           lambda: None)  # fmt: skip
 
     def _reject_reason(self, w: np.ndarray, info: np.ndarray) -> str | None:
         """Why the compiled plan w must not be used, or None if it may."""
