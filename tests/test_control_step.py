@@ -465,6 +465,13 @@ def _lean_and_general_runs(config, options, scenario, reference, parsed_arm):
                     assert not u.flags.writeable, field
                 else:
                     assert u == v and type(u) is type(v), field
+            # The multipliers carried to the next sample (the hold's own too), bit for bit.
+            m, n = x.warm_start_data, y.warm_start_data
+            assert type(m) is type(n)
+            for field in ("lam_x", "lam_g", "hold_x", "hold_g"):
+                u, v = getattr(m, field, None), getattr(n, field, None)
+                assert (u is None) == (v is None), field
+                assert u is None or u.tobytes() == v.tobytes(), field
     assert general.lean_samples == 0
     return lean, general_run
 
@@ -743,6 +750,8 @@ def test_fast_lean_step_calls_are_the_backends_solve_bit_for_bit(rng, parsed_arm
             transcription.pack(previous.X, previous.U), previous.u0, data.lam_x, data.lam_g
         ])  # fmt: skip
         lean.x_hat[:], lean.preview[:] = x_next, preview_next
+        for name in names:  # prepare must write every input itself
+            backend._inputs[name][:] = np.nan
         lean.prepare()
         assert lean.flags[0] == float(not problem_next.hold)
         if problem_next.hold:

@@ -991,9 +991,12 @@ class CompiledBackend(TranscribedBackend):
         # The terminal hold's SQP (and IPOPT's hold), built now when the OCP has the hold
         # (fast_backend.prepared_hold): not inside the first hold sample.
         self._hold: _HoldSqp | None = None
-        if config.terminal_hold is not None and options.hold_solver == "sqp":
-            sqp_options = SqpOptions(bound_tolerance=options.bound_tolerance)
-            self._hold = prepared_hold(self, sqp_options, options.fallback)
+        if config.terminal_hold is not None:
+            if options.hold_solver == "sqp":
+                sqp_options = SqpOptions(bound_tolerance=options.bound_tolerance)
+                self._hold = prepared_hold(self, sqp_options, options.fallback)
+            else:  # IPOPT's hold answers every hold sample
+                self._ipopt_backend()._hold()
         if options.fallback or options.mode == "rti":
             self._ipopt_backend()
         key = (

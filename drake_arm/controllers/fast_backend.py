@@ -663,8 +663,11 @@ class SqpBackend(TranscribedBackend):
         # The terminal hold's SQP (and IPOPT's hold, its fallback), built now when the OCP
         # has the hold: building them inside the first hold sample would stall it (~1 s).
         self._hold: _HoldSqp | None = None
-        if config.terminal_hold is not None and options.hold_solver == "sqp":
-            self._hold = prepared_hold(self, options, options.fallback)
+        if config.terminal_hold is not None:
+            if options.hold_solver == "sqp":
+                self._hold = prepared_hold(self, options, options.fallback)
+            else:  # IPOPT's hold answers every hold sample
+                self._ipopt_backend()._hold()
 
     def model_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """x_{k+1} = RK4(x_k, u_k, h) (or the linear model), from the compiled expression."""
@@ -855,9 +858,10 @@ class SqpBackend(TranscribedBackend):
             # A solved QP meets its linear constraints exactly: x_0 = x̂ and the
             # linearised dynamics; the nonlinear defects are second order in the step.
             NX = self._config.nx
-            if np.max(np.abs(g[:NX])) > self._options.bound_tolerance:
+            # "not <=": a NaN residual fails too (NaN > tol is False).
+            if not np.max(np.abs(g[:NX])) <= self._options.bound_tolerance:
                 return "RTI_QP_Failed"
-            if np.max(np.abs(g[NX:])) > self._options.rti_defect_limit:
+            if not np.max(np.abs(g[NX:])) <= self._options.rti_defect_limit:
                 return "RTI_Defect"
         return None
 

@@ -403,10 +403,11 @@ class NmpcController(LeafSystem):
             values[_BACKEND_FALLBACKS] = previous[_BACKEND_FALLBACKS]
             return ca.vertcat(*values)
 
-        if fast:
-            self._fast_lean = True
-            return backend.lean_step(fused.function, shifts, statistics, len(STAT_NAMES))
         try:
+            if fast:
+                lean = backend.lean_step(fused.function, shifts, statistics, len(STAT_NAMES))
+                self._fast_lean = True
+                return lean
             lean = backend.lean_step(
                 fused.function, shifts, statistics, len(STAT_NAMES), (STAT_NAMES, code)
             )
@@ -426,7 +427,8 @@ class NmpcController(LeafSystem):
 
     @property
     def uses_lean_path(self) -> bool:
-        """True if this controller finishes its usual samples in one compiled call."""
+        """True if this controller finishes its usual samples on the lean path (the
+        compiled backend's one C call, or the fast backend's three buffered calls)."""
         return self._lean is not None
 
     @property
