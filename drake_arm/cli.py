@@ -285,10 +285,12 @@ def write_outputs(
             out_dir / "stopped_runs", [_trace(r) for r in plotted], robot,
             target=_target(plotted), **end_effector,
         )  # fmt: skip
-    writers.append(functools.partial(_write_replay, out_dir / "replay.html",
-                                     _replay_runs(results), robot))  # fmt: skip
-    drawn = run_in_workers([_ignore_stop(write) for write in writers], jobs)
-    files += [path for path in drawn if path is not None]  # no replay without a trace
+    # The replay first: the longest piece (0.4 s against 0.15-0.3 s a figure), so that
+    # with workers it does not end up last on one of them.
+    replay = functools.partial(_write_replay, out_dir / "replay.html", _replay_runs(results),
+                               robot)  # fmt: skip
+    drawn = run_in_workers([_ignore_stop(write) for write in (replay, *writers)], jobs)
+    files += drawn[1:] + [drawn[0]] * (drawn[0] is not None)  # no replay without a trace
     files.append(WriteDiagramPicture(results[0].diagram, out_dir / "diagram.svg"))
     return records, files
 
