@@ -347,6 +347,7 @@ class NmpcController(LeafSystem):
         self._fast_lean = False  # the lean path is the fast backend's (FastLeanStep)
         self._lean = self._lean_step(end_effector_target) if lean else None
         self.lean_samples = 0  # samples the lean path finished (not in the Context)
+        self._lean_attempt = 0.0  # s, this sample's lean solve that the general path redid
 
     def _lean_step(self, end_effector_target):
         """The lean path's compiled call (CompiledBackend.lean_step) or the fast backend's
@@ -517,6 +518,7 @@ class NmpcController(LeafSystem):
         x_hat = self._estimated_state.Eval(context)  # a new float array
         preview = self._reference_preview.Eval(context)
         lean = self._lean
+        self._lean_attempt = 0.0  # s, a lean solve the general path then redoes
         if lean is not None and memory.age == 0 and (
             memory.plan_array is not None or memory.plan is not None
         ):
@@ -554,6 +556,7 @@ class NmpcController(LeafSystem):
         lean.evaluate()
         solve_time = time.perf_counter() - call_start
         if info[0] != 1.0:
+            self._lean_attempt = solve_time
             return False
         plan_array = lean.plan.copy()  # [w; u_0]
         plan_array.setflags(write=False)
@@ -600,6 +603,7 @@ class NmpcController(LeafSystem):
         call_start = time.perf_counter()
         lean.solve()
         solve_time = time.perf_counter() - call_start
+        self._lean_attempt = solve_time  # until the sample is accepted below
         if lean.rti:  # one step by construction; finish's checks judge it
             iterations = 1
         else:
@@ -718,4 +722,6 @@ class NmpcController(LeafSystem):
         state.get_mutable_discrete_state(self._torque_index).SetFromVector(torque)
         state.get_mutable_abstract_state(self._memory_index).set_value(new_memory)
         solve_time = solution.solve_time if solution is not None else 0.0
+        # A lean attempt at this sample that the general path redid counts too.
+        solve_time += self._lean_attempt
         self._timing.append(context.get_time(), solve_time, time.perf_counter() - start)
