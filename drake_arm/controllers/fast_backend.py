@@ -315,6 +315,37 @@ def _save_cached_solver(solver: ca.Function, path: Path) -> None:
         pass
 
 
+def _bound_buffer(solver: ca.Function):
+    """(inputs, outputs, buffer, evaluate) of ``solver`` called through
+    ``Function.buffer()``: one zero numpy array per named input and output, bound."""
+    inputs = {name: np.zeros(solver.size1_in(i)) for i, name in enumerate(solver.name_in())}
+    outputs = {name: np.zeros(solver.size1_out(i)) for i, name in enumerate(solver.name_out())}
+    buffer, evaluate = solver.buffer()
+    for i, name in enumerate(solver.name_in()):
+        buffer.set_arg(i, memoryview(inputs[name]))
+    for i, name in enumerate(solver.name_out()):
+        buffer.set_res(i, memoryview(outputs[name]))
+    return inputs, outputs, buffer, evaluate
+
+
+def _at_bound(guess: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """Where ``guess`` is at one of its bounds (to ACTIVE_TOLERANCE): there a warm start's
+    lam_x is kept. qrqp guesses its initial active set from the signs of lam_x, and
+    IPOPT's multipliers (after a cold start or a fallback) are nonzero at every bound,
+    which made one RTI step at N = 50 take 0.6 s."""
+    return (np.abs(guess - lower) <= ACTIVE_TOLERANCE) | (np.abs(guess - upper) <= ACTIVE_TOLERANCE)
+
+
+def _rejected(stats: dict | None, w: np.ndarray, w_min, w_max) -> str | None:
+    """The first reason a fast plan w must not be used: the solver's failure, then a
+    non-finite or out-of-bounds entry (NaN fails the bound test too); None if neither."""
+    if stats is not None and not stats["success"]:
+        return str(stats["return_status"])
+    if not np.all((w >= w_min) & (w <= w_max)):
+        return "NonFinite_Solution" if not np.all(np.isfinite(w)) else "Out_Of_Bounds"
+    return None
+
+
 def _c_compiler() -> str | None:
     for name in ("gcc", "cc", "clang"):
         path = shutil.which(name)
@@ -635,18 +666,7 @@ class SqpBackend(TranscribedBackend):
 
         # Preallocated in/out arrays for Function.buffer(); every input that
         # changes is overwritten at each solve, so nothing carries over.
-        solver = self._solver
-        self._inputs = {
-            name: np.zeros(solver.size1_in(i)) for i, name in enumerate(solver.name_in())
-        }
-        self._outputs = {
-            name: np.zeros(solver.size1_out(i)) for i, name in enumerate(solver.name_out())
-        }
-        self._buffer, self._evaluate = solver.buffer()
-        for i, name in enumerate(solver.name_in()):
-            self._buffer.set_arg(i, memoryview(self._inputs[name]))
-        for i, name in enumerate(solver.name_out()):
-            self._buffer.set_res(i, memoryview(self._outputs[name]))
+        self._inputs, self._outputs, self._buffer, self._evaluate = _bound_buffer(self._solver)
         if w_order is None:
             self._inputs["lbx"][:] = self._lower
             self._inputs["ubx"][:] = self._upper
@@ -771,13 +791,8 @@ class SqpBackend(TranscribedBackend):
             inputs["lam_x0"][:] = 0.0
             inputs["lam_g0"][:] = 0.0
         else:
-            # qrqp guesses its initial active set from the signs of lam_x. IPOPT's
-            # multipliers (after a cold start or a fallback) are nonzero at every
-            # bound, which made one RTI step at N = 50 take 0.6 s: keep lam_x only
-            # where the guess is at its bound.
-            at_bound = (np.abs(guess - self._lower) <= self._active_tolerance) | (
-                np.abs(guess - self._upper) <= self._active_tolerance
-            )
+            # lam_x only where the guess is at its bound (see _at_bound).
+            at_bound = _at_bound(guess, self._lower, self._upper)
             if self._w_order is None:
                 np.multiply(multipliers.lam_x, at_bound, out=inputs["lam_x0"])
                 inputs["lam_g0"][:] = multipliers.lam_g
@@ -850,10 +865,9 @@ class SqpBackend(TranscribedBackend):
 
     def _reject_reason(self, stats: dict | None, w: np.ndarray, g: np.ndarray) -> str | None:
         """Why the fast plan w = [vec(X); vec(U)] (constraints g) must not be used, or None."""
-        if stats is not None and not stats["success"]:
-            return str(stats["return_status"])
-        if not np.all((w >= self._w_min) & (w <= self._w_max)):
-            return "NonFinite_Solution" if not np.all(np.isfinite(w)) else "Out_Of_Bounds"
+        reason = _rejected(stats, w, self._w_min, self._w_max)
+        if reason is not None:
+            return reason
         if self._options.mode == "rti":
             # A solved QP meets its linear constraints exactly: x_0 = x̂ and the
             # linearised dynamics; the nonlinear defects are second order in the step.
@@ -921,18 +935,7 @@ class _HoldSqp:
         self.solver, self.jit_enabled, _ = _sqp_nlpsol(
             "nmpc_hold_sqp", oracle, hessian, solver_options, jit, options.jit_flags
         )
-        solver = self.solver
-        self.inputs = {
-            name: np.zeros(solver.size1_in(i)) for i, name in enumerate(solver.name_in())
-        }
-        self.outputs = {
-            name: np.zeros(solver.size1_out(i)) for i, name in enumerate(solver.name_out())
-        }
-        self._buffer, self._evaluate = solver.buffer()
-        for i, name in enumerate(solver.name_in()):
-            self._buffer.set_arg(i, memoryview(self.inputs[name]))
-        for i, name in enumerate(solver.name_out()):
-            self._buffer.set_res(i, memoryview(self.outputs[name]))
+        self.inputs, self.outputs, self._buffer, self._evaluate = _bound_buffer(self.solver)
         self.lower = np.asarray(hold.lower).ravel()
         self.upper = np.asarray(hold.upper).ravel()
         self.inputs["lbx"][:] = self.lower
@@ -943,7 +946,6 @@ class _HoldSqp:
         self._w_min, self._w_max = self.lower - tolerance, self.upper + tolerance
         self._g_min = self.inputs["lbg"] - tolerance
         self._g_max = self.inputs["ubg"] + tolerance
-        self._active_tolerance = ACTIVE_TOLERANCE
         self._transcription = transcription
 
     def solve(self, problem, X_guess, U_guess, multipliers: Multipliers | None):
@@ -962,9 +964,7 @@ class _HoldSqp:
             inputs["lam_x0"][:] = 0.0
             inputs["lam_g0"][:] = 0.0
         else:  # as the plan's solve: lam_x kept only where the guess is at its bound
-            at_bound = (np.abs(guess[:num_w] - self.lower[:num_w]) <= self._active_tolerance) | (
-                np.abs(guess[:num_w] - self.upper[:num_w]) <= self._active_tolerance
-            )
+            at_bound = _at_bound(guess[:num_w], self.lower[:num_w], self.upper[:num_w])
             np.multiply(multipliers.lam_x, at_bound, out=inputs["lam_x0"][:num_w])
             num_g = multipliers.lam_g.size
             inputs["lam_g0"][:num_g] = multipliers.lam_g
@@ -993,10 +993,9 @@ class _HoldSqp:
     def reject_reason(self, stats: dict, w: np.ndarray) -> str | None:
         """Why the hold's answer w' must not be used, or None (as the plan's checks: the
         solver's success, every bound, and here the hold's inequalities too)."""
-        if not stats["success"]:
-            return str(stats["return_status"])
-        if not np.all((w >= self._w_min) & (w <= self._w_max)):
-            return "NonFinite_Solution" if not np.all(np.isfinite(w)) else "Out_Of_Bounds"
+        reason = _rejected(stats, w, self._w_min, self._w_max)
+        if reason is not None:
+            return reason
         g = self.outputs["g"]
         if not np.all((g >= self._g_min) & (g <= self._g_max)):
             return "Hold_Infeasible"
@@ -1158,14 +1157,7 @@ class FatropBackend(TranscribedBackend):
         )
         lower = transcription.lower[self._order]
         upper = transcription.upper[self._order]
-        solver = self._solver
-        self._inputs = {n: np.zeros(solver.size1_in(i)) for i, n in enumerate(solver.name_in())}
-        self._outputs = {n: np.zeros(solver.size1_out(i)) for i, n in enumerate(solver.name_out())}
-        self._buffer, self._evaluate = solver.buffer()
-        for i, name in enumerate(solver.name_in()):
-            self._buffer.set_arg(i, memoryview(self._inputs[name]))
-        for i, name in enumerate(solver.name_out()):
-            self._buffer.set_res(i, memoryview(self._outputs[name]))
+        self._inputs, self._outputs, self._buffer, self._evaluate = _bound_buffer(self._solver)
         self._inputs["lbx"][:] = lower
         self._inputs["ubx"][:] = upper
 
