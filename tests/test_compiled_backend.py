@@ -493,39 +493,17 @@ def test_riccati_c_code_does_not_grow_with_the_horizon(three_dof):
     assert sizes[40] < 3 * sizes[5], sizes
 
 
-def test_riccati_closed_loop_is_ipopts_at_3_dof(three_dof):
+def _assert_compiled_closed_loop_is_ipopts(scenario_file: str, **ipopt_changes) -> None:
+    """1 s of the scenario with the compiled backend (the Riccati structure) and with
+    IPOPT (its config with ``ipopt_changes``): no failure, no fallback, the same states
+    to 1e-8."""
     from drake_arm.controllers.nmpc import NmpcController
     from drake_arm.diagram import SimulateClosedLoop
     from drake_arm.scenario import load_scenario
 
-    scenario = load_scenario(SCENARIOS / "three_link_arm.yaml")
-    scenario = dataclasses.replace(scenario, duration=1.0)
+    scenario = dataclasses.replace(load_scenario(SCENARIOS / scenario_file), duration=1.0)
     config, model = scenario.controller_config(), scenario.controller_model()
-    compiled = CompiledBackend(config, model)
-    assert compiled.structure == "riccati"
-    runs = {}
-    for name, backend in (("ipopt", CasadiBackend(config, model)), ("compiled", compiled)):
-        controller = NmpcController(config, model, backend=backend)
-        runs[name] = SimulateClosedLoop(scenario, controller=controller)
-    compiled_run = runs["compiled"]
-    assert compiled_run.completed
-    last = compiled_run.stats[-1]
-    assert last[STAT_INDEX["failures"]] == 0 and last[STAT_INDEX["backend_fallbacks"]] == 0
-    np.testing.assert_allclose(compiled_run.x, runs["ipopt"].x, rtol=0, atol=1e-8)
-
-
-@pytest.mark.slow
-def test_iiwa_closed_loop_is_ipopts():
-    # The scenario of issue 13's 7-DOF target (implicit midpoint, N = 10), 1 s; IPOPT with
-    # the Gauss-Newton Hessian (the same KKT point as the exact one, 5x faster here).
-    from drake_arm.controllers.nmpc import NmpcController
-    from drake_arm.diagram import SimulateClosedLoop
-    from drake_arm.scenario import load_scenario
-
-    scenario = load_scenario(SCENARIOS / "iiwa14.yaml")
-    scenario = dataclasses.replace(scenario, duration=1.0)
-    config, model = scenario.controller_config(), scenario.controller_model()
-    ipopt = CasadiBackend(dataclasses.replace(config, ipopt_hessian="gauss-newton"), model)
+    ipopt = CasadiBackend(dataclasses.replace(config, **ipopt_changes), model)
     compiled = CompiledBackend(config, model)
     assert compiled.structure == "riccati"
     runs = {}
@@ -537,6 +515,17 @@ def test_iiwa_closed_loop_is_ipopts():
     last = compiled_run.stats[-1]
     assert last[STAT_INDEX["failures"]] == 0 and last[STAT_INDEX["backend_fallbacks"]] == 0
     np.testing.assert_allclose(compiled_run.x, runs["ipopt"].x, rtol=0, atol=1e-8)
+
+
+def test_riccati_closed_loop_is_ipopts_at_3_dof(three_dof):
+    _assert_compiled_closed_loop_is_ipopts("three_link_arm.yaml")
+
+
+@pytest.mark.slow
+def test_iiwa_closed_loop_is_ipopts():
+    # The scenario of issue 13's 7-DOF target (implicit midpoint, N = 10), 1 s; IPOPT with
+    # the Gauss-Newton Hessian (the same KKT point as the exact one, 5x faster here).
+    _assert_compiled_closed_loop_is_ipopts("iiwa14.yaml", ipopt_hessian="gauss-newton")
 
 
 @pytest.mark.parametrize("qpsol", ["daqp", "qrqp"])
