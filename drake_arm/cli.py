@@ -146,8 +146,8 @@ def _run_all_in_workers(
 def _run_all(
     scenarios: Sequence[Scenario], *, progress: bool, meshcat=None, realtime_rate=None
 ):
-    """Every scenario's run. Ctrl-C stops the current run at its next integration step
-    (never inside a solver) and raises KeyboardInterrupt: no outputs are written.
+    """Every scenario's run. Ctrl-C stops the current run at its next check (see
+    SimulateClosedLoop; never inside a solver) and raises KeyboardInterrupt: no outputs are written.
     With ``meshcat`` each run is drawn there live (``realtime_rate``: see
     SimulateClosedLoop)."""
     from drake_arm.diagram import SimulateClosedLoop

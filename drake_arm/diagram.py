@@ -40,6 +40,7 @@ from pydrake.systems.framework import (
     InputPort,
     LeafSystem,
     OutputPort,
+    TriggerType,
 )
 from pydrake.systems.primitives import (
     Demultiplexer,
@@ -610,84 +611,149 @@ def _bounds_exit(x, limits) -> str | None:
     return None
 
 
-def _make_monitor(closed_loop: ClosedLoop, diagram, outcome: dict, progress, duration, stop):
-    scenario = closed_loop.scenario
-    abort_angle = scenario.abort_angle
-    limits = scenario.limits
-    n = limits.num_joints
-    plant = closed_loop.plant
-    port = closed_loop.state_output_port
-    next_report = [0.0]
-    t_now = [0.0]
-    # The bounds of _bounds_exit as (lower, upper) per entry of x, for the common step
-    # (finite, inside them); inside them the abort angle is not reached either when it
-    # is at least every angle bound.
-    bounds = list(
-        zip(
-            (*limits.position_lower, *(-v for v in limits.velocity)),
-            (*limits.position_upper, *limits.velocity),
-            strict=True,
-        )
-    )
-    abort_implied = abort_angle >= max(
-        max(abs(v) for v in limits.position_lower), max(abs(v) for v in limits.position_upper)
-    )
-    succeeded = EventStatus.Succeeded()
+class _Watch:
+    """The run's checks: ``monitor`` after every integrator step (the Simulator's monitor), or
+    ``check_steps`` on the states logged at every step of a chunk of samples (no Python call
+    per step), with ``between_chunks`` for what the monitor does besides (Ctrl-C, the
+    wall-clock budget, progress). Both record the same first exit from the bounds."""
 
-    def stop_run(reason: str, cause: str):
+    def __init__(self, closed_loop: ClosedLoop, diagram, outcome: dict, progress, duration, stop):
+        scenario = closed_loop.scenario
+        self._abort_angle = scenario.abort_angle
+        self._limits = limits = scenario.limits
+        self._n = limits.num_joints
+        self._plant = closed_loop.plant
+        self._port = closed_loop.state_output_port
+        self._diagram = diagram
+        self._outcome = outcome
+        self._progress = progress
+        self._duration = duration
+        self._stop = stop
+        self._next_report = 0.0
+        self._t_now = 0.0
+        # The bounds of _bounds_exit as (lower, upper) per entry of x, for the common step
+        # (finite, inside them); inside them the abort angle is not reached either when it
+        # is at least every angle bound.
+        self._bounds = list(
+            zip(
+                (*limits.position_lower, *(-v for v in limits.velocity)),
+                (*limits.position_upper, *limits.velocity),
+                strict=True,
+            )
+        )
+        self._lower = np.array([lower for lower, _ in self._bounds]).reshape(-1, 1)
+        self._upper = np.array([upper for _, upper in self._bounds]).reshape(-1, 1)
+        self._abort_implied = self._abort_angle >= max(
+            max(abs(v) for v in limits.position_lower), max(abs(v) for v in limits.position_upper)
+        )
+        self._succeeded = EventStatus.Succeeded()
+
+    def _stop_run(self, reason: str, cause: str) -> None:
+        outcome = self._outcome
         outcome["stopped_by"] = cause
-        if outcome["left_bounds"] is not None and outcome["left_bounds_time"] < t_now[0]:
+        if outcome["left_bounds"] is not None and outcome["left_bounds_time"] < self._t_now:
             reason += (
                 f"; the state left its bounds first at t = {outcome['left_bounds_time']:.4g} s "
                 f"({outcome['left_bounds']})"
             )
         outcome["reason"] = reason
-        return EventStatus.ReachedTermination(diagram, reason)
 
-    def monitor(root_context):
-        t = t_now[0] = root_context.get_time()
-        if stop is not None and stop.requested:
-            outcome["interrupted"] = True
-            return stop_run(f"interrupted at t = {t:.4g} s", "interrupted")
-        if time.perf_counter() > outcome["deadline"]:
-            return stop_run(
-                f"the wall-clock budget of {outcome['budget']:.4g} s "
+    def _report(self, t: float) -> None:
+        if self._progress is not None and t >= self._next_report:
+            self._progress(t, self._duration)
+            self._next_report = t + 0.01 * self._duration
+
+    def _interrupted_or_late(self, t: float) -> bool:
+        """Stop the run (True) on a Ctrl-C or past the wall-clock budget."""
+        if self._stop is not None and self._stop.requested:
+            self._outcome["interrupted"] = True
+            self._stop_run(f"interrupted at t = {t:.4g} s", "interrupted")
+            return True
+        if time.perf_counter() > self._outcome["deadline"]:
+            self._stop_run(
+                f"the wall-clock budget of {self._outcome['budget']:.4g} s "
                 f"(SimulatorSpec.max_wall_time) was exceeded at t = {t:.4g} s",
                 "wall_time",
             )
-        x = port.Eval(plant.GetMyContextFromRoot(root_context))
+            return True
+        return False
+
+    def monitor(self, root_context):
+        """The Simulator's monitor, called after every integrator step."""
+        t = self._t_now = root_context.get_time()
+        if self._interrupted_or_late(t):
+            return EventStatus.ReachedTermination(self._diagram, self._outcome["reason"])
+        x = self._port.Eval(self._plant.GetMyContextFromRoot(root_context))
         # The common step first: every entry inside its bounds (NaN is not): then the checks
         # below find nothing, and only the progress report is left.
-        for value, (lower, upper) in zip(x.tolist(), bounds):  # noqa: B905 - sizes agree
+        for value, (lower, upper) in zip(x.tolist(), self._bounds):  # noqa: B905 - sizes agree
             if not lower <= value <= upper:
                 break
         else:
-            if abort_implied or float(np.max(np.abs(x[:n]))) <= abort_angle:
-                if progress is not None and t >= next_report[0]:
-                    progress(t, duration)
-                    next_report[0] = t + 0.01 * duration
-                return succeeded
+            if self._abort_implied or float(np.max(np.abs(x[: self._n]))) <= self._abort_angle:
+                self._report(t)
+                return self._succeeded
+        reason = self._check_state(t, x)
+        if reason is not None:
+            return EventStatus.ReachedTermination(self._diagram, reason)
+        self._report(t)
+        return EventStatus.Succeeded()
+
+    def _check_state(self, t: float, x) -> str | None:
+        """The checks of a state outside the common case: the stop reason, or None."""
+        outcome = self._outcome
         if not np.all(np.isfinite(x)):
-            return stop_run(f"the state is not finite at t = {t:.4g} s: {x}", "not_finite")
+            self._stop_run(f"the state is not finite at t = {t:.4g} s: {x}", "not_finite")
+            return outcome["reason"]
         if outcome["left_bounds"] is None:
             # The first integration step that ends outside the controller's bounds
             # (steps are at most SimulatorSpec.max_step_size long).
-            exit = _bounds_exit(x, limits)
+            exit = _bounds_exit(x, self._limits)
             if exit is not None:
                 outcome["left_bounds"], outcome["left_bounds_time"] = exit, t
-        worst = float(np.max(np.abs(x[:n])))
-        if worst > abort_angle:
-            return stop_run(
-                f"|θ| = {worst:.4g} rad exceeds the abort angle {abort_angle:.4g} rad "
+        worst = float(np.max(np.abs(x[: self._n])))
+        if worst > self._abort_angle:
+            self._stop_run(
+                f"|θ| = {worst:.4g} rad exceeds the abort angle {self._abort_angle:.4g} rad "
                 f"at t = {t:.4g} s",
                 "abort_angle",
             )
-        if progress is not None and t >= next_report[0]:
-            progress(t, duration)
-            next_report[0] = t + 0.01 * duration
-        return EventStatus.Succeeded()
+            return outcome["reason"]
+        return None
 
-    return monitor
+    def check_steps(self, data) -> int | None:
+        """The first column of ``data`` (2n, m: the states after m integrator steps) that is
+        not ordinary (outside the bounds, not finite, or past the abort angle), or None."""
+        inside = np.logical_and(data >= self._lower, data <= self._upper).all(axis=0)
+        if not self._abort_implied:
+            inside &= np.abs(data[: self._n]).max(axis=0) <= self._abort_angle
+        if inside.all():
+            return None
+        return int(np.argmin(inside))
+
+    def stops(self, data) -> bool:
+        """True where a state of ``data`` (2n, m) ends the run: not finite, or past the abort
+        angle."""
+        if data.shape[1] == 0:
+            return False
+        finite = np.isfinite(data).all()
+        return not finite or float(np.abs(data[: self._n]).max()) > self._abort_angle
+
+    def leaves_bounds(self, t: float, x) -> bool:
+        """Record ``x`` at ``t``, the first state that is not ordinary, as the monitor would;
+        True if the run could go on (the state left the bounds only), False where it must
+        stop there (not finite, or the abort angle)."""
+        self._t_now = t
+        return self._check_state(t, np.asarray(x, dtype=float)) is None
+
+    def between_chunks(self, t: float) -> bool:
+        """After a chunk of samples (unmonitored): False, with the reason recorded, where the
+        run must stop (Ctrl-C, the budget); else the progress report and True."""
+        self._t_now = t
+        if self._interrupted_or_late(t):
+            return False
+        self._report(t)
+        return True
 
 
 def _payload_steps(closed_loop: ClosedLoop, root_context) -> list:
@@ -745,12 +811,23 @@ def SimulateClosedLoop(
     ``scenario.abort_angle``, or the simulation raises; the result then holds
     what was logged and ``stopped_reason`` says why.
     ``stop`` (a :class:`~drake_arm.interrupts.StopRequest`) ends the run at the
-    next integration step once it is requested (Ctrl-C under ``CatchInterrupt``),
-    with ``stopped_reason`` "interrupted at t = ...".
+    end of its current chunk of samples once it is requested (Ctrl-C under
+    ``CatchInterrupt``), with ``stopped_reason`` "interrupted at t = ...".
+
+    The run goes in chunks of 50 samples (1 % of the run if that is fewer), with no
+    Python call per integrator step: the state after every step is logged (in C++) and
+    checked after each chunk, as Drake's monitor would check it after each step. Once
+    the state has left its bounds the monitor does check every step; a run that stops
+    inside a chunk (the abort angle, a state that is not finite) is run again from the
+    start with the monitor, so every run stops at the step the monitor stops it at, and
+    its logs are the same to the last bit. With ``meshcat``, ``realtime_rate`` or a
+    ``controller`` of the caller's (whose state may live outside the Context), the
+    monitor checks every step from the start.
 
     Two rules end a run that cannot progress (``scenario.simulator``): the
     integrator's error control wanting a step below ``min_step_size``, and the
-    wall-clock budget ``max_wall_time`` (checked at every integrator step). Either
+    wall-clock budget ``max_wall_time`` (checked after every chunk, and at every
+    integrator step once the state has left its bounds). Either
     stops the run there with the reason ("the integrator's step fell below 1e-12 s
     at t = 0.2 s ...", "the wall-clock budget of 1100 s ... was exceeded at t = ..."),
     ``stopped_by`` "min_step" or "wall_time" (:data:`STOP_CAUSES`). The scenario
@@ -758,6 +835,76 @@ def SimulateClosedLoop(
     ScenarioError naming it), and a check failing inside Drake raises a
     :class:`DrakeAssertionError`, never a SystemExit.
     """
+    options = dict(
+        progress=progress,
+        reference=reference,
+        meshcat=meshcat,
+        controller_model=controller_model,
+        controller=controller,
+        stop=stop,
+        realtime_rate=realtime_rate,
+    )
+    # In chunks of samples, with no Python call per integrator step, where a run that must
+    # stop within a chunk can be run again from the start with the monitor (a diagram of
+    # the scenario's own systems, all of whose state is in its Context: the same run).
+    chunked = meshcat is None and realtime_rate is None and controller is None
+    result = _simulate(scenario, every_step=not chunked, **options)
+    if result is None:  # it stops within a chunk: exactly where the monitor stops it
+        result = _simulate(scenario, every_step=True, **options)
+    return result
+
+
+# The most samples in one AdvanceTo of a chunked run; with 1 % of the run, how often Ctrl-C
+# and the wall-clock budget are looked at there.
+_CHUNK_SAMPLES = 50
+
+
+def _chunk_ends(scenario: Scenario, payload_times) -> list[float]:
+    """The times at which a chunked run returns to Python: multiples of dt (sample times, at
+    which the integrator ends a step anyway, so the run is the same to the last bit as one
+    AdvanceTo), every payload step, and the end."""
+    dt, duration = scenario.dt, scenario.duration
+    samples = max(1, min(_CHUNK_SAMPLES, int(0.01 * duration / dt)))
+    ends = set()
+    k = samples
+    while k * dt < duration:
+        ends.add(k * dt)  # = Drake's periodic event time, offset 0.0 + k·period
+        k += samples
+    ends.update(t for t in payload_times if t < duration)
+    ends.add(duration)
+    return sorted(ends)
+
+
+def _check_chunk(watch: _Watch, step_log) -> bool | None:
+    """The states logged at the steps of a chunk, checked as the monitor checks each (then
+    cleared): False if none left the bounds, True if one did (recorded: the monitor's from
+    the next step on), None if the run stops within the chunk (run it again, monitored)."""
+    data = step_log.data()
+    first = watch.check_steps(data)
+    if first is None:
+        step_log.Clear()
+        return False
+    t_first = float(step_log.sample_times()[first])
+    if not watch.leaves_bounds(t_first, data[:, first]) or watch.stops(data[:, first + 1 :]):
+        return None
+    return True
+
+
+def _simulate(
+    scenario: Scenario,
+    *,
+    every_step: bool,
+    progress,
+    reference,
+    meshcat,
+    controller_model,
+    controller,
+    stop,
+    realtime_rate,
+) -> RunResult | None:
+    """SimulateClosedLoop's run: ``every_step``, the monitor after every integrator step;
+    else in chunks of samples, the states of every step logged and checked after each chunk,
+    and None where the run stops within a chunk (not finite, the abort angle)."""
     builder = DiagramBuilder()
     closed_loop = BuildClosedLoop(
         scenario=scenario,
@@ -767,6 +914,12 @@ def SimulateClosedLoop(
         controller_model=controller_model,
         controller=controller,
     )
+    step_logger = None
+    if not every_step:  # the state after every integrator step, logged in C++
+        step_logger = LogVectorOutput(
+            closed_loop.state_output_port, builder, publish_triggers={TriggerType.kPerStep}
+        )
+        step_logger.set_name("step_state_logger")
     diagram = builder.Build()
     diagram.set_name(f"closed_loop_{scenario.name}")
     simulator = Simulator(diagram)
@@ -798,9 +951,14 @@ def SimulateClosedLoop(
         "budget": budget,
         "deadline": math.inf,
     }
-    simulator.set_monitor(
-        _make_monitor(closed_loop, diagram, outcome, progress, scenario.duration, stop)
-    )
+    watch = _Watch(closed_loop, diagram, outcome, progress, scenario.duration, stop)
+    if every_step:
+        simulator.set_monitor(watch.monitor)
+    else:
+        step_log = step_logger.FindMutableLog(context)
+        x0 = closed_loop.state_output_port.Eval(closed_loop.plant.GetMyContextFromRoot(context))
+        if watch.check_steps(np.reshape(x0, (-1, 1))) is not None:
+            return None  # the monitor's check at Initialize: every step from the start
     if meshcat is not None:
         meshcat.StartRecording()
     record = getattr(closed_loop.controller, "timing_record", None)
@@ -808,19 +966,37 @@ def SimulateClosedLoop(
         record.clear()  # this run's updates only
     start = time.perf_counter()
     outcome["deadline"] = start + budget
-    steps = _payload_steps(closed_loop, context)  # [(time, set its mass)] by time
+    steps: dict[float, list] = {}  # {time: [set a payload's mass]}
+    for step_time, pick_up in _payload_steps(closed_loop, context):
+        steps.setdefault(step_time, []).append(pick_up)
+    if every_step:
+        ends = sorted({*(t for t in steps if t < scenario.duration), scenario.duration})
+    else:
+        ends = _chunk_ends(scenario, steps)
     try:
         simulator.Initialize()
-        for step_time, pick_up in [*steps, (scenario.duration, None)]:
-            status = simulator.AdvanceTo(min(step_time, scenario.duration))
+        for end in ends:
+            status = simulator.AdvanceTo(end)
             if status.reason() != SimulatorStatus.ReturnReason.kReachedBoundaryTime:
                 outcome["reason"] = outcome["reason"] or status.FormatMessage()
                 break
-            if pick_up is not None and step_time < scenario.duration:
-                pick_up()
+            if step_logger is not None:
+                checked = _check_chunk(watch, step_log)
+                if checked is None:
+                    return None  # it stops within this chunk
+                if checked:  # out of its bounds, it may stop at any step: the monitor now
+                    simulator.set_monitor(watch.monitor)
+                    step_logger = None
+                elif not watch.between_chunks(end):
+                    break
+            if end < scenario.duration:
+                for pick_up in steps.get(end, ()):
+                    pick_up()
     except (Exception, SystemExit) as e:  # a controller or the integrator gave up: keep the logs
         if isinstance(e, SystemExit) and not _is_drake_assertion(e):
             raise
+        if step_logger is not None and _check_chunk(watch, step_log) is None:
+            return None  # the monitor would have stopped it before
         _record_failure(outcome, e, context.get_time(), spec.min_step_size)
     wall_time = time.perf_counter() - start
     if meshcat is not None:

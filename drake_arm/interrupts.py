@@ -5,10 +5,11 @@ interpreter happens to be: inside a CasADi/IPOPT callback it becomes a solver
 failure and the run goes on; inside Drake it becomes a failed simulation. So
 :class:`CatchInterrupt` replaces the handler, for its ``with`` block, by one
 that only sets :attr:`StopRequest.requested`; :func:`~drake_arm.diagram.SimulateClosedLoop`
-checks it at every integration step (its monitor) and ends the run there, and
+checks it after every chunk of samples (at every integration step once the arm has
+left its bounds) and ends the run there, and
 the caller then stops (the CLI: exit status 130, no outputs written). A second
-Ctrl-C raises KeyboardInterrupt at once, for a run that does not reach the
-monitor. Outside the main thread (where Python allows no signal handlers) it
+Ctrl-C raises KeyboardInterrupt at once, for a run that does not reach those
+checks. Outside the main thread (where Python allows no signal handlers) it
 does nothing.
 """
 

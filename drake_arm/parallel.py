@@ -9,7 +9,7 @@ which task and when does not enter them.
 
 Ctrl-C reaches every process of the terminal's process group: a worker's
 handler sets the shared stop flag (``stop.requested`` in every task, so a run
-ends at its next integration step and no worker starts another task), the
+ends at its next check and no worker starts another task), the
 parent's :class:`~drake_arm.interrupts.CatchInterrupt` does the same, the
 parent waits for the workers and the caller then stops (the CLI: exit status
 130). A second Ctrl-C stops the parent at once and terminates the workers. A

@@ -186,3 +186,93 @@ def test_a_controller_built_by_hand_closes_the_same_loop():
         from pydrake.systems.primitives import Adder
 
         BuildClosedLoop(scenario=scenario, builder=DiagramBuilder(), controller=Adder(2, 2))
+
+
+_RESULT_ARRAYS = ("t", "x", "x_ref", "u", "stats", "x_hat", "d_hat", "variance", "mass_hat")
+_RESULT_FIELDS = (
+    "final_time", "stopped_reason", "stopped_by", "left_bounds_time", "left_bounds"
+)  # fmt: skip
+
+
+def _fall_scenario(**changes):
+    # Table 2's dt = 0.1 s gains cannot hold the arm: it leaves its bounds, then falls.
+    return Scenario(
+        name="falls", controller=PidSpec.from_preset("table2_dt0.1"), duration=8.0, **changes
+    )
+
+
+def _payload_scenario():
+    from drake_arm.scenario import FaultSpec, PayloadStepSpec
+
+    # Two pick-ups, one between samples (1.005 s), one at a sample time, two at once.
+    steps = [
+        PayloadStepSpec(time=1.005, body="link2", mass=0.3, position=[0.0, 0.0, 1.0]),
+        PayloadStepSpec(time=1.5, body="link1", mass=0.2, position=[0.0, 0.0, 0.5]),
+        PayloadStepSpec(time=1.5, body="link2", mass=0.1, position=[0.0, 0.0, 0.5]),
+    ]
+    return _pid_scenario(duration=2.0, faults=FaultSpec(payload_steps=steps))
+
+
+def _pulse_scenario(min_step_size):
+    from drake_arm.scenario import FaultSpec, SimulatorSpec, TorquePulseSpec
+
+    pulse = TorquePulseSpec(start=0.2, duration=0.1, torque=[1e6, 0.0])
+    return _pid_scenario(
+        faults=FaultSpec(torque_pulses=[pulse]),
+        simulator=SimulatorSpec(min_step_size=min_step_size),
+    )
+
+
+@pytest.mark.parametrize(
+    "make, monitored_runs",
+    [
+        (lambda: _pid_scenario(duration=3.0), 0),  # completes, never out of its bounds
+        (lambda: Scenario(name="nmpc", duration=2.0), 0),  # the NMPC, the hold sample too
+        (_payload_scenario, 0),  # payload steps between the chunks' ends
+        (_fall_scenario, 0),  # leaves its bounds (the monitor from there), then falls
+        (lambda: _fall_scenario(abort_angle=1.0), 1),  # stops inside a chunk: run again
+        (lambda: _pulse_scenario(1e-3), 0),  # the integrator gives up after leaving bounds
+        (lambda: _pulse_scenario(1e-12), 1),  # flung round past the abort angle in a chunk
+    ],
+)
+def test_a_run_in_chunks_of_samples_is_the_run_monitored_at_every_step(
+    monkeypatch, make, monitored_runs
+):
+    """SimulateClosedLoop's runs (Python between chunks of samples only, the state of every
+    integrator step logged and checked after each chunk) are the runs with Drake's monitor
+    after every step, bit for bit: logs, stop reason and time, the first exit from the bounds.
+    Where a run stops inside a chunk it is run again with the monitor, from the start."""
+    from drake_arm import diagram
+
+    scenario = make()
+    options = dict(
+        progress=None, reference=None, meshcat=None, controller_model=None, controller=None,
+        stop=None, realtime_rate=None,
+    )  # fmt: skip
+    reference = diagram._simulate(scenario, every_step=True, **options)
+    calls = []
+    simulate = diagram._simulate
+
+    def counted(scenario, *, every_step, **options):
+        calls.append(every_step)
+        return simulate(scenario, every_step=every_step, **options)
+
+    monkeypatch.setattr(diagram, "_simulate", counted)
+    chunked = SimulateClosedLoop(scenario)
+    assert calls == [False] + [True] * monitored_runs
+    for name in _RESULT_ARRAYS:
+        np.testing.assert_array_equal(getattr(chunked, name), getattr(reference, name), name)
+    for name in _RESULT_FIELDS:
+        assert getattr(chunked, name) == getattr(reference, name), name
+    assert len(chunked.t) > 3
+
+
+def test_the_chunks_end_at_sample_times_and_the_payload_steps():
+    from drake_arm import diagram
+
+    scenario = _pid_scenario(duration=50.0)  # 5000 samples: chunks of 50 (1 %)
+    ends = diagram._chunk_ends(scenario, [1.005, 60.0])
+    assert ends[:3] == [50 * 0.01, 1.0, 1.005] and ends[-1] == 50.0
+    assert ends[3] == 150 * 0.01 and len(ends) == 100 + 1
+    short = diagram._chunk_ends(_pid_scenario(duration=0.05), [])
+    assert short == [0.01, 0.02, 0.03, 0.04, 0.05]
