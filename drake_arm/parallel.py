@@ -126,7 +126,7 @@ def run_in_workers(
         with CatchInterrupt() as parent_stop:
             for worker in workers:
                 worker.start()
-            while True:
+            while len(values) < len(tasks):
                 if parent_stop.requested:
                     stop.request()
                 try:
