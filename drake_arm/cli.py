@@ -234,8 +234,8 @@ def write_outputs(
     """Write metrics.json, table.md, plots, replay.html and diagram picture of ``results``.
     The first result's ``diagram`` is its Diagram or that Diagram's Graphviz text.
 
-    ``jobs`` > 1: the figures and the replay, independent of each other, are drawn in that
-    many forked worker processes (drake_arm.parallel); the same files, in the same order.
+    ``jobs`` > 1: the figures, the replay and the diagram picture, independent of each other,
+    are drawn in that many forked worker processes (drake_arm.parallel); the same files, in the same order.
     """
     from drake_arm.parallel import run_in_workers
     from drake_arm.plotting import comparison_figure_writers
@@ -289,9 +289,10 @@ def write_outputs(
     # with workers it does not end up last on one of them.
     replay = functools.partial(_write_replay, out_dir / "replay.html", _replay_runs(results),
                                robot)  # fmt: skip
-    drawn = run_in_workers([_ignore_stop(write) for write in (replay, *writers)], jobs)
-    files += drawn[1:] + [drawn[0]] * (drawn[0] is not None)  # no replay without a trace
-    files.append(WriteDiagramPicture(results[0].diagram, out_dir / "diagram.svg"))
+    picture = functools.partial(WriteDiagramPicture, results[0].diagram, out_dir / "diagram.svg")
+    drawn = run_in_workers([_ignore_stop(write) for write in (replay, *writers, picture)], jobs)
+    files += drawn[1:-1] + [drawn[0]] * (drawn[0] is not None)  # no replay without a trace
+    files.append(drawn[-1])
     return records, files
 
 
