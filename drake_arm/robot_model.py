@@ -22,6 +22,7 @@ their own (model mismatch without rewriting XML).
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import math
@@ -140,6 +141,7 @@ class RobotModel:
         else:
             self._path = None
         self._plant = MultibodyPlant(0.0)
+        self._positions_cache: collections.OrderedDict = collections.OrderedDict()
         self._instance = self._parse_into(self._plant)
         self._plant.Finalize()
         self._describe()
@@ -410,18 +412,37 @@ class RobotModel:
 
     def end_effector_positions(self, q: np.ndarray, body: str | None = None, offset=(0, 0, 0)):
         """World positions (K, 3) of a point fixed in ``body`` (a body or a frame; default:
-        the end-effector body) for joint positions q (K, n), m."""
+        the end-effector body) for joint positions q (K, n), m.
+
+        Drake's ``CalcPointsPositions`` at each row of q. The answers for the last few
+        (body, offset, q) asked are kept (by the exact bytes of q): the figures of one
+        comparison and its replay ask for the same runs' paths again; a repeat gets a
+        copy of the same numbers without the kinematics.
+        """
+        frame_name = body or self.end_effector_body
+        q = np.ascontiguousarray(np.atleast_2d(np.asarray(q, dtype=float)))
+        offset = np.asarray(offset, dtype=float).reshape(3, 1)
+        key = (frame_name, offset.tobytes(), q.shape, q.tobytes())
+        cached = self._positions_cache.get(key)
+        if cached is not None:
+            self._positions_cache.move_to_end(key)
+            return cached.copy()
         plant = self._plant
         context = plant.CreateDefaultContext()
-        frame = plant.GetFrameByName(body or self.end_effector_body, self._instance)
-        q = np.atleast_2d(np.asarray(q, dtype=float))
+        frame = plant.GetFrameByName(frame_name, self._instance)
+        world = plant.world_frame()
         points = np.empty((q.shape[0], 3))
-        offset = np.asarray(offset, dtype=float).reshape(3, 1)
+        # The parse holds this arm alone: its positions are the plant's, set in one call.
+        if q.shape[1] == plant.num_positions():
+            set_positions = functools.partial(plant.SetPositions, context)
+        else:  # the wrong width: Drake's message names the model instance
+            set_positions = functools.partial(plant.SetPositions, context, self._instance)
         for k, q_k in enumerate(q):
-            plant.SetPositions(context, self._instance, q_k)
-            points[k] = plant.CalcPointsPositions(
-                context, frame, offset, plant.world_frame()
-            ).ravel()
+            set_positions(q_k)
+            points[k] = plant.CalcPointsPositions(context, frame, offset, world).ravel()
+        self._positions_cache[key] = points.copy()
+        while len(self._positions_cache) > _POSITIONS_CACHE_SIZE:
+            self._positions_cache.popitem(last=False)
         return points
 
     def __repr__(self) -> str:
@@ -429,6 +450,9 @@ class RobotModel:
 
 
 _LIMIT_FIELDS = {"velocity": "velocity_limit", "effort": "torque_limit"}
+# Answers of RobotModel.end_effector_positions kept per model (each some 100 kB for a run
+# of 5000 samples): a comparison's figures and replay ask for fewer paths than this.
+_POSITIONS_CACHE_SIZE = 16
 
 
 @functools.lru_cache(maxsize=32)

@@ -244,3 +244,61 @@ def test_package_meshes_resolve_from_the_models_own_ros_package(tmp_path):
     (path.parents[1] / "package.xml").unlink()
     with pytest.raises(ModelError, match="package://my_arm/meshes/link.obj|my_arm"):
         RobotModel(path).AddToBuilder(DiagramBuilder())
+
+
+@pytest.mark.parametrize("file", SHIPPED)
+def test_end_effector_positions_are_drakes_points_and_a_repeat_the_same(file, rng):
+    """end_effector_positions is Drake's CalcPointsPositions of an own parse of the file at
+    each row of q, bit for bit; asked again (the figures and the replay of one comparison
+    ask for the same paths) it gives the same numbers, in a new array, and any other q,
+    body or offset its own."""
+    robot = RobotModel(SHIPPED[file])  # a parse of its own: nothing asked of it before
+    reference = MultibodyPlant(0.0)
+    (instance,) = Parser(reference).AddModels(str(MODELS_DIR / file))
+    reference.Finalize()
+    context = reference.CreateDefaultContext()
+
+    def drake(q, body, offset):
+        frame = reference.GetFrameByName(body, instance)
+        points = []
+        for q_k in q:
+            reference.SetPositions(context, instance, q_k)
+            points.append(
+                reference.CalcPointsPositions(
+                    context, frame, np.reshape(offset, (3, 1)), reference.world_frame()
+                ).ravel()
+            )
+        return np.array(points)
+
+    n = robot.num_joints
+    q = rng.uniform(-1.5, 1.5, (40, n))
+    body, offset = robot.end_effector_body, (0.05, -0.02, 0.3)
+    first = robot.end_effector_positions(q, body, offset)
+    np.testing.assert_array_equal(first, drake(q, body, offset))
+    first[:] = np.nan  # the caller's array: the next answer is not this one
+    again = robot.end_effector_positions(q.copy(), body, offset)
+    np.testing.assert_array_equal(again, drake(q, body, offset))
+    # Another q (one number changed), offset, body: each its own answer.
+    moved = q.copy()
+    moved[17, n - 1] += 0.25
+    np.testing.assert_array_equal(
+        robot.end_effector_positions(moved, body, offset), drake(moved, body, offset)
+    )
+    np.testing.assert_array_equal(
+        robot.end_effector_positions(q, body, (0, 0, 0)), drake(q, body, (0, 0, 0))
+    )
+    inner = robot.body_names()[-2]
+    np.testing.assert_array_equal(
+        robot.end_effector_positions(q, inner, offset), drake(q, inner, offset)
+    )
+    # The default is the end-effector body's origin; one row is a (1, 3) answer.
+    np.testing.assert_array_equal(
+        robot.end_effector_positions(q[3]), drake(q[3:4], body, (0, 0, 0))
+    )
+    # Many more paths than are kept: each still Drake's.
+    for k in range(20):
+        rows = q[k : k + 3]
+        np.testing.assert_array_equal(
+            robot.end_effector_positions(rows, body, offset), drake(rows, body, offset)
+        )
+    np.testing.assert_array_equal(robot.end_effector_positions(q, body, offset), again)
