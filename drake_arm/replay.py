@@ -224,7 +224,7 @@ def _legend_html(entries: Sequence[tuple[str, Rgba]], duration: float, overlap: 
             f'<span style="display:inline-block;width:22px;height:6px;background:{css};'
             f'border:1px solid #444"></span><span>{html.escape(name)}</span></div>'
         )
-    return (
+    fragment = (
         '\n<div id="drake-arm-legend" style="position:fixed;top:8px;left:8px;z-index:10;'
         "background:rgba(255,255,255,0.85);border:1px solid #bbb;border-radius:4px;"
         'padding:6px 10px;font:13px sans-serif;color:#222;pointer-events:none">'
@@ -235,6 +235,9 @@ def _legend_html(entries: Sequence[tuple[str, Rgba]], duration: float, overlap: 
         + ("overlapping, the first in front" if overlap else "left to right")
         + "; Open Controls → Animations to pause or scrub</div></div>\n"
     )
+    # Non-ASCII characters as character references: Meshcat's page is ASCII, and one "→"
+    # would make Python hold (and copy, and encode) its megabytes as 2-byte characters.
+    return fragment.encode("ascii", "xmlcharrefreplace").decode("ascii")
 
 
 def _half_extents(shape) -> np.ndarray | None:
@@ -284,21 +287,50 @@ def _body_points(plant, scene_graph, model) -> list[tuple[object, np.ndarray]]:
 
 
 def _scene_bounds(plant, scene_graph, plant_context, models, position_indices, kept):
-    """(xmin, xmax, ymin, ymax, zmin, zmax) in m of every drawn geometry at the kept samples."""
-    geometry = [_body_points(plant, scene_graph, model) for model, _ in models]
-    q_full = plant.GetPositions(plant_context).copy()
+    """(xmin, xmax, ymin, ymax, zmin, zmax) in m of every drawn geometry at the kept samples.
+
+    The points of a body at a pose X_WB = [R | t] are R @ points.T + t, as one matrix
+    product per pose; the poses of every kept sample are gathered first and the products
+    taken as one stack (numpy's matmul makes the same BLAS call per pose as a single
+    R @ points.T: each R keeps the column-major layout of RotationMatrix.matrix()), then
+    reduced at once. A body that no joint moves has one pose, taken once.
+    """
+    geometry = [pair for model, _ in models for pair in _body_points(plant, scene_graph, model)]
+    movable = [j for j in plant.GetJointIndices() if plant.get_joint(j).num_velocities() > 0]
+    moved = set(plant.GetBodiesKinematicallyAffectedBy(movable)) if movable else set()
+    moving = [(body, points) for body, points in geometry if body.index() in moved]
+    still = [(body, points) for body, points in geometry if body.index() not in moved]
     low, high = np.full(3, np.inf), np.full(3, -np.inf)
-    for k in kept:
+    for body, points in still:
+        X_WB = plant.EvalBodyPoseInWorld(plant_context, body)
+        world = (X_WB.rotation().matrix() @ points.T).T + X_WB.translation()
+        low = np.minimum(low, world.min(axis=0))
+        high = np.maximum(high, world.max(axis=0))
+    if not moving:
+        return low[0], high[0], low[1], high[1], low[2], high[2]
+    # poses[b, i] = [R | t].T of moving body b at kept sample i: rows 0-2 are R's columns
+    # (so poses[b, :, :3].transpose(0, 2, 1) is each R, column-major), row 3 is t.
+    poses = np.empty((len(moving), len(kept), 4, 3))
+    q_full = plant.GetPositions(plant_context).copy()
+    bodies = [body for body, _ in moving]
+    for i, k in enumerate(kept):
         for indices, (_, q) in zip(position_indices, models, strict=True):
             q_full[indices] = q[k]
         plant.SetPositions(plant_context, q_full)
-        for bodies in geometry:
-            for body, points in bodies:
-                X_WB = plant.EvalBodyPoseInWorld(plant_context, body)
-                world = (X_WB.rotation().matrix() @ points.T).T + X_WB.translation()
-                low = np.minimum(low, world.min(axis=0))
-                high = np.maximum(high, world.max(axis=0))
+        for b, body in enumerate(bodies):
+            poses[b, i] = plant.EvalBodyPoseInWorld(plant_context, body).GetAsMatrix34().T
+    for b, (_, points) in enumerate(moving):
+        step = max(1, _BOUNDS_POINTS // len(points))  # samples at a time: bounded memory
+        for start in range(0, len(kept), step):
+            some = poses[b, start : start + step]
+            rotations = some[:, :3].transpose(0, 2, 1)  # (K, 3, 3)
+            world = rotations @ points.T + some[:, 3, :, np.newaxis]  # (K, 3, m)
+            low = np.minimum(low, world.min(axis=(0, 2)))
+            high = np.maximum(high, world.max(axis=(0, 2)))
     return low[0], high[0], low[1], high[1], low[2], high[2]
+
+
+_BOUNDS_POINTS = 1 << 20  # points moved at once by _scene_bounds (24 MB)
 
 
 def WriteReplayHtml(

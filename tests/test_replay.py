@@ -8,6 +8,7 @@ with SwiftShader WebGL) showing the arms' colours and moving them between two sc
 """
 
 import base64
+import html
 import re
 import shutil
 import struct
@@ -676,3 +677,86 @@ def test_diagram_picture_renumbers_ids_only_where_they_are_names(tmp_path, monke
     assert len(edges) == 4 and all(
         end.split(":")[0] in nodes for line in edges for end in line.split(" -> ")
     )
+
+
+# --- The camera's framing: the box around every drawn geometry at every shown pose.
+def _bounds_pose_by_pose(plant, scene_graph, plant_context, models, position_indices, kept):
+    """The box as a plain loop: each kept sample's pose of each body, its points moved by
+    R @ points.T + t, one min and max at a time."""
+    low, high = np.full(3, np.inf), np.full(3, -np.inf)
+    q_full = plant.GetPositions(plant_context).copy()
+    bodies = [
+        pair for model, _ in models for pair in replay._body_points(plant, scene_graph, model)
+    ]
+    for k in kept:
+        for indices, (_, q) in zip(position_indices, models, strict=True):
+            q_full[indices] = q[k]
+        plant.SetPositions(plant_context, q_full)
+        for body, points in bodies:
+            X_WB = plant.EvalBodyPoseInWorld(plant_context, body)
+            world = (X_WB.rotation().matrix() @ points.T).T + X_WB.translation()
+            low = np.minimum(low, world.min(axis=0))
+            high = np.maximum(high, world.max(axis=0))
+    return low[0], high[0], low[1], high[1], low[2], high[2]
+
+
+def _iiwa_run(t):
+    from drake_arm.resources import IIWA14_URL
+    from drake_arm.robot_model import LoadRobotModel
+
+    robot = LoadRobotModel(IIWA14_URL)
+    bent = np.array([0.0, 0.5, 0.0, -1.2, 0.0, 0.6, 0.0])
+    swing = np.sin(2 * np.pi * np.outer(t, [0.5, 0.7, 0.6, 0.8, 0.9, 1.0, 1.1]))
+    arms = {"NMPC": bent + 0.4 * swing, "PID": bent + 0.5 * swing[:, ::-1]}
+    colors = {"NMPC": NMPC_COLOR, "PID": PID_COLOR}
+    return robot, {"t": t, "arms": arms, "colors": colors, "reference": bent + 0.3 * swing}
+
+
+@pytest.mark.parametrize(
+    "arm", ["paper", "paper_overlapping", "three_link_on_world", "iiwa", "iiwa_in_chunks"]
+)
+def test_scene_bounds_are_those_of_the_pose_by_pose_loop(run, three_link_run, arm, tmp_path,
+                                                         monkeypatch):  # fmt: skip
+    # The replay's own plant and poses (the real _scene_bounds, watched), against the loop
+    # above on the same arguments: the same box, bit for bit.
+    calls = []
+    batched = replay._scene_bounds
+
+    def watched(*args):
+        calls.append((args, batched(*args)))
+        return calls[-1][1]
+
+    monkeypatch.setattr(replay, "_scene_bounds", watched)
+    if arm == "iiwa_in_chunks":  # the poses taken a few samples at a time
+        monkeypatch.setattr(replay, "_BOUNDS_POINTS", 500)
+    if arm.startswith("iiwa"):
+        robot, inputs = _iiwa_run(run["t"])
+        options = {}
+    elif arm == "three_link_on_world":
+        robot, inputs, options = _three_link_robot(on_world=True), three_link_run, {}
+    else:
+        robot, inputs = None, run
+        options = {"spacing": 0.0} if arm == "paper_overlapping" else {}
+    WriteReplayHtml(tmp_path / "replay.html", robot=robot, legend=False, **inputs, **options)
+    ((args, box),) = calls
+    expected = _bounds_pose_by_pose(*args)
+    assert np.array(box).tobytes() == np.array(expected).tobytes(), (box, expected)
+    # A box of some size around the arms (all of them drawn), finite.
+    low, high = np.array(box[0::2]), np.array(box[1::2])
+    assert np.all(high - low > 0.1) and np.all(np.isfinite(box))
+
+
+def test_legend_is_ascii_with_the_names_as_written(run, tmp_path):
+    # Non-ASCII names (and the legend's arrow) as character references: the page stays ASCII.
+    arms = {
+        "NMPC θ₁ dt=0.01": run["arms"]["NMPC dt=0.01"],
+        "PID dt=0.01": run["arms"]["PID dt=0.01"],
+    }
+    colors = {"NMPC θ₁ dt=0.01": NMPC_COLOR, "PID dt=0.01": PID_COLOR}
+    path = WriteReplayHtml(tmp_path / "names.html", t=run["t"], arms=arms, colors=colors)
+    raw = path.read_bytes()
+    assert raw.isascii()
+    legend = html.unescape(re.search(r'<div id="drake-arm-legend".*?</div></div>', raw.decode(),
+                                     re.DOTALL).group(0))  # fmt: skip
+    assert "NMPC θ₁ dt=0.01" in legend and "PID dt=0.01" in legend
+    assert "Open Controls → Animations" in legend
