@@ -235,7 +235,8 @@ def write_outputs(
     The first result's ``diagram`` is its Diagram or that Diagram's Graphviz text.
 
     ``jobs`` > 1: the figures, the replay and the diagram picture, independent of each other,
-    are drawn in that many forked worker processes (drake_arm.parallel); the same files, in the same order.
+    are drawn in that many forked worker processes (drake_arm.parallel); the same files, in
+    the same order.
     """
     from drake_arm.parallel import run_in_workers
     from drake_arm.plotting import comparison_figure_writers

@@ -32,12 +32,14 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import re
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.ticker import LogFormatterSciNotation
 
 from drake_arm.params import check_positive_finite
 from drake_arm.robot_model import LoadRobotModel, RobotModel
@@ -427,25 +429,36 @@ def _new_figure(nrows: int, ncols: int = 1, *, size=(10.0, 6.0), sharex=True, la
 # whatever the arm: a title, a title over each row, tick labels of a few characters, a
 # y label, the x label and a figure legend below. Laid out once, by these numbers, instead
 # of by the constrained layout, which measured every text at every save: a third of the
-# paper comparison's drawing time.
-_MARGINS = {"left": 1.0, "right": 0.3, "top": 0.8, "bottom": 0.95, "between": 0.55}
+# paper comparison's drawing time. "between" is the gap between rows, "across" the gap
+# between columns (room for the right-hand axes' tick labels and y label).
+_MARGINS = {"left": 1.0, "right": 0.3, "top": 0.8, "bottom": 0.95, "between": 0.55, "across": 0.0}
 _LEGEND_ROW = 0.25  # in, each further row of the figure legend (5 entries a row)
 
 
-def _fixed_layout(figure: Figure, *, top: float | None = None, bottom: float | None = None):
-    """Place the axes of ``figure`` (one column) by :data:`_MARGINS` (in)."""
+def _fixed_layout(
+    figure: Figure,
+    *,
+    top: float | None = None,
+    bottom: float | None = None,
+    margins: Mapping[str, float] = _MARGINS,
+):
+    """Place the axes of ``figure`` (a grid, one column or more) by ``margins`` (in);
+    ``top`` and ``bottom`` replace theirs."""
     width, height = figure.get_size_inches()
-    axes = figure.axes
-    top = _MARGINS["top"] if top is None else top
-    bottom = _MARGINS["bottom"] if bottom is None else bottom
-    rows = len(axes)
-    axes_height = (height - top - bottom - (rows - 1) * _MARGINS["between"]) / rows
+    rows, columns = figure.axes[0].get_subplotspec().get_geometry()[:2]
+    top = margins["top"] if top is None else top
+    bottom = margins["bottom"] if bottom is None else bottom
+    axes_height = (height - top - bottom - (rows - 1) * margins["between"]) / rows
+    axes_width = (
+        width - margins["left"] - margins["right"] - (columns - 1) * margins["across"]
+    ) / columns
     figure.subplots_adjust(
-        left=_MARGINS["left"] / width,
-        right=1.0 - _MARGINS["right"] / width,
+        left=margins["left"] / width,
+        right=1.0 - margins["right"] / width,
         top=1.0 - top / height,
         bottom=bottom / height,
-        hspace=_MARGINS["between"] / axes_height,
+        hspace=margins["between"] / axes_height,
+        wspace=margins["across"] / axes_width,
     )
 
 
@@ -457,16 +470,28 @@ def _joint_rows(n: int):
     return figure, axes
 
 
+# The PNGs' zlib level (Pillow's compress_level, through savefig's pil_kwargs). Measured
+# on the paper comparison's figures (~1 Mpixel each): Pillow's default level 6 took 43 ms a
+# figure, level 1 26 ms for 12 % more bytes (most of what is left is Pillow's choice of
+# each row's filter, which it does at every level). Plots are mostly flat colour.
+_PNG_LEVEL = 1
+
+
 def save_png(figure: Figure, path, *, dpi: float = _DPI) -> Path:
     """Write ``figure`` (a matplotlib Figure, drawn with Agg) as the PNG ``path``,
-    atomically (never a truncated PNG under its own name), its folder made; the path."""
+    atomically (never a truncated PNG under its own name), its folder made; the path.
+
+    Encoded by matplotlib's savefig (Pillow) at zlib level :data:`_PNG_LEVEL`.
+    """
     from drake_arm.outputs import atomic_path
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     FigureCanvasAgg(figure)
     with atomic_path(path) as temporary:
-        figure.savefig(temporary, format="png", dpi=dpi)
+        figure.savefig(
+            temporary, format="png", dpi=dpi, pil_kwargs={"compress_level": _PNG_LEVEL}
+        )
     return path
 
 
@@ -480,9 +505,11 @@ def _finish_time_axes(axes, title: str) -> None:
     axes[-1].set_xlabel("time t [s]")
 
 
-def _figure_legend(figure: Figure, axes) -> None:
+def _figure_legend(figure: Figure, axes, margins: Mapping[str, float] = _MARGINS) -> None:
     """One legend for the whole figure, below the axes, from the lines of ``axes`` (one
-    entry per label, in the order of the first axes that has it)."""
+    entry per label, in the order of the first axes that has it). A figure laid out by
+    :func:`_fixed_layout` with ``margins`` gets a deeper bottom margin for each further
+    row of entries."""
     unique = {}
     for ax in np.atleast_1d(axes).ravel():
         handles, labels = ax.get_legend_handles_labels()
@@ -492,7 +519,7 @@ def _figure_legend(figure: Figure, axes) -> None:
     columns = min(len(unique), 5)
     if fixed and len(unique) > columns:  # more rows of entries: a deeper bottom margin
         rows = -(-len(unique) // columns)
-        _fixed_layout(figure, bottom=_MARGINS["bottom"] + _LEGEND_ROW * (rows - 1))
+        _fixed_layout(figure, bottom=margins["bottom"] + _LEGEND_ROW * (rows - 1), margins=margins)
     figure.legend(
         unique.values(),
         unique.keys(),
@@ -502,6 +529,14 @@ def _figure_legend(figure: Figure, axes) -> None:
     )
 
 
+# The end-effector figures' margins (in), for :func:`_fixed_layout`: room for a title
+# (over a spatial arm's panels, a title and the panels' own titles), tick labels of up to
+# six characters ("−0.125"), a y label left of each panel and an x label and a legend row
+# below. The axes keep equal scales by their data limits (adjustable="datalim"), so the
+# boxes fill the space given.
+_PLANAR_MARGINS = {**_MARGINS, "left": 0.9, "right": 0.25, "top": 0.45, "bottom": 0.85}
+_SPATIAL_MARGINS = {**_MARGINS, "left": 0.9, "right": 0.3, "top": 0.7, "bottom": 0.85,
+                    "across": 0.95}  # fmt: skip
 # The spatial end-effector figure's panels: (title, horizontal axis, vertical axis).
 _PROJECTIONS = (("top view", 0, 1), ("front view", 0, 2), ("side view", 1, 2))
 _AXIS_NAMES = ("x", "y", "z")
@@ -550,16 +585,18 @@ def end_effector_figure(
         extent = np.ptp(points[:, [0, 2]], axis=0) + margin  # m, x and z
         width = 9.0  # in
         axes_height = float(np.clip(0.8 * width * extent[1] / extent[0], 2.5, 8.0))
-        figure, axes = _new_figure(1, size=(width, axes_height + 1.8))
+        figure, axes = _new_figure(1, size=(width, axes_height + 1.8), layout=None)
+        margins = _PLANAR_MARGINS
         panels = [(axes[0], 0, 2)]
         title = "End-effector path in the world frame (○ marks the start)"
     else:
-        if target is None:
-            figure, grid = _new_figure(1, 3, size=(14.0, 5.6), sharex=False)
-        else:  # room for the 3-D view
-            figure, grid = _new_figure(1, 4, size=(18.0, 5.6), sharex=False)
+        columns = 3 if target is None else 4  # the fourth: room for the 3-D view
+        size = (14.0, 5.6) if target is None else (18.0, 5.6)
+        figure, grid = _new_figure(1, columns, size=size, sharex=False, layout=None)
+        margins = _SPATIAL_MARGINS
         panels = [(ax, h, v) for ax, (_, h, v) in zip(grid[0], _PROJECTIONS, strict=False)]
         title = "End-effector path in the world frame, three projections (○ marks the start)"
+    _fixed_layout(figure, margins=margins)
     for ax, h, v in panels:
         for reference, path in zip(references, reference_paths, strict=True):
             ax.plot(
@@ -596,7 +633,7 @@ def end_effector_figure(
         _view_3d(figure, grid[0][3], traces, paths, target)
     if len(panels) > 1:
         figure.suptitle(title)
-    _figure_legend(figure, panels[0][0])
+    _figure_legend(figure, panels[0][0], margins)
     return figure
 
 
@@ -616,6 +653,7 @@ def _view_3d(figure: Figure, placeholder, traces, paths, target) -> None:
     ax.set_ylim(centre[1] - half, centre[1] + half)
     ax.set_zlim(centre[2] - half, centre[2] + half)
     ax.set_box_aspect((1.0, 1.0, 1.0))
+    ax.locator_params(nbins=4)  # the default's 7-8 labels an axis run into each other
     for name, set_label in zip(_AXIS_NAMES, (ax.set_xlabel, ax.set_ylabel, ax.set_zlabel),
                                strict=True):  # fmt: skip
         set_label(f"{name} [m]")
@@ -720,6 +758,24 @@ def torques_figure(traces: Sequence[Trace], joint_names=None) -> Figure:
     return figure
 
 
+_SUPERSCRIPTS = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
+
+
+class _LogLabels(LogFormatterSciNotation):
+    """Matplotlib's labels of a log axis (10⁻³, 2×10⁻³, ...) as plain text, the exponent
+    in Unicode superscripts, instead of mathtext: Agg parses mathtext anew for every
+    figure (a new renderer, a new parser cache), ~20 ms for a solve-time figure's labels.
+    The same ticks are labelled as by matplotlib's own formatter."""
+
+    def __call__(self, x, pos=None):
+        label = super().__call__(x, pos)
+        if not (label.startswith("$\\mathdefault{") and label.endswith("}$")):
+            return label
+        body = label[len("$\\mathdefault{") : -len("}$")].replace("\\times", "×")
+        body = re.sub(r"\^\{(-?\d+)\}", lambda m: m.group(1).translate(_SUPERSCRIPTS), body)
+        return body.replace("-", "−")  # mathtext's minus sign (a superscript's is done)
+
+
 def solve_times_figure(traces: Sequence[Trace]) -> Figure:
     """The solver time of each control step of the NMPC traces, log scale, with the period.
 
@@ -761,6 +817,8 @@ def solve_times_figure(traces: Sequence[Trace]) -> Figure:
     ax.grid(True, which="both", alpha=0.3)
     if timed:
         ax.set_yscale("log")
+        ax.yaxis.set_major_formatter(_LogLabels())
+        ax.yaxis.set_minor_formatter(_LogLabels(labelOnlyBase=False))  # as set_yscale's
         ax.legend(loc="best", fontsize="small", markerscale=4)
     else:
         ax.text(
@@ -885,6 +943,7 @@ __all__ = [
     "plot_solve_times",
     "plot_torques",
     "plot_tracking_errors",
+    "save_png",
     "solve_times_figure",
     "torques_figure",
     "trace_colors",

@@ -7,6 +7,7 @@ draws) compared with the arrays that went in; PNG headers read by hand.
 Traces are synthetic (sinusoids plus noise): no controller runs here.
 """
 
+import dataclasses
 import math
 import struct
 
@@ -26,6 +27,7 @@ from drake_arm.plotting import (
     end_effector_path,
     joint_angles_figure,
     plot_torques,
+    save_png,
     solve_times_figure,
     torques_figure,
     tracking_errors_figure,
@@ -444,3 +446,119 @@ def test_write_comparison_plots_of_a_three_joint_arm(traces3, spatial_robot, tmp
     # The default robot is the paper's 2-joint arm: a 3-joint trace needs its own.
     with pytest.raises(ValueError, match=r"expected \(T, 4\) states"):
         end_effector_figure(traces3)
+
+
+# --- The PNG files and the figures' layout.
+def test_save_png_writes_the_pixels_of_matplotlibs_savefig(paper_traces, tmp_path):
+    # The oracle: matplotlib's own savefig at its default level, decoded by Pillow.
+    from PIL import Image
+
+    for make in (
+        lambda: end_effector_figure(paper_traces),
+        lambda: solve_times_figure(paper_traces),
+    ):
+        for dpi in (120, 90):
+            figure = make()
+            path = save_png(figure, tmp_path / "ours.png", dpi=dpi)
+            figure.savefig(tmp_path / "matplotlib.png", format="png", dpi=dpi)
+            with Image.open(path) as ours, Image.open(tmp_path / "matplotlib.png") as theirs:
+                assert ours.mode == theirs.mode == "RGBA" and ours.size == theirs.size
+                assert ours.info["dpi"] == theirs.info["dpi"]
+                np.testing.assert_array_equal(np.asarray(ours), np.asarray(theirs))
+            # The same figure, the same bytes.
+            again = save_png(figure, tmp_path / "again.png", dpi=dpi)
+            assert again.read_bytes() == path.read_bytes()
+
+
+def _overlap(a, b) -> bool:
+    return a.x0 < b.x1 - 1 and b.x0 < a.x1 - 1 and a.y0 < b.y1 - 1 and b.y0 < a.y1 - 1
+
+
+def _check_texts_fit(figure):
+    """Every axes with its ticks, labels and title inside the figure, apart from the other
+    axes, the figure's title and the legend (to a pixel); the legend inside too."""
+    canvas = figure.canvas
+    canvas.draw()
+    renderer = canvas.get_renderer()
+    page = figure.bbox
+    boxes = [ax.get_tightbbox(renderer) for ax in figure.axes]
+    others = [legend.get_window_extent(renderer) for legend in figure.legends]
+    if figure._suptitle is not None:
+        others.append(figure._suptitle.get_window_extent(renderer))
+    for box in boxes + others:
+        assert page.x0 - 1 <= box.x0 and box.x1 <= page.x1 + 1, (box, page)
+        assert page.y0 - 1 <= box.y0 and box.y1 <= page.y1 + 1, (box, page)
+    for i, box in enumerate(boxes):
+        for other in boxes[i + 1 :] + others:
+            assert not _overlap(box, other), (figure.axes[i].get_title(), box, other)
+
+
+def test_end_effector_figures_keep_their_texts_inside_and_apart(
+    rng, paper_traces, traces3, spatial_robot
+):
+    _check_texts_fit(end_effector_figure(paper_traces))
+    # A tall figure (the paths' extent), negative tick labels, two legend rows.
+    fallen = dataclasses.replace(paper_traces[3], name="PID fell", x=paper_traces[3].x * 4.0)
+    many = (
+        paper_traces
+        + [fallen]
+        + [dataclasses.replace(trace, name=f"{trace.name} again") for trace in paper_traces]
+    )
+    _check_texts_fit(end_effector_figure(many))
+    # A spatial arm: three projections, and with a target a fourth, 3-D view.
+    _check_texts_fit(end_effector_figure(traces3, spatial_robot, offset=(0, 0, 0.6)))
+    target = end_effector_path(traces3[0].x_ref, spatial_robot, offset=(0, 0, 0.6))
+    _check_texts_fit(
+        end_effector_figure(traces3, spatial_robot, offset=(0, 0, 0.6), target=target[::7])
+    )
+
+
+def _label_value(text: str) -> float:
+    """The number a log axis label such as 10⁻³ or 2×10⁻² stands for (read back here)."""
+    digits = str.maketrans("⁻⁰¹²³⁴⁵⁶⁷⁸⁹", "-0123456789")
+    coefficient, _, power = text.rpartition("×")
+    assert power.startswith("10"), text
+    return float(coefficient or 1.0) * 10.0 ** int(power[2:].translate(digits))
+
+
+def test_solve_time_axis_labels_are_plain_text_at_matplotlibs_ticks(paper_traces, rng):
+    from matplotlib.ticker import LogFormatterSciNotation
+
+    # The paper's runs span decades (decade labels only); one run at 0.012-0.04 s under
+    # a 0.05 s period spans less than a decade (matplotlib labels the 2, 3, 5 × 10⁻² too).
+    narrow = dataclasses.replace(
+        paper_traces[0], dt=0.05, control_period=0.05,
+        solve_time=rng.uniform(0.012, 0.04, paper_traces[0].solve_time.size),
+    )  # fmt: skip
+    for traces in (paper_traces, [narrow]):
+        figure = solve_times_figure(traces)
+        figure.canvas.draw()
+        axis = figure.axes[0].yaxis
+        low, high = sorted(axis.get_view_interval())
+        labelled = 0  # labels drawn (in the view)
+        for ticks, formatter in (
+            (axis.get_major_ticks(len(axis.get_majorticklocs())), LogFormatterSciNotation()),
+            (
+                axis.get_minor_ticks(len(axis.get_minorticklocs())),
+                LogFormatterSciNotation(labelOnlyBase=False),
+            ),
+        ):
+            locs = [tick.get_loc() for tick in ticks]
+            formatter.axis = axis
+            formatter.set_locs(locs)
+            for tick, loc in zip(ticks, locs, strict=True):
+                text = tick.label1.get_text()
+                assert "$" not in text  # no mathtext
+                # Labelled where matplotlib's own formatter labels, with the same number.
+                assert bool(text) == bool(formatter(loc)), (loc, text, formatter(loc))
+                if text:
+                    assert _label_value(text) == pytest.approx(loc, rel=1e-9)
+                    labelled += low <= loc <= high
+        assert labelled >= 2
+
+
+def test_time_figures_keep_their_texts_inside_and_apart(paper_traces, traces3):
+    for traces in (paper_traces, traces3):
+        for make in (joint_angles_figure, tracking_errors_figure, torques_figure):
+            _check_texts_fit(make(traces))
+        _check_texts_fit(solve_times_figure(traces))
