@@ -467,15 +467,12 @@ class RunResult:
     # Why it stopped early, one of STOP_CAUSES ("wall_time", "min_step", ...); None if it
     # reached its duration.
     stopped_by: str | None = None
+    # The reference the run tracked (the scenario's, or the one given to SimulateClosedLoop).
+    reference: JointReference | None = None
 
     @property
     def has_estimator(self) -> bool:
         return self.x_hat.size > 0
-    # Why it stopped early, one of STOP_CAUSES ("wall_time", "min_step", ...); None if it
-    # reached its duration.
-    stopped_by: str | None = None
-    # The reference the run tracked (the scenario's, or the one given to SimulateClosedLoop).
-    reference: JointReference | None = None
 
     @property
     def name(self) -> str:
@@ -562,11 +559,15 @@ def _save_table(path, table: np.ndarray, columns) -> None:
         )
 
 
-def _aligned(closed_loop: ClosedLoop, context) -> dict[str, np.ndarray]:
-    """The loggers' data as rows per sample, torque and statistics shifted (docstring)."""
+def _aligned(closed_loop: ClosedLoop, context, until: float | None = None) -> dict[str, np.ndarray]:
+    """The loggers' data as rows per sample, torque and statistics shifted (docstring);
+    ``until``: the samples at times <= until only (a run the monitor would have stopped at
+    ``until``: every logger publishes at the same sample times)."""
     state = closed_loop.state_logger.FindLog(context)
-    count = state.num_samples() - 1  # the last sample's torque is not logged yet
-    count = max(count, 0)
+    count = state.num_samples()
+    if until is not None:
+        count = int(np.searchsorted(state.sample_times(), until, side="right"))
+    count = max(count - 1, 0)  # the last sample's torque is not logged yet
 
     def rows(logger, start):
         data = logger.FindLog(context).data().T
@@ -731,13 +732,13 @@ class _Watch:
             return None
         return int(np.argmin(inside))
 
-    def stops(self, data) -> bool:
-        """True where a state of ``data`` (2n, m) ends the run: not finite, or past the abort
-        angle."""
-        if data.shape[1] == 0:
-            return False
-        finite = np.isfinite(data).all()
-        return not finite or float(np.abs(data[: self._n]).max()) > self._abort_angle
+    def first_stop(self, data) -> int | None:
+        """The first column of ``data`` (2n, m) that ends the run (not finite, or past the
+        abort angle), or None."""
+        with np.errstate(invalid="ignore"):
+            stops = ~np.isfinite(data).all(axis=0)
+            stops |= np.abs(data[: self._n]).max(axis=0, initial=0.0) > self._abort_angle
+        return int(np.argmax(stops)) if stops.any() else None
 
     def leaves_bounds(self, t: float, x) -> bool:
         """Record ``x`` at ``t``, the first state that is not ordinary, as the monitor would;
@@ -811,18 +812,20 @@ def SimulateClosedLoop(
     ``scenario.abort_angle``, or the simulation raises; the result then holds
     what was logged and ``stopped_reason`` says why.
     ``stop`` (a :class:`~drake_arm.interrupts.StopRequest`) ends the run at the
-    end of its current chunk of samples once it is requested (Ctrl-C under
+    end of its current chunk of samples (about 0.1 s of wall time; the next integrator
+    step once the state has left its bounds) once it is requested (Ctrl-C under
     ``CatchInterrupt``), with ``stopped_reason`` "interrupted at t = ...".
 
-    The run goes in chunks of 50 samples (1 % of the run if that is fewer), with no
-    Python call per integrator step: the state after every step is logged (in C++) and
+    The run goes in chunks of samples, each sized by the wall-clock time of the one before
+    (about 0.1 s; at most 50 samples, or 1 % of the run), with no Python call per
+    integrator step: the state after every step is logged (in C++) and
     checked after each chunk, as Drake's monitor would check it after each step. Once
     the state has left its bounds the monitor does check every step; a run that stops
-    inside a chunk (the abort angle, a state that is not finite) is run again from the
-    start with the monitor, so every run stops at the step the monitor stops it at, and
-    its logs are the same to the last bit. With ``meshcat``, ``realtime_rate`` or a
-    ``controller`` of the caller's (whose state may live outside the Context), the
-    monitor checks every step from the start.
+    inside a chunk (the abort angle, a state that is not finite) ends at the step the
+    monitor stops it at, its logs cut there (every logger publishes at the samples, the
+    same to the last bit as the monitored run's up to that step). With ``meshcat``,
+    ``realtime_rate`` or a ``controller`` of the caller's (whose state may live outside the
+    Context), the monitor checks every step from the start.
 
     Two rules end a run that cannot progress (``scenario.simulator``): the
     integrator's error control wanting a step below ``min_step_size``, and the
@@ -844,50 +847,88 @@ def SimulateClosedLoop(
         stop=stop,
         realtime_rate=realtime_rate,
     )
-    # In chunks of samples, with no Python call per integrator step, where a run that must
-    # stop within a chunk can be run again from the start with the monitor (a diagram of
-    # the scenario's own systems, all of whose state is in its Context: the same run).
+    # In chunks of samples, with no Python call per integrator step, where a run whose x0
+    # the monitor would stop can be run again from the start with the monitor (a diagram
+    # of the scenario's own systems, all of whose state is in its Context: the same run).
     chunked = meshcat is None and realtime_rate is None and controller is None
+    if chunked and progress is not None:  # a run again from the start reports from there on
+        options["progress"] = _forward_only(progress)
     result = _simulate(scenario, every_step=not chunked, **options)
-    if result is None:  # it stops within a chunk: exactly where the monitor stops it
+    if result is None:  # x0 is not ordinary: the monitor from Initialize on
         result = _simulate(scenario, every_step=True, **options)
     return result
+
+
+def _forward_only(progress):
+    """``progress`` without the calls behind the latest one (a run again from the start)."""
+    latest = -math.inf
+
+    def report(t: float, duration: float) -> None:
+        nonlocal latest
+        if t >= latest:
+            latest = t
+            progress(t, duration)
+
+    return report
 
 
 # The most samples in one AdvanceTo of a chunked run; with 1 % of the run, how often Ctrl-C
 # and the wall-clock budget are looked at there.
 _CHUNK_SAMPLES = 50
+# s, the wall-clock time a chunk aims at: a chunk that takes longer is halved for the next
+# one, one that takes less than half of it doubled (from one sample, up to _CHUNK_SAMPLES):
+# Ctrl-C and the budget are looked at about this often, also in a slow run.
+_CHUNK_WALL_TIME = 0.1
 
 
-def _chunk_ends(scenario: Scenario, payload_times) -> list[float]:
-    """The times at which a chunked run returns to Python: multiples of dt (sample times, at
-    which the integrator ends a step anyway, so the run is the same to the last bit as one
-    AdvanceTo), every payload step, and the end."""
+def _chunk_ends(scenario: Scenario, payload_times, clock=time.perf_counter):
+    """The times at which a chunked run returns to Python, one at a time (the time between
+    two is the chunk's wall-clock time, which sizes the next): multiples of dt (sample
+    times, at which the integrator ends a step anyway, so the run is the same to the last
+    bit as one AdvanceTo), every payload step, and the end."""
     dt, duration = scenario.dt, scenario.duration
-    samples = max(1, min(_CHUNK_SAMPLES, int(0.01 * duration / dt)))
-    ends = set()
-    k = samples
-    while k * dt < duration:
-        ends.add(k * dt)  # = Drake's periodic event time, offset 0.0 + k·period
-        k += samples
-    ends.update(t for t in payload_times if t < duration)
-    ends.add(duration)
-    return sorted(ends)
+    most = max(1, min(_CHUNK_SAMPLES, int(0.01 * duration / dt)))
+    pending = sorted({t for t in payload_times if t < duration})
+    size, k, now, i = 1, 0, 0.0, 0
+    while now < duration:
+        while (k + 1) * dt <= now:  # k·dt: the last sample time reached
+            k += 1
+        while i < len(pending) and pending[i] < now:  # a step at t = now is one end more
+            i += 1
+        sample = (k + size) * dt  # = Drake's periodic event time, offset 0.0 + k·period
+        end = min(sample, duration, *pending[i : i + 1])
+        start = clock()
+        yield end
+        took = clock() - start
+        now = end
+        if i < len(pending) and pending[i] == end:
+            i += 1
+        if took > _CHUNK_WALL_TIME:
+            size = max(1, size // 2)
+        elif took < 0.5 * _CHUNK_WALL_TIME:
+            size = min(most, 2 * size)
 
 
-def _check_chunk(watch: _Watch, step_log) -> bool | None:
+def _check_chunk(watch: _Watch, step_log) -> bool | float:
     """The states logged at the steps of a chunk, checked as the monitor checks each (then
     cleared): False if none left the bounds, True if one did (recorded: the monitor's from
-    the next step on), None if the run stops within the chunk (run it again, monitored)."""
+    the next step on), or the time of the step at which the monitor would have stopped the
+    run (recorded; the run's logs end there: ``_aligned(until=...)``)."""
     data = step_log.data()
     first = watch.check_steps(data)
     if first is None:
         step_log.Clear()
         return False
-    t_first = float(step_log.sample_times()[first])
-    if not watch.leaves_bounds(t_first, data[:, first]) or watch.stops(data[:, first + 1 :]):
-        return None
-    return True
+    times = step_log.sample_times()
+    if not watch.leaves_bounds(float(times[first]), data[:, first]):
+        return float(times[first])
+    later = watch.first_stop(data[:, first + 1 :])
+    if later is None:
+        return True
+    stop = first + 1 + later
+    stops_here = not watch.leaves_bounds(float(times[stop]), data[:, stop])
+    assert stops_here  # first_stop's state: not finite, or past the abort angle
+    return float(times[stop])
 
 
 def _simulate(
@@ -904,7 +945,7 @@ def _simulate(
 ) -> RunResult | None:
     """SimulateClosedLoop's run: ``every_step``, the monitor after every integrator step;
     else in chunks of samples, the states of every step logged and checked after each chunk,
-    and None where the run stops within a chunk (not finite, the abort angle)."""
+    and None where x0 is not ordinary (run it with the monitor)."""
     builder = DiagramBuilder()
     closed_loop = BuildClosedLoop(
         scenario=scenario,
@@ -973,38 +1014,48 @@ def _simulate(
         ends = sorted({*(t for t in steps if t < scenario.duration), scenario.duration})
     else:
         ends = _chunk_ends(scenario, steps)
+    monitored = every_step
+    stop_time = None  # where the monitor would have stopped a chunked run
     try:
         simulator.Initialize()
+        if not monitored:
+            watch.between_chunks(0.0)  # the progress report at t = 0, as the monitor's
         for end in ends:
             status = simulator.AdvanceTo(end)
             if status.reason() != SimulatorStatus.ReturnReason.kReachedBoundaryTime:
                 outcome["reason"] = outcome["reason"] or status.FormatMessage()
                 break
-            if step_logger is not None:
+            if not monitored:
                 checked = _check_chunk(watch, step_log)
-                if checked is None:
-                    return None  # it stops within this chunk
+                if not isinstance(checked, bool):  # it stops within this chunk, there
+                    stop_time = checked
+                    break
                 if checked:  # out of its bounds, it may stop at any step: the monitor now
                     simulator.set_monitor(watch.monitor)
-                    step_logger = None
+                    monitored = True
                 elif not watch.between_chunks(end):
                     break
+            elif step_logger is not None:
+                step_log.Clear()  # not read any more: a long run's steps would pile up
             if end < scenario.duration:
                 for pick_up in steps.get(end, ()):
                     pick_up()
     except (Exception, SystemExit) as e:  # a controller or the integrator gave up: keep the logs
         if isinstance(e, SystemExit) and not _is_drake_assertion(e):
             raise
-        if step_logger is not None and _check_chunk(watch, step_log) is None:
-            return None  # the monitor would have stopped it before
-        _record_failure(outcome, e, context.get_time(), spec.min_step_size)
+        checked = False if monitored else _check_chunk(watch, step_log)
+        if isinstance(checked, bool):
+            _record_failure(outcome, e, context.get_time(), spec.min_step_size)
+        else:  # the monitor would have stopped it before
+            stop_time = checked
+    final_time = float(context.get_time()) if stop_time is None else stop_time
     wall_time = time.perf_counter() - start
     if meshcat is not None:
         meshcat.StopRecording()
         meshcat.PublishRecording()
     if progress is not None:
-        progress(context.get_time(), scenario.duration)
-    logs = _aligned(closed_loop, context)
+        progress(final_time, scenario.duration)
+    logs = _aligned(closed_loop, context, until=stop_time)
     timing, timing_names = np.zeros((len(logs["t"]), 0)), ()
     if record is not None:
         from drake_arm.controllers.nmpc import TIMING_NAMES
@@ -1018,7 +1069,7 @@ def _simulate(
         scenario=scenario,
         stat_names=closed_loop.statistics_names,
         wall_time=wall_time,
-        final_time=float(context.get_time()),
+        final_time=final_time,
         stopped_reason=outcome["reason"],
         stopped_by=outcome["stopped_by"] or (None if outcome["reason"] is None else "failed"),
         diagram=diagram,

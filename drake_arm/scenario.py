@@ -736,10 +736,10 @@ class SimulatorSpec:
     # is 1.8e-4 s (the PID at dt = 0.1 s as the arm falls); a step cut short by a sample
     # time is not counted.
     min_step_size: float = 1e-12
-    # s, the run's wall-clock budget: once exceeded, the run stops at its next check (every
-    # 50 samples; every integrator step once out of its bounds) and says so. None: 600 s +
-    # 0.1 s per control sample (1100 s for the paper's 50 s at dt = 0.01 s, which take ~2 s,
-    # 60 s on a loaded 2-core machine); inf: no budget.
+    # s, the run's wall-clock budget: once exceeded, the run stops at its next check (after
+    # each chunk of samples, about every 0.1 s; every integrator step once out of its
+    # bounds) and says so. None: 600 s + 0.1 s per control sample (1100 s for the paper's
+    # 50 s at dt = 0.01 s, which take ~5 s, 60 s on a loaded 2-core machine); inf: none.
     max_wall_time: float | None = None
 
     def __post_init__(self):

@@ -196,9 +196,8 @@ _RESULT_FIELDS = (
 
 def _fall_scenario(**changes):
     # Table 2's dt = 0.1 s gains cannot hold the arm: it leaves its bounds, then falls.
-    return Scenario(
-        name="falls", controller=PidSpec.from_preset("table2_dt0.1"), duration=8.0, **changes
-    )
+    changes = {"duration": 8.0, **changes}
+    return Scenario(name="falls", controller=PidSpec.from_preset("table2_dt0.1"), **changes)
 
 
 def _payload_scenario():
@@ -211,6 +210,12 @@ def _payload_scenario():
         PayloadStepSpec(time=1.5, body="link2", mass=0.1, position=[0.0, 0.0, 0.5]),
     ]
     return _pid_scenario(duration=2.0, faults=FaultSpec(payload_steps=steps))
+
+
+def _fixed_steps(step):
+    from drake_arm.scenario import SimulatorSpec
+
+    return SimulatorSpec(integration_scheme="runge_kutta2", max_step_size=step)
 
 
 def _pulse_scenario(min_step_size):
@@ -230,9 +235,11 @@ def _pulse_scenario(min_step_size):
         (lambda: Scenario(name="nmpc", duration=2.0), 0),  # the NMPC, the hold sample too
         (_payload_scenario, 0),  # payload steps between the chunks' ends
         (_fall_scenario, 0),  # leaves its bounds (the monitor from there), then falls
-        (lambda: _fall_scenario(abort_angle=1.0), 1),  # stops inside a chunk: run again
+        (lambda: _fall_scenario(abort_angle=1.0), 0),  # stops inside a chunk: logs cut there
+        # Fixed steps of dt: it stops at a sample time, whose logged sample the run keeps.
+        (lambda: _fall_scenario(abort_angle=1.0, simulator=_fixed_steps(0.1)), 0),
         (lambda: _pulse_scenario(1e-3), 0),  # the integrator gives up after leaving bounds
-        (lambda: _pulse_scenario(1e-12), 1),  # flung round past the abort angle in a chunk
+        (lambda: _pulse_scenario(1e-12), 0),  # flung round past the abort angle in a chunk
     ],
 )
 def test_a_run_in_chunks_of_samples_is_the_run_monitored_at_every_step(
@@ -241,7 +248,7 @@ def test_a_run_in_chunks_of_samples_is_the_run_monitored_at_every_step(
     """SimulateClosedLoop's runs (Python between chunks of samples only, the state of every
     integrator step logged and checked after each chunk) are the runs with Drake's monitor
     after every step, bit for bit: logs, stop reason and time, the first exit from the bounds.
-    Where a run stops inside a chunk it is run again with the monitor, from the start."""
+    Where a run stops inside a chunk, its logs end at the step the monitor stops it at."""
     from drake_arm import diagram
 
     scenario = make()
@@ -267,12 +274,67 @@ def test_a_run_in_chunks_of_samples_is_the_run_monitored_at_every_step(
     assert len(chunked.t) > 3
 
 
+def _ends(scenario, payload_times, chunk_wall_time):
+    """The chunk ends of a run whose every chunk takes chunk_wall_time (s) of wall time."""
+    from drake_arm import diagram
+
+    now = [0.0]
+
+    def clock():  # read at each end's start and its finish: one chunk passes in between
+        now[0] += 0.5 * chunk_wall_time
+        return now[0]
+
+    return list(diagram._chunk_ends(scenario, payload_times, clock=clock))
+
+
 def test_the_chunks_end_at_sample_times_and_the_payload_steps():
     from drake_arm import diagram
 
-    scenario = _pid_scenario(duration=50.0)  # 5000 samples: chunks of 50 (1 %)
-    ends = diagram._chunk_ends(scenario, [1.005, 60.0])
-    assert ends[:3] == [50 * 0.01, 1.0, 1.005] and ends[-1] == 50.0
-    assert ends[3] == 150 * 0.01 and len(ends) == 100 + 1
-    short = diagram._chunk_ends(_pid_scenario(duration=0.05), [])
+    scenario = _pid_scenario(duration=50.0)  # 5000 samples: chunks of up to 50 (1 %)
+    fast = _ends(scenario, [1.005, 60.0], 0.0)  # 1, 2, 4, ... 32, then 50 samples a chunk
+    k = [1, 3, 7, 15, 31, 63]
+    assert fast[:7] == [i * 0.01 for i in k] + [1.005]
+    assert fast[7:9] == [150 * 0.01, 200 * 0.01] and fast[-1] == 50.0
+    assert len(fast) == 6 + 1 + 97 + 1  # to 0.63 s, 1.005 s, 1.5 ... 49.5 s, 50 s
+    # A chunk slower than _CHUNK_WALL_TIME halves the next: here one sample a chunk.
+    slow = _ends(_pid_scenario(duration=2.0), [1.005], 2 * diagram._CHUNK_WALL_TIME)
+    assert slow == sorted([i * 0.01 for i in range(1, 200)] + [1.005, 2.0])
+    short = _ends(_pid_scenario(duration=0.05), [], 0.0)
     assert short == [0.01, 0.02, 0.03, 0.04, 0.05]
+    # A step at t = 0 (picked up after Initialize, as the monitored run does) and at a sample.
+    assert _ends(_pid_scenario(duration=0.05), [0.0, 0.02, 0.05], 0.0) == [0.0, *short]
+
+
+def test_progress_never_goes_back_and_ends_at_the_stop():
+    # Table 2's dt = 0.1 s gains cannot hold the arm: it stops inside a chunk.
+    scenario = _fall_scenario(duration=40.0, abort_angle=1.0)
+    calls = []
+    result = SimulateClosedLoop(scenario, progress=lambda t, duration: calls.append(t))
+    assert result.stopped_by == "abort_angle"
+    assert calls[0] == 0.0 and calls == sorted(calls), calls
+    assert calls[-1] == result.final_time < scenario.duration
+
+
+def test_the_wall_clock_budget_stops_a_slow_run_soon_after_it_is_spent():
+    # The budget is looked at after each chunk, and chunks are sized by their wall time
+    # (about 0.1 s): a run that crawls (the Python plant at 1e5 steps per simulated second,
+    # ~0.07 s a sample) stops soon after its 0.2 s, not after a chunk of 50 samples (3.4 s).
+    from drake_arm import diagram
+    from drake_arm.scenario import SimulatorSpec
+
+    slow = Scenario(
+        name="slow",
+        controller=PidSpec(dt=0.01),
+        duration=50.0,
+        plant="lagrange",
+        simulator=SimulatorSpec(max_step_size=1e-5, min_step_size=1e-15, max_wall_time=0.2),
+    )
+    options = dict(
+        progress=None, reference=None, meshcat=None, controller_model=None, controller=None,
+        stop=None, realtime_rate=None,
+    )  # fmt: skip
+    monitored = diagram._simulate(slow, every_step=True, **options)
+    chunked = SimulateClosedLoop(slow)
+    assert monitored.stopped_by == chunked.stopped_by == "wall_time"
+    assert chunked.wall_time < 2.0, chunked.wall_time
+    assert 0 < chunked.final_time < 1.0
