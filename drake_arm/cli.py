@@ -22,6 +22,7 @@ import dataclasses
 import functools
 import importlib
 import math
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -460,9 +461,10 @@ def _parser() -> argparse.ArgumentParser:
         "--quiet", action="store_true", help="no progress or table on the terminal"
     )
     compare.add_argument(
-        "--jobs", type=_positive_int, metavar="J", default=1,
-        help="worker processes for the runs (default 1: all in this process); the results "
-        "are the same",
+        "--jobs", type=_positive_int, metavar="J", default=None,
+        help="worker processes for the runs and the figures (default: the CPUs this process "
+        "may use, at most the number of runs; 1: all in this process); the results and "
+        "files are the same",
     )  # fmt: skip
     run = commands.add_parser(
         "run", help="one closed loop from a YAML scenario", description=__doc__
@@ -502,6 +504,16 @@ def _parser() -> argparse.ArgumentParser:
     tune.add_argument("--restart", action="store_true", help="start a new study")
     tune.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     return parser
+
+
+def default_jobs(runs: int) -> int:
+    """``compare``'s worker processes without ``--jobs``: the CPUs this process may use (its
+    affinity where the system has one), at most ``runs``."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # no affinity on this system (macOS, Windows)
+        cpus = os.cpu_count() or 1
+    return max(1, min(cpus, runs))
 
 
 def _positive_int(text: str) -> int:
@@ -583,7 +595,7 @@ def _main(argv) -> int:
             backend=args.backend,
             plant=args.plant,
             progress=progress,
-            jobs=args.jobs,
+            jobs=default_jobs(len(args.dt) * 2) if args.jobs is None else args.jobs,
         )
     else:
         scenario = load_scenario(args.scenario)

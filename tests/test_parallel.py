@@ -75,3 +75,18 @@ def test_compare_in_workers_writes_the_same_results_and_figures(tmp_path):
     assert (outputs[1] / pictures[0]).read_bytes() == (outputs[2] / pictures[0]).read_bytes()
     assert not (outputs[1] / "stopped_runs").exists()  # 1 s: every run completes
     assert not (outputs[2] / "stopped_runs").exists()
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="no CPU affinity here")
+def test_compare_without_jobs_uses_the_cpus_this_process_may_use():
+    from drake_arm.cli import default_jobs
+
+    allowed = os.sched_getaffinity(0)
+    try:
+        os.sched_setaffinity(0, {min(allowed)})  # one CPU: everything in this process
+        assert default_jobs(4) == 1
+        if len(allowed) > 1:
+            os.sched_setaffinity(0, set(sorted(allowed)[:2]))
+            assert default_jobs(4) == 2 and default_jobs(1) == 1
+    finally:
+        os.sched_setaffinity(0, allowed)
