@@ -194,6 +194,13 @@ _RESULT_FIELDS = (
 )  # fmt: skip
 
 
+# SimulateClosedLoop's keywords, none given: for diagram._simulate.
+_NO_OPTIONS = dict(
+    progress=None, reference=None, meshcat=None, controller_model=None, controller=None,
+    stop=None, realtime_rate=None,
+)  # fmt: skip
+
+
 def _fall_scenario(**changes):
     # Table 2's dt = 0.1 s gains cannot hold the arm: it leaves its bounds, then falls.
     changes = {"duration": 8.0, **changes}
@@ -252,11 +259,7 @@ def test_a_run_in_chunks_of_samples_is_the_run_monitored_at_every_step(
     from drake_arm import diagram
 
     scenario = make()
-    options = dict(
-        progress=None, reference=None, meshcat=None, controller_model=None, controller=None,
-        stop=None, realtime_rate=None,
-    )  # fmt: skip
-    reference = diagram._simulate(scenario, every_step=True, **options)
+    reference = diagram._simulate(scenario, every_step=True, **_NO_OPTIONS)
     calls = []
     simulate = diagram._simulate
 
@@ -329,11 +332,7 @@ def test_the_wall_clock_budget_stops_a_slow_run_soon_after_it_is_spent():
         plant="lagrange",
         simulator=SimulatorSpec(max_step_size=1e-5, min_step_size=1e-15, max_wall_time=0.2),
     )
-    options = dict(
-        progress=None, reference=None, meshcat=None, controller_model=None, controller=None,
-        stop=None, realtime_rate=None,
-    )  # fmt: skip
-    monitored = diagram._simulate(slow, every_step=True, **options)
+    monitored = diagram._simulate(slow, every_step=True, **_NO_OPTIONS)
     chunked = SimulateClosedLoop(slow)
     assert monitored.stopped_by == chunked.stopped_by == "wall_time"
     assert chunked.wall_time < 2.0, chunked.wall_time
