@@ -838,7 +838,12 @@ def SimulateClosedLoop(
     ScenarioError naming it), and a check failing inside Drake raises a
     :class:`DrakeAssertionError`, never a SystemExit.
     """
-    options = dict(
+    # In chunks of samples, with no Python call per integrator step, where all the run's
+    # state is in its Context (the scenario's own systems): its logs can be cut at a step.
+    chunked = meshcat is None and realtime_rate is None and controller is None
+    return _simulate(
+        scenario,
+        every_step=not chunked,
         progress=progress,
         reference=reference,
         meshcat=meshcat,
@@ -847,29 +852,6 @@ def SimulateClosedLoop(
         stop=stop,
         realtime_rate=realtime_rate,
     )
-    # In chunks of samples, with no Python call per integrator step, where a run whose x0
-    # the monitor would stop can be run again from the start with the monitor (a diagram
-    # of the scenario's own systems, all of whose state is in its Context: the same run).
-    chunked = meshcat is None and realtime_rate is None and controller is None
-    if chunked and progress is not None:  # a run again from the start reports from there on
-        options["progress"] = _forward_only(progress)
-    result = _simulate(scenario, every_step=not chunked, **options)
-    if result is None:  # x0 is not ordinary: the monitor from Initialize on
-        result = _simulate(scenario, every_step=True, **options)
-    return result
-
-
-def _forward_only(progress):
-    """``progress`` without the calls behind the latest one (a run again from the start)."""
-    latest = -math.inf
-
-    def report(t: float, duration: float) -> None:
-        nonlocal latest
-        if t >= latest:
-            latest = t
-            progress(t, duration)
-
-    return report
 
 
 # The most samples in one AdvanceTo of a chunked run; with 1 % of the run, how often Ctrl-C
@@ -942,10 +924,10 @@ def _simulate(
     controller,
     stop,
     realtime_rate,
-) -> RunResult | None:
+) -> RunResult:
     """SimulateClosedLoop's run: ``every_step``, the monitor after every integrator step;
-    else in chunks of samples, the states of every step logged and checked after each chunk,
-    and None where x0 is not ordinary (run it with the monitor)."""
+    else in chunks of samples, the states of every step logged and checked after each chunk
+    (the monitor from the first state out of the bounds on, x0 included)."""
     builder = DiagramBuilder()
     closed_loop = BuildClosedLoop(
         scenario=scenario,
@@ -993,13 +975,14 @@ def _simulate(
         "deadline": math.inf,
     }
     watch = _Watch(closed_loop, diagram, outcome, progress, scenario.duration, stop)
-    if every_step:
-        simulator.set_monitor(watch.monitor)
-    else:
+    monitored = every_step
+    if not every_step:
         step_log = step_logger.FindMutableLog(context)
         x0 = closed_loop.state_output_port.Eval(closed_loop.plant.GetMyContextFromRoot(context))
-        if watch.check_steps(np.reshape(x0, (-1, 1))) is not None:
-            return None  # the monitor's check at Initialize: every step from the start
+        # An x0 the monitor would act on at Initialize: the monitor from there on.
+        monitored = watch.check_steps(np.reshape(x0, (-1, 1))) is not None
+    if monitored:
+        simulator.set_monitor(watch.monitor)
     if meshcat is not None:
         meshcat.StartRecording()
     record = getattr(closed_loop.controller, "timing_record", None)
@@ -1014,7 +997,6 @@ def _simulate(
         ends = sorted({*(t for t in steps if t < scenario.duration), scenario.duration})
     else:
         ends = _chunk_ends(scenario, steps)
-    monitored = every_step
     stop_time = None  # where the monitor would have stopped a chunked run
     try:
         simulator.Initialize()
