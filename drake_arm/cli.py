@@ -312,17 +312,19 @@ def run_comparison(
     backend: str = "casadi",
     plant: str = "multibody",
     progress: bool = True,
-    jobs: int = 1,
+    jobs: int | None = 1,
 ) -> tuple[list[dict], list[Path]]:
     """The paper's comparison: NMPC and PID at each dt; writes every output into out_dir
     (checked before anything runs; marked incomplete until every file is written).
     ``jobs`` > 1: the runs in that many worker processes (the same results and files as
-    ``jobs`` = 1, which runs everything in this process)."""
+    ``jobs`` = 1, which runs everything in this process); None: :func:`default_jobs`."""
     try:  # the options' bounds (e.g. --dt 1e-9), before the output folder is made
         scenarios = paper_scenarios(dt_values, duration, backend=backend, plant=plant)
     except ValueError as error:
         options = f"--dt {' '.join(f'{dt:g}' for dt in dt_values)} --duration {duration:g}"
         raise CliError(f"{options}: {error}") from None
+    if jobs is None:
+        jobs = default_jobs(len(scenarios))
     out_dir = _checked_out(out_dir)
     start = time.perf_counter()
     if jobs > 1:
@@ -595,7 +597,7 @@ def _main(argv) -> int:
             backend=args.backend,
             plant=args.plant,
             progress=progress,
-            jobs=default_jobs(len(args.dt) * 2) if args.jobs is None else args.jobs,
+            jobs=args.jobs,
         )
     else:
         scenario = load_scenario(args.scenario)
