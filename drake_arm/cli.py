@@ -119,10 +119,14 @@ def _run_all_in_workers(
 
     start = time.perf_counter()
     imported = []
+    done = []
 
     def report(index, result):
-        if not imported and result.stopped_by != "interrupted":
-            # A worker is free: meanwhile, this process imports the plotting.
+        done.append(index)
+        # Once a worker has no run left to start, this process imports the plotting on
+        # the core it frees (earlier, the import would slow the runs that are left).
+        idle = len(done) > len(scenarios) - jobs
+        if idle and not imported and result.stopped_by != "interrupted":
             imported.append(importlib.import_module("drake_arm.plotting"))
         if progress:
             reason = result.stopped_reason
