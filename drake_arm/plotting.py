@@ -475,6 +475,11 @@ def _joint_rows(n: int):
 # figure, level 1 26 ms for 12 % more bytes (most of what is left is Pillow's choice of
 # each row's filter, which it does at every level). Plots are mostly flat colour.
 _PNG_LEVEL = 1
+# The 2-D axes' titles at the top of their axes, given rather than left to matplotlib's
+# automatic placement (y=None), which measures every tick label of the axes at each draw
+# to clear decorations above the axes; these axes have none there, so the automatic
+# placement puts them here too (the same pixels) and a figure draws about 7 % faster.
+_TITLE_Y = 1.0
 
 
 def save_png(figure: Figure, path, *, dpi: float = _DPI) -> Path:
@@ -623,12 +628,14 @@ def end_effector_figure(
             where = ", shoulder at 0" if at_origin else ""
             ax.set_xlabel(f"x [m] (horizontal{where})")
             ax.set_ylabel(f"z [m] (up{where})")
-            ax.set_title(title)
+            ax.set_title(title, y=_TITLE_Y)
         else:
             ax.set_xlabel(f"{_AXIS_NAMES[h]} [m]")
             ax.set_ylabel(f"{_AXIS_NAMES[v]} [m]")
             view = next(name for name, hh, vv in _PROJECTIONS if (hh, vv) == (h, v))
-            ax.set_title(f"{view} ({_AXIS_NAMES[h]}-{_AXIS_NAMES[v]})", fontsize="medium")
+            ax.set_title(
+                f"{view} ({_AXIS_NAMES[h]}-{_AXIS_NAMES[v]})", fontsize="medium", y=_TITLE_Y
+            )
     if len(panels) > 1 and target is not None:
         _view_3d(figure, grid[0][3], traces, paths, target)
     if len(panels) > 1:
@@ -688,7 +695,7 @@ def joint_angles_figure(traces: Sequence[Trace], joint_names=None) -> Figure:
                 label=trace.name,
             )
         ax.set_ylabel(f"θ{j + 1} [rad]")
-        ax.set_title(_joint_title(j, names), loc="left", fontsize="medium")
+        ax.set_title(_joint_title(j, names), loc="left", fontsize="medium", y=_TITLE_Y)
     _finish_time_axes(axes, "Joint angles")
     _figure_legend(figure, axes)
     return figure
@@ -711,7 +718,7 @@ def tracking_errors_figure(traces: Sequence[Trace], joint_names=None) -> Figure:
                 label=trace.name,
             )
         ax.set_ylabel(f"θ{j + 1} − θ{j + 1},ref [rad]")
-        ax.set_title(_joint_title(j, names), loc="left", fontsize="medium")
+        ax.set_title(_joint_title(j, names), loc="left", fontsize="medium", y=_TITLE_Y)
     _finish_time_axes(axes, "Tracking errors")
     _figure_legend(figure, axes)
     return figure
@@ -752,7 +759,7 @@ def torques_figure(traces: Sequence[Trace], joint_names=None) -> Figure:
             else (" torque, limit " + ", ".join(f"±{limit:g} N·m" for limit in per_joint[j]))
         )
         ax.set_ylabel(f"τ{j + 1} [N·m]")
-        ax.set_title(_joint_title(j, names, suffix), loc="left", fontsize="medium")
+        ax.set_title(_joint_title(j, names, suffix), loc="left", fontsize="medium", y=_TITLE_Y)
     _finish_time_axes(axes, "Control torques")
     _figure_legend(figure, axes)
     return figure
@@ -813,7 +820,7 @@ def solve_times_figure(traces: Sequence[Trace]) -> Figure:
         )
     ax.set_xlabel("time of the control step [s]")
     ax.set_ylabel("solve time [s]")
-    ax.set_title("NMPC solve time per control step")
+    ax.set_title("NMPC solve time per control step", y=_TITLE_Y)
     ax.grid(True, which="both", alpha=0.3)
     if timed:
         ax.set_yscale("log")

@@ -562,3 +562,35 @@ def test_time_figures_keep_their_texts_inside_and_apart(paper_traces, traces3):
         for make in (joint_angles_figure, tracking_errors_figure, torques_figure):
             _check_texts_fit(make(traces))
         _check_texts_fit(solve_times_figure(traces))
+
+
+def _pixels(figure) -> np.ndarray:
+    figure.canvas.draw()
+    return np.asarray(figure.canvas.buffer_rgba()).copy()
+
+
+def test_given_title_positions_are_matplotlibs_automatic_ones(
+    paper_traces, traces3, spatial_robot, monkeypatch
+):
+    # The oracle: the same figure made with matplotlib's automatic title placement
+    # (y=None), which moves a title up past any decoration above its axes; the figures
+    # have none there, so the same pixels.
+    from drake_arm import plotting
+
+    makers = (
+        lambda: end_effector_figure(paper_traces),
+        lambda: end_effector_figure(traces3, spatial_robot, offset=(0.0, 0.0, 0.6)),
+        lambda: joint_angles_figure(paper_traces),
+        lambda: tracking_errors_figure(traces3),
+        lambda: torques_figure(paper_traces),
+        lambda: solve_times_figure(paper_traces),
+    )
+    for make in makers:
+        given = make()
+        with monkeypatch.context() as patch:
+            patch.setattr(plotting, "_TITLE_Y", None)
+            automatic = make()
+        flat = [i for i, ax in enumerate(given.axes) if ax.name == "rectilinear"]
+        assert flat and not any(given.axes[i]._autotitlepos for i in flat)
+        assert all(automatic.axes[i]._autotitlepos for i in flat)
+        np.testing.assert_array_equal(_pixels(given), _pixels(automatic))
