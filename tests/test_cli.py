@@ -239,3 +239,27 @@ def test_replay_shows_the_smallest_dt_at_which_both_runs_completed():
     runs = [run(0.01, True), run(0.01, False), run(0.1, True), run(0.1, True)]
     assert _replay_runs(runs) == runs[2:]
     assert _replay_runs(runs[:2]) == runs[:2]  # none complete: the smallest dt
+
+
+def test_the_console_script_is_main_then_a_frozen_exit(tmp_path):
+    # In a process of its own (gc.freeze would keep this one's garbage): the command's
+    # exit status and message are main's, and the collector's objects are frozen after.
+    import subprocess
+    import sys
+    from importlib.metadata import entry_points
+
+    (script,) = entry_points(group="console_scripts", name="drake-arm")
+    assert script.value == "drake_arm.cli:command"
+    code = (
+        "import gc, sys\n"
+        "from drake_arm.cli import command\n"
+        "status = command(['compare', '--duration', '-1', '--out', sys.argv[1]])\n"
+        "print(status, gc.get_freeze_count() > 0)\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path / "out")],
+        capture_output=True, text=True, cwd=tmp_path, check=True,
+    )  # fmt: skip
+    assert done.stdout.split() == [str(main(["compare", "--duration", "-1"])), "True"]
+    assert "argument --duration: '-1' must be a finite number > 0" in done.stderr
+    assert not (tmp_path / "out").exists()
