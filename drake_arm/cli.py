@@ -667,8 +667,8 @@ def command(argv: Sequence[str] | None = None) -> int:
     then every object of the process frozen for the garbage collector (``gc.freeze``), as
     the process is about to exit. The interpreter's exit then releases the objects as
     before (reference counts, atexit handlers, finalizers) but its last collections no
-    longer walk through pydrake's, CasADi's and matplotlib's objects: that took 0.15-0.2 s
-    of every command, measured on the paper comparison (about 0.05 s now). Not in
+    longer walk through pydrake's, CasADi's and matplotlib's objects: the exit of the paper
+    comparison took 0.22-0.29 s, now 0.07-0.08 s (with the interpreter's start). Not in
     :func:`main`, which a Python program may call and go on."""
     status = main(argv)
     gc.freeze()
