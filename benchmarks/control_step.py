@@ -17,7 +17,10 @@ both of the NmpcController's paths, ``--rounds`` runs each in turn: the lean pat
 usual sample in one C call for "compiled": ``solve`` is then that call, reference check,
 parameters and warm start included; for "fast" three buffered calls, ``solve`` the
 ``sqpmethod`` call alone) and the general one (``lean=False``), and their ratio;
-``--rti`` runs both backends in RTI mode. With
+``--rti`` runs both backends in RTI mode; ``--parts`` also splits the lean path's step
+(p50 per sample) into the two port reads (their ``Eval``, timed by a wrapper around each
+port, which adds about 0.3 µs to each), the solve, and the rest (the step less those: the
+memory read, Drake's state handles, the copies and the writes). With
 ``--compare`` it also times the CLI end to end, ``drake-arm compare --backend B --jobs
 J`` (simulation, plots, replay, metrics) in a subprocess per call, after a first untimed
 call that fills the compiled backend's cache: ``--rounds`` rounds, each J of ``--jobs``
@@ -25,7 +28,7 @@ in turn (round robin), with the machine's load average before each round (the ma
 may be shared).
 
     python benchmarks/control_step.py [--duration 50] [--backends compiled fast] [--compare]
-        [--jobs 1 2] [--rounds 2] [--no-steps] [--rti]
+        [--jobs 1 2] [--rounds 2] [--no-steps] [--rti] [--parts]
 """
 
 from __future__ import annotations
@@ -55,6 +58,28 @@ def summary_us(times) -> np.ndarray:
     return 1e6 * np.array([times.mean(), *np.percentile(times, [50, 99]), times.max()])
 
 
+class _TimedPort:
+    """An NmpcController's input port whose ``Eval`` is timed into ``times`` (s)."""
+
+    def __init__(self, port, times: list):
+        self._port, self._times = port, times
+
+    def Eval(self, context):
+        start = time.perf_counter()
+        value = self._port.Eval(context)
+        self._times.append(time.perf_counter() - start)
+        return value
+
+
+def _timed_ports(controller: NmpcController) -> tuple[list, list]:
+    """The controller's state and preview ports read through :class:`_TimedPort`: their
+    per-update times (s), one per update each."""
+    state, preview = [], []
+    controller._estimated_state = _TimedPort(controller._estimated_state, state)
+    controller._reference_preview = _TimedPort(controller._reference_preview, preview)
+    return state, preview
+
+
 def _controller(scenario, lean: bool, rti: bool = False) -> NmpcController:
     config, model = scenario.controller_config(), scenario.controller_model()
     backend = None
@@ -70,7 +95,9 @@ def _controller(scenario, lean: bool, rti: bool = False) -> NmpcController:
     return NmpcController(config, model, backend=backend, lean=lean)
 
 
-def measure(backend: str, duration: float, rounds: int, rti: bool = False) -> None:
+def measure(
+    backend: str, duration: float, rounds: int, rti: bool = False, parts: bool = False
+) -> None:
     """Per scenario: for "compiled" and "fast" the lean path (the usual sample in one C
     call, or three buffered calls for "fast") and the general path (lean=False),
     ``rounds`` runs each, alternating in one process; the samples of all rounds pooled."""
@@ -82,12 +109,19 @@ def measure(backend: str, duration: float, rounds: int, rti: bool = False) -> No
         for path in paths:  # builds (and for "compiled" loads) once, untimed
             controller = _controller(scenario, path != "general", rti)
             SimulateClosedLoop(scenario, controller=controller)
+        split = {"state": [], "preview": [], "solve": [], "step": []}
         for _ in range(rounds):
             for path in paths:
                 controller = _controller(scenario, path != "general", rti)
+                timed = _timed_ports(controller) if parts and path == "lean" else None
                 start = time.perf_counter()
                 result = SimulateClosedLoop(scenario, controller=controller)
                 wall = time.perf_counter() - start
+                if timed is not None:  # one row per update, as the timing record
+                    split["state"].extend(timed[0][1:])
+                    split["preview"].extend(timed[1][1:])
+                    split["solve"].extend(result.stat("solve_time")[1:])
+                    split["step"].extend(result.stat("step_time")[1:])
                 solve, step, walls, lean, fallbacks = pooled[path]
                 solve.extend(result.stat("solve_time")[1:])
                 step.extend(result.stat("step_time")[1:])
@@ -104,6 +138,13 @@ def measure(backend: str, duration: float, rounds: int, rti: bool = False) -> No
                   f"step {t[0]:6.1f} {t[1]:6.1f} {t[2]:6.1f} {t[3]:7.1f} | "
                   f"step/solve p50 {t[1] / s[1]:5.2f} mean {t[0] / s[0]:5.2f} | "
                   f"fallbacks {fallbacks}")  # fmt: skip
+        if split["step"]:
+            state, preview, solve, step = (1e6 * np.asarray(split[k]) for k in split)
+            rest = step - solve - state - preview
+            print(f"{'':16s} {scenario.name:11s} lean step parts p50 µs: state port "
+                  f"{np.median(state):.1f}, preview port {np.median(preview):.1f}, solve "
+                  f"{np.median(solve):.1f}, the rest {np.median(rest):.1f} (step "
+                  f"{np.median(step):.1f})")  # fmt: skip
         if len(paths) == 2:
             lean_step, general_step = (np.median(pooled[p][1]) for p in paths)
             print(f"{'':16s} {scenario.name:11s} lean / general step p50 "
@@ -140,6 +181,9 @@ def main(argv=None) -> int:
     parser.add_argument("--rounds", type=int, default=2, help="runs per path and with --compare")
     parser.add_argument("--no-steps", action="store_true", help="only --compare")
     parser.add_argument(
+        "--parts", action="store_true", help="split the lean step into ports, solve, rest"
+    )
+    parser.add_argument(
         "--rti", action="store_true", help="fast and compiled in RTI mode (one SQP step)"
     )
     args = parser.parse_args(argv)
@@ -152,7 +196,7 @@ def main(argv=None) -> int:
         for backend in args.backends:
             if args.rti and backend not in ("fast", "compiled"):
                 continue
-            measure(backend, args.duration, args.rounds, args.rti)
+            measure(backend, args.duration, args.rounds, args.rti, args.parts)
     if args.compare:
         print("\ndrake-arm compare (4 runs of 50 s, every output), wall time of the CLI:")
         for backend in args.backends:
