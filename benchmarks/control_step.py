@@ -117,9 +117,10 @@ def measure(
                 start = time.perf_counter()
                 result = SimulateClosedLoop(scenario, controller=controller)
                 wall = time.perf_counter() - start
-                if timed is not None:  # one row per update, as the timing record
-                    split["state"].extend(timed[0][1:])
-                    split["preview"].extend(timed[1][1:])
+                if timed is not None:  # one per update, as the timing record's rows
+                    rows = len(result.stat("step_time"))  # the record, cut to the logs
+                    split["state"].extend(timed[0][1:rows])
+                    split["preview"].extend(timed[1][1:rows])
                     split["solve"].extend(result.stat("solve_time")[1:])
                     split["step"].extend(result.stat("step_time")[1:])
                 solve, step, walls, lean, fallbacks = pooled[path]
